@@ -1,0 +1,1 @@
+"""Vehicle side of the stack: the policies a CAV runs (baselines now, the QMIX agent later)."""

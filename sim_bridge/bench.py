@@ -1,0 +1,73 @@
+"""Environment throughput against raw libsumo on the same scenario files, in the same run.
+
+Both sides step the same episodes (same seeds, same ``.sumocfg``): the baseline calls
+``libsumo.simulationStep`` and nothing else; the environment runs its full step (validation,
+commands for the 8 slots, slot tracking, leader gaps, collisions, observations, masks, reward,
+metrics) with the ``keep`` policy's actions. Only the stepping loops are timed (resets are not),
+and the two sides alternate per episode so that machine noise hits both alike.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import libsumo
+
+from msgs_schema.actions import NOOP_ACTION
+from sim_bridge.config import EnvConfig
+from sim_bridge.env import IntersectionEnv
+
+
+@dataclass(frozen=True)
+class EnvBenchResult:
+    env_steps_per_s: float
+    raw_steps_per_s: float
+    steps: int
+
+    @property
+    def ratio(self) -> float:
+        return self.env_steps_per_s / self.raw_steps_per_s
+
+
+def _keep_actions(env: IntersectionEnv) -> list[int]:
+    """The keep policy: no-op where available, else the mildest available deceleration."""
+    actions = []
+    for mask in env.get_avail_actions():
+        actions.append(NOOP_ACTION if mask[NOOP_ACTION] else int(mask.nonzero()[0][0]))
+    return actions
+
+
+def run_env_bench(episodes: int = 20, seed: int = 0, density: float = 150.0) -> EnvBenchResult:
+    """Time ``episodes`` episodes through the environment and through raw libsumo."""
+    env = IntersectionEnv(EnvConfig.from_kwargs(density=density))
+    env_time = raw_time = 0.0
+    steps = env.episode_limit
+    try:
+        for episode in range(episodes):
+            env.reset(seed=seed + episode)
+            start = time.perf_counter()
+            for _ in range(steps):
+                env.step(_keep_actions(env))
+            env_time += time.perf_counter() - start
+
+            # Raw libsumo on the same files and seed: the process's one simulation is reused.
+            libsumo.load(["-c", str(env.files.sumocfg), "--seed", str(seed + episode)])
+            start = time.perf_counter()
+            for _ in range(steps):
+                libsumo.simulationStep()
+            raw_time += time.perf_counter() - start
+    finally:
+        env.close()
+    total = episodes * steps
+    return EnvBenchResult(total / env_time, total / raw_time, total)
+
+
+def main_env(episodes: int = 20, seed: int = 0, density: float = 150.0) -> float:
+    """Print the figures; the last line is ``ratio=<float>``."""
+    result = run_env_bench(episodes, seed, density)
+    print(f"scenario: density={density:g} veh/h/lane, {episodes} episodes x 200 steps, 8 agents")
+    print(f"raw libsumo: {result.raw_steps_per_s:,.0f} steps/s")
+    print(f"environment: {result.env_steps_per_s:,.0f} steps/s")
+    print(f"ratio={result.ratio:.3f}")
+    return result.ratio

@@ -1,0 +1,201 @@
+"""Typed, validated configuration of the scenario and the environment.
+
+Defaults are the paper's tables (simulation, RL environment, IDM). Every field is checked in
+``__post_init__`` and a wrong value raises ``ValueError`` naming the field; ``from_kwargs`` rejects
+unknown names the same way, so nothing a user types is silently ignored or clamped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+JUNCTION_TYPES = ("priority", "right_before_left", "allway_stop")
+CAV_DRIVERS = ("policy", "sumo")
+
+
+def _require(condition: bool, name: str, value: Any, rule: str) -> None:
+    if not condition:
+        raise ValueError(f"config value {name}={value!r} is invalid: {rule}")
+
+
+def _positive(name: str, value: float) -> None:
+    _require(
+        isinstance(value, (int, float)) and math.isfinite(value) and value > 0,
+        name,
+        value,
+        "must be a finite number > 0",
+    )
+
+
+def _non_negative(name: str, value: float) -> None:
+    _require(
+        isinstance(value, (int, float)) and math.isfinite(value) and value >= 0,
+        name,
+        value,
+        "must be a finite number >= 0",
+    )
+
+
+@dataclass(frozen=True)
+class ScenarioConfig:
+    """What the SUMO files describe: geometry, traffic demand and the human drivers' model.
+
+    The scenario files depend on these fields only, so equal configs share one generated folder.
+    """
+
+    density_veh_h_lane: float = 150.0
+    """Mean demand of every incoming lane, vehicles per hour (Poisson arrivals)."""
+    arm_length_m: float = 100.0
+    """Length of each incoming and outgoing lane, from the junction edge to the arm's end."""
+    lane_width_m: float = 3.2
+    """Width of every lane."""
+    speed_limit_mps: float = 15.0
+    """Speed limit of every lane, also the CAVs' maximum speed."""
+    junction_type: str = "priority"
+    """SUMO junction type: ``priority`` (east-west is the major road), ``right_before_left`` or
+    ``allway_stop``. None of them has a signal."""
+    vehicle_length_m: float = 5.0
+    """Length of every vehicle, CAV or human."""
+    idm_desired_speed_mps: float = 15.0
+    """IDM desired speed v_d (paper: 15 m/s)."""
+    idm_time_gap_s: float = 1.0
+    """IDM time gap T (paper: 1.0 s)."""
+    idm_min_gap_m: float = 5.0
+    """IDM minimum gap s_0 (paper: 5.0 m)."""
+    idm_delta: float = 4.0
+    """IDM acceleration exponent delta (paper: 4)."""
+    idm_accel_mps2: float = 2.6
+    """IDM maximum acceleration a (not in the paper; SUMO's default)."""
+    idm_decel_mps2: float = 4.5
+    """IDM comfortable deceleration b (not in the paper; SUMO's default)."""
+    initial_vehicles_per_lane: int = 1
+    """Vehicles placed on every incoming lane at time 0 (random position and speed, drawn by SUMO
+    from the episode seed), so that traffic is present from the first step."""
+    demand_duration_s: float = 3600.0
+    """How long the flows run; episodes longer than this see the road empty out."""
+
+    def __post_init__(self) -> None:
+        for name in (
+            "arm_length_m",
+            "lane_width_m",
+            "speed_limit_mps",
+            "vehicle_length_m",
+            "idm_desired_speed_mps",
+            "idm_time_gap_s",
+            "idm_delta",
+            "idm_accel_mps2",
+            "idm_decel_mps2",
+            "demand_duration_s",
+        ):
+            _positive(name, getattr(self, name))
+        _non_negative("density_veh_h_lane", self.density_veh_h_lane)
+        _non_negative("idm_min_gap_m", self.idm_min_gap_m)
+        _require(
+            self.junction_type in JUNCTION_TYPES,
+            "junction_type",
+            self.junction_type,
+            f"must be one of {JUNCTION_TYPES}",
+        )
+        _require(
+            isinstance(self.initial_vehicles_per_lane, int)
+            and 0 <= self.initial_vehicles_per_lane <= 3,
+            "initial_vehicles_per_lane",
+            self.initial_vehicles_per_lane,
+            "must be an int in [0, 3]",
+        )
+        _require(
+            self.arm_length_m >= 30.0, "arm_length_m", self.arm_length_m, "must be at least 30 m"
+        )
+
+    def digest(self) -> str:
+        """Short stable hash of the fields, naming the folder of generated files."""
+        payload = json.dumps(dataclasses.asdict(self), sort_keys=True).encode()
+        return hashlib.sha256(payload).hexdigest()[:12]
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """How an episode runs and is scored, on top of a :class:`ScenarioConfig`."""
+
+    scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
+    step_length_s: float = 0.1
+    """Simulation and decision step (paper: 0.1 s)."""
+    episode_steps: int = 200
+    """Steps per episode (paper: 200); reaching it is a truncation, not a termination."""
+    warmup_steps: int = 0
+    """SUMO-driven steps run before step 0 of an episode (0: the episode starts at time 0)."""
+    n_agents: int = 8
+    """Number of agent slots; must be 8, one per incoming lane of the 4-arm, 2-lane junction."""
+    mask_min_gap_m: float = 5.0
+    """Minimum head-to-tail distance of the action mask: closer than this to its leader, a CAV may
+    only decelerate. The paper gives no value; we take the IDM minimum gap s_0."""
+    collision_gap_m: float = 0.2
+    """Paper's collision criterion: head-to-tail distance to the leader below this is a collision
+    ("safe relative distance at intersection", 0.2 m)."""
+    v_min_mps: float = 2.0
+    """Speed under which the reward's low-speed penalty applies (paper: 2 m/s)."""
+    alpha_low_speed: float = 0.5
+    """alpha_1, weight of the low-speed penalty."""
+    alpha_speed: float = 1.0
+    """alpha_2, weight of the normalised speed."""
+    alpha_collision: float = 5.0
+    """alpha_3, weight of the collision penalty."""
+    terminate_on_collision: bool = False
+    """End the episode (termination) at the first collision instead of going on."""
+    cav_driver: str = "policy"
+    """``policy``: slot vehicles follow the actions given to ``step``; ``sumo``: SUMO drives them
+    like human vehicles and only the no-op is available (the ``sumo`` baseline)."""
+
+    def __post_init__(self) -> None:
+        _require(
+            isinstance(self.scenario, ScenarioConfig), "scenario", self.scenario, "ScenarioConfig"
+        )
+        for name in ("step_length_s", "v_min_mps", "mask_min_gap_m"):
+            _positive(name, getattr(self, name))
+        for name in ("collision_gap_m", "alpha_low_speed", "alpha_speed", "alpha_collision"):
+            _non_negative(name, getattr(self, name))
+        _require(
+            isinstance(self.episode_steps, int) and self.episode_steps > 0,
+            "episode_steps",
+            self.episode_steps,
+            "must be an int > 0",
+        )
+        _require(
+            isinstance(self.warmup_steps, int) and self.warmup_steps >= 0,
+            "warmup_steps",
+            self.warmup_steps,
+            "must be an int >= 0",
+        )
+        _require(self.n_agents == 8, "n_agents", self.n_agents, "must be 8 (one per lane)")
+        _require(
+            self.cav_driver in CAV_DRIVERS,
+            "cav_driver",
+            self.cav_driver,
+            f"must be one of {CAV_DRIVERS}",
+        )
+
+    @classmethod
+    def from_kwargs(cls, **kwargs: Any) -> EnvConfig:
+        """Build a config from flat keyword arguments (scenario and env fields mixed).
+
+        ``density`` is accepted as the short name of ``density_veh_h_lane``. Unknown names raise
+        ``ValueError`` listing them.
+        """
+        if "density" in kwargs:
+            kwargs["density_veh_h_lane"] = kwargs.pop("density")
+        scenario_names = {f.name for f in dataclasses.fields(ScenarioConfig)}
+        env_names = {f.name for f in dataclasses.fields(cls)} - {"scenario"}
+        unknown = sorted(set(kwargs) - scenario_names - env_names)
+        if unknown:
+            raise ValueError(f"unknown config value(s): {', '.join(unknown)}")
+        scenario = ScenarioConfig(**{k: v for k, v in kwargs.items() if k in scenario_names})
+        return cls(scenario=scenario, **{k: v for k, v in kwargs.items() if k in env_names})
+
+    def as_dict(self) -> dict[str, Any]:
+        """Nested plain-dict form, for logs and JSON."""
+        return dataclasses.asdict(self)

@@ -1,0 +1,375 @@
+"""The multi-agent intersection environment (pymarl-style interface) over real libsumo.
+
+One step of 0.1 s is split as in sumo-rl: validate and apply the actions, run SUMO, observe
+(slots, gaps, collisions), score (reward, metrics). Agent slot ``i`` is the front-most vehicle of
+incoming lane ``i`` (see :mod:`sim_bridge.layout`) that has not yet left the junction; when it
+reaches its exit edge it is handed back to SUMO and the vehicle behind it takes the slot.
+
+Collisions: SUMO detects physical contact, junctions included (``collision.check-junctions``,
+``collision.mingap-factor 0``) and removes the vehicles involved; on top of that, a slot vehicle
+whose head-to-tail distance to its leader falls below ``collision_gap_m`` (the paper's 0.2 m)
+has collided with it, and both are removed as well. Each event counts once, each vehicle is
+penalised in the reward of the step it collided in, and the episode goes on (unless
+``terminate_on_collision``). The slot passes to the next vehicle of the lane.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from msgs_schema.actions import ACCELERATIONS_MPS2, N_ACTIONS, NOOP_ACTION
+from msgs_schema.observation import OBS_DIM, ObservationNormalisation
+from sim_bridge.config import EnvConfig
+from sim_bridge.kinematics import next_speed
+from sim_bridge.layout import OUT_EDGES, SLOT_BY_LANE, SLOTS
+from sim_bridge.masks import action_masks
+from sim_bridge.metrics import EpisodeMetrics
+from sim_bridge.rewards import RewardWeights, team_reward
+from sim_bridge.scenario import ScenarioFiles, generate
+from sim_bridge.sumo_sim import ROAD, SumoSimulation, VehicleState
+
+_EMPTY_OBS = (0.0,) * OBS_DIM
+LEADER_LOOKAHEAD_M = 100.0
+"""How far ahead a CAV senses its leader (the length of an arm)."""
+
+
+class IntersectionEnv:
+    """pymarl-style environment: ``reset``, ``step(actions)``, ``get_obs``, ``get_state``,
+    ``get_avail_actions``, ``get_env_info``.
+
+    Args:
+        config: scenario and episode settings (see :class:`EnvConfig`).
+        scenario_dir: where generated SUMO files are cached (default: the user cache).
+        sumo_output_dir: if set, SUMO writes tripinfo, collision and summary XML for every episode
+            there, named by the episode's seed.
+    """
+
+    def __init__(
+        self,
+        config: EnvConfig | None = None,
+        scenario_dir: Path | None = None,
+        sumo_output_dir: Path | None = None,
+    ) -> None:
+        self.config = config if config is not None else EnvConfig()
+        self.n_agents = self.config.n_agents
+        self.n_actions = N_ACTIONS
+        self.episode_limit = self.config.episode_steps
+        self.normalisation = ObservationNormalisation(
+            position_scale_m=self.config.scenario.arm_length_m,
+            speed_scale_mps=self.config.scenario.speed_limit_mps,
+        )
+        self.reward_weights = RewardWeights(
+            alpha_low_speed=self.config.alpha_low_speed,
+            alpha_speed=self.config.alpha_speed,
+            alpha_collision=self.config.alpha_collision,
+            v_min_mps=self.config.v_min_mps,
+            v_max_mps=self.config.scenario.speed_limit_mps,
+        )
+        self.files: ScenarioFiles = generate(
+            self.config.scenario, scenario_dir, self.config.step_length_s
+        )
+        self.sumo_output_dir = Path(sumo_output_dir) if sumo_output_dir is not None else None
+        self._sim = SumoSimulation(
+            self.files, self.config.scenario.idm_min_gap_m, LEADER_LOOKAHEAD_M
+        )
+        self._policy_driven = self.config.cav_driver == "policy"
+        self.seed: int | None = None
+        self.steps = 0
+        self.done = True
+        self.holders: list[str | None] = [None] * self.n_agents
+        """Vehicle id holding each slot (``None``: empty slot)."""
+        self._states: list[VehicleState | None] = [None] * self.n_agents
+        self.front_gaps_m: list[float] = [math.inf] * self.n_agents
+        """Head-to-tail distance of each slot vehicle to its leader (``inf``: none/empty)."""
+        self._controlled: set[str] = set()
+        """Slot vehicles that have not yet reached their exit edge."""
+        self._obs = np.zeros((self.n_agents, OBS_DIM), dtype=np.float32)
+        self._avail = np.zeros((self.n_agents, N_ACTIONS), dtype=np.int8)
+        self.metrics = EpisodeMetrics(self.config.step_length_s)
+        self._in_lane_length = self.files.in_lane_length_m
+
+    # ------------------------------------------------------------------ pymarl interface
+    def reset(self, seed: int | None = None) -> tuple[list[np.ndarray], np.ndarray]:
+        """Start a fresh simulation seeded with ``seed`` (default: previous seed + 1, first 0).
+
+        Returns ``(obs, state)`` like pymarl's ``MultiAgentEnv.reset``.
+        """
+        if seed is None:
+            seed = 0 if self.seed is None else self.seed + 1
+        if not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise ValueError(f"seed {seed!r} must be a non-negative int")
+        self.seed = int(seed)
+        self._sim.start(self.seed, self.sumo_output_dir, tag=f"_seed{self.seed}")
+        self.steps = 0
+        self.done = False
+        self.holders = [None] * self.n_agents
+        self._controlled = set()
+        self.metrics = EpisodeMetrics(self.config.step_length_s)
+        # Time 0 -> first step: vehicles with depart=0 are inserted by SUMO's first step.
+        for _ in range(1 + self.config.warmup_steps):
+            self._sim.step()
+            self._mark_left()
+        self._assign_slots()
+        self._observe()
+        return self.get_obs(), self.get_state()
+
+    def step(self, actions: Sequence[int]) -> tuple[float, bool, dict[str, Any]]:
+        """Apply one action per agent, advance 0.1 s and return ``(reward, terminated, info)``.
+
+        ``info`` holds ``truncated`` (the step limit was reached: bootstrap from it),
+        ``episode_limit`` (pymarl's name for the same), ``collisions`` (events this step),
+        ``collided_slots`` and, at the episode's end, ``episode`` with the metrics record.
+
+        Raises ``ValueError`` naming the agent for a wrong number of actions, an index out of
+        range or an unavailable action; nothing reaches SUMO in that case.
+        """
+        if self.done:
+            raise RuntimeError("the episode is over: call reset() before step()")
+        chosen = self._validate(actions)
+        acting = list(self.holders)
+        commanded = [0.0] * self.n_agents
+        for slot, vid in enumerate(acting):
+            if vid is None:
+                continue
+            speed = self._sim.speed(vid)
+            if self._policy_driven:
+                commanded[slot] = next_speed(
+                    speed,
+                    ACCELERATIONS_MPS2[chosen[slot]],
+                    self.config.step_length_s,
+                    self.config.scenario.speed_limit_mps,
+                )
+                self._sim.command_speed(vid, commanded[slot])
+            else:
+                commanded[slot] = speed
+        sumo_collisions = self._sim.step()
+        self.steps += 1
+        pairs = [(c.collider, c.victim) for c in sumo_collisions]
+        crossed = self._mark_left()
+        self._assign_slots()
+        pairs += self._distance_collisions({p for pair in pairs for p in pair})
+        collided = {vid for pair in pairs for vid in pair}
+        if collided:
+            self._assign_slots()
+        self._observe()
+
+        speeds_after = [
+            self._sim.speed(vid) if vid in self._sim.raw else commanded[slot]
+            for slot, vid in enumerate(acting)
+            if vid is not None
+        ]
+        collided_slots = [slot for slot, vid in enumerate(acting) if vid in collided]
+        reward = team_reward(
+            speeds_after,
+            [vid in collided for vid in acting if vid is not None],
+            [True] * len(speeds_after),
+            self.reward_weights,
+        )
+        self.metrics.add_step(
+            self._sim.speeds(),
+            self._sim.fuel_rates(),
+            (self._sim.speed(vid) for vid in self.holders if vid is not None),
+            pairs,
+            crossed,
+            reward,
+        )
+        terminated = bool(pairs) and self.config.terminate_on_collision
+        truncated = not terminated and self.steps >= self.episode_limit
+        self.done = terminated or truncated
+        info: dict[str, Any] = {
+            "truncated": truncated,
+            "episode_limit": truncated,
+            "collisions": len(pairs),
+            "collided_slots": collided_slots,
+            "fallback": False,
+        }
+        if self.done:
+            for vid, road_id, _ in self._sim.road_and_position():
+                if road_id not in OUT_EDGES and vid not in self.metrics.time_loss_s:
+                    self.metrics.time_loss_s[vid] = self._sim.time_loss(vid)
+            info["episode"] = self.metrics.summary()
+        return reward, terminated, info
+
+    def get_obs(self) -> list[np.ndarray]:
+        """Per-agent observations, each shape ``(OBS_DIM,)`` float32 (layout: msgs_schema)."""
+        return [row.copy() for row in self._obs]
+
+    def get_obs_agent(self, agent_id: int) -> np.ndarray:
+        return self._obs[agent_id].copy()
+
+    def get_obs_size(self) -> int:
+        return OBS_DIM
+
+    def get_state(self) -> np.ndarray:
+        """Global state for the mixer: all observations concatenated, ``(n_agents * OBS_DIM,)``."""
+        return self._obs.reshape(-1).copy()
+
+    def get_state_size(self) -> int:
+        return self.n_agents * OBS_DIM
+
+    def get_avail_actions(self) -> list[np.ndarray]:
+        """Per-agent action masks, each shape ``(N_ACTIONS,)`` int8 (rule: sim_bridge.masks)."""
+        return [row.copy() for row in self._avail]
+
+    def get_avail_agent_actions(self, agent_id: int) -> np.ndarray:
+        return self._avail[agent_id].copy()
+
+    def get_total_actions(self) -> int:
+        return N_ACTIONS
+
+    def get_env_info(self) -> dict[str, Any]:
+        """Dimensions in pymarl's keys, plus the action table and observation normalisation."""
+        return {
+            "state_shape": self.get_state_size(),
+            "obs_shape": OBS_DIM,
+            "n_actions": N_ACTIONS,
+            "n_agents": self.n_agents,
+            "episode_limit": self.episode_limit,
+            "accelerations_mps2": list(ACCELERATIONS_MPS2),
+            "obs_normalisation": self.normalisation.as_dict(),
+            "step_length_s": self.config.step_length_s,
+        }
+
+    def get_stats(self) -> dict[str, Any]:
+        return self.metrics.summary()
+
+    def close(self) -> None:
+        """Close SUMO (flushing its output files)."""
+        self._sim.close()
+        self.done = True
+
+    # ------------------------------------------------------------------ internals
+    @property
+    def sumo(self) -> SumoSimulation:
+        """The libsumo adapter, for scripted situations (tests, demonstrations)."""
+        return self._sim
+
+    def slot_state(self, slot: int) -> VehicleState | None:
+        """State of the vehicle holding ``slot`` after the last step (``None``: empty slot)."""
+        return self._states[slot]
+
+    @property
+    def vehicle_ids(self) -> list[str]:
+        """Vehicles on the road after the last step."""
+        return list(self._sim.raw)
+
+    def _validate(self, actions: Sequence[int]) -> list[int]:
+        if len(actions) != self.n_agents:
+            raise ValueError(f"expected {self.n_agents} actions, got {len(actions)}")
+        chosen = []
+        for agent, action in enumerate(actions):
+            if isinstance(action, (bool, np.bool_)) or not isinstance(
+                action, (int, np.integer)
+            ):
+                raise ValueError(f"agent {agent}: action {action!r} is not an integer index")
+            if not 0 <= action < N_ACTIONS:
+                raise ValueError(f"agent {agent}: action {action} is out of range [0, {N_ACTIONS})")
+            if not self._avail[agent, action]:
+                raise ValueError(
+                    f"agent {agent}: action {action} ({ACCELERATIONS_MPS2[action]:+} m/s^2) is not "
+                    f"available; available: {np.flatnonzero(self._avail[agent]).tolist()}"
+                )
+            chosen.append(int(action))
+        return chosen
+
+    def _mark_left(self) -> int:
+        """Release slot vehicles that reached their exit edge; return how many vehicles crossed."""
+        raw = self._sim.raw
+        done = [vid for vid in self._controlled if vid not in raw or raw[vid][ROAD] in OUT_EDGES]
+        crossed = 0
+        for vid in done:
+            self._controlled.discard(vid)
+            if vid in raw:  # reached its exit edge (the others collided and were removed)
+                crossed += 1
+                self.metrics.time_loss_s[vid] = self._sim.time_loss(vid)
+                self._sim.release_control(vid, self._policy_driven)
+        return crossed
+
+    def _assign_slots(self) -> None:
+        best_pos = [-math.inf] * self.n_agents
+        holders: list[str | None] = [None] * self.n_agents
+        departed_lane = self._sim.departed_lane
+        for vid, road_id, route_pos in self._sim.road_and_position():
+            if road_id in OUT_EDGES:
+                continue
+            slot = SLOT_BY_LANE.get(departed_lane[vid])
+            if slot is not None and route_pos > best_pos[slot]:
+                best_pos[slot] = route_pos
+                holders[slot] = vid
+        for vid in holders:
+            if vid is not None and vid not in self._controlled:
+                self._sim.take_control(vid, self._policy_driven)
+                self._controlled.add(vid)
+        self.holders = holders
+        self._states = [self._sim.slot_state(vid) if vid is not None else None for vid in holders]
+        self.front_gaps_m = [
+            state.front_gap_m if state is not None else math.inf for state in self._states
+        ]
+
+    def _distance_collisions(self, already: set[str]) -> list[tuple[str, str]]:
+        """The paper's criterion on slot vehicles; removes both vehicles of each new event."""
+        pairs = []
+        for slot, vid in enumerate(self.holders):
+            if vid is None or vid in already:
+                continue
+            if self.front_gaps_m[slot] >= self.config.collision_gap_m:
+                continue
+            leader = self._states[slot].leader
+            pairs.append((vid, leader))
+            for gone in (vid, leader):
+                if gone is not None and gone in self._sim.raw:
+                    self._sim.remove(gone)
+                    already.add(gone)
+                    self._controlled.discard(gone)
+        return pairs
+
+    def _observe(self) -> None:
+        norm = self.normalisation
+        rows = []
+        occupied = [False] * self.n_agents
+        speeds = [0.0] * self.n_agents
+        for slot, state in enumerate(self._states):
+            if state is None:
+                rows.append(_EMPTY_OBS)
+                continue
+            on_approach = state.road_id == SLOTS[slot].in_edge
+            heading = math.radians(90.0 - state.angle_deg)
+            rows.append((
+                state.x_m / norm.position_scale_m,
+                state.y_m / norm.position_scale_m,
+                state.speed_mps / norm.speed_scale_mps,
+                math.cos(heading),
+                math.sin(heading),
+                (self._in_lane_length - state.lane_pos_m) / norm.position_scale_m
+                if on_approach
+                else 0.0,
+                0.0 if on_approach else 1.0,
+                1.0 if SLOTS[slot].movement == "through" else 0.0,
+                1.0 if SLOTS[slot].movement == "left" else 0.0,
+                1.0,
+            ))
+            occupied[slot] = True
+            speeds[slot] = state.speed_mps
+        self._obs = np.array(rows, dtype=np.float32)
+        if self._policy_driven:
+            self._avail = action_masks(
+                occupied,
+                speeds,
+                self.front_gaps_m,
+                self.config.step_length_s,
+                self.config.scenario.speed_limit_mps,
+                self.config.mask_min_gap_m,
+            )
+        else:
+            self._avail = np.zeros((self.n_agents, N_ACTIONS), dtype=np.int8)
+            self._avail[:, NOOP_ACTION] = 1
+
+    @property
+    def occupied(self) -> list[bool]:
+        """Whether each slot holds a vehicle now."""
+        return [vid is not None for vid in self.holders]

@@ -1,0 +1,240 @@
+"""Thin adapter over libsumo: start or reload a seeded run, read vehicles, command speeds.
+
+Every SUMO call of the project goes through this class, so the environment's logic reads as plain
+Python. Vehicle values come from one context subscription on the junction that covers the whole
+network (SUMO fills it during the step and one Python call fetches it): measured here, it costs
+about half as much as per-vehicle subscriptions of the same variables, and far less than getters.
+
+libsumo holds one simulation per process; a process-wide owner makes a second live instance fail
+loudly instead of silently sharing the simulation.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import libsumo
+from libsumo import constants as tc
+
+from sim_bridge.scenario import CAV_TYPE, ScenarioFiles
+
+ROAD, SPEED, ODOMETER, FUEL = (
+    tc.VAR_ROAD_ID,
+    tc.VAR_SPEED,
+    tc.VAR_DISTANCE,
+    tc.VAR_FUELCONSUMPTION,
+)
+LANE_POS, POSITION, ANGLE = tc.VAR_LANEPOSITION, tc.VAR_POSITION, tc.VAR_ANGLE
+_CONTEXT_VARS = (ROAD, SPEED, ODOMETER, FUEL, LANE_POS, POSITION, ANGLE)
+_JUNCTION = "C"
+_CONTEXT_RANGE_M = 1000.0
+"""Radius of the context subscription around the junction centre: the whole network."""
+DEFAULT_SPEED_MODE = 31
+"""SUMO's default speed mode: every safety check on (used whenever SUMO drives a vehicle)."""
+_owner: SumoSimulation | None = None
+_started = False
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleState:
+    """One slot vehicle after a simulation step (SUMO units: m, m/s, degrees, ml/s, s)."""
+
+    road_id: str
+    lane_pos_m: float
+    speed_mps: float
+    x_m: float
+    y_m: float
+    angle_deg: float
+    """SUMO heading: 0 = north, clockwise."""
+    odometer_m: float
+    leader: str | None
+    front_gap_m: float
+    """Head-to-tail distance to ``leader`` (``inf`` without a leader in range)."""
+
+
+@dataclass(frozen=True)
+class CollisionEvent:
+    """A collision SUMO detected in the last step."""
+
+    collider: str
+    victim: str
+    kind: str
+
+
+class SumoSimulation:
+    """One libsumo run of a generated scenario.
+
+    Args:
+        files: the generated scenario.
+        follower_min_gap_m: ``minGap`` of the vehicles' type, which SUMO subtracts from leader gaps.
+        leader_lookahead_m: how far ahead a slot vehicle's leader is searched.
+    """
+
+    def __init__(
+        self, files: ScenarioFiles, follower_min_gap_m: float, leader_lookahead_m: float
+    ) -> None:
+        self.files = files
+        self.follower_min_gap_m = follower_min_gap_m
+        self.leader_lookahead_m = leader_lookahead_m
+        self.raw: dict[str, dict[int, object]] = {}
+        """Subscription results of the vehicles on the road after the last step."""
+        self.departed_lane: dict[str, str] = {}
+        """Lane each vehicle departed on (its incoming lane, which fixes its slot)."""
+        self.route_offset_m: dict[str, float] = {}
+        """Lane position at departure minus odometer: adding the odometer gives the distance from
+        the start of the incoming lane, comparable between vehicles of one lane."""
+        self._open = False
+
+    def start(self, seed: int, output_dir: Path | None = None, tag: str = "") -> None:
+        """(Re)start the simulation from time 0 with SUMO's random seed ``seed``.
+
+        With ``output_dir``, SUMO writes ``tripinfo``, ``collisions`` and ``summary`` XML files
+        there, suffixed with ``tag``; they are complete once the run is reloaded or closed.
+        """
+        global _owner, _started
+        if _owner is not None and _owner is not self:
+            raise RuntimeError(
+                "libsumo runs one simulation per process and another environment holds it: "
+                "close() it first, or use a separate process"
+            )
+        args = ["-c", str(self.files.sumocfg), "--seed", str(int(seed))]
+        if output_dir is not None:
+            output_dir = Path(output_dir)
+            output_dir.mkdir(parents=True, exist_ok=True)
+            args += [
+                "--tripinfo-output", str(output_dir / f"tripinfo{tag}.xml"),
+                "--tripinfo-output.write-unfinished", "true",
+                "--collision-output", str(output_dir / f"collisions{tag}.xml"),
+                "--summary-output", str(output_dir / f"summary{tag}.xml"),
+            ]
+        if _started:
+            libsumo.load(args)
+        else:
+            libsumo.start(["sumo", *args])
+            _started = True
+        _owner = self
+        self._open = True
+        libsumo.junction.subscribeContext(
+            _JUNCTION, tc.CMD_GET_VEHICLE_VARIABLE, _CONTEXT_RANGE_M, _CONTEXT_VARS
+        )
+        self.raw = {}
+        self.departed_lane = {}
+        self.route_offset_m = {}
+
+    def close(self) -> None:
+        """End the run (flushing SUMO's output files) and free the process's libsumo slot."""
+        global _owner, _started
+        if self._open:
+            libsumo.close()
+            _started = False
+            self._open = False
+        if _owner is self:
+            _owner = None
+
+    @property
+    def time_s(self) -> float:
+        return libsumo.simulation.getTime()
+
+    def step(self) -> list[CollisionEvent]:
+        """Advance one step, refresh :attr:`raw` and return the collisions SUMO detected."""
+        libsumo.simulationStep()
+        # libsumo's own dict of dicts, kept as is: converting every vehicle every step would cost
+        # as much as the step itself.
+        self.raw = libsumo.junction.getContextSubscriptionResults(_JUNCTION)
+        for vid in libsumo.simulation.getDepartedIDList():
+            r = self.raw[vid]
+            self.departed_lane[vid] = libsumo.vehicle.getLaneID(vid)
+            self.route_offset_m[vid] = r[LANE_POS] - r[ODOMETER]
+        return [
+            CollisionEvent(c.collider, c.victim, c.type)
+            for c in libsumo.simulation.getCollisions()
+        ]
+
+    # --------------------------------------------------------------- reading
+    def slot_state(self, vid: str) -> VehicleState:
+        """Full record of a vehicle on the road, leader included (a getLeader call)."""
+        r = self.raw[vid]
+        x, y = r[POSITION]
+        found = libsumo.vehicle.getLeader(vid, self.leader_lookahead_m)
+        if found and found[0]:
+            leader, front_gap = found[0], found[1] + self.follower_min_gap_m  # SUMO: gap - minGap
+        else:
+            leader, front_gap = None, math.inf
+        return VehicleState(
+            r[ROAD], r[LANE_POS], r[SPEED], x, y, r[ANGLE], r[ODOMETER], leader, front_gap
+        )
+
+    def speed(self, vid: str) -> float:
+        return self.raw[vid][SPEED]
+
+    def road_and_position(self) -> Iterator[tuple[str, str, float]]:
+        """``(vehicle id, road id, distance from the start of its incoming lane)`` for every
+        vehicle on the road."""
+        offsets = self.route_offset_m
+        for vid, r in self.raw.items():
+            yield vid, r[ROAD], offsets[vid] + r[ODOMETER]
+
+    def speeds(self) -> Iterator[float]:
+        return (r[SPEED] for r in self.raw.values())
+
+    def fuel_rates(self) -> Iterator[float]:
+        """Fuel rate of every vehicle on the road, ml/s (volumetric fuel is on)."""
+        return (r[FUEL] for r in self.raw.values())
+
+    def time_loss(self, vid: str) -> float:
+        """SUMO's time loss of ``vid`` so far (s): time lost against its desired speed."""
+        return libsumo.vehicle.getTimeLoss(vid)
+
+    # --------------------------------------------------------------- commanding
+    def take_control(self, vid: str, policy_driven: bool) -> None:
+        """Make ``vid`` a slot vehicle: type ``cav`` (red), no lane changes.
+
+        If ``policy_driven``, its longitudinal motion is handed to us (speed mode 0: no safe-speed,
+        acceleration, deceleration or right-of-way checks).
+        """
+        vehicle = libsumo.vehicle
+        vehicle.setType(vid, CAV_TYPE)
+        vehicle.setLaneChangeMode(vid, 0)
+        if policy_driven:
+            vehicle.setSpeedMode(vid, 0)
+
+    def release_control(self, vid: str, policy_driven: bool) -> None:
+        """Give ``vid`` back to SUMO's car-following with every safety check on."""
+        if policy_driven:
+            libsumo.vehicle.setSpeed(vid, -1.0)
+            libsumo.vehicle.setSpeedMode(vid, DEFAULT_SPEED_MODE)
+
+    def command_speed(self, vid: str, speed_mps: float) -> None:
+        """Speed ``vid`` will have after the next step (ballistic update: exact kinematics)."""
+        libsumo.vehicle.setSpeed(vid, speed_mps)
+
+    def add_vehicle(
+        self, vid: str, edges: tuple[str, ...], lane: int, pos_m: float, speed_mps: float
+    ) -> None:
+        """Insert a scripted vehicle (type ``hdv``) at the next step: for forced test situations
+        and demonstrations. ``edges`` is its route, ``pos_m`` its position on the first edge."""
+        route_id = "route_" + "_".join(edges)
+        if route_id not in libsumo.route.getIDList():
+            libsumo.route.add(route_id, list(edges))
+        libsumo.vehicle.add(
+            vid,
+            route_id,
+            typeID="hdv",
+            depart="now",
+            departLane=str(lane),
+            departPos=f"{pos_m}",
+            departSpeed=f"{speed_mps}",
+        )
+
+    def hold_speed(self, vid: str, speed_mps: float) -> None:
+        """Pin a (scripted) vehicle's speed with every check off: a stalled obstacle at 0."""
+        libsumo.vehicle.setSpeedMode(vid, 0)
+        libsumo.vehicle.setSpeed(vid, speed_mps)
+
+    def remove(self, vid: str) -> None:
+        """Take ``vid`` off the road now (a collided vehicle)."""
+        libsumo.vehicle.remove(vid, tc.REMOVE_VAPORIZED)
+        self.raw.pop(vid, None)

@@ -1,0 +1,80 @@
+"""Entry points as users and outside checks drive them: cav-eval, cav-bench env, cav-scenario."""
+
+from __future__ import annotations
+
+import json
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pytest
+
+from sim_bridge.bench import run_env_bench
+from sim_bridge.metrics import METRIC_KEYS
+from sim_bridge.scenario import main as scenario_main
+from training.evaluate import main as eval_main
+
+pytestmark = pytest.mark.sumo
+
+
+def test_cav_eval_writes_json_table_plot_and_sumo_outputs(tmp_path, capsys) -> None:
+    out = tmp_path / "eval.json"
+    png = tmp_path / "eval.png"
+    sumo_dir = tmp_path / "sumo"
+    code = eval_main(
+        ["--policy", "random", "--density", "150", "--episodes", "2", "--seed", "40",
+         "--json", str(out), "--plot", str(png), "--sumo-output", str(sumo_dir)]
+    )
+    assert code == 0
+    table = capsys.readouterr().out
+    assert "avg speed m/s" in table and "mean" in table
+    report = json.loads(out.read_text())
+    assert [e["seed"] for e in report["episodes"]] == [40, 41]
+    for key in METRIC_KEYS:
+        values = [e[key] for e in report["episodes"]]
+        assert report["mean"][key] == pytest.approx(np.mean(values))
+        assert f"{report['mean'][key]:.2f}" in table
+    assert len(report["episodes"][0]["speed_series"]) == 200
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # SUMO's own outputs agree with the episode records.
+    for episode in report["episodes"]:
+        seed = episode["seed"]
+        trips = ET.parse(sumo_dir / f"tripinfo_seed{seed}.xml").getroot()
+        assert len(list(trips.iter("tripinfo"))) > 0
+        sumo_collisions = list(ET.parse(sumo_dir / f"collisions_seed{seed}.xml").getroot())
+        assert len(sumo_collisions) <= episode["collisions"]
+        summary = list(ET.parse(sumo_dir / f"summary_seed{seed}.xml").getroot().iter("step"))
+        assert float(summary[-1].get("time")) == pytest.approx(20.0, abs=0.11)
+
+
+def test_same_seeds_give_the_same_report(tmp_path) -> None:
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    for path in (a, b):
+        args = ["--policy", "keep", "--episodes", "1", "--seed", "9", "--json", str(path)]
+        assert eval_main(args) == 0
+    assert json.loads(a.read_text())["episodes"] == json.loads(b.read_text())["episodes"]
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--policy", "greedy"], "unknown policy"),
+        (["--set", "episode_stepz=10"], "episode_stepz"),
+        (["--density", "-5"], "density_veh_h_lane"),
+    ],
+)
+def test_cav_eval_rejects_bad_input(args, message, capsys) -> None:
+    assert eval_main([*args, "--episodes", "1"]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_bench_env_runs_both_sides() -> None:
+    result = run_env_bench(episodes=1, seed=0)
+    assert result.steps == 200
+    assert result.env_steps_per_s > 0 and result.raw_steps_per_s > 0
+    assert result.ratio == pytest.approx(result.env_steps_per_s / result.raw_steps_per_s)
+
+
+def test_cav_scenario_writes_an_openable_folder(tmp_path, capsys) -> None:
+    assert scenario_main(["--out", str(tmp_path / "scen")]) == 0
+    assert (tmp_path / "scen" / "intersection.sumocfg").exists()
+    assert "sumo-gui" in capsys.readouterr().out

@@ -1,0 +1,1 @@
+"""Learning and evaluation side: evaluation of policies now, the QMIX trainer later."""

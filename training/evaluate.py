@@ -1,0 +1,150 @@
+"""``cav-eval``: run a policy for N seeded episodes, print the metrics table, write JSON and PNG.
+
+Episode ``k`` uses seed ``S + k``, so two policies evaluated with the same ``--seed`` see the same
+traffic (the same SUMO random streams) and their figures compare episode by episode.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+from cav_nodes.policies import BASELINE_POLICIES, Policy, make_policy
+from sim_bridge.config import EnvConfig
+from sim_bridge.env import IntersectionEnv
+from sim_bridge.metrics import METRIC_KEYS
+from training.report import format_table, mean_record, plot_series
+
+
+def run_episodes(
+    policy: Policy,
+    episodes: int,
+    seed: int,
+    config: EnvConfig,
+    sumo_output_dir: Path | None = None,
+    progress: bool = False,
+) -> list[dict[str, Any]]:
+    """Run ``episodes`` episodes of ``policy`` and return one record per episode.
+
+    Each record holds ``seed``, the metrics of :mod:`sim_bridge.metrics` and the per-step
+    ``speed_series`` and ``fuel_series`` (``None`` where the road was empty).
+    """
+    if episodes < 1:
+        raise ValueError(f"episodes={episodes} must be >= 1")
+    env = IntersectionEnv(config, sumo_output_dir=sumo_output_dir)
+    records = []
+    try:
+        for k in range(episodes):
+            episode_seed = seed + k
+            env.reset(seed=episode_seed)
+            policy.reset(episode_seed)
+            done = False
+            while not done:
+                actions = policy.act(env.get_obs(), env.get_avail_actions())
+                _, terminated, info = env.step(actions)
+                done = terminated or info["truncated"]
+            record: dict[str, Any] = {"seed": episode_seed, **info["episode"]}
+            record["speed_series"] = _nan_to_none(env.metrics.speed_series)
+            record["fuel_series"] = _nan_to_none(env.metrics.fuel_series)
+            records.append(record)
+            if progress:
+                print(
+                    f"  episode {k + 1}/{episodes} seed {episode_seed}: "
+                    f"speed {record['avg_speed_mps']:.2f} m/s, "
+                    f"collisions {record['collisions']}",
+                    file=sys.stderr,
+                    flush=True,
+                )
+    finally:
+        env.close()
+    return records
+
+
+def _nan_to_none(values: list[float]) -> list[float | None]:
+    return [None if math.isnan(v) else v for v in values]
+
+
+def build_report(
+    policy_name: str, config: EnvConfig, records: list[dict[str, Any]]
+) -> dict[str, Any]:
+    """The JSON document: config, per-episode records and the mean of the metrics."""
+    numeric = [*METRIC_KEYS, "avg_cav_speed_mps", "episode_reward", "crossed_vehicles"]
+    return {
+        "policy": policy_name,
+        "config": config.as_dict(),
+        "episodes": records,
+        "mean": mean_record(records, numeric),
+    }
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="cav-eval", description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--policy", default="keep", help=f"one of {', '.join(BASELINE_POLICIES)}"
+    )
+    parser.add_argument("--density", type=float, default=150.0, help="veh/h/lane (default 150)")
+    parser.add_argument("--episodes", type=int, default=5)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the first episode")
+    parser.add_argument("--sumo-output", type=Path, help="folder for SUMO's XML outputs")
+    parser.add_argument("--json", type=Path, help="write the per-episode records and mean here")
+    parser.add_argument("--plot", type=Path, help="write a PNG of speed and fuel over time here")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="any other environment config field (repeatable), e.g. --set episode_steps=400",
+    )
+    return parser.parse_args(argv)
+
+
+def parse_overrides(pairs: list[str]) -> dict[str, Any]:
+    """``NAME=VALUE`` strings to a dict, values read as JSON where possible (``5``, ``true``)."""
+    overrides: dict[str, Any] = {}
+    for pair in pairs:
+        name, sep, value = pair.partition("=")
+        if not sep or not name:
+            raise ValueError(f"--set {pair!r} is not NAME=VALUE")
+        try:
+            overrides[name] = json.loads(value)
+        except json.JSONDecodeError:
+            overrides[name] = value
+    return overrides
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    try:
+        policy = make_policy(args.policy)
+        config = EnvConfig.from_kwargs(
+            density=args.density, cav_driver=policy.cav_driver, **parse_overrides(args.set)
+        )
+    except ValueError as exc:
+        print(f"cav-eval: {exc}", file=sys.stderr)
+        return 2
+    print(
+        f"evaluating policy '{policy.name}' at {args.density:g} veh/h/lane, "
+        f"{args.episodes} episodes from seed {args.seed}",
+        file=sys.stderr,
+    )
+    records = run_episodes(
+        policy, args.episodes, args.seed, config, args.sumo_output, progress=True
+    )
+    print(format_table(records, title=f"policy={policy.name} density={args.density:g}"))
+    report = build_report(policy.name, config, records)
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(report, indent=1, allow_nan=False))
+        print(f"wrote {args.json}", file=sys.stderr)
+    if args.plot:
+        plot_series({policy.name: records}, config.step_length_s, args.plot)
+        print(f"wrote {args.plot}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
