@@ -24,6 +24,9 @@ class EnvBenchResult:
     env_steps_per_s: float
     raw_steps_per_s: float
     steps: int
+    read_only_steps_per_s: float
+    """libsumo stepping plus fetching the environment's vehicle subscription, nothing else: the
+    ceiling of any environment that reads this state from SUMO every step."""
 
     @property
     def ratio(self) -> float:
@@ -41,7 +44,7 @@ def _keep_actions(env: IntersectionEnv) -> list[int]:
 def run_env_bench(episodes: int = 20, seed: int = 0, density: float = 150.0) -> EnvBenchResult:
     """Time ``episodes`` episodes through the environment and through raw libsumo."""
     env = IntersectionEnv(EnvConfig.from_kwargs(density=density))
-    env_time = raw_time = 0.0
+    env_time = raw_time = read_time = 0.0
     steps = env.episode_limit
     try:
         for episode in range(episodes):
@@ -57,10 +60,17 @@ def run_env_bench(episodes: int = 20, seed: int = 0, density: float = 150.0) -> 
             for _ in range(steps):
                 libsumo.simulationStep()
             raw_time += time.perf_counter() - start
+
+            # The environment's own adapter, stepped bare: subscriptions, no commands, no logic.
+            env.sumo.start(seed + episode)
+            start = time.perf_counter()
+            for _ in range(steps):
+                env.sumo.step()
+            read_time += time.perf_counter() - start
     finally:
         env.close()
     total = episodes * steps
-    return EnvBenchResult(total / env_time, total / raw_time, total)
+    return EnvBenchResult(total / env_time, total / raw_time, total, total / read_time)
 
 
 def main_env(episodes: int = 20, seed: int = 0, density: float = 150.0) -> float:
@@ -68,6 +78,10 @@ def main_env(episodes: int = 20, seed: int = 0, density: float = 150.0) -> float
     result = run_env_bench(episodes, seed, density)
     print(f"scenario: density={density:g} veh/h/lane, {episodes} episodes x 200 steps, 8 agents")
     print(f"raw libsumo: {result.raw_steps_per_s:,.0f} steps/s")
+    print(
+        f"libsumo + reading the vehicles' subscription only: {result.read_only_steps_per_s:,.0f}"
+        f" steps/s (ceiling ratio {result.read_only_steps_per_s / result.raw_steps_per_s:.3f})"
+    )
     print(f"environment: {result.env_steps_per_s:,.0f} steps/s")
     print(f"ratio={result.ratio:.3f}")
     return result.ratio

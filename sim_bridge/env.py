@@ -31,9 +31,18 @@ from sim_bridge.masks import action_masks
 from sim_bridge.metrics import EpisodeMetrics
 from sim_bridge.rewards import RewardWeights, team_reward
 from sim_bridge.scenario import ScenarioFiles, generate
-from sim_bridge.sumo_sim import ROAD, SumoSimulation, VehicleState
+from sim_bridge.sumo_sim import (
+    ANGLE,
+    LANE_POS,
+    POSITION,
+    ROAD,
+    SPEED,
+    SumoSimulation,
+    VehicleState,
+)
 
 _EMPTY_OBS = (0.0,) * OBS_DIM
+_NO_LEADER: tuple[str | None, float] = (None, math.inf)
 LEADER_LOOKAHEAD_M = 100.0
 """How far ahead a CAV senses its leader (the length of an arm)."""
 
@@ -83,7 +92,7 @@ class IntersectionEnv:
         self.done = True
         self.holders: list[str | None] = [None] * self.n_agents
         """Vehicle id holding each slot (``None``: empty slot)."""
-        self._states: list[VehicleState | None] = [None] * self.n_agents
+        self._leaders: list[tuple[str | None, float]] = [_NO_LEADER] * self.n_agents
         self.front_gaps_m: list[float] = [math.inf] * self.n_agents
         """Head-to-tail distance of each slot vehicle to its leader (``inf``: none/empty)."""
         self._controlled: set[str] = set()
@@ -251,7 +260,8 @@ class IntersectionEnv:
 
     def slot_state(self, slot: int) -> VehicleState | None:
         """State of the vehicle holding ``slot`` after the last step (``None``: empty slot)."""
-        return self._states[slot]
+        vid = self.holders[slot]
+        return self._sim.slot_state(vid) if vid is not None else None
 
     @property
     def vehicle_ids(self) -> list[str]:
@@ -306,10 +316,9 @@ class IntersectionEnv:
                 self._sim.take_control(vid, self._policy_driven)
                 self._controlled.add(vid)
         self.holders = holders
-        self._states = [self._sim.slot_state(vid) if vid is not None else None for vid in holders]
-        self.front_gaps_m = [
-            state.front_gap_m if state is not None else math.inf for state in self._states
-        ]
+        leader_of = self._sim.leader
+        self._leaders = [leader_of(vid) if vid is not None else _NO_LEADER for vid in holders]
+        self.front_gaps_m = [gap for _, gap in self._leaders]
 
     def _distance_collisions(self, already: set[str]) -> list[tuple[str, str]]:
         """The paper's criterion on slot vehicles; removes both vehicles of each new event."""
@@ -319,7 +328,7 @@ class IntersectionEnv:
                 continue
             if self.front_gaps_m[slot] >= self.config.collision_gap_m:
                 continue
-            leader = self._states[slot].leader
+            leader = self._leaders[slot][0]
             pairs.append((vid, leader))
             for gone in (vid, leader):
                 if gone is not None and gone in self._sim.raw:
@@ -333,19 +342,23 @@ class IntersectionEnv:
         rows = []
         occupied = [False] * self.n_agents
         speeds = [0.0] * self.n_agents
-        for slot, state in enumerate(self._states):
-            if state is None:
+        raw = self._sim.raw
+        for slot, vid in enumerate(self.holders):
+            if vid is None:
                 rows.append(_EMPTY_OBS)
                 continue
-            on_approach = state.road_id == SLOTS[slot].in_edge
-            heading = math.radians(90.0 - state.angle_deg)
+            r = raw[vid]
+            x, y = r[POSITION]
+            speed = r[SPEED]
+            on_approach = r[ROAD] == SLOTS[slot].in_edge
+            heading = math.radians(90.0 - r[ANGLE])
             rows.append((
-                state.x_m / norm.position_scale_m,
-                state.y_m / norm.position_scale_m,
-                state.speed_mps / norm.speed_scale_mps,
+                x / norm.position_scale_m,
+                y / norm.position_scale_m,
+                speed / norm.speed_scale_mps,
                 math.cos(heading),
                 math.sin(heading),
-                (self._in_lane_length - state.lane_pos_m) / norm.position_scale_m
+                (self._in_lane_length - r[LANE_POS]) / norm.position_scale_m
                 if on_approach
                 else 0.0,
                 0.0 if on_approach else 1.0,
@@ -354,7 +367,7 @@ class IntersectionEnv:
                 1.0,
             ))
             occupied[slot] = True
-            speeds[slot] = state.speed_mps
+            speeds[slot] = speed
         self._obs = np.array(rows, dtype=np.float32)
         if self._policy_driven:
             self._avail = action_masks(

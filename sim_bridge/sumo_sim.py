@@ -28,6 +28,7 @@ ROAD, SPEED, ODOMETER, FUEL = (
     tc.VAR_FUELCONSUMPTION,
 )
 LANE_POS, POSITION, ANGLE = tc.VAR_LANEPOSITION, tc.VAR_POSITION, tc.VAR_ANGLE
+LEADER = tc.VAR_LEADER
 _CONTEXT_VARS = (ROAD, SPEED, ODOMETER, FUEL, LANE_POS, POSITION, ANGLE)
 _JUNCTION = "C"
 _CONTEXT_RANGE_M = 1000.0
@@ -81,6 +82,8 @@ class SumoSimulation:
         self.leader_lookahead_m = leader_lookahead_m
         self.raw: dict[str, dict[int, object]] = {}
         """Subscription results of the vehicles on the road after the last step."""
+        self.leaders: dict[str, dict[int, tuple[str, float]]] = {}
+        """Leader subscription results of the slot vehicles: ``{vid: {LEADER: (id, gap)}}``."""
         self.departed_lane: dict[str, str] = {}
         """Lane each vehicle departed on (its incoming lane, which fixes its slot)."""
         self.route_offset_m: dict[str, float] = {}
@@ -121,6 +124,7 @@ class SumoSimulation:
             _JUNCTION, tc.CMD_GET_VEHICLE_VARIABLE, _CONTEXT_RANGE_M, _CONTEXT_VARS
         )
         self.raw = {}
+        self.leaders = {}
         self.departed_lane = {}
         self.route_offset_m = {}
 
@@ -144,6 +148,7 @@ class SumoSimulation:
         # libsumo's own dict of dicts, kept as is: converting every vehicle every step would cost
         # as much as the step itself.
         self.raw = libsumo.junction.getContextSubscriptionResults(_JUNCTION)
+        self.leaders = libsumo.vehicle.getAllSubscriptionResults()
         for vid in libsumo.simulation.getDepartedIDList():
             r = self.raw[vid]
             self.departed_lane[vid] = libsumo.vehicle.getLaneID(vid)
@@ -154,15 +159,23 @@ class SumoSimulation:
         ]
 
     # --------------------------------------------------------------- reading
+    def leader(self, vid: str) -> tuple[str | None, float]:
+        """Leader of slot vehicle ``vid`` and the head-to-tail distance to it.
+
+        SUMO reports the gap minus the follower's ``minGap``; it is added back here so the value
+        is the physical distance from ``vid``'s front bumper to the leader's rear. ``(None, inf)``
+        when there is no leader within the lookahead.
+        """
+        leader, gap = self.leaders[vid][LEADER]
+        if leader:
+            return leader, gap + self.follower_min_gap_m
+        return None, math.inf
+
     def slot_state(self, vid: str) -> VehicleState:
-        """Full record of a vehicle on the road, leader included (a getLeader call)."""
+        """Full record of a slot vehicle."""
         r = self.raw[vid]
         x, y = r[POSITION]
-        found = libsumo.vehicle.getLeader(vid, self.leader_lookahead_m)
-        if found and found[0]:
-            leader, front_gap = found[0], found[1] + self.follower_min_gap_m  # SUMO: gap - minGap
-        else:
-            leader, front_gap = None, math.inf
+        leader, front_gap = self.leader(vid)
         return VehicleState(
             r[ROAD], r[LANE_POS], r[SPEED], x, y, r[ANGLE], r[ODOMETER], leader, front_gap
         )
@@ -200,12 +213,17 @@ class SumoSimulation:
         vehicle.setLaneChangeMode(vid, 0)
         if policy_driven:
             vehicle.setSpeedMode(vid, 0)
+        vehicle.subscribeLeader(vid, self.leader_lookahead_m)
+        # The subscription fills at the next step; the leader is wanted now.
+        found = vehicle.getLeader(vid, self.leader_lookahead_m)
+        self.leaders[vid] = {LEADER: found if found else ("", -1.0)}
 
     def release_control(self, vid: str, policy_driven: bool) -> None:
         """Give ``vid`` back to SUMO's car-following with every safety check on."""
         if policy_driven:
             libsumo.vehicle.setSpeed(vid, -1.0)
             libsumo.vehicle.setSpeedMode(vid, DEFAULT_SPEED_MODE)
+        libsumo.vehicle.unsubscribe(vid)
 
     def command_speed(self, vid: str, speed_mps: float) -> None:
         """Speed ``vid`` will have after the next step (ballistic update: exact kinematics)."""

@@ -71,6 +71,7 @@ def test_bench_env_runs_both_sides() -> None:
     result = run_env_bench(episodes=1, seed=0)
     assert result.steps == 200
     assert result.env_steps_per_s > 0 and result.raw_steps_per_s > 0
+    assert result.read_only_steps_per_s > 0
     assert result.ratio == pytest.approx(result.env_steps_per_s / result.raw_steps_per_s)
 
 
