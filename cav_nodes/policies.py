@@ -1,15 +1,22 @@
-"""Baseline policies, the floor every learnt policy is compared with.
+"""Per-agent policies: what one CAV runs, in a ROS node or in the in-process evaluation.
 
-A policy maps the per-agent observations and action masks of one step to one action per agent.
-All three run through the same environment as a learnt policy would:
+A policy instance drives one slot. Everything it needs arrives with each decision: the slot's
+observation, its action mask and the id of the vehicle holding the slot (``None`` when empty), so
+it keeps per-vehicle state (the GRU hidden state, the previous action) and resets it when the
+vehicle changes. ``reset(episode_seed)`` is called at every episode start; random draws come from
+a generator seeded with ``(episode_seed, slot)``, so the same episode gives the same actions in
+either setting.
+
+Policies:
 
 - ``sumo``: the slot vehicles are driven by SUMO's own junction logic and IDM car-following, as if
-  they were human vehicles (the environment is built with ``cav_driver="sumo"``, so the no-op is
-  the only action and this policy always takes it);
-- ``random``: uniform over the available actions, from its own seeded generator;
-- ``keep``: the no-op (keep the current speed) wherever the mask allows it, otherwise the mildest
-  available deceleration (the mask forbids the no-op only when a vehicle is too close to its
-  leader).
+  they were human vehicles (the environment runs with ``cav_driver="sumo"``, where the no-op is the
+  only action; this policy always takes it);
+- ``random``: uniform over the available actions;
+- ``keep``: the no-op (keep the speed) where the mask allows it, otherwise the mildest available
+  deceleration (the mask forbids the no-op only when a vehicle is too close to its leader);
+- ``untrained``: the QMIX agent network with seeded, untrained weights, greedy (or epsilon-greedy)
+  over available actions; a stand-in with the real network until trained checkpoints exist.
 """
 
 from __future__ import annotations
@@ -18,24 +25,27 @@ from collections.abc import Sequence
 from typing import Protocol
 
 import numpy as np
+import torch
 
+from cav_nodes.agent_net import AgentNetwork, build_inputs, masked_greedy, untrained_network
 from msgs_schema.actions import ACCELERATIONS_MPS2, NOOP_ACTION
 
 BASELINE_POLICIES = ("sumo", "random", "keep")
+POLICIES = (*BASELINE_POLICIES, "untrained")
 
 
-class Policy(Protocol):
-    """What the evaluation loop needs of a policy."""
+class AgentPolicy(Protocol):
+    """What the evaluation loop and the CAV node need of a policy."""
 
     name: str
     cav_driver: str
     """``policy`` if the actions drive the vehicles, ``sumo`` if SUMO drives them."""
 
-    def reset(self, seed: int) -> None:
-        """Called at the start of every episode with the episode's seed."""
+    def reset(self, episode_seed: int) -> None:
+        """Called at the start of every episode."""
 
-    def act(self, observations: Sequence[np.ndarray], masks: Sequence[np.ndarray]) -> list[int]:
-        """One action index per agent; each must be available in its mask."""
+    def act(self, obs: np.ndarray, mask: np.ndarray, vehicle_id: str | None) -> int:
+        """One action index, available in ``mask``."""
 
 
 def _mildest_available(mask: np.ndarray) -> int:
@@ -49,47 +59,136 @@ class KeepPolicy:
     name = "keep"
     cav_driver = "policy"
 
-    def reset(self, seed: int) -> None:
-        del seed
+    def __init__(self, slot: int = 0) -> None:
+        self.slot = slot
 
-    def act(self, observations: Sequence[np.ndarray], masks: Sequence[np.ndarray]) -> list[int]:
-        return [NOOP_ACTION if m[NOOP_ACTION] else _mildest_available(m) for m in masks]
+    def reset(self, episode_seed: int) -> None:
+        del episode_seed
+
+    def act(self, obs: np.ndarray, mask: np.ndarray, vehicle_id: str | None) -> int:
+        return NOOP_ACTION if mask[NOOP_ACTION] else _mildest_available(mask)
 
 
 class SumoPolicy(KeepPolicy):
-    """SUMO drives the slot vehicles; the agents' only action is the no-op."""
+    """SUMO drives the slot vehicles; the agent's only action is the no-op."""
 
     name = "sumo"
     cav_driver = "sumo"
 
 
 class RandomPolicy:
-    """Uniform over available actions; the generator is reseeded from each episode's seed, so an
-    episode's actions depend on its seed only."""
+    """Uniform over available actions."""
 
     name = "random"
     cav_driver = "policy"
 
-    def __init__(self, seed_offset: int = 0) -> None:
-        self.seed_offset = seed_offset
-        self._rng = np.random.default_rng(seed_offset)
+    def __init__(self, slot: int = 0) -> None:
+        self.slot = slot
+        self._rng = np.random.default_rng([0, slot])
 
-    def reset(self, seed: int) -> None:
-        self._rng = np.random.default_rng([seed, self.seed_offset])
+    def reset(self, episode_seed: int) -> None:
+        self._rng = np.random.default_rng([episode_seed, self.slot])
 
-    def act(self, observations: Sequence[np.ndarray], masks: Sequence[np.ndarray]) -> list[int]:
-        return [int(self._rng.choice(np.flatnonzero(m))) for m in masks]
+    def act(self, obs: np.ndarray, mask: np.ndarray, vehicle_id: str | None) -> int:
+        return int(self._rng.choice(np.flatnonzero(mask)))
 
 
-def make_policy(name: str) -> Policy:
-    """Build a baseline policy by name (``sumo``, ``random`` or ``keep``)."""
+class NetworkPolicy:
+    """The shared agent network for one slot: greedy, or epsilon-greedy for exploration data.
+
+    Keeps the GRU hidden state and the previous action of the vehicle it drives and resets both
+    when the vehicle in the slot changes (or the slot empties).
+    """
+
+    cav_driver = "policy"
+
+    def __init__(
+        self, network: AgentNetwork, slot: int, epsilon: float = 0.0, name: str = "network"
+    ) -> None:
+        if not 0.0 <= epsilon <= 1.0:
+            raise ValueError(f"epsilon={epsilon} must be in [0, 1]")
+        self.network = network.eval()
+        self.slot = slot
+        self.epsilon = epsilon
+        self.name = name
+        self._rng = np.random.default_rng([0, slot])
+        self._vehicle: str | None = None
+        self._hidden = network.initial_hidden()
+        self._last_action = -1
+
+    def reset(self, episode_seed: int) -> None:
+        self._rng = np.random.default_rng([episode_seed, self.slot])
+        self._vehicle = None
+        self._forget()
+
+    def _forget(self) -> None:
+        self._hidden = self.network.initial_hidden()
+        self._last_action = -1
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, mask: np.ndarray, vehicle_id: str | None) -> int:
+        if vehicle_id != self._vehicle:
+            self._vehicle = vehicle_id
+            self._forget()
+        inputs = build_inputs(
+            torch.as_tensor(np.asarray(obs, dtype=np.float32)).unsqueeze(0),
+            torch.tensor([self._last_action]),
+            torch.tensor([self.slot]),
+            self.network.config,
+        )
+        q_values, self._hidden = self.network(inputs, self._hidden)
+        greedy = int(masked_greedy(q_values, torch.as_tensor(mask).unsqueeze(0))[0])
+        explore = self.epsilon > 0.0 and self._rng.random() < self.epsilon
+        action = int(self._rng.choice(np.flatnonzero(mask))) if explore else greedy
+        self._last_action = action if vehicle_id is not None else -1
+        return action
+
+
+def make_agent_policy(
+    name: str, slot: int, epsilon: float = 0.0, network_seed: int = 0
+) -> AgentPolicy:
+    """Build the policy ``name`` for slot ``slot``."""
     if name == "sumo":
-        return SumoPolicy()
+        return SumoPolicy(slot)
     if name == "random":
-        return RandomPolicy()
+        return RandomPolicy(slot)
     if name == "keep":
-        return KeepPolicy()
+        return KeepPolicy(slot)
+    if name == "untrained":
+        return NetworkPolicy(
+            untrained_network(network_seed), slot, epsilon, name=f"untrained-seed{network_seed}"
+        )
     raise ValueError(
-        f"unknown policy {name!r}: expected one of {BASELINE_POLICIES} "
-        "(checkpoint policies arrive with the trainer)"
+        f"unknown policy {name!r}: expected one of {POLICIES} "
+        "(trained checkpoints arrive with the trainer)"
     )
+
+
+class TeamPolicy:
+    """One :class:`AgentPolicy` per slot, driven together by the in-process evaluation."""
+
+    def __init__(self, agents: Sequence[AgentPolicy]) -> None:
+        self.agents = list(agents)
+        self.name = self.agents[0].name
+        self.cav_driver = self.agents[0].cav_driver
+
+    @classmethod
+    def build(
+        cls, name: str, n_agents: int = 8, epsilon: float = 0.0, network_seed: int = 0
+    ) -> TeamPolicy:
+        return cls([make_agent_policy(name, s, epsilon, network_seed) for s in range(n_agents)])
+
+    def reset(self, episode_seed: int) -> None:
+        for agent in self.agents:
+            agent.reset(episode_seed)
+
+    def act(
+        self,
+        observations: Sequence[np.ndarray],
+        masks: Sequence[np.ndarray],
+        vehicle_ids: Sequence[str | None],
+    ) -> list[int]:
+        return [
+            agent.act(o, m, v)
+            for agent, o, m, v in zip(self.agents, observations, masks, vehicle_ids, strict=True)
+        ]

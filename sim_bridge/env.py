@@ -16,7 +16,7 @@ penalised in the reward of the step it collided in, and the episode goes on (unl
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -26,14 +26,20 @@ from msgs_schema.actions import ACCELERATIONS_MPS2, N_ACTIONS, NOOP_ACTION
 from msgs_schema.observation import OBS_DIM, ObservationNormalisation
 from sim_bridge.config import EnvConfig
 from sim_bridge.kinematics import next_speed
-from sim_bridge.layout import OUT_EDGES, SLOT_BY_LANE, SLOTS
+from sim_bridge.layout import OUT_EDGES, SLOT_BY_LANE
 from sim_bridge.masks import action_masks
 from sim_bridge.metrics import EpisodeMetrics
+from sim_bridge.observe import (
+    EMPTY_OBSERVATION,
+    heading_from_sumo_angle,
+    sensed_gap,
+    vehicle_observation,
+    yaw_quaternion,
+)
 from sim_bridge.rewards import RewardWeights, team_reward
 from sim_bridge.scenario import ScenarioFiles, generate
 from sim_bridge.sumo_sim import (
     ANGLE,
-    LANE_POS,
     POSITION,
     ROAD,
     SPEED,
@@ -41,7 +47,6 @@ from sim_bridge.sumo_sim import (
     VehicleState,
 )
 
-_EMPTY_OBS = (0.0,) * OBS_DIM
 _NO_LEADER: tuple[str | None, float] = (None, math.inf)
 LEADER_LOOKAHEAD_M = 100.0
 """How far ahead a CAV senses its leader (the length of an arm)."""
@@ -100,7 +105,6 @@ class IntersectionEnv:
         self._obs = np.zeros((self.n_agents, OBS_DIM), dtype=np.float32)
         self._avail = np.zeros((self.n_agents, N_ACTIONS), dtype=np.int8)
         self.metrics = EpisodeMetrics(self.config.step_length_s)
-        self._in_lane_length = self.files.in_lane_length_m
 
     # ------------------------------------------------------------------ pymarl interface
     def reset(self, seed: int | None = None) -> tuple[list[np.ndarray], np.ndarray]:
@@ -127,10 +131,17 @@ class IntersectionEnv:
         self._observe()
         return self.get_obs(), self.get_state()
 
-    def step(self, actions: Sequence[int]) -> tuple[float, bool, dict[str, Any]]:
+    def step(
+        self, actions: Sequence[int], fallback_slots: Collection[int] = ()
+    ) -> tuple[float, bool, dict[str, Any]]:
         """Apply one action per agent, advance 0.1 s and return ``(reward, terminated, info)``.
 
+        ``fallback_slots`` are driven for this step by the safe fallback instead of their action
+        (used by the ROS bridge for a late or invalid command): SUMO's own car-following with its
+        safety checks on; their entries in ``actions`` are ignored.
+
         ``info`` holds ``truncated`` (the step limit was reached: bootstrap from it),
+        ``fallback_slots`` (occupied slots the fallback drove),
         ``episode_limit`` (pymarl's name for the same), ``collisions`` (events this step),
         ``collided_slots`` and, at the episode's end, ``episode`` with the metrics record.
 
@@ -139,14 +150,21 @@ class IntersectionEnv:
         """
         if self.done:
             raise RuntimeError("the episode is over: call reset() before step()")
-        chosen = self._validate(actions)
+        fallback = sorted(
+            s for s in set(fallback_slots) if 0 <= s < self.n_agents and self.holders[s]
+        )
+        chosen = self._validate(actions, skip=fallback)
         acting = list(self.holders)
         commanded = [0.0] * self.n_agents
         for slot, vid in enumerate(acting):
             if vid is None:
                 continue
             speed = self._sim.speed(vid)
-            if self._policy_driven:
+            if slot in fallback:
+                commanded[slot] = speed
+                if self._policy_driven:
+                    self._sim.release_speed(vid)
+            elif self._policy_driven:
                 commanded[slot] = next_speed(
                     speed,
                     ACCELERATIONS_MPS2[chosen[slot]],
@@ -158,6 +176,10 @@ class IntersectionEnv:
                 commanded[slot] = speed
         sumo_collisions = self._sim.step()
         self.steps += 1
+        if self._policy_driven:
+            for slot in fallback:
+                if acting[slot] in self._sim.raw:
+                    self._sim.resume_control(acting[slot])
         pairs = [(c.collider, c.victim) for c in sumo_collisions]
         crossed = self._mark_left()
         self._assign_slots()
@@ -195,7 +217,7 @@ class IntersectionEnv:
             "episode_limit": truncated,
             "collisions": len(pairs),
             "collided_slots": collided_slots,
-            "fallback": False,
+            "fallback_slots": fallback,
         }
         if self.done:
             for vid, road_id, _ in self._sim.road_and_position():
@@ -268,11 +290,14 @@ class IntersectionEnv:
         """Vehicles on the road after the last step."""
         return list(self._sim.raw)
 
-    def _validate(self, actions: Sequence[int]) -> list[int]:
+    def _validate(self, actions: Sequence[int], skip: Collection[int] = ()) -> list[int]:
         if len(actions) != self.n_agents:
             raise ValueError(f"expected {self.n_agents} actions, got {len(actions)}")
         chosen = []
         for agent, action in enumerate(actions):
+            if agent in skip:
+                chosen.append(NOOP_ACTION)
+                continue
             if isinstance(action, (bool, np.bool_)) or not isinstance(
                 action, (int, np.integer)
             ):
@@ -339,33 +364,20 @@ class IntersectionEnv:
 
     def _observe(self) -> None:
         norm = self.normalisation
+        entry = self.files.junction_entry_m
         rows = []
         occupied = [False] * self.n_agents
         speeds = [0.0] * self.n_agents
         raw = self._sim.raw
         for slot, vid in enumerate(self.holders):
             if vid is None:
-                rows.append(_EMPTY_OBS)
+                rows.append(EMPTY_OBSERVATION)
                 continue
             r = raw[vid]
             x, y = r[POSITION]
             speed = r[SPEED]
-            on_approach = r[ROAD] == SLOTS[slot].in_edge
-            heading = math.radians(90.0 - r[ANGLE])
-            rows.append((
-                x / norm.position_scale_m,
-                y / norm.position_scale_m,
-                speed / norm.speed_scale_mps,
-                math.cos(heading),
-                math.sin(heading),
-                (self._in_lane_length - r[LANE_POS]) / norm.position_scale_m
-                if on_approach
-                else 0.0,
-                0.0 if on_approach else 1.0,
-                1.0 if SLOTS[slot].movement == "through" else 0.0,
-                1.0 if SLOTS[slot].movement == "left" else 0.0,
-                1.0,
-            ))
+            qz, qw = yaw_quaternion(heading_from_sumo_angle(r[ANGLE]))
+            rows.append(vehicle_observation(slot, x, y, speed, qz, qw, entry, norm))
             occupied[slot] = True
             speeds[slot] = speed
         self._obs = np.array(rows, dtype=np.float32)
@@ -373,7 +385,7 @@ class IntersectionEnv:
             self._avail = action_masks(
                 occupied,
                 speeds,
-                self.front_gaps_m,
+                [sensed_gap(gap) for gap in self.front_gaps_m],
                 self.config.step_length_s,
                 self.config.scenario.speed_limit_mps,
                 self.config.mask_min_gap_m,

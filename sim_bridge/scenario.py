@@ -29,6 +29,8 @@ SUMOCFG_NAME = "intersection.sumocfg"
 NET_NAME = "intersection.net.xml"
 ROUTES_NAME = "intersection.rou.xml"
 VTYPES_NAME = "intersection.vtypes.xml"
+GENERATOR_VERSION = 2
+"""Bumped whenever the generated files change, so stale cached scenarios are never reused."""
 HDV_TYPE = "hdv"
 CAV_TYPE = "cav"
 """Type a vehicle takes when it first holds an agent slot: the same physical parameters as
@@ -69,6 +71,8 @@ class ScenarioFiles:
     vtypes: Path
     in_lane_length_m: float
     """Measured length of the incoming lanes (from the arm's end to the junction)."""
+    junction_entry_m: float
+    """Distance from the centre, along an arm's axis, at which the incoming lanes end."""
 
 
 def default_cache_dir() -> Path:
@@ -161,6 +165,20 @@ def _in_lane_length(net: Path) -> float:
         for lane in edge.iter("lane")
     ]
     return min(lengths)
+
+
+def _junction_entry(net: Path) -> float:
+    """Axial distance from the centre of the incoming lanes' ends (the same for every arm)."""
+    root = ET.parse(net).getroot()
+    ends = []
+    for edge in root.iter("edge"):
+        if edge.get("id", "").endswith("_in"):
+            for lane in edge.iter("lane"):
+                x, y = (float(v) for v in lane.get("shape").split()[-1].split(","))
+                ends.append(max(abs(x), abs(y)))
+    if max(ends) - min(ends) > 1e-6:
+        raise RuntimeError(f"incoming lanes end at different distances: {sorted(set(ends))}")
+    return ends[0]
 
 
 def _demand(cfg: ScenarioConfig, folder: Path) -> None:
@@ -292,7 +310,7 @@ def generate(
 ) -> ScenarioFiles:
     """Return the scenario files of ``cfg``, generating them first if they are not cached."""
     cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-    folder = cache_dir / f"{cfg.digest()}-dt{step_length_s:g}"
+    folder = cache_dir / f"{cfg.digest()}-dt{step_length_s:g}-v{GENERATOR_VERSION}"
     meta_path = folder / "scenario.json"
     if not meta_path.exists():
         cache_dir.mkdir(parents=True, exist_ok=True)
@@ -308,8 +326,12 @@ def generate(
             _netconvert(tmp)
             _demand(cfg, tmp)
             _sumocfg(tmp, step_length_s)
-            meta = {"scenario": asdict(cfg), "step_length_s": step_length_s,
-                    "in_lane_length_m": _in_lane_length(tmp / NET_NAME)}
+            meta = {
+                "scenario": asdict(cfg),
+                "step_length_s": step_length_s,
+                "in_lane_length_m": _in_lane_length(tmp / NET_NAME),
+                "junction_entry_m": _junction_entry(tmp / NET_NAME),
+            }
             (tmp / "scenario.json").write_text(json.dumps(meta, indent=2))
             try:
                 tmp.rename(folder)
@@ -327,6 +349,7 @@ def generate(
         routes=folder / ROUTES_NAME,
         vtypes=folder / VTYPES_NAME,
         in_lane_length_m=float(meta["in_lane_length_m"]),
+        junction_entry_m=float(meta["junction_entry_m"]),
     )
 
 

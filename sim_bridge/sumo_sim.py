@@ -225,6 +225,16 @@ class SumoSimulation:
             libsumo.vehicle.setSpeedMode(vid, DEFAULT_SPEED_MODE)
         libsumo.vehicle.unsubscribe(vid)
 
+    def release_speed(self, vid: str) -> None:
+        """For the next step only, let SUMO drive slot vehicle ``vid`` with every safety check
+        on (the fallback); :meth:`resume_control` hands it back afterwards."""
+        libsumo.vehicle.setSpeed(vid, -1.0)
+        libsumo.vehicle.setSpeedMode(vid, DEFAULT_SPEED_MODE)
+
+    def resume_control(self, vid: str) -> None:
+        """Speed mode 0 again after a fallback step."""
+        libsumo.vehicle.setSpeedMode(vid, 0)
+
     def command_speed(self, vid: str, speed_mps: float) -> None:
         """Speed ``vid`` will have after the next step (ballistic update: exact kinematics)."""
         libsumo.vehicle.setSpeed(vid, speed_mps)

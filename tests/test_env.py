@@ -10,7 +10,7 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 
-from cav_nodes.policies import KeepPolicy, RandomPolicy
+from cav_nodes.policies import TeamPolicy
 from msgs_schema.actions import N_ACTIONS, NOOP_ACTION
 from msgs_schema.observation import OBS_DIM, OBS_FIELDS
 from sim_bridge import make_env
@@ -27,7 +27,8 @@ def run_episode(env, policy, seed):
     trace = [(np.stack(obs).copy(), state.copy(), np.stack(env.get_avail_actions()))]
     rewards, done, info = [], False, {}
     while not done:
-        reward, terminated, info = env.step(policy.act(env.get_obs(), env.get_avail_actions()))
+        actions = policy.act(env.get_obs(), env.get_avail_actions(), env.holders)
+        reward, terminated, info = env.step(actions)
         rewards.append(reward)
         trace.append((np.stack(env.get_obs()), env.get_state(), np.stack(env.get_avail_actions())))
         done = terminated or info["truncated"]
@@ -44,9 +45,9 @@ def test_env_info_dimensions(make_pymarl_env) -> None:
 
 def test_same_seed_same_episode_bit_for_bit(make_pymarl_env) -> None:
     env = make_pymarl_env()
-    first = run_episode(env, RandomPolicy(), seed=11)
-    second = run_episode(env, RandomPolicy(), seed=11)
-    other = run_episode(env, RandomPolicy(), seed=12)
+    first = run_episode(env, TeamPolicy.build("random"), seed=11)
+    second = run_episode(env, TeamPolicy.build("random"), seed=11)
+    other = run_episode(env, TeamPolicy.build("random"), seed=12)
     assert len(first[0]) == len(second[0]) == 201
     for (o1, s1, m1), (o2, s2, m2) in zip(first[0], second[0], strict=True):
         assert o1.tobytes() == o2.tobytes() and s1.tobytes() == s2.tobytes()
@@ -79,9 +80,9 @@ def test_slots_observations_and_masks(make_pymarl_env) -> None:
             heading = np.array([o[IDX["heading_cos"]], o[IDX["heading_sin"]]])
             assert heading @ toward_centre > 0.99
     # With no demand the road empties: every slot becomes empty and shows the empty encoding.
-    keep = KeepPolicy()
+    keep = TeamPolicy.build("keep")
     for _ in range(200):
-        _, _, info = env.step(keep.act(env.get_obs(), env.get_avail_actions()))
+        _, _, info = env.step(keep.act(env.get_obs(), env.get_avail_actions(), env.holders))
         if info["truncated"]:
             break
     empty = [s for s, v in enumerate(env.holders) if v is None]
@@ -94,7 +95,7 @@ def test_slots_observations_and_masks(make_pymarl_env) -> None:
 def test_slot_passes_to_the_vehicle_behind(make_pymarl_env) -> None:
     env = make_pymarl_env(density=0.0, initial_vehicles_per_lane=2)
     env.reset(seed=0)
-    keep = KeepPolicy()
+    keep = TeamPolicy.build("keep")
     seen: list[set[str]] = [set() for _ in range(8)]
     for _ in range(200):
         for slot, vid in enumerate(env.holders):
@@ -103,7 +104,7 @@ def test_slot_passes_to_the_vehicle_behind(make_pymarl_env) -> None:
                 assert env.slot_state(slot).road_id in (SLOTS[slot].in_edge,) or env.slot_state(
                     slot
                 ).road_id.startswith(":")
-        _, _, info = env.step(keep.act(env.get_obs(), env.get_avail_actions()))
+        _, _, info = env.step(keep.act(env.get_obs(), env.get_avail_actions(), env.holders))
         if info["truncated"]:
             break
     assert any(len(s) == 2 for s in seen), "some lane's second vehicle must have taken the slot"
@@ -114,11 +115,11 @@ def test_slot_passes_to_the_vehicle_behind(make_pymarl_env) -> None:
 def test_sumo_follows_the_papers_kinematics(make_pymarl_env) -> None:
     env = make_pymarl_env()
     env.reset(seed=5)
-    policy = RandomPolicy()
+    policy = TeamPolicy.build("random")
     policy.reset(5)
     checked = 0
     for _ in range(150):
-        actions = policy.act(env.get_obs(), env.get_avail_actions())
+        actions = policy.act(env.get_obs(), env.get_avail_actions(), env.holders)
         before = {
             vid: (env.slot_state(s).odometer_m, env.slot_state(s).speed_mps, actions[s])
             for s, vid in enumerate(env.holders) if vid is not None
@@ -173,9 +174,9 @@ def test_forced_crossing_conflict_is_a_junction_collision(make_pymarl_env, tmp_p
     env.sumo.add_vehicle("b", ("w_in", "e_out"), lane=0, pos_m=70.0 - 9.6, speed_mps=10.0)
     env.step([NOOP_ACTION] * 8)
     assert env.holders[0] == "a" and env.holders[2] == "b"
-    keep, rewards, collided = KeepPolicy(), [], []
+    keep, rewards, collided = TeamPolicy.build("keep"), [], []
     for _ in range(60):
-        reward, _, info = env.step(keep.act(env.get_obs(), env.get_avail_actions()))
+        reward, _, info = env.step(keep.act(env.get_obs(), env.get_avail_actions(), env.holders))
         rewards.append(reward)
         if info["collisions"]:
             collided = info["collided_slots"]
@@ -201,9 +202,9 @@ def test_forced_rear_end_is_a_collision(make_pymarl_env) -> None:
     env.step([NOOP_ACTION] * 8)
     env.sumo.hold_speed("stalled", 0.0)
     assert env.holders[0] == "cav" and "stalled" not in env.holders
-    keep, info = KeepPolicy(), {}
+    keep, info = TeamPolicy.build("keep"), {}
     for _ in range(100):
-        _, _, info = env.step(keep.act(env.get_obs(), env.get_avail_actions()))
+        _, _, info = env.step(keep.act(env.get_obs(), env.get_avail_actions(), env.holders))
         if info["collisions"]:
             break
     assert info["collisions"] == 1 and info["collided_slots"] == [0]
@@ -213,7 +214,7 @@ def test_forced_rear_end_is_a_collision(make_pymarl_env) -> None:
 
 def test_fuel_is_ml_per_second_and_plausible(make_pymarl_env) -> None:
     env = make_pymarl_env()
-    _, _, summary = run_episode(env, KeepPolicy(), seed=2)
+    _, _, summary = run_episode(env, TeamPolicy.build("keep"), seed=2)
     fuel = np.array([f for f in env.metrics.fuel_series if not math.isnan(f)])
     # A petrol passenger car burns roughly 0.2-0.4 ml/s idling and a few ml/s accelerating;
     # mg/s would be ~750x larger.
@@ -235,8 +236,10 @@ def test_sumo_driver_offers_only_the_noop(make_pymarl_env) -> None:
 def test_step_after_the_end_needs_a_reset(make_pymarl_env) -> None:
     env = make_pymarl_env(episode_steps=3)
     env.reset(seed=0)
+    keep = TeamPolicy.build("keep")
     for _ in range(3):
-        _, terminated, info = env.step(KeepPolicy().act(env.get_obs(), env.get_avail_actions()))
+        actions = keep.act(env.get_obs(), env.get_avail_actions(), env.holders)
+        _, terminated, info = env.step(actions)
     assert info["truncated"] and info["episode_limit"] and not terminated
     with pytest.raises(RuntimeError, match="reset"):
         env.step([NOOP_ACTION] * 8)

@@ -18,7 +18,7 @@ def main(argv: list[str] | None = None) -> int:
     env.add_argument("--density", type=float, default=150.0)
     args = parser.parse_args(argv)
     if args.which == "env":
-        from sim_bridge.bench import main_env
+        from training.bench_env import main_env
 
         main_env(args.episodes, args.seed, args.density)
     return 0

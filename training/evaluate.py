@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from cav_nodes.policies import BASELINE_POLICIES, Policy, make_policy
+from cav_nodes.policies import POLICIES, TeamPolicy
 from sim_bridge.config import EnvConfig
 from sim_bridge.env import IntersectionEnv
 from sim_bridge.metrics import METRIC_KEYS
@@ -21,7 +21,7 @@ from training.report import format_table, mean_record, plot_series
 
 
 def run_episodes(
-    policy: Policy,
+    policy: TeamPolicy,
     episodes: int,
     seed: int,
     config: EnvConfig,
@@ -44,7 +44,7 @@ def run_episodes(
             policy.reset(episode_seed)
             done = False
             while not done:
-                actions = policy.act(env.get_obs(), env.get_avail_actions())
+                actions = policy.act(env.get_obs(), env.get_avail_actions(), env.holders)
                 _, terminated, info = env.step(actions)
                 done = terminated or info["truncated"]
             record: dict[str, Any] = {"seed": episode_seed, **info["episode"]}
@@ -84,8 +84,10 @@ def build_report(
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="cav-eval", description=__doc__.splitlines()[0])
     parser.add_argument(
-        "--policy", default="keep", help=f"one of {', '.join(BASELINE_POLICIES)}"
+        "--policy", default="keep", help=f"one of {', '.join(POLICIES)}"
     )
+    parser.add_argument("--epsilon", type=float, default=0.0, help="exploration (network policies)")
+    parser.add_argument("--network-seed", type=int, default=0, help="weights of 'untrained'")
     parser.add_argument("--density", type=float, default=150.0, help="veh/h/lane (default 150)")
     parser.add_argument("--episodes", type=int, default=5)
     parser.add_argument("--seed", type=int, default=0, help="seed of the first episode")
@@ -119,7 +121,7 @@ def parse_overrides(pairs: list[str]) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     try:
-        policy = make_policy(args.policy)
+        policy = TeamPolicy.build(args.policy, epsilon=args.epsilon, network_seed=args.network_seed)
         config = EnvConfig.from_kwargs(
             density=args.density, cav_driver=policy.cav_driver, **parse_overrides(args.set)
         )

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import libsumo
 
-from msgs_schema.actions import NOOP_ACTION
+from cav_nodes.policies import TeamPolicy
 from sim_bridge.config import EnvConfig
 from sim_bridge.env import IntersectionEnv
 
@@ -33,17 +33,10 @@ class EnvBenchResult:
         return self.env_steps_per_s / self.raw_steps_per_s
 
 
-def _keep_actions(env: IntersectionEnv) -> list[int]:
-    """The keep policy: no-op where available, else the mildest available deceleration."""
-    actions = []
-    for mask in env.get_avail_actions():
-        actions.append(NOOP_ACTION if mask[NOOP_ACTION] else int(mask.nonzero()[0][0]))
-    return actions
-
-
 def run_env_bench(episodes: int = 20, seed: int = 0, density: float = 150.0) -> EnvBenchResult:
     """Time ``episodes`` episodes through the environment and through raw libsumo."""
     env = IntersectionEnv(EnvConfig.from_kwargs(density=density))
+    keep = TeamPolicy.build("keep")
     env_time = raw_time = read_time = 0.0
     steps = env.episode_limit
     try:
@@ -51,7 +44,7 @@ def run_env_bench(episodes: int = 20, seed: int = 0, density: float = 150.0) -> 
             env.reset(seed=seed + episode)
             start = time.perf_counter()
             for _ in range(steps):
-                env.step(_keep_actions(env))
+                env.step(keep.act(env.get_obs(), env.get_avail_actions(), env.holders))
             env_time += time.perf_counter() - start
 
             # Raw libsumo on the same files and seed: the process's one simulation is reused.
