@@ -199,3 +199,17 @@ class EnvConfig:
     def as_dict(self) -> dict[str, Any]:
         """Nested plain-dict form, for logs and JSON."""
         return dataclasses.asdict(self)
+
+
+def parse_overrides(pairs: list[str]) -> dict[str, Any]:
+    """``NAME=VALUE`` strings to a dict, values read as JSON where possible (``5``, ``true``)."""
+    overrides: dict[str, Any] = {}
+    for pair in pairs:
+        name, sep, value = pair.partition("=")
+        if not sep or not name:
+            raise ValueError(f"--set {pair!r} is not NAME=VALUE")
+        try:
+            overrides[name] = json.loads(value)
+        except json.JSONDecodeError:
+            overrides[name] = value
+    return overrides

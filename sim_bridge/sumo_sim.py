@@ -180,6 +180,12 @@ class SumoSimulation:
             r[ROAD], r[LANE_POS], r[SPEED], x, y, r[ANGLE], r[ODOMETER], leader, front_gap
         )
 
+    def pose(self, vid: str) -> dict[str, float]:
+        """Position (m), SUMO angle (degrees) and speed (m/s) of any vehicle on the road."""
+        r = self.raw[vid]
+        x, y = r[POSITION]
+        return {"x": x, "y": y, "angle": r[ANGLE], "speed": r[SPEED]}
+
     def speed(self, vid: str) -> float:
         return self.raw[vid][SPEED]
 

@@ -14,10 +14,10 @@ from pathlib import Path
 from typing import Any
 
 from cav_nodes.policies import POLICIES, TeamPolicy
-from sim_bridge.config import EnvConfig
+from sim_bridge.config import EnvConfig, parse_overrides
 from sim_bridge.env import IntersectionEnv
 from sim_bridge.metrics import METRIC_KEYS
-from training.report import format_table, mean_record, plot_series
+from sim_bridge.report import format_table, mean_record, plot_series
 
 
 def run_episodes(
@@ -102,20 +102,6 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         help="any other environment config field (repeatable), e.g. --set episode_steps=400",
     )
     return parser.parse_args(argv)
-
-
-def parse_overrides(pairs: list[str]) -> dict[str, Any]:
-    """``NAME=VALUE`` strings to a dict, values read as JSON where possible (``5``, ``true``)."""
-    overrides: dict[str, Any] = {}
-    for pair in pairs:
-        name, sep, value = pair.partition("=")
-        if not sep or not name:
-            raise ValueError(f"--set {pair!r} is not NAME=VALUE")
-        try:
-            overrides[name] = json.loads(value)
-        except json.JSONDecodeError:
-            overrides[name] = value
-    return overrides
 
 
 def main(argv: list[str] | None = None) -> int:

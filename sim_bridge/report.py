@@ -91,3 +91,78 @@ def _nanmean_rows(rows: Sequence[Sequence[float | None]]) -> np.ndarray:
         counts = (~np.isnan(array)).sum(axis=0)
         sums = np.nansum(array, axis=0)
         return np.where(counts > 0, sums / np.maximum(counts, 1), np.nan)
+
+
+def plot_run(
+    records: Sequence[dict[str, Any]],
+    snapshot: Sequence[dict[str, Any]],
+    net_path: Path,
+    path: Path,
+    title: str,
+    step_length_s: float = 0.1,
+    snapshot_time_s: float | None = None,
+) -> Path:
+    """PNG with mean speed and fuel over the episode (mean over episodes) and a top-down
+    snapshot of the junction: lanes from the SUMO network, vehicles coloured by speed, CAVs
+    outlined."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import sumolib
+    from matplotlib.patches import Polygon
+
+    fig = plt.figure(figsize=(12, 6))
+    grid = fig.add_gridspec(2, 2, width_ratios=(1.3, 1.0))
+    ax_speed = fig.add_subplot(grid[0, 0])
+    ax_fuel = fig.add_subplot(grid[1, 0], sharex=ax_speed)
+    ax_map = fig.add_subplot(grid[:, 1])
+    speed = _nanmean_rows([r["speed_series"] for r in records])
+    fuel = _nanmean_rows([r["fuel_series"] for r in records])
+    t = np.arange(1, len(speed) + 1) * step_length_s
+    ax_speed.plot(t, speed)
+    ax_fuel.plot(t, fuel, color="tab:orange")
+    ax_speed.set_ylabel("mean speed (m/s)")
+    ax_fuel.set_ylabel("mean fuel (ml/s)")
+    ax_fuel.set_xlabel("time in episode (s)")
+    for ax in (ax_speed, ax_fuel):
+        ax.grid(alpha=0.3)
+
+    net = sumolib.net.readNet(str(net_path), withInternal=True)
+    for edge in net.getEdges(withInternal=True):
+        for lane in edge.getLanes():
+            xs, ys = zip(*lane.getShape(), strict=True)
+            ax_map.plot(xs, ys, color="0.75", linewidth=3.2 * 2.2, solid_capstyle="butt",
+                        zorder=1)
+    cmap = plt.get_cmap("viridis")
+    for vehicle in snapshot:
+        heading = np.radians(90.0 - vehicle["angle"])
+        front = np.array([vehicle["x"], vehicle["y"]])
+        along = np.array([np.cos(heading), np.sin(heading)])
+        across = np.array([-along[1], along[0]]) * 0.9
+        rear = front - along * 5.0
+        corners = [front + across, front - across, rear - across, rear + across]
+        is_cav = vehicle["cav"]
+        ax_map.add_patch(
+            Polygon(
+                corners,
+                closed=True,
+                facecolor=cmap(vehicle["speed"] / 15.0),
+                edgecolor="red" if is_cav else "black",
+                linewidth=1.5 if is_cav else 0.5,
+                zorder=3,
+            )
+        )
+    scalar = plt.cm.ScalarMappable(cmap=cmap, norm=plt.Normalize(0.0, 15.0))
+    fig.colorbar(scalar, ax=ax_map, label="speed (m/s)", shrink=0.8)
+    ax_map.set_aspect("equal")
+    ax_map.set_xlim(-60, 60)
+    ax_map.set_ylim(-60, 60)
+    when = f" at t = {snapshot_time_s:.1f} s" if snapshot_time_s is not None else ""
+    ax_map.set_title(f"junction{when} (CAVs outlined red)")
+    fig.suptitle(title)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -1,0 +1,177 @@
+"""One CAV node per agent slot, each in its own OS process: decentralised action selection.
+
+The node subscribes to its slot's ``odom`` and ``front_gap`` and to the step status, and acts on
+a state once it has all three messages of that stamp: it builds the observation and the mask from
+its own inputs with the shared code (:mod:`sim_bridge.observe`, :mod:`sim_bridge.masks`), asks its
+policy for an action (keeping the GRU hidden state of the vehicle it drives, reset when the
+vehicle changes) and publishes the stamped command. It exits cleanly when the run is over or
+when the bridge has gone (no bridge publisher for ``bridge_timeout_s``).
+
+Parameters (``--ros-args -p name:=value``): ``slot`` (0..7), ``policy`` (sumo, random, keep,
+untrained), ``epsilon`` (exploration, network policies), ``network_seed``, and the scenario's
+``junction_entry_m``, ``position_scale_m``, ``speed_scale_mps``, ``step_length_s``,
+``mask_min_gap_m``, ``bridge_timeout_s``.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+import rclpy
+import torch
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import AccelStamped
+from nav_msgs.msg import Odometry
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from sensor_msgs.msg import Range
+
+from cav_nodes.policies import make_agent_policy
+from msgs_schema import topics
+from msgs_schema.codec import (
+    decode_front_gap,
+    decode_odometry,
+    decode_step_status,
+    encode_command,
+)
+from msgs_schema.observation import ObservationNormalisation
+from msgs_schema.ros_types import QOS
+from sim_bridge.masks import action_mask
+from sim_bridge.observe import EMPTY_OBSERVATION, vehicle_observation
+
+_KEEP_STATES = 16
+"""Unmatched messages kept per topic (older stamps are dropped)."""
+
+
+class CavNode(Node):
+    """Drives whichever vehicle holds one slot."""
+
+    def __init__(self) -> None:
+        p = self.declare_parameter
+        super().__init__(f"cav_{int(sys_slot())}")
+        self.slot = int(p("slot", 0).value)
+        policy = str(p("policy", "keep").value)
+        epsilon = float(p("epsilon", 0.0).value)
+        network_seed = int(p("network_seed", 0).value)
+        self.entry_m = float(p("junction_entry_m", 10.4).value)
+        self.norm = ObservationNormalisation(
+            float(p("position_scale_m", 100.0).value), float(p("speed_scale_mps", 15.0).value)
+        )
+        self.dt = float(p("step_length_s", 0.1).value)
+        self.min_gap = float(p("mask_min_gap_m", 5.0).value)
+        self.bridge_timeout_s = float(p("bridge_timeout_s", 5.0).value)
+        self.policy = make_agent_policy(policy, self.slot, epsilon, network_seed)
+        self.odom: dict[int, object] = {}
+        self.gaps: dict[int, float] = {}
+        self.status: dict[int, object] = {}
+        self.last_acted = -1
+        self.run_done = False
+        self.decisions = 0
+        self.seen_bridge = False
+        self.last_bridge_seen = time.monotonic()
+        self.cmd_pub = self.create_publisher(AccelStamped, topics.cmd_topic(self.slot), QOS)
+        self.create_subscription(Odometry, topics.odom_topic(self.slot), self._on_odom, QOS)
+        self.create_subscription(Range, topics.front_gap_topic(self.slot), self._on_gap, QOS)
+        self.create_subscription(DiagnosticArray, topics.STEP_TOPIC, self._on_status, QOS)
+        self.get_logger().info(f"slot {self.slot}: policy {self.policy.name}")
+
+    # ------------------------------------------------------------------ callbacks
+    def _on_odom(self, msg: Odometry) -> None:
+        reading = decode_odometry(msg)
+        self._store(self.odom, reading.stamp_ns, reading)
+
+    def _on_gap(self, msg: Range) -> None:
+        stamp, gap = decode_front_gap(msg)
+        self._store(self.gaps, stamp, gap)
+
+    def _on_status(self, msg: DiagnosticArray) -> None:
+        status = decode_step_status(msg)
+        self._store(self.status, status.stamp_ns, status)
+
+    def _store(self, cache: dict, stamp: int, value: object) -> None:
+        if stamp <= self.last_acted:
+            return
+        cache[stamp] = value
+        if len(cache) > _KEEP_STATES:
+            del cache[min(cache)]
+        self._try_act(stamp)
+
+    def _try_act(self, stamp: int) -> None:
+        if stamp not in self.odom or stamp not in self.gaps or stamp not in self.status:
+            return
+        reading = self.odom.pop(stamp)
+        gap = self.gaps.pop(stamp)
+        status = self.status.pop(stamp)
+        self.last_acted = stamp
+        for cache in (self.odom, self.gaps, self.status):
+            for old in [s for s in cache if s <= stamp]:
+                del cache[old]
+        if status.step == 0:
+            self.policy.reset(status.seed)
+        occupied = reading.vehicle_id is not None
+        if occupied:
+            obs = np.asarray(
+                vehicle_observation(
+                    self.slot, reading.x_m, reading.y_m, reading.speed_mps,
+                    reading.qz, reading.qw, self.entry_m, self.norm,
+                ),
+                dtype=np.float32,
+            )
+        else:
+            obs = np.asarray(EMPTY_OBSERVATION, dtype=np.float32)
+        mask = action_mask(
+            occupied, reading.speed_mps, gap, self.dt, self.norm.speed_scale_mps, self.min_gap
+        )
+        action = self.policy.act(obs, mask, reading.vehicle_id)
+        if occupied and not (status.terminated or status.truncated):
+            self.cmd_pub.publish(encode_command(stamp, reading.vehicle_id, action))
+            self.decisions += 1
+        if status.run_done:
+            self.run_done = True
+
+    # ------------------------------------------------------------------ lifetime
+    def bridge_alive(self) -> bool:
+        """False once the bridge has been seen and then gone for ``bridge_timeout_s``."""
+        now = time.monotonic()
+        if self.count_publishers(topics.odom_topic(self.slot)) > 0:
+            self.seen_bridge = True
+            self.last_bridge_seen = now
+            return True
+        return not self.seen_bridge or now - self.last_bridge_seen < self.bridge_timeout_s
+
+
+def sys_slot() -> int:
+    """Slot from the command line (``slot:=N``), to name the node before parameters exist."""
+    for arg in sys.argv:
+        if arg.startswith("slot:="):
+            return int(arg.split(":=", 1)[1])
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``cav-node``."""
+    torch.set_num_threads(1)
+    rclpy.init(args=argv if argv is not None else sys.argv)
+    node = None
+    try:
+        node = CavNode()
+        while rclpy.ok() and not node.run_done:
+            rclpy.spin_once(node, timeout_sec=0.5)
+            if not node.bridge_alive():
+                node.get_logger().warning("bridge gone: exiting")
+                break
+        if node.run_done:
+            node.get_logger().info(f"run over after {node.decisions} decisions: exiting")
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,96 @@
+"""The ROS 2 topic contract between the SUMO bridge, the CAV nodes and the recorder.
+
+Standard interfaces only (a custom interface package cannot be built from the available wheels).
+Every topic uses :data:`QOS`: reliable, keep-last 100, volatile. Times are ROS time: the bridge
+publishes ``/clock`` and stamps every message with it; it advances by one step length (0.1 s) per
+published state and never goes back, even across episodes, so a command for an old state can
+always be told from one for the current state. Frame ``junction``: x east, y north, metres, origin
+at the junction centre.
+
+``/clock`` — ``rosgraph_msgs/Clock``
+    ``clock``: ROS time of the state being published.
+
+``/cav_<i>/odom`` — ``nav_msgs/Odometry``, one per agent slot ``i`` (0..7)
+    ``header.stamp``: the state's ROS time. ``header.frame_id``: ``junction``.
+    ``child_frame_id``: SUMO id of the vehicle holding the slot; empty string for an empty slot
+    (every other field is then zero).
+    ``pose.pose.position.x, .y``: front bumper, m. ``pose.pose.orientation``: yaw quaternion of the
+    driving direction (``x = y = 0``; ``z, w`` carry the yaw: 0 = east, counter-clockwise).
+    ``twist.twist.linear.x``: speed along the driving direction, m/s. Covariances unused (zero).
+
+``/cav_<i>/front_gap`` — ``sensor_msgs/Range``
+    ``header``: as the odometry of the same state, ``frame_id`` = the vehicle id.
+    ``range``: head-to-tail distance from the vehicle's front bumper to its leader's rear, m
+    (float32, the input of the action mask); ``+inf`` when no leader is within ``max_range``
+    (REP 117). ``min_range`` 0, ``max_range`` the lookahead (100 m), ``field_of_view`` 0,
+    ``radiation_type`` INFRARED (a stand-in for the CAV's forward range sensor).
+
+``/cav_<i>/cmd_accel`` — ``geometry_msgs/AccelStamped``, published by the CAV node of slot ``i``
+    ``header.stamp``: exactly the stamp of the odometry it answers. ``header.frame_id``: the id of
+    the vehicle it commands. ``accel.linear.x``: longitudinal acceleration, m/s^2, exactly one of
+    the 7 action levels (:mod:`msgs_schema.actions`); every other component must be 0.
+
+``/intersection/step`` — ``diagnostic_msgs/DiagnosticArray``, one status named ``intersection``
+    ``header.stamp``: the state's ROS time (the same as that state's odometry).
+    ``status[0].values`` (``KeyValue``, numbers written with ``repr`` so they parse back exactly):
+    ``episode`` (0-based index in the run), ``seed``, ``step`` (0 after a reset),
+    ``reward`` (team reward of the transition into this state; 0 at step 0), ``collisions``
+    (collision events of that transition), ``terminated``, ``truncated``, ``run_done`` (no more
+    episodes follow: nodes may exit), and per slot ``i``: ``vehicle_<i>`` (holder now),
+    ``applied_<i>`` (action index applied in the transition, ``-1`` if none or if the fallback
+    drove the slot), ``fallback_<i>`` (1 if the safe fallback drove slot ``i`` in the transition),
+    plus the run's cumulative ``late_commands``, ``invalid_commands`` and ``fallback_steps``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+N_SLOTS = 8
+CLOCK_TOPIC = "/clock"
+STEP_TOPIC = "/intersection/step"
+RECORDER_READY_TOPIC = "/recorder/ready"
+"""``std_msgs/Bool``, transient local: the recorder has matched every contract topic."""
+JUNCTION_FRAME = "junction"
+STEP_STATUS_NAME = "intersection"
+QOS_DEPTH = 100
+
+
+def odom_topic(slot: int) -> str:
+    return f"/cav_{slot}/odom"
+
+
+def front_gap_topic(slot: int) -> str:
+    return f"/cav_{slot}/front_gap"
+
+
+def cmd_topic(slot: int) -> str:
+    return f"/cav_{slot}/cmd_accel"
+
+
+@dataclass(frozen=True)
+class TopicSpec:
+    """One contract topic: its name and ROS message type (``pkg/msg/Type``)."""
+
+    name: str
+    msgtype: str
+
+
+def contract_topics(n_slots: int = N_SLOTS) -> tuple[TopicSpec, ...]:
+    """Every topic of the contract, as the recorder records them."""
+    topics = [
+        TopicSpec(CLOCK_TOPIC, "rosgraph_msgs/msg/Clock"),
+        TopicSpec(STEP_TOPIC, "diagnostic_msgs/msg/DiagnosticArray"),
+    ]
+    for slot in range(n_slots):
+        topics += [
+            TopicSpec(odom_topic(slot), "nav_msgs/msg/Odometry"),
+            TopicSpec(front_gap_topic(slot), "sensor_msgs/msg/Range"),
+            TopicSpec(cmd_topic(slot), "geometry_msgs/msg/AccelStamped"),
+        ]
+    return tuple(topics)
+
+
+def step_stamp_ns(state_index: int, step_length_s: float) -> int:
+    """ROS time (ns) of the ``state_index``-th state published in a run (0, 1, 2, ...)."""
+    return state_index * round(step_length_s * 1e9)

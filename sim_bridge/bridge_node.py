@@ -1,0 +1,307 @@
+"""The SUMO bridge node: the environment as a ROS 2 node (a thin adapter, no scenario logic).
+
+Per state it publishes ``/clock``, every slot's ``odom`` and ``front_gap`` and the step status,
+then collects the slots' commands (:mod:`sim_bridge.commands`) and steps the environment with
+them; a slot whose command is late or invalid runs on the safe fallback (SUMO's car-following
+with every safety check on) for that step. Two modes:
+
+- ``lockstep`` (default): steps as soon as every occupied slot has answered, or when
+  ``command_deadline_s`` of wall time has passed;
+- ``realtime``: steps every ``step_length_s`` of wall time (10 Hz) with whatever has arrived;
+  a step whose work overruns its period is a deadline miss.
+
+Before the first step it waits until every CAV node (and the recorder, if expected) has matched
+its topics, so no message of the run is lost. Progress and episode records go to stdout as JSON
+lines (read by ``cav-launch``); the run's records are written to ``results_path``.
+
+Run on its own: ``cav-bridge --ros-args -p episodes:=2 -p seed:=0 -p density:=150.0``.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+import traceback
+from pathlib import Path
+from typing import Any
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import AccelStamped
+from nav_msgs.msg import Odometry
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import Range
+from std_msgs.msg import Bool
+
+from msgs_schema import topics
+from msgs_schema.codec import (
+    OdomReading,
+    StepStatus,
+    encode_clock,
+    encode_front_gap,
+    encode_odometry,
+    encode_step_status,
+)
+from msgs_schema.ros_types import LATCHED_QOS, QOS
+from sim_bridge.commands import CommandCollector
+from sim_bridge.config import EnvConfig
+from sim_bridge.env import IntersectionEnv
+from sim_bridge.observe import heading_from_sumo_angle, yaw_quaternion
+
+SNAPSHOT_STEP = 60
+"""Step of the first episode whose vehicle positions are kept for the top-down picture."""
+
+
+def emit(event: str, **fields: Any) -> None:
+    """One JSON line on stdout for the launcher."""
+    print(json.dumps({"event": event, **fields}, allow_nan=False), flush=True)
+
+
+class BridgeNode(Node):
+    """Publishes the environment's state, applies the CAV nodes' commands."""
+
+    def __init__(self) -> None:
+        super().__init__("sumo_bridge")
+        p = self.declare_parameter
+        self.episodes = int(p("episodes", 1).value)
+        self.seed = int(p("seed", 0).value)
+        self.mode = str(p("mode", "lockstep").value)
+        self.deadline_s = float(p("command_deadline_s", 1.0).value)
+        self.expected_nodes = int(p("expected_cav_nodes", 8).value)
+        self.expect_recorder = bool(p("expect_recorder", False).value)
+        self.start_timeout_s = float(p("start_timeout_s", 120.0).value)
+        self.results_path = str(p("results_path", "").value)
+        self.sumo_output = str(p("sumo_output_dir", "").value)
+        self.progress_every = int(p("progress_every", 20).value)
+        cav_driver = str(p("cav_driver", "policy").value)
+        density = float(p("density", 150.0).value)
+        overrides = json.loads(str(p("config_json", "{}").value))
+        if self.mode not in ("lockstep", "realtime"):
+            raise ValueError(f"mode={self.mode!r} must be lockstep or realtime")
+        config = EnvConfig.from_kwargs(density=density, cav_driver=cav_driver, **overrides)
+        self.env = IntersectionEnv(
+            config, sumo_output_dir=Path(self.sumo_output) if self.sumo_output else None
+        )
+        self.n = self.env.n_agents
+        self.dt = config.step_length_s
+        self.collector = CommandCollector(self.n)
+        self.clock_pub = self.create_publisher(Clock, topics.CLOCK_TOPIC, QOS)
+        self.step_pub = self.create_publisher(DiagnosticArray, topics.STEP_TOPIC, QOS)
+        self.odom_pubs = [
+            self.create_publisher(Odometry, topics.odom_topic(i), QOS)
+            for i in range(self.n)
+        ]
+        self.gap_pubs = [
+            self.create_publisher(Range, topics.front_gap_topic(i), QOS)
+            for i in range(self.n)
+        ]
+        self.cmd_subs = [
+            self.create_subscription(
+                AccelStamped,
+                topics.cmd_topic(i),
+                lambda msg, slot=i: self.collector.offer(slot, msg),
+                QOS,
+            )
+            for i in range(self.n)
+        ]
+        self.recorder_ready = False
+        self.create_subscription(
+            Bool, topics.RECORDER_READY_TOPIC, self._on_recorder_ready, LATCHED_QOS
+        )
+        self.executor_ = SingleThreadedExecutor()
+        self.executor_.add_node(self)
+        self.state_index = 0
+        self.deadline_misses = 0
+        self.step_latencies_s: list[float] = []
+        self.records: list[dict[str, Any]] = []
+        self.snapshot: list[dict[str, float]] = []
+
+    def _on_recorder_ready(self, msg: Bool) -> None:
+        self.recorder_ready = bool(msg.data)
+
+    # ------------------------------------------------------------------ start-up
+    def _matched(self) -> bool:
+        n = self.expected_nodes
+        extra = 1 if self.expect_recorder else 0
+        if self.expect_recorder and not self.recorder_ready:
+            return False
+        for i in range(self.n):
+            if i < n and self.cmd_subs[i].get_publisher_count() < 1:
+                return False
+            want = (1 if i < n else 0) + extra
+            if self.odom_pubs[i].get_subscription_count() < want:
+                return False
+            if self.gap_pubs[i].get_subscription_count() < want:
+                return False
+        if self.step_pub.get_subscription_count() < n + extra:
+            return False
+        return self.clock_pub.get_subscription_count() >= extra
+
+    def wait_for_matching(self) -> None:
+        start = time.monotonic()
+        while not self._matched():
+            if time.monotonic() - start > self.start_timeout_s:
+                raise TimeoutError(
+                    f"not every CAV node / recorder matched within {self.start_timeout_s:.0f} s"
+                )
+            self.executor_.spin_once(timeout_sec=0.05)
+        emit("matched", after_s=round(time.monotonic() - start, 3))
+
+    # ------------------------------------------------------------------ publishing
+    def _publish_state(
+        self, step: int, reward: float, info: dict[str, Any], run_done: bool, applied: list[int]
+    ) -> None:
+        env = self.env
+        stamp = topics.step_stamp_ns(self.state_index, self.dt)
+        masks = env.get_avail_actions()
+        self.collector.begin(stamp, tuple(env.holders), masks)
+        fallback = set(info.get("fallback_slots", ()))
+        status = StepStatus(
+            stamp_ns=stamp,
+            episode=self.episode,
+            seed=self.episode_seed,
+            step=step,
+            reward=reward,
+            collisions=int(info.get("collisions", 0)),
+            terminated=bool(info.get("terminated", False)),
+            truncated=bool(info.get("truncated", False)),
+            run_done=run_done,
+            vehicles=tuple(env.holders),
+            applied=tuple(applied),
+            fallback=tuple(slot in fallback for slot in range(self.n)),
+            late_commands=self.collector.late_commands,
+            invalid_commands=self.collector.invalid_commands,
+            fallback_steps=self.collector.fallback_steps,
+        )
+        self.clock_pub.publish(encode_clock(stamp))
+        self.step_pub.publish(encode_step_status(status))
+        for slot, vid in enumerate(env.holders):
+            if vid is None:
+                reading = OdomReading(stamp, None)
+                gap = float("inf")
+            else:
+                state = env.slot_state(slot)
+                qz, qw = yaw_quaternion(heading_from_sumo_angle(state.angle_deg))
+                reading = OdomReading(stamp, vid, state.x_m, state.y_m, qz, qw, state.speed_mps)
+                gap = state.front_gap_m
+            self.odom_pubs[slot].publish(encode_odometry(reading))
+            self.gap_pubs[slot].publish(encode_front_gap(stamp, vid, gap))
+
+    # ------------------------------------------------------------------ the run
+    def run(self) -> None:
+        self.wait_for_matching()
+        for k in range(self.episodes):
+            self.episode = k
+            self.episode_seed = self.seed + k
+            self._run_episode(last=k == self.episodes - 1)
+        summary = {
+            "episodes": self.records,
+            "late_commands": self.collector.late_commands,
+            "invalid_commands": self.collector.invalid_commands,
+            "fallback_steps": self.collector.fallback_steps,
+            "rejections": dict(self.collector.rejections),
+            "deadline_misses": self.deadline_misses,
+            "mode": self.mode,
+            "steps": len(self.step_latencies_s),
+            "step_wall_s": self.step_latencies_s,
+            "snapshot": self.snapshot,
+            "config": self.env.config.as_dict(),
+        }
+        if self.results_path:
+            Path(self.results_path).parent.mkdir(parents=True, exist_ok=True)
+            Path(self.results_path).write_text(json.dumps(summary, allow_nan=False))
+        emit("done", episodes=len(self.records))
+
+    def _run_episode(self, last: bool) -> None:
+        env = self.env
+        env.reset(seed=self.episode_seed)
+        before = (self.collector.late_commands, self.collector.invalid_commands,
+                  self.collector.fallback_steps)
+        self._publish_state(0, 0.0, {}, False, [-1] * self.n)
+        done, step = False, 0
+        next_tick = time.monotonic() + self.dt
+        while not done:
+            started = time.monotonic()
+            acting = tuple(env.holders)
+            self._collect(next_tick)
+            commands = self.collector.finish()
+            reward, terminated, info = env.step(commands.actions, commands.fallback_slots)
+            step += 1
+            self.state_index += 1
+            done = terminated or info["truncated"]
+            info["terminated"] = terminated
+            applied = [
+                -1 if (vid is None or slot in commands.fallback_slots) else commands.actions[slot]
+                for slot, vid in enumerate(acting)
+            ]
+            if self.episode == 0 and step == SNAPSHOT_STEP:
+                self.snapshot = self._snapshot()
+            self._publish_state(step, reward, info, last and done, applied)
+            finished = time.monotonic()
+            self.step_latencies_s.append(finished - started)
+            if self.mode == "realtime":
+                if finished > next_tick + self.dt:
+                    self.deadline_misses += 1
+                next_tick += self.dt
+            if step % self.progress_every == 0 or done:
+                emit("progress", episode=self.episode, step=step,
+                     mean_speed=_finite(env.metrics.speed_series[-1]),
+                     collisions=env.metrics.collisions)
+        record = {"seed": self.episode_seed, **info["episode"]}
+        record["late_commands"] = self.collector.late_commands - before[0]
+        record["invalid_commands"] = self.collector.invalid_commands - before[1]
+        record["fallback_steps"] = self.collector.fallback_steps - before[2]
+        record["speed_series"] = [_finite(v) for v in env.metrics.speed_series]
+        record["fuel_series"] = [_finite(v) for v in env.metrics.fuel_series]
+        self.records.append(record)
+        emit("episode", record={k: v for k, v in record.items() if not k.endswith("_series")})
+
+    def _collect(self, next_tick: float) -> None:
+        """Spin until every occupied slot has answered (lockstep) or the deadline passes."""
+        if self.mode == "lockstep":
+            deadline = time.monotonic() + self.deadline_s
+            while not self.collector.complete() and time.monotonic() < deadline:
+                self.executor_.spin_once(timeout_sec=min(0.01, self.deadline_s))
+        else:
+            while (remaining := next_tick - time.monotonic()) > 0:
+                self.executor_.spin_once(timeout_sec=remaining)
+
+    def _snapshot(self) -> list[dict[str, float]]:
+        holders = set(self.env.holders)
+        return [
+            {"id": vid, "cav": vid in holders, **self.env.sumo.pose(vid)}
+            for vid in self.env.vehicle_ids
+        ]
+
+
+def _finite(value: float) -> float | None:
+    return None if value != value else value
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``cav-bridge``."""
+    rclpy.init(args=argv if argv is not None else sys.argv)
+    node = None
+    code = 0
+    try:
+        node = BridgeNode()
+        node.run()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        code = 130
+    except Exception as exc:  # report and exit non-zero: the launcher watches the code
+        emit("error", message=f"{type(exc).__name__}: {exc}")
+        traceback.print_exc()
+        code = 1
+    finally:
+        if node is not None:
+            node.env.close()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
