@@ -69,8 +69,7 @@ class CavNode(Node):
         self.last_acted = -1
         self.run_done = False
         self.decisions = 0
-        self.seen_bridge = False
-        self.last_bridge_seen = time.monotonic()
+        self.last_message: float | None = None
         self.cmd_pub = self.create_publisher(AccelStamped, topics.cmd_topic(self.slot), QOS)
         self.create_subscription(Odometry, topics.odom_topic(self.slot), self._on_odom, QOS)
         self.create_subscription(Range, topics.front_gap_topic(self.slot), self._on_gap, QOS)
@@ -91,6 +90,7 @@ class CavNode(Node):
         self._store(self.status, status.stamp_ns, status)
 
     def _store(self, cache: dict, stamp: int, value: object) -> None:
+        self.last_message = time.monotonic()
         if stamp <= self.last_acted:
             return
         cache[stamp] = value
@@ -133,13 +133,14 @@ class CavNode(Node):
 
     # ------------------------------------------------------------------ lifetime
     def bridge_alive(self) -> bool:
-        """False once the bridge has been seen and then gone for ``bridge_timeout_s``."""
-        now = time.monotonic()
-        if self.count_publishers(topics.odom_topic(self.slot)) > 0:
-            self.seen_bridge = True
-            self.last_bridge_seen = now
+        """False once the bridge has published and then either left the graph or been silent
+        for ``bridge_timeout_s`` (a killed process stays in DDS discovery for a while, so
+        silence is the test that does not wait for the lease to expire)."""
+        if self.last_message is None:
             return True
-        return not self.seen_bridge or now - self.last_bridge_seen < self.bridge_timeout_s
+        if self.count_publishers(topics.odom_topic(self.slot)) == 0:
+            return False
+        return time.monotonic() - self.last_message < self.bridge_timeout_s
 
 
 def sys_slot() -> int:

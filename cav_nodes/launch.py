@@ -184,6 +184,7 @@ def run_stack(args: argparse.Namespace, run_dir: Path) -> LaunchResult:
     try:
         for child in children:
             child.start(env)
+        _write_pids(run_dir, children)
         reader = threading.Thread(
             target=_reader, args=(bridge.proc.stdout, events, sys.stderr), daemon=True
         )
@@ -193,7 +194,7 @@ def run_stack(args: argparse.Namespace, run_dir: Path) -> LaunchResult:
             time.sleep(0.05)
             seen = _show_progress(events, seen, args.episodes)
             for child in children[:-1]:
-                if child.alive() or _finished_normally(child, events):
+                if child.alive() or _finished_normally(child):
                     continue
                 result.failures.append(f"{child.name} exited with {child.proc.returncode}")
                 if args.restart and child.name.startswith("cav_"):
@@ -201,6 +202,7 @@ def run_stack(args: argparse.Namespace, run_dir: Path) -> LaunchResult:
                     print(f"[launch] {child.name} died (code {child.proc.returncode}); "
                           f"restarting", file=sys.stderr, flush=True)
                     child.start(env)
+                    _write_pids(run_dir, children)
                 elif not args.restart or child.name == "recorder":
                     print(f"[launch] {child.name} failed (code {child.proc.returncode}); "
                           "stopping the run", file=sys.stderr, flush=True)
@@ -229,9 +231,17 @@ def run_stack(args: argparse.Namespace, run_dir: Path) -> LaunchResult:
     return result
 
 
-def _finished_normally(child: Child, events: list[dict[str, Any]]) -> bool:
-    """A node that exited 0 after the run was over is not a failure."""
-    return child.proc.returncode == 0 and any(e.get("event") == "done" for e in events)
+def _write_pids(run_dir: Path, children: Sequence[Child]) -> None:
+    """``pids.json``: the process id of every child, for whoever supervises or tests the run."""
+    pids = {c.name: c.proc.pid for c in children if c.proc is not None}
+    tmp = run_dir / "pids.json.tmp"
+    tmp.write_text(json.dumps(pids))
+    tmp.replace(run_dir / "pids.json")
+
+
+def _finished_normally(child: Child) -> bool:
+    """Nodes exit 0 only when the run is over (or the bridge has gone): not a failure."""
+    return child.proc.returncode == 0
 
 
 def _stop(children: Sequence[Child], grace_s: float) -> None:

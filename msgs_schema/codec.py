@@ -19,7 +19,7 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Range
 
 from msgs_schema.actions import ACCELERATIONS_MPS2, N_ACTIONS, action_index
-from msgs_schema.topics import JUNCTION_FRAME, N_SLOTS, STEP_STATUS_NAME
+from msgs_schema.topics import JUNCTION_FRAME, N_SLOTS, STEP_STATUS_NAME, sensed_gap
 
 LOOKAHEAD_M = 100.0
 
@@ -94,8 +94,8 @@ def encode_front_gap(stamp_ns: int, vehicle_id: str | None, gap_m: float) -> Ran
 
 
 def decode_front_gap(msg: Any) -> tuple[int, float]:
-    """``(stamp_ns, gap_m)``, the gap as float32 gave it (``inf``: none in range)."""
-    return from_time(msg.header.stamp), float(msg.range)
+    """``(stamp_ns, gap_m)``, the gap as float32 gives it (``inf``: none in range)."""
+    return from_time(msg.header.stamp), sensed_gap(msg.range)
 
 
 class CommandError(ValueError):

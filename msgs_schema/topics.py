@@ -46,6 +46,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 N_SLOTS = 8
 CLOCK_TOPIC = "/clock"
 STEP_TOPIC = "/intersection/step"
@@ -89,6 +91,12 @@ def contract_topics(n_slots: int = N_SLOTS) -> tuple[TopicSpec, ...]:
             TopicSpec(cmd_topic(slot), "geometry_msgs/msg/AccelStamped"),
         ]
     return tuple(topics)
+
+
+def sensed_gap(front_gap_m: float) -> float:
+    """The head-to-tail distance as the CAV's range sensor reports it: ``sensor_msgs/Range``
+    carries float32, so the mask always sees the float32 value (``inf``: no leader)."""
+    return float(np.float32(front_gap_m))
 
 
 def step_stamp_ns(state_index: int, step_length_s: float) -> int:

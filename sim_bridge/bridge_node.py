@@ -213,10 +213,16 @@ class BridgeNode(Node):
         if self.results_path:
             Path(self.results_path).parent.mkdir(parents=True, exist_ok=True)
             Path(self.results_path).write_text(json.dumps(summary, allow_nan=False))
+        # Let the last state reach every subscriber (nodes exit on its run_done) before leaving.
+        end = time.monotonic() + 1.0
+        while time.monotonic() < end:
+            self.executor_.spin_once(timeout_sec=0.05)
         emit("done", episodes=len(self.records))
 
     def _run_episode(self, last: bool) -> None:
         env = self.env
+        if self.episode > 0:
+            self.state_index += 1  # the reset state gets a stamp of its own
         env.reset(seed=self.episode_seed)
         before = (self.collector.late_commands, self.collector.invalid_commands,
                   self.collector.fallback_steps)

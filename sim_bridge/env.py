@@ -24,6 +24,7 @@ import numpy as np
 
 from msgs_schema.actions import ACCELERATIONS_MPS2, N_ACTIONS, NOOP_ACTION
 from msgs_schema.observation import OBS_DIM, ObservationNormalisation
+from msgs_schema.topics import sensed_gap
 from sim_bridge.config import EnvConfig
 from sim_bridge.kinematics import next_speed
 from sim_bridge.layout import OUT_EDGES, SLOT_BY_LANE
@@ -32,7 +33,6 @@ from sim_bridge.metrics import EpisodeMetrics
 from sim_bridge.observe import (
     EMPTY_OBSERVATION,
     heading_from_sumo_angle,
-    sensed_gap,
     vehicle_observation,
     yaw_quaternion,
 )

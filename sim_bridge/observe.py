@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-
 from msgs_schema.observation import OBS_DIM, ObservationNormalisation
 from sim_bridge.layout import ARM_DIRECTIONS, SLOTS
 
@@ -42,12 +40,6 @@ def yaw_quaternion(heading_rad: float) -> tuple[float, float]:
 def heading_unit(qz: float, qw: float) -> tuple[float, float]:
     """``(cos, sin)`` of the heading encoded by a yaw quaternion ``(0, 0, qz, qw)``."""
     return qw * qw - qz * qz, 2.0 * qw * qz
-
-
-def sensed_gap(front_gap_m: float) -> float:
-    """The head-to-tail distance as the CAV's range sensor reports it: ``sensor_msgs/Range``
-    carries float32, so the mask always sees the float32 value (``inf``: no leader)."""
-    return float(np.float32(front_gap_m))
 
 
 def vehicle_observation(

@@ -49,11 +49,11 @@ class RecorderNode(Node):
         ]
         self.ready_pub = self.create_publisher(Bool, topics.RECORDER_READY_TOPIC, LATCHED_QOS)
         self.ready = False
-        self.seen_bridge = False
-        self.last_bridge_seen = time.monotonic()
+        self.last_message: float | None = None
         self.get_logger().info(f"recording {len(self.specs)} topics into {output}")
 
     def _on_message(self, topic: str, data: bytes) -> None:
+        self.last_message = time.monotonic()
         self.bag.write(topic, time.time_ns(), data)
         if topic == topics.STEP_TOPIC:
             status_class = MESSAGE_CLASSES["diagnostic_msgs/msg/DiagnosticArray"]
@@ -67,12 +67,12 @@ class RecorderNode(Node):
             self.get_logger().info("all contract topics matched")
 
     def bridge_alive(self) -> bool:
-        now = time.monotonic()
-        if self.count_publishers(topics.STEP_TOPIC) > 0:
-            self.seen_bridge = True
-            self.last_bridge_seen = now
+        """As :meth:`cav_nodes.cav_node.CavNode.bridge_alive`: gone from the graph, or silent."""
+        if self.last_message is None:
             return True
-        return not self.seen_bridge or now - self.last_bridge_seen < self.bridge_timeout_s
+        if self.count_publishers(topics.STEP_TOPIC) == 0:
+            return False
+        return time.monotonic() - self.last_message < self.bridge_timeout_s
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,235 @@
+"""The decentralised stack as real processes: bridge, 8 CAV nodes, recorder, over Fast DDS.
+
+Every process runs with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST and a domain id of its test's
+own, and is killed at the end of its test whatever happened.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from argparse import Namespace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from cav_nodes.launch import build_children
+from cav_nodes.policies import TeamPolicy
+from msgs_schema import topics
+from sim_bridge.bags import recover_bag
+from sim_bridge.config import EnvConfig
+from sim_bridge.env import IntersectionEnv
+from sim_bridge.metrics import METRIC_KEYS
+from tests.ros_helpers import (
+    fresh_domain_id,
+    launch_argv,
+    pid_alive,
+    process_group,
+    ros_env,
+    wait_for_line,
+)
+from training.bags import read_bag_episodes
+from training.rollout import collect_episode
+
+pytestmark = [pytest.mark.ros, pytest.mark.sumo]
+PIPE = subprocess.PIPE
+
+
+def test_lockstep_stack_equals_the_environment_and_records_a_bag(tmp_path: Path) -> None:
+    """Same seeds and policy (the seeded GRU network, so hidden state and last actions matter)
+    through the ROS stack and in process: identical trajectories and metrics; the bag opens with
+    the independent mcap reader, carries every contract topic and decodes into the episodes the
+    environment produced."""
+    bag, out, run_dir = tmp_path / "bag", tmp_path / "out.json", tmp_path / "run"
+    domain = fresh_domain_id()
+    argv = launch_argv("--episodes", "2", "--seed", "31", "--policy", "untrained",
+                       "--record", str(bag), "--json", str(out), "--run-dir", str(run_dir),
+                       "--domain-id", str(domain))
+    with process_group(argv, ros_env(domain)) as proc:
+        assert proc.wait(timeout=300) == 0
+    report = json.loads(out.read_text())
+    assert [e["seed"] for e in report["episodes"]] == [31, 32]
+    assert all(e["fallback_steps"] == 0 for e in report["episodes"])
+
+    env = IntersectionEnv(EnvConfig())
+    try:
+        team = TeamPolicy.build("untrained")
+        reference = []
+        for episode in report["episodes"]:
+            reference.append(collect_episode(env, team, episode["seed"]))
+            expected = env.metrics.summary()
+            for key in METRIC_KEYS:
+                assert episode[key] == expected[key], key
+            assert episode["speed_series"] == [
+                None if v != v else v for v in env.metrics.speed_series
+            ]
+        entry = env.files.junction_entry_m
+    finally:
+        env.close()
+
+    decoded = read_bag_episodes(bag, junction_entry_m=entry)
+    assert [e.seed for e in decoded] == [31, 32]
+    for got, want in zip(decoded, reference, strict=True):
+        assert got.equals(want) == []
+        assert got.truncated and not got.terminated and got.length == 200
+
+    # The independent reader: mcap + mcap-ros2-support.
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    counts: dict[str, int] = {}
+    with (bag / "bag.mcap").open("rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        chunk_compressions = {c.compression for c in reader.get_summary().chunk_indexes}
+        for _, channel, _, msg in reader.iter_decoded_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+            if channel.topic == "/cav_0/odom":
+                assert msg.header.frame_id == "junction"
+    assert set(counts) == {spec.name for spec in topics.contract_topics()}
+    assert counts["/intersection/step"] == 2 * 201 and counts["/cav_5/front_gap"] == 2 * 201
+    assert chunk_compressions == {"zstd"}
+    metadata = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert metadata["storage_identifier"] == "mcap"
+    assert metadata["message_count"] == sum(counts.values())
+
+
+def test_killed_cav_node_is_covered_by_the_fallback_and_rejoins(tmp_path: Path) -> None:
+    out, run_dir = tmp_path / "out.json", tmp_path / "run"
+    domain = fresh_domain_id()
+    argv = launch_argv("--episodes", "1", "--seed", "4", "--policy", "keep", "--restart",
+                       "--json", str(out), "--run-dir", str(run_dir), "--domain-id", str(domain))
+    with process_group(argv, ros_env(domain), stderr=PIPE, text=True) as proc:
+        wait_for_line(proc.stderr, "step  40", timeout_s=180)
+        pids = json.loads((run_dir / "pids.json").read_text())
+        victim = pids["cav_2"]
+        import os
+
+        os.kill(victim, signal.SIGKILL)
+        rest = proc.stderr.read()
+        assert proc.wait(timeout=240) == 0, rest
+    report = json.loads(out.read_text())
+    episode = report["episodes"][0]
+    assert episode["steps"] == 200
+    assert report["restarts"] == {"cav_2": 1}
+    assert 1 <= episode["fallback_steps"] < 150  # covered from the next step, then rejoined
+    assert episode["late_commands"] == episode["fallback_steps"]
+    log = (run_dir / "logs" / "cav_2.log").read_text()
+    assert log.count("slot 2: policy keep") >= 2 and "run over after" in log
+
+
+def test_launcher_fails_when_a_node_dies_without_restart(tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    domain = fresh_domain_id()
+    argv = launch_argv("--episodes", "1", "--seed", "4", "--policy", "keep",
+                       "--run-dir", str(run_dir), "--domain-id", str(domain))
+    with process_group(argv, ros_env(domain), stderr=PIPE, text=True) as proc:
+        wait_for_line(proc.stderr, "step  20", timeout_s=180)
+        pids = json.loads((run_dir / "pids.json").read_text())
+        import os
+
+        os.kill(pids["cav_5"], signal.SIGKILL)
+        rest = proc.stderr.read()
+        assert proc.wait(timeout=120) != 0
+    assert "cav_5 failed" in rest
+    assert not any(pid_alive(pid) for pid in pids.values())
+
+
+def test_malformed_and_stale_commands_are_rejected_and_counted(tmp_path: Path) -> None:
+    """A misbehaving node answers slots 0-3 with NaN, a non-level, a stale stamp and a wrong
+    vehicle; nothing of it reaches SUMO, each is counted by reason and the slots fall back."""
+    domain = fresh_domain_id()
+    env = ros_env(domain)
+    results = tmp_path / "bridge.json"
+    bridge_argv = [
+        sys.executable, "-m", "sim_bridge.bridge_node", "--ros-args",
+        "-p", "episodes:=1", "-p", "seed:=2", "-p", "expected_cav_nodes:=4",
+        "-p", "command_deadline_s:=0.2", "-p", f"results_path:='{results}'",
+        "-p", "config_json:='{\"episode_steps\": 25}'",
+    ]
+    bad_argv = [sys.executable, str(Path(__file__).parent / "bad_cav_node.py")]
+    with process_group(bad_argv, env), process_group(bridge_argv, env, stdout=PIPE) as bridge:
+        assert bridge.wait(timeout=180) == 0
+    summary = json.loads(results.read_text())
+    rejections = summary["rejections"]
+    assert rejections.get("level", 0) >= 2  # NaN (slot 0) and 0.7 m/s^2 (slot 1), every step
+    assert rejections.get("stale", 0) >= 1 and rejections.get("vehicle", 0) >= 1
+    assert summary["invalid_commands"] == sum(rejections.values())
+    episode = summary["episodes"][0]
+    assert episode["steps"] == 25
+    assert episode["fallback_steps"] >= episode["invalid_commands"] - rejections.get("stale", 0)
+    assert np.isfinite(episode["avg_speed_mps"])
+
+
+def test_bridge_death_leaves_nodes_exiting_cleanly_and_a_killed_recorder_a_readable_bag(
+    tmp_path: Path,
+) -> None:
+    domain = fresh_domain_id()
+    env = ros_env(domain)
+    bag = tmp_path / "bag"
+    args = Namespace(
+        record=bag, policy="keep", epsilon=0.0, network_seed=0, overrides={}, episodes=2,
+        seed=8, density=150.0, mode="lockstep", sumo_output=None, deadline=1.0,
+    )
+    children = build_children(args, tmp_path / "run", EnvConfig())
+    bridge = children[-1]
+    try:
+        for child in children:
+            child.start(env)
+        kill_recorder_at = wait_for_line(bridge.proc.stdout, '"step": 100', timeout_s=180)
+        del kill_recorder_at
+        children[0].proc.send_signal(signal.SIGKILL)
+        wait_for_line(bridge.proc.stdout, '"step": 160', timeout_s=60)
+        bridge.proc.send_signal(signal.SIGKILL)
+        bridge.proc.wait(timeout=10)
+        nodes = [c for c in children if c.name.startswith("cav_")]
+        deadline = time.monotonic() + 60
+        while any(c.alive() for c in nodes) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert [c.proc.returncode for c in nodes] == [0] * 8
+        for child in nodes:
+            assert "bridge gone: exiting" in child.log_path.read_text()
+    finally:
+        for child in children:
+            child.signal(signal.SIGKILL)
+            if child.proc is not None:
+                child.proc.wait()
+            if child.log is not None:
+                child.log.close()
+
+    assert not (bag / "metadata.yaml").exists()  # really killed: no summary was written
+    report = recover_bag(bag)
+    recovered = report.recovered
+    assert (recovered / "metadata.yaml").exists()
+    from mcap.reader import make_reader
+
+    steps = 0
+    with next(recovered.glob("*.mcap")).open("rb") as f:
+        topics_seen = set()
+        for _, channel, _message in make_reader(f).iter_messages():
+            topics_seen.add(channel.topic)
+            steps += channel.topic == topics.STEP_TOPIC
+    assert topics_seen == {spec.name for spec in topics.contract_topics()}
+    # Killed at step 100 with a 0.5 s flush period: all but the last moments are there.
+    assert 50 <= steps <= 102
+    episodes = read_bag_episodes(recovered, junction_entry_m=10.4)
+    assert episodes == []  # the only episode was cut short, so none is complete
+
+
+def test_realtime_mode_runs_at_10_hz_and_counts_deadline_misses(tmp_path: Path) -> None:
+    out, run_dir = tmp_path / "out.json", tmp_path / "run"
+    domain = fresh_domain_id()
+    argv = launch_argv("--episodes", "1", "--seed", "3", "--policy", "keep", "--mode",
+                       "realtime", "--set", "episode_steps=40", "--json", str(out),
+                       "--run-dir", str(run_dir), "--domain-id", str(domain))
+    with process_group(argv, ros_env(domain)) as proc:
+        assert proc.wait(timeout=240) == 0
+    report = json.loads(out.read_text())
+    assert report["mode"] == "realtime" and report["episodes"][0]["steps"] == 40
+    assert isinstance(report["deadline_misses"], int)
+    results = json.loads((run_dir / "bridge_results.json").read_text())
+    assert len(results["step_wall_s"]) == 40
