@@ -1,41 +1,37 @@
 """One CAV node per agent slot, each in its own OS process: decentralised action selection.
 
-The node subscribes to its slot's ``odom`` and ``front_gap`` and to the step status, and acts on
-a state once it has all three messages of that stamp: it builds the observation and the mask from
-its own inputs with the shared code (:mod:`sim_bridge.observe`, :mod:`sim_bridge.masks`), asks its
-policy for an action (keeping the GRU hidden state of the vehicle it drives, reset when the
-vehicle changes) and publishes the stamped command. It exits cleanly when the run is over or
-when the bridge has gone (no bridge publisher for ``bridge_timeout_s``).
+The node subscribes to its slot's ``odom`` and ``front_gap`` only (its own inputs) and acts on a
+state once it has both messages of that stamp: it builds the observation and the mask with the
+shared code (:mod:`sim_bridge.observe`, :mod:`sim_bridge.masks`), asks its policy for an action
+(keeping the GRU hidden state of the vehicle it drives, reset when the vehicle changes) and
+publishes the stamped command. A new episode shows in the vehicle id (``<SUMO id>/<episode>``):
+the policy is then reset with the episode's seed ``seed + episode``. The node exits cleanly when
+the bridge has gone (left the graph, or silent for ``bridge_timeout_s``).
 
 Parameters (``--ros-args -p name:=value``): ``slot`` (0..7), ``policy`` (sumo, random, keep,
-untrained), ``epsilon`` (exploration, network policies), ``network_seed``, and the scenario's
-``junction_entry_m``, ``position_scale_m``, ``speed_scale_mps``, ``step_length_s``,
-``mask_min_gap_m``, ``bridge_timeout_s``.
+untrained), ``epsilon`` (exploration, network policies), ``network_seed``, ``seed`` (the run's
+first episode seed), and the scenario's ``junction_entry_m``, ``position_scale_m``,
+``speed_scale_mps``, ``step_length_s``, ``mask_min_gap_m``, plus ``bridge_timeout_s``.
 """
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 
 import numpy as np
 import rclpy
 import torch
-from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import AccelStamped
 from nav_msgs.msg import Odometry
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from sensor_msgs.msg import Range
 
 from cav_nodes.policies import make_agent_policy
 from msgs_schema import topics
-from msgs_schema.codec import (
-    decode_front_gap,
-    decode_odometry,
-    decode_step_status,
-    encode_command,
-)
+from msgs_schema.codec import decode_front_gap, decode_odometry, encode_command
 from msgs_schema.observation import ObservationNormalisation
 from msgs_schema.ros_types import QOS
 from sim_bridge.masks import action_mask
@@ -49,12 +45,13 @@ class CavNode(Node):
     """Drives whichever vehicle holds one slot."""
 
     def __init__(self) -> None:
+        super().__init__(f"cav_{sys_slot()}")
         p = self.declare_parameter
-        super().__init__(f"cav_{int(sys_slot())}")
         self.slot = int(p("slot", 0).value)
         policy = str(p("policy", "keep").value)
         epsilon = float(p("epsilon", 0.0).value)
         network_seed = int(p("network_seed", 0).value)
+        self.run_seed = int(p("seed", 0).value)
         self.entry_m = float(p("junction_entry_m", 10.4).value)
         self.norm = ObservationNormalisation(
             float(p("position_scale_m", 100.0).value), float(p("speed_scale_mps", 15.0).value)
@@ -65,15 +62,13 @@ class CavNode(Node):
         self.policy = make_agent_policy(policy, self.slot, epsilon, network_seed)
         self.odom: dict[int, object] = {}
         self.gaps: dict[int, float] = {}
-        self.status: dict[int, object] = {}
         self.last_acted = -1
-        self.run_done = False
+        self.episode = -1
         self.decisions = 0
         self.last_message: float | None = None
         self.cmd_pub = self.create_publisher(AccelStamped, topics.cmd_topic(self.slot), QOS)
         self.create_subscription(Odometry, topics.odom_topic(self.slot), self._on_odom, QOS)
         self.create_subscription(Range, topics.front_gap_topic(self.slot), self._on_gap, QOS)
-        self.create_subscription(DiagnosticArray, topics.STEP_TOPIC, self._on_status, QOS)
         self.get_logger().info(f"slot {self.slot}: policy {self.policy.name}")
 
     # ------------------------------------------------------------------ callbacks
@@ -85,10 +80,6 @@ class CavNode(Node):
         stamp, gap = decode_front_gap(msg)
         self._store(self.gaps, stamp, gap)
 
-    def _on_status(self, msg: DiagnosticArray) -> None:
-        status = decode_step_status(msg)
-        self._store(self.status, status.stamp_ns, status)
-
     def _store(self, cache: dict, stamp: int, value: object) -> None:
         self.last_message = time.monotonic()
         if stamp <= self.last_acted:
@@ -96,22 +87,22 @@ class CavNode(Node):
         cache[stamp] = value
         if len(cache) > _KEEP_STATES:
             del cache[min(cache)]
-        self._try_act(stamp)
+        if stamp in self.odom and stamp in self.gaps:
+            self._act(stamp)
 
-    def _try_act(self, stamp: int) -> None:
-        if stamp not in self.odom or stamp not in self.gaps or stamp not in self.status:
-            return
+    def _act(self, stamp: int) -> None:
         reading = self.odom.pop(stamp)
         gap = self.gaps.pop(stamp)
-        status = self.status.pop(stamp)
         self.last_acted = stamp
-        for cache in (self.odom, self.gaps, self.status):
+        for cache in (self.odom, self.gaps):
             for old in [s for s in cache if s <= stamp]:
                 del cache[old]
-        if status.step == 0:
-            self.policy.reset(status.seed)
         occupied = reading.vehicle_id is not None
         if occupied:
+            _, episode = topics.parse_run_vehicle_id(reading.vehicle_id)
+            if episode != self.episode:  # first vehicle of a new episode in this slot
+                self.episode = episode
+                self.policy.reset(self.run_seed + episode)
             obs = np.asarray(
                 vehicle_observation(
                     self.slot, reading.x_m, reading.y_m, reading.speed_mps,
@@ -125,17 +116,15 @@ class CavNode(Node):
             occupied, reading.speed_mps, gap, self.dt, self.norm.speed_scale_mps, self.min_gap
         )
         action = self.policy.act(obs, mask, reading.vehicle_id)
-        if occupied and not (status.terminated or status.truncated):
+        if occupied:
             self.cmd_pub.publish(encode_command(stamp, reading.vehicle_id, action))
             self.decisions += 1
-        if status.run_done:
-            self.run_done = True
 
     # ------------------------------------------------------------------ lifetime
     def bridge_alive(self) -> bool:
         """False once the bridge has published and then either left the graph or been silent
         for ``bridge_timeout_s`` (a killed process stays in DDS discovery for a while, so
-        silence is the test that does not wait for the lease to expire)."""
+        silence is the test that does not wait for its lease to expire)."""
         if self.last_message is None:
             return True
         if self.count_publishers(topics.odom_topic(self.slot)) == 0:
@@ -156,18 +145,32 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     rclpy.init(args=argv if argv is not None else sys.argv)
     node = None
+    profiler = None
+    if os.environ.get("CAV_PROFILE_DIR"):  # developer aid: a cProfile dump per node
+        import cProfile
+
+        profiler = cProfile.Profile()
+        profiler.enable()
     try:
         node = CavNode()
-        while rclpy.ok() and not node.run_done:
-            rclpy.spin_once(node, timeout_sec=0.5)
-            if not node.bridge_alive():
-                node.get_logger().warning("bridge gone: exiting")
-                break
-        if node.run_done:
-            node.get_logger().info(f"run over after {node.decisions} decisions: exiting")
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        next_check = 0.0
+        while rclpy.ok():
+            executor.spin_once(timeout_sec=0.5)
+            now = time.monotonic()
+            if now >= next_check:  # a graph query costs more than a step's work: not every spin
+                if not node.bridge_alive():
+                    break
+                next_check = now + 0.5
+        node.get_logger().info(f"bridge gone: exiting after {node.decisions} decisions")
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        if profiler is not None and node is not None:
+            profiler.disable()
+            folder = os.environ["CAV_PROFILE_DIR"]
+            profiler.dump_stats(os.path.join(folder, f"cav_{node.slot}.prof"))
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()

@@ -119,6 +119,7 @@ def build_children(args: argparse.Namespace, run_dir: Path, config: EnvConfig) -
                 f"cav_{slot}",
                 [py, "-m", "cav_nodes.cav_node", *_params(
                     slot=slot,
+                    seed=args.seed,
                     policy=args.policy,
                     epsilon=float(args.epsilon),
                     network_seed=args.network_seed,

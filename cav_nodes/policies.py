@@ -3,9 +3,10 @@
 A policy instance drives one slot. Everything it needs arrives with each decision: the slot's
 observation, its action mask and the id of the vehicle holding the slot (``None`` when empty), so
 it keeps per-vehicle state (the GRU hidden state, the previous action) and resets it when the
-vehicle changes. ``reset(episode_seed)`` is called at every episode start; random draws come from
-a generator seeded with ``(episode_seed, slot)``, so the same episode gives the same actions in
-either setting.
+vehicle changes. ``reset(episode_seed)`` starts an episode; random draws come from a generator
+seeded with ``(episode_seed, slot)`` and are made for occupied slots only (an empty slot takes the
+no-op without drawing), so resetting at the episode's start or lazily at its first occupied state
+gives the same actions: in process and in a ROS node alike.
 
 Policies:
 
@@ -90,6 +91,8 @@ class RandomPolicy:
         self._rng = np.random.default_rng([episode_seed, self.slot])
 
     def act(self, obs: np.ndarray, mask: np.ndarray, vehicle_id: str | None) -> int:
+        if vehicle_id is None:
+            return NOOP_ACTION
         return int(self._rng.choice(np.flatnonzero(mask)))
 
 
@@ -130,6 +133,8 @@ class NetworkPolicy:
         if vehicle_id != self._vehicle:
             self._vehicle = vehicle_id
             self._forget()
+        if vehicle_id is None:
+            return NOOP_ACTION
         inputs = build_inputs(
             torch.as_tensor(np.asarray(obs, dtype=np.float32)).unsqueeze(0),
             torch.tensor([self._last_action]),
@@ -140,7 +145,7 @@ class NetworkPolicy:
         greedy = int(masked_greedy(q_values, torch.as_tensor(mask).unsqueeze(0))[0])
         explore = self.epsilon > 0.0 and self._rng.random() < self.epsilon
         action = int(self._rng.choice(np.flatnonzero(mask))) if explore else greedy
-        self._last_action = action if vehicle_id is not None else -1
+        self._last_action = action
         return action
 
 

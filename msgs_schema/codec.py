@@ -49,9 +49,11 @@ class OdomReading:
     speed_mps: float = 0.0
 
 
-def encode_odometry(reading: OdomReading) -> Odometry:
-    msg = Odometry()
-    msg.header.stamp = to_time(reading.stamp_ns)
+def encode_odometry(reading: OdomReading, msg: Odometry | None = None) -> Odometry:
+    """Fill ``msg`` (a new message if ``None``; reusing one per topic saves the bridge the
+    construction of the covariance arrays every step)."""
+    msg = Odometry() if msg is None else msg
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(reading.stamp_ns, 1_000_000_000)
     msg.header.frame_id = JUNCTION_FRAME
     msg.child_frame_id = reading.vehicle_id or ""
     msg.pose.pose.position.x = float(reading.x_m)
@@ -80,10 +82,12 @@ def decode_odometry(msg: Any) -> OdomReading:
     )
 
 
-def encode_front_gap(stamp_ns: int, vehicle_id: str | None, gap_m: float) -> Range:
-    """``gap_m`` = ``inf`` for no leader in range."""
-    msg = Range()
-    msg.header.stamp = to_time(stamp_ns)
+def encode_front_gap(
+    stamp_ns: int, vehicle_id: str | None, gap_m: float, msg: Range | None = None
+) -> Range:
+    """``gap_m`` = ``inf`` for no leader in range; fills ``msg`` if given."""
+    msg = Range() if msg is None else msg
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
     msg.header.frame_id = vehicle_id or ""
     msg.radiation_type = Range.INFRARED
     msg.field_of_view = 0.0

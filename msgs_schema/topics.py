@@ -12,14 +12,16 @@ at the junction centre.
 
 ``/cav_<i>/odom`` — ``nav_msgs/Odometry``, one per agent slot ``i`` (0..7)
     ``header.stamp``: the state's ROS time. ``header.frame_id``: ``junction``.
-    ``child_frame_id``: SUMO id of the vehicle holding the slot; empty string for an empty slot
-    (every other field is then zero).
+    ``child_frame_id``: the vehicle holding the slot as ``<SUMO id>/<episode>`` (unique over the
+    run: SUMO reuses ids in every episode); empty string for an empty slot (every other field is
+    then zero). A CAV node resets its recurrent state when this changes, and seeds its episode's
+    random draws from the episode index.
     ``pose.pose.position.x, .y``: front bumper, m. ``pose.pose.orientation``: yaw quaternion of the
     driving direction (``x = y = 0``; ``z, w`` carry the yaw: 0 = east, counter-clockwise).
     ``twist.twist.linear.x``: speed along the driving direction, m/s. Covariances unused (zero).
 
 ``/cav_<i>/front_gap`` — ``sensor_msgs/Range``
-    ``header``: as the odometry of the same state, ``frame_id`` = the vehicle id.
+    ``header``: as the odometry of the same state, ``frame_id`` = the vehicle id (as above).
     ``range``: head-to-tail distance from the vehicle's front bumper to its leader's rear, m
     (float32, the input of the action mask); ``+inf`` when no leader is within ``max_range``
     (REP 117). ``min_range`` 0, ``max_range`` the lookahead (100 m), ``field_of_view`` 0,
@@ -27,10 +29,12 @@ at the junction centre.
 
 ``/cav_<i>/cmd_accel`` — ``geometry_msgs/AccelStamped``, published by the CAV node of slot ``i``
     ``header.stamp``: exactly the stamp of the odometry it answers. ``header.frame_id``: the id of
-    the vehicle it commands. ``accel.linear.x``: longitudinal acceleration, m/s^2, exactly one of
-    the 7 action levels (:mod:`msgs_schema.actions`); every other component must be 0.
+    the vehicle it commands (as in the odometry). ``accel.linear.x``: longitudinal acceleration,
+    m/s^2, exactly one of the 7 action levels (:mod:`msgs_schema.actions`); every other component
+    must be 0. Commands answering a terminal state are ignored (nothing follows it).
 
-``/intersection/step`` — ``diagnostic_msgs/DiagnosticArray``, one status named ``intersection``
+``/intersection/step`` — ``diagnostic_msgs/DiagnosticArray``, one status named ``intersection``,
+for the recorder and monitoring (CAV nodes do not need it: their inputs are their own topics)
     ``header.stamp``: the state's ROS time (the same as that state's odometry).
     ``status[0].values`` (``KeyValue``, numbers written with ``repr`` so they parse back exactly):
     ``episode`` (0-based index in the run), ``seed``, ``step`` (0 after a reset),
@@ -38,7 +42,8 @@ at the junction centre.
     (collision events of that transition), ``terminated``, ``truncated``, ``run_done`` (no more
     episodes follow: nodes may exit), and per slot ``i``: ``vehicle_<i>`` (holder now),
     ``applied_<i>`` (action index applied in the transition, ``-1`` if none or if the fallback
-    drove the slot), ``fallback_<i>`` (1 if the safe fallback drove slot ``i`` in the transition),
+    drove the slot), ``fallback_<i>`` (1 if the safe fallback drove slot ``i`` in the transition);
+    vehicle ids here are SUMO's own;
     plus the run's cumulative ``late_commands``, ``invalid_commands`` and ``fallback_steps``.
 """
 
@@ -91,6 +96,20 @@ def contract_topics(n_slots: int = N_SLOTS) -> tuple[TopicSpec, ...]:
             TopicSpec(cmd_topic(slot), "geometry_msgs/msg/AccelStamped"),
         ]
     return tuple(topics)
+
+
+def run_vehicle_id(sumo_id: str, episode: int) -> str:
+    """The vehicle id the contract carries: ``<SUMO id>/<episode>``, unique over a run (SUMO
+    reuses ids such as ``init_0_0`` in every episode, and a CAV node must see a new vehicle)."""
+    return f"{sumo_id}/{episode}"
+
+
+def parse_run_vehicle_id(vehicle_id: str) -> tuple[str, int]:
+    """``(SUMO id, episode)`` of a run-unique vehicle id; ``ValueError`` if malformed."""
+    sumo_id, sep, episode = vehicle_id.rpartition("/")
+    if not sep or not sumo_id or not episode.isdigit():
+        raise ValueError(f"vehicle id {vehicle_id!r} is not '<sumo id>/<episode>'")
+    return sumo_id, int(episode)
 
 
 def sensed_gap(front_gap_m: float) -> float:

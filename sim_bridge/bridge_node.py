@@ -107,6 +107,8 @@ class BridgeNode(Node):
             )
             for i in range(self.n)
         ]
+        self._odom_msgs = [Odometry() for _ in range(self.n)]
+        self._gap_msgs = [Range() for _ in range(self.n)]
         self.recorder_ready = False
         self.create_subscription(
             Bool, topics.RECORDER_READY_TOPIC, self._on_recorder_ready, LATCHED_QOS
@@ -116,6 +118,10 @@ class BridgeNode(Node):
         self.state_index = 0
         self.deadline_misses = 0
         self.step_latencies_s: list[float] = []
+        """Wall time of each step: collecting commands, stepping SUMO, publishing the state."""
+        self.round_trips_s: list[float] = []
+        """Decision round trip of each step: state published -> every command in (lockstep)."""
+        self.phase_s = {"collect": 0.0, "env_step": 0.0, "publish": 0.0}
         self.records: list[dict[str, Any]] = []
         self.snapshot: list[dict[str, float]] = []
 
@@ -136,7 +142,7 @@ class BridgeNode(Node):
                 return False
             if self.gap_pubs[i].get_subscription_count() < want:
                 return False
-        if self.step_pub.get_subscription_count() < n + extra:
+        if self.step_pub.get_subscription_count() < extra:
             return False
         return self.clock_pub.get_subscription_count() >= extra
 
@@ -157,7 +163,12 @@ class BridgeNode(Node):
         env = self.env
         stamp = topics.step_stamp_ns(self.state_index, self.dt)
         masks = env.get_avail_actions()
-        self.collector.begin(stamp, tuple(env.holders), masks)
+        run_ids = tuple(
+            topics.run_vehicle_id(vid, self.episode) if vid is not None else None
+            for vid in env.holders
+        )
+        terminal = bool(info.get("terminated", False) or info.get("truncated", False))
+        self.collector.begin(stamp, run_ids, masks, expect_commands=not terminal)
         fallback = set(info.get("fallback_slots", ()))
         status = StepStatus(
             stamp_ns=stamp,
@@ -176,9 +187,7 @@ class BridgeNode(Node):
             invalid_commands=self.collector.invalid_commands,
             fallback_steps=self.collector.fallback_steps,
         )
-        self.clock_pub.publish(encode_clock(stamp))
-        self.step_pub.publish(encode_step_status(status))
-        for slot, vid in enumerate(env.holders):
+        for slot, vid in enumerate(run_ids):
             if vid is None:
                 reading = OdomReading(stamp, None)
                 gap = float("inf")
@@ -187,8 +196,14 @@ class BridgeNode(Node):
                 qz, qw = yaw_quaternion(heading_from_sumo_angle(state.angle_deg))
                 reading = OdomReading(stamp, vid, state.x_m, state.y_m, qz, qw, state.speed_mps)
                 gap = state.front_gap_m
-            self.odom_pubs[slot].publish(encode_odometry(reading))
-            self.gap_pubs[slot].publish(encode_front_gap(stamp, vid, gap))
+            self.gap_pubs[slot].publish(encode_front_gap(stamp, vid, gap, self._gap_msgs[slot]))
+            self.odom_pubs[slot].publish(encode_odometry(reading, self._odom_msgs[slot]))
+        # The slots' inputs go first: the CAV nodes wait for them, only the recorder (or a
+        # monitor) for these, which are not even built when nobody listens.
+        if self.step_pub.get_subscription_count():
+            self.step_pub.publish(encode_step_status(status))
+        if self.clock_pub.get_subscription_count():
+            self.clock_pub.publish(encode_clock(stamp))
 
     # ------------------------------------------------------------------ the run
     def run(self) -> None:
@@ -207,6 +222,8 @@ class BridgeNode(Node):
             "mode": self.mode,
             "steps": len(self.step_latencies_s),
             "step_wall_s": self.step_latencies_s,
+            "round_trip_s": self.round_trips_s,
+            "phase_s": self.phase_s,
             "snapshot": self.snapshot,
             "config": self.env.config.as_dict(),
         }
@@ -233,8 +250,10 @@ class BridgeNode(Node):
             started = time.monotonic()
             acting = tuple(env.holders)
             self._collect(next_tick)
+            collected = time.monotonic()
             commands = self.collector.finish()
             reward, terminated, info = env.step(commands.actions, commands.fallback_slots)
+            stepped = time.monotonic()
             step += 1
             self.state_index += 1
             done = terminated or info["truncated"]
@@ -248,6 +267,10 @@ class BridgeNode(Node):
             self._publish_state(step, reward, info, last and done, applied)
             finished = time.monotonic()
             self.step_latencies_s.append(finished - started)
+            self.round_trips_s.append(collected - started)
+            self.phase_s["collect"] += collected - started
+            self.phase_s["env_step"] += stepped - collected
+            self.phase_s["publish"] += finished - stepped
             if self.mode == "realtime":
                 if finished > next_tick + self.dt:
                     self.deadline_misses += 1

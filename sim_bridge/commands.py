@@ -9,7 +9,8 @@ Rules: the first well-formed command for the current state decides a slot; a mal
 not yet published, or an action the slot's mask does not allow) decides it too, as *invalid*:
 that slot runs on the fallback this step.
 A stale command (answering an older state, e.g. one that arrived after its deadline) is counted
-as invalid and otherwise ignored. An occupied slot still undecided at the deadline is *late* and
+as invalid and otherwise ignored; commands answering a terminal state (which expects none) are
+ignored without counting. An occupied slot still undecided at the deadline is *late* and
 runs on the fallback. Commands for empty slots are ignored. Nothing invalid ever reaches SUMO.
 """
 
@@ -21,7 +22,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from msgs_schema.actions import NOOP_ACTION
-from msgs_schema.codec import CommandError, decode_command
+from msgs_schema.codec import CommandError, decode_command, from_time
 
 
 @dataclass
@@ -47,16 +48,24 @@ class CommandCollector:
     _stamp_ns: int = -1
     _holders: tuple[str | None, ...] = ()
     _masks: tuple[Any, ...] = ()
+    _quiet_stamps: set[int] = field(default_factory=set)
     _actions: dict[int, int] = field(default_factory=dict)
     _invalid: set[int] = field(default_factory=set)
 
     def begin(
-        self, stamp_ns: int, holders: tuple[str | None, ...], masks: Sequence[Sequence[int]]
+        self,
+        stamp_ns: int,
+        holders: tuple[str | None, ...],
+        masks: Sequence[Sequence[int]],
+        expect_commands: bool = True,
     ) -> None:
-        """Start collecting for the state ``stamp_ns`` whose slots hold ``holders`` and allow
-        the actions of ``masks`` (one 7-entry mask per slot)."""
+        """Start collecting for the state ``stamp_ns`` whose slots hold ``holders`` (vehicle ids
+        as the commands name them) and allow the actions of ``masks`` (one 7-entry mask per
+        slot). A terminal state expects no commands: ``expect_commands=False``."""
         if len(holders) != self.n_slots or len(masks) != self.n_slots:
             raise ValueError(f"expected {self.n_slots} holders and masks")
+        if not expect_commands:
+            self._quiet_stamps.add(stamp_ns)
         self._stamp_ns = stamp_ns
         self._holders = holders
         self._masks = tuple(masks)
@@ -67,6 +76,8 @@ class CommandCollector:
         """Take one received command; returns the rejection reason, or ``None`` if accepted or
         ignored."""
         if not 0 <= slot < self.n_slots or self._holders[slot] is None:
+            return None
+        if from_time(msg.header.stamp) in self._quiet_stamps:
             return None
         if slot in self._actions or slot in self._invalid:
             return None  # already decided for this state

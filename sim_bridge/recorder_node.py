@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 import rclpy
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 from std_msgs.msg import Bool
@@ -82,15 +82,21 @@ def main(argv: list[str] | None = None) -> int:
     node = None
     try:
         node = RecorderNode()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        next_check = 0.0
         while rclpy.ok() and not node.run_done:
-            rclpy.spin_once(node, timeout_sec=0.1)
-            node.check_matched()
-            if not node.bridge_alive():
-                break
+            executor.spin_once(timeout_sec=0.1)
+            now = time.monotonic()
+            if now >= next_check:  # graph queries are costly: twice a second is enough
+                node.check_matched()
+                if not node.bridge_alive():
+                    break
+                next_check = now + (0.5 if node.ready else 0.05)
         # Drain what is still queued (the run's last commands).
         end = time.monotonic() + 0.5
         while rclpy.ok() and time.monotonic() < end:
-            rclpy.spin_once(node, timeout_sec=0.05)
+            executor.spin_once(timeout_sec=0.05)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:

@@ -55,9 +55,7 @@ def main() -> None:
     for i in range(4):
         node.create_subscription(Odometry, topics.odom_topic(i), lambda m, s=i: on_odom(m, s), QOS)
         node.create_subscription(Range, topics.front_gap_topic(i), lambda m: None, QOS)
-    # One status subscription per slot it answers for, as four real nodes would have.
-    for _ in range(4):
-        node.create_subscription(DiagnosticArray, topics.STEP_TOPIC, on_status, QOS)
+    node.create_subscription(DiagnosticArray, topics.STEP_TOPIC, on_status, QOS)
     while rclpy.ok() and not done["run"]:
         rclpy.spin_once(node, timeout_sec=0.2)
     node.destroy_node()

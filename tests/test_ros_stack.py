@@ -119,7 +119,7 @@ def test_killed_cav_node_is_covered_by_the_fallback_and_rejoins(tmp_path: Path) 
     assert 1 <= episode["fallback_steps"] < 150  # covered from the next step, then rejoined
     assert episode["late_commands"] == episode["fallback_steps"]
     log = (run_dir / "logs" / "cav_2.log").read_text()
-    assert log.count("slot 2: policy keep") >= 2 and "run over after" in log
+    assert log.count("slot 2: policy keep") >= 2 and "exiting after" in log
 
 
 def test_launcher_fails_when_a_node_dies_without_restart(tmp_path: Path) -> None:
@@ -192,7 +192,7 @@ def test_bridge_death_leaves_nodes_exiting_cleanly_and_a_killed_recorder_a_reada
             time.sleep(0.2)
         assert [c.proc.returncode for c in nodes] == [0] * 8
         for child in nodes:
-            assert "bridge gone: exiting" in child.log_path.read_text()
+            assert "bridge gone: exiting after" in child.log_path.read_text()
     finally:
         for child in children:
             child.signal(signal.SIGKILL)

@@ -1,7 +1,8 @@
 """``cav-bench``: benchmarks that print ratios against a baseline measured in the same run.
 
 ``cav-bench env``: environment steps/s with 8 agents against raw libsumo on the same scenario
-files; the last line reads ``ratio=<float>``.
+files; ``cav-bench ros``: the lockstep ROS stack against a raw rclpy echo baseline, plus the
+real-time mode's deadline misses. The last line of each reads ``ratio=<float>``.
 """
 
 from __future__ import annotations
@@ -16,11 +17,19 @@ def main(argv: list[str] | None = None) -> int:
     env.add_argument("--episodes", type=int, default=20)
     env.add_argument("--seed", type=int, default=0)
     env.add_argument("--density", type=float, default=150.0)
+    ros = sub.add_parser("ros", help="lockstep ROS stack vs raw rclpy echo; real-time misses")
+    ros.add_argument("--repeats", type=int, default=3)
+    ros.add_argument("--episodes", type=int, default=2, help="stack episodes per repeat")
+    ros.add_argument("--realtime-steps", type=int, default=2000, help="0 to skip")
     args = parser.parse_args(argv)
     if args.which == "env":
         from training.bench_env import main_env
 
         main_env(args.episodes, args.seed, args.density)
+    elif args.which == "ros":
+        from training.bench_ros import main_ros
+
+        main_ros(args.repeats, args.episodes, args.realtime_steps)
     return 0
 
 
