@@ -2,10 +2,11 @@
 
 Bags are real rosbag2 bags written with the pure-Python ``rosbags`` library: MCAP storage with
 zstd-compressed chunks and a ``metadata.yaml``. To survive a ``SIGKILL``, the writer closes the
-pending chunk and flushes it to disk every ``flush_interval_s``; a killed recorder therefore
-leaves an MCAP file without its summary and no ``metadata.yaml``, whose complete chunks hold all
-but the last moments. :func:`recover_bag` reads those chunks back (with the independent ``mcap``
-reader, which tolerates the missing tail) and writes them into a new, complete bag.
+pending chunk and flushes it to disk every ``flush_interval_s`` (0.25 s); a killed recorder
+therefore leaves an MCAP file without its summary and no ``metadata.yaml``, whose complete
+chunks hold all but the last moments. :func:`recover_bag` reads those chunks back (with the
+independent ``mcap`` reader, which tolerates the missing tail) and writes them into a new,
+complete bag.
 """
 
 from __future__ import annotations
@@ -27,7 +28,9 @@ TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 class BagWriter:
     """Write serialized (CDR) messages of known topics into a new bag folder."""
 
-    def __init__(self, path: Path, topics: tuple[TopicSpec, ...], flush_interval_s: float = 0.5):
+    def __init__(
+        self, path: Path, topics: tuple[TopicSpec, ...], flush_interval_s: float = 0.25
+    ) -> None:
         self.path = Path(path)
         self.writer = Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
         self.writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)

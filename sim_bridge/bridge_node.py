@@ -249,8 +249,8 @@ class BridgeNode(Node):
         while not done:
             started = time.monotonic()
             acting = tuple(env.holders)
-            self._collect(next_tick)
-            collected = time.monotonic()
+            collected = self._collect(next_tick)
+            waited = time.monotonic()
             commands = self.collector.finish()
             reward, terminated, info = env.step(commands.actions, commands.fallback_slots)
             stepped = time.monotonic()
@@ -268,8 +268,8 @@ class BridgeNode(Node):
             finished = time.monotonic()
             self.step_latencies_s.append(finished - started)
             self.round_trips_s.append(collected - started)
-            self.phase_s["collect"] += collected - started
-            self.phase_s["env_step"] += stepped - collected
+            self.phase_s["collect"] += waited - started
+            self.phase_s["env_step"] += stepped - waited
             self.phase_s["publish"] += finished - stepped
             if self.mode == "realtime":
                 if finished > next_tick + self.dt:
@@ -288,15 +288,21 @@ class BridgeNode(Node):
         self.records.append(record)
         emit("episode", record={k: v for k, v in record.items() if not k.endswith("_series")})
 
-    def _collect(self, next_tick: float) -> None:
-        """Spin until every occupied slot has answered (lockstep) or the deadline passes."""
+    def _collect(self, next_tick: float) -> float:
+        """Spin until every occupied slot has answered (lockstep) or the deadline passes; in
+        real time, until the next tick. Returns when the last command came in (or the end of
+        the wait if some never did): the decision round trip ends there."""
         if self.mode == "lockstep":
             deadline = time.monotonic() + self.deadline_s
             while not self.collector.complete() and time.monotonic() < deadline:
                 self.executor_.spin_once(timeout_sec=min(0.01, self.deadline_s))
-        else:
-            while (remaining := next_tick - time.monotonic()) > 0:
-                self.executor_.spin_once(timeout_sec=remaining)
+            return time.monotonic()
+        complete_at = None
+        while (remaining := next_tick - time.monotonic()) > 0:
+            self.executor_.spin_once(timeout_sec=remaining)
+            if complete_at is None and self.collector.complete():
+                complete_at = time.monotonic()
+        return complete_at if complete_at is not None else time.monotonic()
 
     def _snapshot(self) -> list[dict[str, float]]:
         holders = set(self.env.holders)

@@ -33,6 +33,7 @@ from tests.ros_helpers import (
     ros_env,
     wait_for_line,
 )
+from training import bag_cli
 from training.bags import read_bag_episodes
 from training.rollout import collect_episode
 
@@ -40,7 +41,7 @@ pytestmark = [pytest.mark.ros, pytest.mark.sumo]
 PIPE = subprocess.PIPE
 
 
-def test_lockstep_stack_equals_the_environment_and_records_a_bag(tmp_path: Path) -> None:
+def test_lockstep_stack_equals_the_environment_and_records_a_bag(tmp_path: Path, capsys) -> None:
     """Same seeds and policy (the seeded GRU network, so hidden state and last actions matter)
     through the ROS stack and in process: identical trajectories and metrics; the bag opens with
     the independent mcap reader, carries every contract topic and decodes into the episodes the
@@ -96,6 +97,8 @@ def test_lockstep_stack_equals_the_environment_and_records_a_bag(tmp_path: Path)
     metadata = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     assert metadata["storage_identifier"] == "mcap"
     assert metadata["message_count"] == sum(counts.values())
+    assert bag_cli.main(["info", str(bag)]) == 0
+    assert "2 complete episode(s)" in capsys.readouterr().out
 
 
 def test_killed_cav_node_is_covered_by_the_fallback_and_rejoins(tmp_path: Path) -> None:
@@ -214,8 +217,9 @@ def test_bridge_death_leaves_nodes_exiting_cleanly_and_a_killed_recorder_a_reada
             topics_seen.add(channel.topic)
             steps += channel.topic == topics.STEP_TOPIC
     assert topics_seen == {spec.name for spec in topics.contract_topics()}
-    # Killed at step 100 with a 0.5 s flush period: all but the last moments are there.
-    assert 50 <= steps <= 102
+    # Killed just after step 100 (101 states) with a 0.25 s flush period, at ~100 states/s: all
+    # but the last moments are there.
+    assert 101 - 60 <= steps <= 102
     episodes = read_bag_episodes(recovered, junction_entry_m=10.4)
     assert episodes == []  # the only episode was cut short, so none is complete
 
