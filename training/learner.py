@@ -1,0 +1,201 @@
+"""The value-decomposition learner: agent network (shared, from ``cav_nodes``) + mixer.
+
+Variants (:data:`VARIANTS`), all over the same code:
+
+- ``qmix``: the paper's modified QMIX: Peng's Q(lambda) targets on ``Q_tot`` (lambda 0.4,
+  gamma 0.99), per-step reward clipped to ``[-5, 10]``, Adam at 1e-4 whose rate is multiplied by
+  0.991 every ``lr_decay_period`` updates (the table's "1e-4 -> 0" fixes the unit: the trainer
+  sets the period so that 509 decays, 0.991^509 = 1 %, span the budget), Xavier-normal
+  initialisation of linear layers and orthogonal initialisation of the GRU, target networks
+  copied every 100 updates (the unit we chose for the table's "target update cycle 100");
+- ``qmix-original``: one-step TD targets, RMSProp (lr 5e-4, alpha 0.99, eps 1e-5, as pymarl),
+  PyTorch's default initialisation, no reward clipping;
+- ``vdn``: the ``qmix`` recipe with a sum mixer;
+- ``iql``: independent Q-learning: the ``qmix`` recipe, each agent regressed on the team reward
+  with its own max (no mixer).
+
+The loss is a mean squared TD error averaged over real transitions only (``filled``). The GRU is
+unrolled over each episode and its hidden state zeroed where a new vehicle takes a slot (previous
+action ``-1``), as the CAV node does.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+
+from cav_nodes.agent_net import AgentNetConfig, AgentNetwork, build_inputs
+from training.mixers import QMixer, VDNMixer
+from training.replay import Batch
+from training.targets import one_step_targets, q_lambda_targets
+
+VARIANTS = ("qmix", "qmix-original", "vdn", "iql")
+
+
+@dataclass(frozen=True)
+class LearnerConfig:
+    variant: str = "qmix"
+    gamma: float = 0.99
+    td_lambda: float = 0.4
+    reward_clip: tuple[float, float] | None = (-5.0, 10.0)
+    lr: float = 1e-4
+    lr_decay: float = 0.991
+    lr_decay_period: int = 100
+    """Updates between two multiplications of the learning rate by ``lr_decay``."""
+    target_update_period: int = 100
+    """Updates between two copies of the online networks into the target networks."""
+    grad_clip: float = 10.0
+    mixer_embed_dim: int = 32
+
+    def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise ValueError(f"variant {self.variant!r} must be one of {VARIANTS}")
+
+    @classmethod
+    def for_variant(cls, variant: str, **overrides: object) -> LearnerConfig:
+        """The variant's defaults (``qmix-original``: one-step, RMSProp, no clipping)."""
+        if variant == "qmix-original":
+            base = {"td_lambda": 0.0, "reward_clip": None, "lr": 5e-4, "lr_decay": 1.0}
+        else:
+            base = {}
+        return cls(variant=variant, **{**base, **overrides})
+
+    def as_dict(self) -> dict[str, object]:
+        return asdict(self)
+
+
+def init_weights(module: nn.Module) -> None:
+    """The paper's initialisation: Xavier-normal linear layers, orthogonal GRU, zero biases."""
+    for sub in module.modules():
+        if isinstance(sub, nn.Linear):
+            nn.init.xavier_normal_(sub.weight)
+            nn.init.zeros_(sub.bias)
+        elif isinstance(sub, nn.GRUCell):
+            nn.init.orthogonal_(sub.weight_ih)
+            nn.init.orthogonal_(sub.weight_hh)
+            nn.init.zeros_(sub.bias_ih)
+            nn.init.zeros_(sub.bias_hh)
+
+
+class Learner:
+    def __init__(self, config: LearnerConfig, agent_config: AgentNetConfig | None = None,
+                 seed: int = 0) -> None:
+        torch.manual_seed(seed)
+        self.config = config
+        self.agent = AgentNetwork(agent_config)
+        c = self.agent.config
+        self.state_dim = c.n_agents * c.obs_dim
+        if config.variant in ("qmix", "qmix-original"):
+            self.mixer: nn.Module | None = QMixer(
+                self.state_dim, c.n_agents, config.mixer_embed_dim
+            )
+        elif config.variant == "vdn":
+            self.mixer = VDNMixer()
+        else:
+            self.mixer = None
+        if config.variant != "qmix-original":
+            init_weights(self.agent)
+            if self.mixer is not None:
+                init_weights(self.mixer)
+        self.target_agent = copy.deepcopy(self.agent)
+        self.target_mixer = copy.deepcopy(self.mixer)
+        params = list(self.agent.parameters()) + (
+            list(self.mixer.parameters()) if self.mixer is not None else []
+        )
+        self.params = params
+        if config.variant == "qmix-original":
+            self.optimizer: torch.optim.Optimizer = torch.optim.RMSprop(
+                params, lr=config.lr, alpha=0.99, eps=1e-5
+            )
+        else:
+            self.optimizer = torch.optim.Adam(params, lr=config.lr)
+        self.scheduler = torch.optim.lr_scheduler.StepLR(
+            self.optimizer, step_size=config.lr_decay_period, gamma=config.lr_decay
+        )
+        self.updates = 0
+
+    # ---------------------------------------------------------------- forward passes
+    def agent_qs(self, network: AgentNetwork, batch: Batch) -> torch.Tensor:
+        """Q-values of every state, ``(B, T+1, n, n_actions)``, unrolling the GRU over time."""
+        b, steps, n, _ = batch.obs.shape
+        c = network.config
+        ids = torch.arange(n).repeat(b)
+        hidden = network.initial_hidden(b * n)
+        out = []
+        for t in range(steps):
+            last = batch.last_actions[:, t].reshape(-1)
+            # A new vehicle (last action -1 after a real one) starts from a zero hidden state.
+            if t > 0:
+                new = (last < 0).float().unsqueeze(-1)
+                hidden = hidden * (1.0 - new)
+            inputs = build_inputs(batch.obs[:, t].reshape(b * n, -1), last, ids, c)
+            q, hidden = network(inputs, hidden)
+            out.append(q.view(b, n, -1))
+        return torch.stack(out, dim=1)
+
+    def _mix(self, mixer: nn.Module | None, qs: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
+        """``qs`` ``(B, T, n)`` -> ``(B, T)`` (or ``(B, T, n)`` for IQL)."""
+        if mixer is None:
+            return qs
+        b, t, n = qs.shape
+        return mixer(qs.reshape(b * t, n), states.reshape(b * t, -1)).view(b, t)
+
+    # ---------------------------------------------------------------- one update
+    def update(self, batch: Batch) -> dict[str, float]:
+        cfg = self.config
+        qs = self.agent_qs(self.agent, batch)  # (B, T+1, n, A)
+        chosen = torch.gather(qs[:, :-1], 3, batch.actions.unsqueeze(-1)).squeeze(-1)
+        with torch.no_grad():
+            target_qs = self.agent_qs(self.target_agent, batch)[:, 1:]
+            target_qs = target_qs.masked_fill(batch.avail[:, 1:] == 0, float("-inf"))
+            next_max = target_qs.max(dim=-1).values  # (B, T, n)
+            next_values = self._mix(self.target_mixer, next_max, batch.state[:, 1:])
+        q_taken = self._mix(self.mixer, chosen, batch.state[:, :-1])
+        reward = batch.reward
+        if cfg.reward_clip is not None:
+            reward = reward.clamp(*cfg.reward_clip)
+        filled = batch.filled
+        if self.mixer is None:  # IQL: every agent on the team reward, one sequence per agent
+            b, t, n = chosen.shape
+
+            def per_agent(x: torch.Tensor) -> torch.Tensor:  # (B, T, n) -> (B * n, T)
+                return x.permute(0, 2, 1).reshape(b * n, t)
+
+            def shared(x: torch.Tensor) -> torch.Tensor:  # (B, T) -> (B * n, T)
+                return per_agent(x.unsqueeze(-1).expand(b, t, n))
+
+            reward_, term_, filled_ = shared(reward), shared(batch.terminated), shared(filled)
+            next_values, q_taken = per_agent(next_values), per_agent(q_taken)
+        else:
+            reward_, term_, filled_ = reward, batch.terminated, filled
+        if cfg.variant == "qmix-original" or cfg.td_lambda == 0.0:
+            targets = one_step_targets(reward_, term_, filled_, next_values, cfg.gamma)
+        else:
+            targets = q_lambda_targets(reward_, term_, filled_, next_values, cfg.gamma,
+                                       cfg.td_lambda)
+        error = (q_taken - targets.detach()) * filled_
+        loss = (error**2).sum() / filled_.sum().clamp(min=1.0)
+        self.optimizer.zero_grad()
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.params, cfg.grad_clip)
+        self.optimizer.step()
+        self.scheduler.step()
+        self.updates += 1
+        if self.updates % cfg.target_update_period == 0:
+            self.sync_targets()
+        mask = filled_ > 0
+        return {
+            "loss": float(loss.detach()),
+            "grad_norm": float(grad_norm),
+            "q_taken_mean": float(q_taken.detach()[mask].mean()) if mask.any() else 0.0,
+            "target_mean": float(targets[mask].mean()) if mask.any() else 0.0,
+            "lr": float(self.optimizer.param_groups[0]["lr"]),
+        }
+
+    def sync_targets(self) -> None:
+        self.target_agent.load_state_dict(self.agent.state_dict())
+        if self.mixer is not None:
+            self.target_mixer.load_state_dict(self.mixer.state_dict())
