@@ -304,8 +304,15 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     try:
         args.overrides = parse_overrides(args.set)
-        if args.policy not in POLICIES:
-            raise ValueError(f"unknown policy {args.policy!r}: expected one of {POLICIES}")
+        if args.policy not in POLICIES and not Path(args.policy).is_dir():
+            raise ValueError(
+                f"unknown policy {args.policy!r}: expected one of {POLICIES} or a checkpoint"
+            )
+        if Path(args.policy).is_dir():
+            from cav_nodes.checkpoint import load_checkpoint
+
+            load_checkpoint(Path(args.policy))  # fail here, not in 8 node processes
+            args.policy = str(Path(args.policy).resolve())
         if args.episodes < 1:
             raise ValueError(f"--episodes {args.episodes} must be >= 1")
         if args.record is not None and args.record.exists():

@@ -17,12 +17,14 @@ Policies:
 - ``keep``: the no-op (keep the speed) where the mask allows it, otherwise the mildest available
   deceleration (the mask forbids the no-op only when a vehicle is too close to its leader);
 - ``untrained``: the QMIX agent network with seeded, untrained weights, greedy (or epsilon-greedy)
-  over available actions; a stand-in with the real network until trained checkpoints exist.
+  over available actions;
+- a checkpoint folder (:mod:`cav_nodes.checkpoint`): the trained agent network, the same way.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Protocol
 
 import numpy as np
@@ -163,9 +165,13 @@ def make_agent_policy(
         return NetworkPolicy(
             untrained_network(network_seed), slot, epsilon, name=f"untrained-seed{network_seed}"
         )
+    if Path(name).is_dir():
+        from cav_nodes.checkpoint import load_checkpoint
+
+        checkpoint = load_checkpoint(Path(name))
+        return NetworkPolicy(checkpoint.agent, slot, epsilon, name=f"checkpoint:{name}")
     raise ValueError(
-        f"unknown policy {name!r}: expected one of {POLICIES} "
-        "(trained checkpoints arrive with the trainer)"
+        f"unknown policy {name!r}: expected one of {POLICIES} or a checkpoint folder"
     )
 
 

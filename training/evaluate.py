@@ -111,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
         config = EnvConfig.from_kwargs(
             density=args.density, cav_driver=policy.cav_driver, **parse_overrides(args.set)
         )
-    except ValueError as exc:
+    except ValueError as exc:  # CheckpointError included
         print(f"cav-eval: {exc}", file=sys.stderr)
         return 2
     print(

@@ -1,0 +1,66 @@
+"""Checkpoints and a tiny training run on the real scenario (no ROS)."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from cav_nodes.agent_net import untrained_network
+from cav_nodes.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from cav_nodes.policies import NetworkPolicy, make_agent_policy
+from msgs_schema.observation import ObservationNormalisation
+from training.evaluate import main as eval_main
+from training.train import main as train_main
+
+pytestmark = pytest.mark.sumo
+NORM = ObservationNormalisation()
+
+
+def test_checkpoint_round_trip_and_mismatches(tmp_path) -> None:
+    net = untrained_network(5)
+    folder = save_checkpoint(tmp_path / "ck", net, None, variant="qmix", steps=7, seed=5,
+                             normalisation=NORM)
+    loaded = load_checkpoint(folder, NORM)
+    for a, b in zip(net.state_dict().values(), loaded.agent.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    assert loaded.meta["steps"] == 7 and loaded.meta["variant"] == "qmix"
+    obs, mask = np.linspace(0, 1, 10, dtype=np.float32), np.ones(7, np.int8)
+    a, b = make_agent_policy(str(folder), 2), NetworkPolicy(net, 2)
+    a.reset(0)
+    b.reset(0)
+    from_checkpoint = [a.act(obs, mask, "v/0") for _ in range(5)]
+    assert from_checkpoint == [b.act(obs, mask, "v/0") for _ in range(5)]
+
+    with pytest.raises(CheckpointError, match="normalisation"):
+        load_checkpoint(folder, ObservationNormalisation(position_scale_m=50.0))
+    meta = json.loads((folder / "meta.json").read_text())
+    meta["accelerations_mps2"] = [1.0, 0.0, -1.0]
+    (folder / "meta.json").write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="action table"):
+        load_checkpoint(folder)
+    with pytest.raises(CheckpointError, match="not a checkpoint"):
+        load_checkpoint(tmp_path)
+
+
+def test_tiny_sim_training_run_writes_a_run_folder_and_a_usable_checkpoint(tmp_path) -> None:
+    out = tmp_path / "run"
+    code = train_main(["--variant", "qmix", "--source", "sim", "--steps", "2000", "--workers",
+                       "2", "--batch-size", "4", "--eval-every", "5", "--eval-episodes", "1",
+                       "--out", str(out), "--seed", "3"])
+    assert code == 0
+    config = json.loads((out / "config.json").read_text())
+    assert config["train"]["variant"] == "qmix" and config["learner"]["td_lambda"] == 0.4
+    rows = list(csv.DictReader((out / "metrics.csv").open()))
+    assert len(rows) >= 10 and rows[-1]["eval_reward"] != ""
+    assert any(r["loss"] not in ("", "nan") for r in rows)
+    assert list((out / "tb").iterdir())
+    for name in ("best", "last"):
+        assert (out / "checkpoints" / name / "model.safetensors").exists()
+    report = tmp_path / "eval.json"
+    assert eval_main(["--policy", str(out / "checkpoints" / "best"), "--episodes", "1",
+                      "--json", str(report)]) == 0
+    assert json.loads(report.read_text())["episodes"][0]["steps"] == 200

@@ -1,0 +1,348 @@
+"""``cav-train``: learn the agent network and the mixer, from the in-process scenario or from bags.
+
+``--source sim``: ``--workers`` processes (libsumo runs one simulation per process) each run the
+scenario with the current agent network, epsilon-greedy (epsilon 1.0 -> 0.05 over 100,000 steps),
+and send back whole episodes; the learner adds them to the replay and makes one update per
+episode received once ``batch_size`` episodes are stored. ``--steps`` is the budget of
+environment steps (the paper: 1.5 M). ``--source bags``: every bag under ``--bags`` is decoded
+(fallback steps are kept out of the loss), and ``--steps`` worth of episodes (steps / 200 updates)
+are trained on; an unreadable bag is named and skipped, or stops the run with ``--strict``.
+
+Each run folder holds ``config.json`` (the whole config), ``metrics.csv`` and TensorBoard scalars
+(``charts/episode_reward``, ``charts/collisions``, ``losses/td_loss``, ``charts/epsilon``,
+``charts/learning_rate``, ``charts/mean_q``, ``eval/*``), greedy evaluations on held-out seeds,
+and the checkpoints ``checkpoints/last`` and ``checkpoints/best`` (the paper's rule: fewest
+collisions, then highest reward, over the evaluation episodes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import csv
+import json
+import multiprocessing as mp
+import random
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from cav_nodes.agent_net import AgentNetConfig, AgentNetwork
+from cav_nodes.checkpoint import save_checkpoint
+from cav_nodes.policies import NetworkPolicy, TeamPolicy
+from msgs_schema.episode import Episode
+from sim_bridge.config import EnvConfig
+from training.learner import VARIANTS, Learner, LearnerConfig
+from training.replay import EpisodeReplay
+
+EVAL_SEED_BASE = 1_000_000
+"""Held-out evaluation seeds start here; training episodes use ``seed * 100_000 + k``."""
+LR_DECAYS_OVER_BUDGET = 509
+"""0.991 ** 509 = 1 %: the learning rate's decay period is set so the budget spans this many."""
+
+
+@dataclass
+class TrainConfig:
+    """Everything a run depends on (written to ``config.json``)."""
+
+    variant: str = "qmix"
+    """qmix (the paper's), qmix-original, vdn or iql."""
+    source: str = "sim"
+    """sim (in-process scenario workers) or bags (recorded by the stack)."""
+    bags: str = ""
+    steps: int = 1_500_000
+    """Environment-step budget (sim) or data budget (bags: steps / 200 updates)."""
+    seed: int = 0
+    out: str = "runs/qmix"
+    density: float = 150.0
+    workers: int = 2
+    batch_size: int = 64
+    buffer_episodes: int = 5000
+    epsilon_start: float = 1.0
+    epsilon_end: float = 0.05
+    epsilon_anneal_steps: int = 100_000
+    eval_every_episodes: int = 200
+    eval_episodes: int = 10
+    strict: bool = False
+    learner: dict[str, Any] = field(default_factory=dict)
+    """Overrides of :class:`LearnerConfig` fields."""
+
+    def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise ValueError(f"--variant {self.variant!r} must be one of {VARIANTS}")
+        if self.source not in ("sim", "bags"):
+            raise ValueError(f"--source {self.source!r} must be sim or bags")
+        if self.source == "bags" and not self.bags:
+            raise ValueError("--source bags needs --bags DIR")
+        if self.steps < 1 or self.workers < 1 or self.batch_size < 1:
+            raise ValueError("--steps, --workers and --batch-size must be >= 1")
+
+
+def seed_everything(seed: int) -> None:
+    """The one seeding block: Python, NumPy and torch here; SUMO per episode from its seed."""
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def epsilon_at(config: TrainConfig, steps: int) -> float:
+    frac = min(1.0, steps / max(1, config.epsilon_anneal_steps))
+    return config.epsilon_start + frac * (config.epsilon_end - config.epsilon_start)
+
+
+# ---------------------------------------------------------------------- sim workers
+def _worker(conn: Any, density: float, agent_config: dict[str, int]) -> None:
+    """Worker process: one environment; episodes on request with the weights it is sent."""
+    torch.set_num_threads(1)
+    from sim_bridge.env import IntersectionEnv
+    from training.rollout import collect_episode
+
+    env = IntersectionEnv(EnvConfig.from_kwargs(density=density))
+    network = AgentNetwork(AgentNetConfig(**agent_config))
+    try:
+        while True:
+            job = conn.recv()
+            if job is None:
+                break
+            weights, epsilon, seed = job
+            network.load_state_dict({k: torch.from_numpy(v) for k, v in weights.items()})
+            team = TeamPolicy([NetworkPolicy(network, s, epsilon) for s in range(env.n_agents)])
+            episode = collect_episode(env, team, seed)
+            conn.send((episode, env.metrics.summary()))
+    finally:
+        env.close()
+
+
+class WorkerPool:
+    def __init__(self, n: int, density: float, agent_config: AgentNetConfig) -> None:
+        ctx = mp.get_context("spawn")
+        self.conns, self.procs = [], []
+        for _ in range(n):
+            parent, child = ctx.Pipe()
+            proc = ctx.Process(target=_worker, args=(child, density, agent_config.as_dict()),
+                               daemon=True)
+            proc.start()
+            self.conns.append(parent)
+            self.procs.append(proc)
+
+    def close(self) -> None:
+        for conn in self.conns:
+            with contextlib.suppress(BrokenPipeError, OSError):
+                conn.send(None)
+        for proc in self.procs:
+            proc.join(timeout=10)
+            if proc.is_alive():
+                proc.kill()
+
+
+def _weights(agent: AgentNetwork) -> dict[str, np.ndarray]:
+    return {k: v.detach().cpu().numpy().copy() for k, v in agent.state_dict().items()}
+
+
+# ---------------------------------------------------------------------- the run
+class Run:
+    def __init__(self, config: TrainConfig) -> None:
+        self.config = config
+        self.out = Path(config.out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        seed_everything(config.seed)
+        episodes_budget = max(1, config.steps // 200)
+        learner_overrides = dict(config.learner)
+        learner_overrides.setdefault(
+            "lr_decay_period", max(1, episodes_budget // LR_DECAYS_OVER_BUDGET)
+        )
+        self.learner_config = LearnerConfig.for_variant(config.variant, **learner_overrides)
+        self.learner = Learner(self.learner_config, AgentNetConfig(), seed=config.seed)
+        self.replay = EpisodeReplay(config.buffer_episodes, seed=config.seed)
+        self.env_config = EnvConfig.from_kwargs(density=config.density)
+        (self.out / "config.json").write_text(json.dumps(
+            {"train": asdict(config), "learner": self.learner_config.as_dict(),
+             "env": self.env_config.as_dict()}, indent=1))
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.tb = SummaryWriter(str(self.out / "tb"))
+        self.csv_file = (self.out / "metrics.csv").open("w", newline="")
+        self.csv = csv.DictWriter(self.csv_file, fieldnames=[
+            "episode", "env_steps", "updates", "episode_reward", "collisions", "epsilon",
+            "loss", "learning_rate", "mean_q", "eval_reward", "eval_collisions", "eval_speed",
+        ])
+        self.csv.writeheader()
+        self.best: tuple[float, float] | None = None
+        self.started = time.monotonic()
+
+    def log(self, row: dict[str, Any]) -> None:
+        self.csv.writerow({k: row.get(k, "") for k in self.csv.fieldnames})
+        self.csv_file.flush()
+        step = int(row["env_steps"])
+        for key, tag in (("episode_reward", "charts/episode_reward"),
+                         ("collisions", "charts/collisions"), ("epsilon", "charts/epsilon"),
+                         ("loss", "losses/td_loss"), ("learning_rate", "charts/learning_rate"),
+                         ("mean_q", "charts/mean_q"), ("eval_reward", "eval/episode_reward"),
+                         ("eval_collisions", "eval/collisions"), ("eval_speed", "eval/avg_speed")):
+            if row.get(key, "") != "":
+                self.tb.add_scalar(tag, float(row[key]), step)
+
+    def save(self, name: str, env_steps: int, extra: dict[str, Any] | None = None) -> Path:
+        return save_checkpoint(
+            self.out / "checkpoints" / name, self.learner.agent, self.learner.mixer,
+            variant=self.config.variant, steps=env_steps, seed=self.config.seed,
+            normalisation=_normalisation(self.env_config), extra=extra,
+        )
+
+    def evaluate(self, env_steps: int) -> dict[str, float]:
+        """Greedy episodes on held-out seeds; keeps the best checkpoint (fewest collisions,
+        then highest reward)."""
+        from training.evaluate import run_episodes
+
+        team = TeamPolicy([NetworkPolicy(self.learner.agent, s) for s in range(8)])
+        records = run_episodes(team, self.config.eval_episodes, EVAL_SEED_BASE, self.env_config)
+        result = {
+            "eval_reward": float(np.mean([r["episode_reward"] for r in records])),
+            "eval_collisions": float(np.mean([r["collisions"] for r in records])),
+            "eval_speed": float(np.mean([r["avg_speed_mps"] for r in records])),
+        }
+        key = (-result["eval_collisions"], result["eval_reward"])
+        if self.best is None or key > self.best:
+            self.best = key
+            self.save("best", env_steps, extra={"eval": result})
+        return result
+
+    def progress(self, env_steps: int, total: int, episode: int, extra: str) -> None:
+        elapsed = time.monotonic() - self.started
+        rate = env_steps / elapsed if elapsed > 0 else 0.0
+        eta = (total - env_steps) / rate if rate > 0 else float("inf")
+        print(f"[train] {env_steps:,}/{total:,} steps ({100 * env_steps / total:5.1f} %), "
+              f"episode {episode}, {rate:,.0f} steps/s, ETA {eta / 60:5.1f} min  {extra}",
+              file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        self.tb.close()
+        self.csv_file.close()
+
+
+def _normalisation(env_config: EnvConfig):
+    from msgs_schema.observation import ObservationNormalisation
+
+    return ObservationNormalisation(env_config.scenario.arm_length_m,
+                                    env_config.scenario.speed_limit_mps)
+
+
+def train_sim(run: Run) -> None:
+    cfg = run.config
+    pool = WorkerPool(cfg.workers, cfg.density, run.learner.agent.config)
+    env_steps, episode, next_seed = 0, 0, 0
+    stats: dict[str, float] = {}
+    try:
+        weights = _weights(run.learner.agent)
+        for conn in pool.conns:
+            conn.send((weights, epsilon_at(cfg, env_steps), cfg.seed * 100_000 + next_seed))
+            next_seed += 1
+        in_flight = len(pool.conns)
+        while in_flight:
+            ready = mp.connection.wait(pool.conns)
+            for conn in ready:
+                ep, summary = conn.recv()
+                in_flight -= 1
+                run.replay.add(ep)
+                env_steps += ep.length
+                episode += 1
+                if len(run.replay) >= min(cfg.batch_size, 8):
+                    stats = run.learner.update(run.replay.sample(cfg.batch_size))
+                row = {"episode": episode, "env_steps": env_steps,
+                       "updates": run.learner.updates, "episode_reward": summary["episode_reward"],
+                       "collisions": summary["collisions"], "epsilon": epsilon_at(cfg, env_steps),
+                       "loss": stats.get("loss", ""), "learning_rate": stats.get("lr", ""),
+                       "mean_q": stats.get("q_taken_mean", "")}
+                if cfg.eval_every_episodes and episode % cfg.eval_every_episodes == 0:
+                    row.update(run.evaluate(env_steps))
+                    run.save("last", env_steps)
+                run.log(row)
+                if episode % 20 == 0:
+                    run.progress(env_steps, cfg.steps, episode,
+                                 f"reward {summary['episode_reward']:.1f}, "
+                                 f"collisions {summary['collisions']}")
+                if env_steps + in_flight * 200 < cfg.steps:
+                    conn.send((_weights(run.learner.agent), epsilon_at(cfg, env_steps),
+                               cfg.seed * 100_000 + next_seed))
+                    next_seed += 1
+                    in_flight += 1
+    finally:
+        pool.close()
+    run.log({"episode": episode, "env_steps": env_steps, "updates": run.learner.updates,
+             **run.evaluate(env_steps)})
+    run.save("last", env_steps)
+
+
+def train_bags(run: Run) -> None:
+    from training.bags import read_bag_dir
+
+    cfg = run.config
+    from sim_bridge.scenario import generate
+
+    files = generate(run.env_config.scenario)
+    episodes: list[Episode] = read_bag_dir(
+        Path(cfg.bags), strict=cfg.strict, junction_entry_m=files.junction_entry_m,
+        norm=_normalisation(run.env_config), mask_min_gap_m=run.env_config.mask_min_gap_m,
+    )
+    if not episodes:
+        raise SystemExit(f"cav-train: no readable episode under {cfg.bags}")
+    for ep in episodes:
+        run.replay.add(ep)
+    data_steps = sum(ep.length for ep in episodes)
+    print(f"[train] {len(episodes)} episodes ({data_steps} steps, "
+          f"{int(sum(ep.fallback.sum() for ep in episodes))} fallback slot-steps) from {cfg.bags}",
+          file=sys.stderr)
+    updates = max(1, cfg.steps // 200)
+    for k in range(updates):
+        stats = run.learner.update(run.replay.sample(cfg.batch_size))
+        run.log({"episode": k + 1, "env_steps": (k + 1) * 200, "updates": run.learner.updates,
+                 "loss": stats["loss"], "learning_rate": stats["lr"],
+                 "mean_q": stats["q_taken_mean"]})
+    run.save("last", data_steps)
+    run.save("best", data_steps)
+
+
+def parse_args(argv: list[str] | None) -> TrainConfig:
+    parser = argparse.ArgumentParser(prog="cav-train", description=__doc__.splitlines()[0])
+    parser.add_argument("--variant", default="qmix", help=f"one of {', '.join(VARIANTS)}")
+    parser.add_argument("--source", default="sim", help="sim or bags")
+    parser.add_argument("--bags", default="")
+    parser.add_argument("--steps", type=int, default=1_500_000)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default="runs/qmix")
+    parser.add_argument("--density", type=float, default=150.0)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--batch-size", type=int, default=64)
+    parser.add_argument("--eval-every", type=int, default=200, help="episodes (0: only at end)")
+    parser.add_argument("--eval-episodes", type=int, default=10)
+    parser.add_argument("--strict", action="store_true", help="stop at an unreadable bag")
+    a = parser.parse_args(argv)
+    return TrainConfig(variant=a.variant, source=a.source, bags=a.bags, steps=a.steps,
+                       seed=a.seed, out=a.out, density=a.density, workers=a.workers,
+                       batch_size=a.batch_size, eval_every_episodes=a.eval_every,
+                       eval_episodes=a.eval_episodes, strict=a.strict)
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        config = parse_args(argv)
+    except ValueError as exc:
+        print(f"cav-train: {exc}", file=sys.stderr)
+        return 2
+    torch.set_num_threads(1)
+    run = Run(config)
+    try:
+        (train_sim if config.source == "sim" else train_bags)(run)
+    finally:
+        run.close()
+    print(f"[train] done: checkpoints in {run.out / 'checkpoints'}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
