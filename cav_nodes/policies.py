@@ -203,3 +203,60 @@ class TeamPolicy:
             agent.act(o, m, v)
             for agent, o, m, v in zip(self.agents, observations, masks, vehicle_ids, strict=True)
         ]
+
+
+class NetworkTeam:
+    """All slots' network policies in one batched forward per step (training data collection).
+
+    Behaves like ``TeamPolicy([NetworkPolicy(network, s, epsilon) ...])`` (per-slot hidden
+    states reset on vehicle change, per-slot random streams seeded ``(episode_seed, slot)``,
+    empty slots take the no-op without drawing), but runs the network once for the 8 agents.
+    Greedy choices can differ from the one-by-one forward only by float rounding between batched
+    and single matrix products; the CAV nodes and evaluation use :class:`NetworkPolicy`.
+    """
+
+    cav_driver = "policy"
+
+    def __init__(self, network: AgentNetwork, n_agents: int = 8, epsilon: float = 0.0) -> None:
+        self.network = network.eval()
+        self.n = n_agents
+        self.epsilon = epsilon
+        self.name = "network-team"
+        self.reset(0)
+
+    def reset(self, episode_seed: int) -> None:
+        self._rngs = [np.random.default_rng([episode_seed, s]) for s in range(self.n)]
+        self._vehicles: list[str | None] = [None] * self.n
+        self._hidden = self.network.initial_hidden(self.n)
+        self._last = torch.full((self.n,), -1, dtype=torch.long)
+
+    @torch.no_grad()
+    def act(
+        self,
+        observations: Sequence[np.ndarray],
+        masks: Sequence[np.ndarray],
+        vehicle_ids: Sequence[str | None],
+    ) -> list[int]:
+        changed = torch.tensor([v != old for v, old in zip(vehicle_ids, self._vehicles,
+                                                            strict=True)])
+        self._vehicles = list(vehicle_ids)
+        self._hidden[changed] = 0.0
+        self._last[changed] = -1
+        inputs = build_inputs(
+            torch.as_tensor(np.stack(observations).astype(np.float32)),
+            self._last, torch.arange(self.n), self.network.config,
+        )
+        q_values, self._hidden = self.network(inputs, self._hidden)
+        greedy = masked_greedy(q_values, torch.as_tensor(np.stack(masks))).tolist()
+        actions = []
+        for slot, vid in enumerate(vehicle_ids):
+            if vid is None:
+                actions.append(NOOP_ACTION)
+                continue
+            rng = self._rngs[slot]
+            explore = self.epsilon > 0.0 and rng.random() < self.epsilon
+            actions.append(int(rng.choice(np.flatnonzero(masks[slot]))) if explore
+                           else int(greedy[slot]))
+        self._last = torch.tensor(actions, dtype=torch.long)
+        self._last[torch.tensor([v is None for v in vehicle_ids])] = -1
+        return actions

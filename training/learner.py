@@ -122,19 +122,25 @@ class Learner:
         """Q-values of every state, ``(B, T+1, n, n_actions)``, unrolling the GRU over time."""
         b, steps, n, _ = batch.obs.shape
         c = network.config
-        ids = torch.arange(n).repeat(b)
+        ids = torch.arange(n).repeat(b * steps)
+        last = batch.last_actions.reshape(-1)
+        inputs = build_inputs(batch.obs.reshape(b * steps * n, -1), last, ids, c)
+        # The layers before and after the recurrence run on all steps at once; only the GRU
+        # cell is stepped (the same maths as AgentNetwork.forward, about twice as fast here).
+        x = torch.relu(network.fc_in(inputs)).view(b, steps, n, -1)
+        # Time-major pieces via unbind: its backward stacks the gradients once, where indexing
+        # would allocate a full-size gradient per step.
+        xs = x.transpose(0, 1).reshape(steps, b * n, -1).unbind(0)
+        keep = (batch.last_actions >= 0).float().transpose(0, 1).reshape(steps, b * n, 1)
         hidden = network.initial_hidden(b * n)
-        out = []
+        hiddens = []
         for t in range(steps):
-            last = batch.last_actions[:, t].reshape(-1)
-            # A new vehicle (last action -1 after a real one) starts from a zero hidden state.
             if t > 0:
-                new = (last < 0).float().unsqueeze(-1)
-                hidden = hidden * (1.0 - new)
-            inputs = build_inputs(batch.obs[:, t].reshape(b * n, -1), last, ids, c)
-            q, hidden = network(inputs, hidden)
-            out.append(q.view(b, n, -1))
-        return torch.stack(out, dim=1)
+                hidden = hidden * keep[t]  # a new vehicle starts from a zero hidden state
+            hidden = network.gru(xs[t], hidden)
+            hiddens.append(hidden)
+        stacked = torch.stack(hiddens, dim=0).view(steps, b, n, -1).transpose(0, 1)
+        return network.fc_out(stacked)
 
     def _mix(self, mixer: nn.Module | None, qs: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
         """``qs`` ``(B, T, n)`` -> ``(B, T)`` (or ``(B, T, n)`` for IQL)."""

@@ -34,7 +34,7 @@ import torch
 
 from cav_nodes.agent_net import AgentNetConfig, AgentNetwork
 from cav_nodes.checkpoint import save_checkpoint
-from cav_nodes.policies import NetworkPolicy, TeamPolicy
+from cav_nodes.policies import NetworkPolicy, NetworkTeam, TeamPolicy
 from msgs_schema.episode import Episode
 from sim_bridge.config import EnvConfig
 from training.learner import VARIANTS, Learner, LearnerConfig
@@ -66,6 +66,9 @@ class TrainConfig:
     epsilon_start: float = 1.0
     epsilon_end: float = 0.05
     epsilon_anneal_steps: int = 100_000
+    episodes_per_update: int = 2
+    """Episodes collected between two updates (pymarl's parallel runner: one update per batch of
+    episodes from its workers); 2 = one per episode of each of the 2 default workers."""
     eval_every_episodes: int = 200
     eval_episodes: int = 10
     strict: bool = False
@@ -111,7 +114,7 @@ def _worker(conn: Any, density: float, agent_config: dict[str, int]) -> None:
                 break
             weights, epsilon, seed = job
             network.load_state_dict({k: torch.from_numpy(v) for k, v in weights.items()})
-            team = TeamPolicy([NetworkPolicy(network, s, epsilon) for s in range(env.n_agents)])
+            team = NetworkTeam(network, env.n_agents, epsilon)
             episode = collect_episode(env, team, seed)
             conn.send((episode, env.metrics.summary()))
     finally:
@@ -151,7 +154,7 @@ class Run:
         self.out = Path(config.out)
         self.out.mkdir(parents=True, exist_ok=True)
         seed_everything(config.seed)
-        episodes_budget = max(1, config.steps // 200)
+        episodes_budget = max(1, config.steps // 200 // config.episodes_per_update)
         learner_overrides = dict(config.learner)
         learner_overrides.setdefault(
             "lr_decay_period", max(1, episodes_budget // LR_DECAYS_OVER_BUDGET)
@@ -251,7 +254,8 @@ def train_sim(run: Run) -> None:
                 run.replay.add(ep)
                 env_steps += ep.length
                 episode += 1
-                if len(run.replay) >= min(cfg.batch_size, 8):
+                if (len(run.replay) >= min(cfg.batch_size, 8)
+                        and episode % cfg.episodes_per_update == 0):
                     stats = run.learner.update(run.replay.sample(cfg.batch_size))
                 row = {"episode": episode, "env_steps": env_steps,
                        "updates": run.learner.updates, "episode_reward": summary["episode_reward"],
@@ -318,13 +322,15 @@ def parse_args(argv: list[str] | None) -> TrainConfig:
     parser.add_argument("--density", type=float, default=150.0)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--batch-size", type=int, default=64)
+    parser.add_argument("--episodes-per-update", type=int, default=2)
     parser.add_argument("--eval-every", type=int, default=200, help="episodes (0: only at end)")
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--strict", action="store_true", help="stop at an unreadable bag")
     a = parser.parse_args(argv)
     return TrainConfig(variant=a.variant, source=a.source, bags=a.bags, steps=a.steps,
                        seed=a.seed, out=a.out, density=a.density, workers=a.workers,
-                       batch_size=a.batch_size, eval_every_episodes=a.eval_every,
+                       batch_size=a.batch_size, episodes_per_update=a.episodes_per_update,
+                       eval_every_episodes=a.eval_every,
                        eval_episodes=a.eval_episodes, strict=a.strict)
 
 
