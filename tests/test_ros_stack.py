@@ -237,3 +237,35 @@ def test_realtime_mode_runs_at_10_hz_and_counts_deadline_misses(tmp_path: Path) 
     assert isinstance(report["deadline_misses"], int)
     results = json.loads((run_dir / "bridge_results.json").read_text())
     assert len(results["step_wall_s"]) == 40
+
+
+def test_train_from_a_tiny_recorded_bag_and_drive_the_nodes_with_the_checkpoint(
+    tmp_path: Path,
+) -> None:
+    from training.train import main as train_main
+
+    bags, out = tmp_path / "bags", tmp_path / "train"
+    domain = fresh_domain_id()
+    record = launch_argv("--episodes", "1", "--seed", "12", "--policy", "untrained",
+                         "--epsilon", "0.5", "--record", str(bags / "b1"), "--set",
+                         "episode_steps=40", "--run-dir", str(tmp_path / "r1"),
+                         "--domain-id", str(domain))
+    with process_group(record, ros_env(domain)) as proc:
+        assert proc.wait(timeout=300) == 0
+    (bags / "broken").mkdir()
+    (bags / "broken" / "metadata.yaml").write_text("not: a bag\n")  # named and skipped
+    assert train_main(["--source", "bags", "--bags", str(bags), "--steps", "600",
+                       "--batch-size", "2", "--out", str(out)]) == 0
+    checkpoint = out / "checkpoints" / "last"
+    assert json.loads((checkpoint / "meta.json").read_text())["steps"] == 40
+    report = tmp_path / "drive.json"
+    drive = launch_argv("--episodes", "1", "--seed", "13", "--policy", str(checkpoint),
+                        "--set", "episode_steps=30", "--json", str(report),
+                        "--run-dir", str(tmp_path / "r2"), "--domain-id", str(domain))
+    with process_group(drive, ros_env(domain)) as proc:
+        assert proc.wait(timeout=300) == 0
+    episode = json.loads(report.read_text())["episodes"][0]
+    assert episode["steps"] == 30 and episode["fallback_steps"] == 0
+    assert "checkpoint:" in (tmp_path / "r2" / "logs" / "cav_0.log").read_text()
+    assert train_main(["--source", "bags", "--bags", str(bags), "--steps", "200",
+                       "--out", str(tmp_path / "t2"), "--strict"]) == 1

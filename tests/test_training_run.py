@@ -64,3 +64,33 @@ def test_tiny_sim_training_run_writes_a_run_folder_and_a_usable_checkpoint(tmp_p
     assert eval_main(["--policy", str(out / "checkpoints" / "best"), "--episodes", "1",
                       "--json", str(report)]) == 0
     assert json.loads(report.read_text())["episodes"][0]["steps"] == 200
+
+
+def test_cav_node_policy_and_trainer_greedy_pick_the_same_actions(tmp_path) -> None:
+    """The node's per-step policy (NetworkPolicy, hidden state per vehicle) and the trainer's
+    batched unroll over a whole episode give the same greedy actions for the same inputs."""
+    from cav_nodes.policies import TeamPolicy
+    from sim_bridge.env import IntersectionEnv
+    from training.learner import Learner, LearnerConfig
+    from training.replay import collate
+    from training.rollout import collect_episode
+
+    folder = save_checkpoint(tmp_path / "ck", untrained_network(11), None, variant="qmix",
+                             steps=0, seed=11, normalisation=NORM)
+    checkpoint = load_checkpoint(folder, NORM)
+    env = IntersectionEnv()
+    try:
+        team = TeamPolicy([NetworkPolicy(checkpoint.agent, s) for s in range(8)])
+        episode = collect_episode(env, team, seed=21)
+    finally:
+        env.close()
+    learner = Learner(LearnerConfig())
+    learner.agent.load_state_dict(checkpoint.agent.state_dict())
+    batch = collate([episode])
+    with torch.no_grad():
+        qs = learner.agent_qs(learner.agent, batch)[0, :-1]
+    qs = qs.masked_fill(batch.avail[0, :-1] == 0, float("-inf"))
+    greedy = qs.argmax(dim=-1).numpy()
+    occupied = episode.actions >= 0
+    assert occupied.sum() > 500
+    assert np.array_equal(greedy[occupied], episode.actions[occupied])

@@ -283,7 +283,7 @@ def train_sim(run: Run) -> None:
 
 
 def train_bags(run: Run) -> None:
-    from training.bags import read_bag_dir
+    from training.bags import BagError, read_bag_dir
 
     cfg = run.config
     from sim_bridge.scenario import generate
@@ -294,7 +294,7 @@ def train_bags(run: Run) -> None:
         norm=_normalisation(run.env_config), mask_min_gap_m=run.env_config.mask_min_gap_m,
     )
     if not episodes:
-        raise SystemExit(f"cav-train: no readable episode under {cfg.bags}")
+        raise BagError(f"no readable episode under {cfg.bags}")
     for ep in episodes:
         run.replay.add(ep)
     data_steps = sum(ep.length for ep in episodes)
@@ -341,9 +341,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"cav-train: {exc}", file=sys.stderr)
         return 2
     torch.set_num_threads(1)
+    from training.bags import BagError
+
     run = Run(config)
     try:
         (train_sim if config.source == "sim" else train_bags)(run)
+    except BagError as exc:
+        print(f"cav-train: {exc}", file=sys.stderr)
+        return 1
     finally:
         run.close()
     print(f"[train] done: checkpoints in {run.out / 'checkpoints'}", file=sys.stderr)
