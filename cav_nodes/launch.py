@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
-from cav_nodes.policies import POLICIES
+from cav_nodes.policies import POLICIES, resolve_policy
 from msgs_schema.topics import N_SLOTS
 from sim_bridge.bridge_node import SNAPSHOT_STEP
 from sim_bridge.config import EnvConfig, parse_overrides
@@ -304,6 +304,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     try:
         args.overrides = parse_overrides(args.set)
+        args.policy = resolve_policy(args.policy)
         if args.policy not in POLICIES and not Path(args.policy).is_dir():
             raise ValueError(
                 f"unknown policy {args.policy!r}: expected one of {POLICIES} or a checkpoint"

@@ -34,7 +34,18 @@ from cav_nodes.agent_net import AgentNetwork, build_inputs, masked_greedy, untra
 from msgs_schema.actions import ACCELERATIONS_MPS2, NOOP_ACTION
 
 BASELINE_POLICIES = ("sumo", "random", "keep")
-POLICIES = (*BASELINE_POLICIES, "untrained")
+POLICIES = (*BASELINE_POLICIES, "untrained", "default")
+DEFAULT_POLICY_DIR = Path(__file__).resolve().parents[1] / "policies" / "qmix-150"
+"""The shipped policy (``--policy default`` everywhere): QMIX trained at 150 veh/h/lane."""
+
+
+def resolve_policy(name: str) -> str:
+    """``default`` -> the shipped checkpoint's folder; other names unchanged."""
+    if name != "default":
+        return name
+    if not (DEFAULT_POLICY_DIR / "meta.json").exists():
+        raise ValueError(f"the default policy is not shipped here ({DEFAULT_POLICY_DIR} missing)")
+    return str(DEFAULT_POLICY_DIR)
 
 
 class AgentPolicy(Protocol):
@@ -155,6 +166,7 @@ def make_agent_policy(
     name: str, slot: int, epsilon: float = 0.0, network_seed: int = 0
 ) -> AgentPolicy:
     """Build the policy ``name`` for slot ``slot``."""
+    name = resolve_policy(name)
     if name == "sumo":
         return SumoPolicy(slot)
     if name == "random":

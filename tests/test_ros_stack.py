@@ -242,20 +242,20 @@ def test_realtime_mode_runs_at_10_hz_and_counts_deadline_misses(tmp_path: Path) 
 def test_train_from_a_tiny_recorded_bag_and_drive_the_nodes_with_the_checkpoint(
     tmp_path: Path,
 ) -> None:
+    """One round of the loop (cav-round): epsilon-greedy nodes record a bag, the trainer learns
+    from it (a broken bag beside it is named and skipped), and the new checkpoint drives the
+    nodes."""
+    from training.round import main as round_main
     from training.train import main as train_main
 
     bags, out = tmp_path / "bags", tmp_path / "train"
     domain = fresh_domain_id()
-    record = launch_argv("--episodes", "1", "--seed", "12", "--policy", "untrained",
-                         "--epsilon", "0.5", "--record", str(bags / "b1"), "--set",
-                         "episode_steps=40", "--run-dir", str(tmp_path / "r1"),
-                         "--domain-id", str(domain))
-    with process_group(record, ros_env(domain)) as proc:
-        assert proc.wait(timeout=300) == 0
-    (bags / "broken").mkdir()
-    (bags / "broken" / "metadata.yaml").write_text("not: a bag\n")  # named and skipped
-    assert train_main(["--source", "bags", "--bags", str(bags), "--steps", "600",
-                       "--batch-size", "2", "--out", str(out)]) == 0
+    (bags / "broken").mkdir(parents=True)
+    (bags / "broken" / "metadata.yaml").write_text("not: a bag\n")
+    assert round_main(["--policy", "untrained", "--epsilon", "0.5", "--episodes", "1",
+                       "--seed", "12", "--bags", str(bags), "--out", str(out), "--steps", "600",
+                       "--batch-size", "2", "--domain-id", str(domain),
+                       "--set", "episode_steps=40"]) == 0
     checkpoint = out / "checkpoints" / "last"
     assert json.loads((checkpoint / "meta.json").read_text())["steps"] == 40
     report = tmp_path / "drive.json"

@@ -72,6 +72,10 @@ class TrainConfig:
     eval_every_episodes: int = 200
     eval_episodes: int = 10
     strict: bool = False
+    resume: str = ""
+    """A checkpoint folder to start from (agent and, if present, mixer weights)."""
+    epsilon: float | None = None
+    """Fixed exploration instead of the annealing schedule (e.g. for resumed rounds)."""
     learner: dict[str, Any] = field(default_factory=dict)
     """Overrides of :class:`LearnerConfig` fields."""
 
@@ -94,6 +98,8 @@ def seed_everything(seed: int) -> None:
 
 
 def epsilon_at(config: TrainConfig, steps: int) -> float:
+    if config.epsilon is not None:
+        return config.epsilon
     frac = min(1.0, steps / max(1, config.epsilon_anneal_steps))
     return config.epsilon_start + frac * (config.epsilon_end - config.epsilon_start)
 
@@ -161,6 +167,14 @@ class Run:
         )
         self.learner_config = LearnerConfig.for_variant(config.variant, **learner_overrides)
         self.learner = Learner(self.learner_config, AgentNetConfig(), seed=config.seed)
+        if config.resume:
+            from cav_nodes.checkpoint import load_checkpoint
+
+            checkpoint = load_checkpoint(Path(config.resume))
+            self.learner.agent.load_state_dict(checkpoint.agent.state_dict())
+            if checkpoint.mixer_state and self.learner.mixer is not None:
+                self.learner.mixer.load_state_dict(checkpoint.mixer_state)
+            self.learner.sync_targets()
         self.replay = EpisodeReplay(config.buffer_episodes, seed=config.seed)
         self.env_config = EnvConfig.from_kwargs(density=config.density)
         (self.out / "config.json").write_text(json.dumps(
@@ -226,6 +240,50 @@ class Run:
     def close(self) -> None:
         self.tb.close()
         self.csv_file.close()
+        plot_learning_curve(self.out / "metrics.csv", self.out / "learning_curve.png",
+                            title=f"{self.config.variant}, {self.config.density:g} veh/h/lane")
+
+
+def plot_learning_curve(csv_path: Path, png_path: Path, title: str) -> Path | None:
+    """PNG of a run: episode reward and collisions against environment steps (a moving mean
+    over 50 episodes) with the greedy evaluations marked."""
+    rows = list(csv.DictReader(csv_path.open()))
+    if not rows or rows[0].get("episode_reward", "") == "":
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    def series(key: str) -> tuple[np.ndarray, np.ndarray]:
+        pts = [(float(r["env_steps"]), float(r[key])) for r in rows if r.get(key, "") != ""]
+        return (np.array([p[0] for p in pts]), np.array([p[1] for p in pts])) if pts else (
+            np.zeros(0), np.zeros(0))
+
+    def smooth(values: np.ndarray, width: int = 50) -> np.ndarray:
+        if len(values) < 2:
+            return values
+        cumsum = np.cumsum(np.insert(values, 0, 0.0))
+        w = np.minimum(np.arange(1, len(values) + 1), width)
+        return (cumsum[1:] - cumsum[np.arange(len(values)) + 1 - w]) / w
+
+    fig, (ax_r, ax_c) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    for ax, key, eval_key, label in ((ax_r, "episode_reward", "eval_reward", "episode reward"),
+                                     (ax_c, "collisions", "eval_collisions", "collisions")):
+        x, y = series(key)
+        ax.plot(x, y, color="0.8", linewidth=0.6)
+        ax.plot(x, smooth(y), label="training (moving mean of 50)")
+        ex, ey = series(eval_key)
+        ax.plot(ex, ey, "o-", label="greedy evaluation (held-out seeds)")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    ax_r.legend()
+    ax_c.set_xlabel("environment steps")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(png_path, dpi=110)
+    plt.close(fig)
+    return png_path
 
 
 def _normalisation(env_config: EnvConfig):
@@ -326,12 +384,15 @@ def parse_args(argv: list[str] | None) -> TrainConfig:
     parser.add_argument("--eval-every", type=int, default=200, help="episodes (0: only at end)")
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--strict", action="store_true", help="stop at an unreadable bag")
+    parser.add_argument("--resume", default="", help="checkpoint folder to start from")
+    parser.add_argument("--epsilon", type=float, default=None, help="fixed exploration")
     a = parser.parse_args(argv)
     return TrainConfig(variant=a.variant, source=a.source, bags=a.bags, steps=a.steps,
                        seed=a.seed, out=a.out, density=a.density, workers=a.workers,
                        batch_size=a.batch_size, episodes_per_update=a.episodes_per_update,
                        eval_every_episodes=a.eval_every,
-                       eval_episodes=a.eval_episodes, strict=a.strict)
+                       eval_episodes=a.eval_episodes, strict=a.strict, resume=a.resume,
+                       epsilon=a.epsilon)
 
 
 def main(argv: list[str] | None = None) -> int:
