@@ -36,7 +36,7 @@ from cav_nodes.agent_net import AgentNetConfig, AgentNetwork
 from cav_nodes.checkpoint import save_checkpoint
 from cav_nodes.policies import NetworkPolicy, NetworkTeam, TeamPolicy
 from msgs_schema.episode import Episode
-from sim_bridge.config import EnvConfig
+from sim_bridge.config import EnvConfig, parse_overrides
 from training.learner import VARIANTS, Learner, LearnerConfig
 from training.replay import EpisodeReplay
 
@@ -78,6 +78,9 @@ class TrainConfig:
     """Fixed exploration instead of the annealing schedule (e.g. for resumed rounds)."""
     learner: dict[str, Any] = field(default_factory=dict)
     """Overrides of :class:`LearnerConfig` fields."""
+    env: dict[str, Any] = field(default_factory=dict)
+    """Overrides of the training environment's config (e.g. ``terminate_on_collision``);
+    evaluations always run the default scenario, so their figures compare across runs."""
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -105,13 +108,15 @@ def epsilon_at(config: TrainConfig, steps: int) -> float:
 
 
 # ---------------------------------------------------------------------- sim workers
-def _worker(conn: Any, density: float, agent_config: dict[str, int]) -> None:
+def _worker(
+    conn: Any, density: float, agent_config: dict[str, int], env_overrides: dict[str, Any]
+) -> None:
     """Worker process: one environment; episodes on request with the weights it is sent."""
     torch.set_num_threads(1)
     from sim_bridge.env import IntersectionEnv
     from training.rollout import collect_episode
 
-    env = IntersectionEnv(EnvConfig.from_kwargs(density=density))
+    env = IntersectionEnv(EnvConfig.from_kwargs(density=density, **env_overrides))
     network = AgentNetwork(AgentNetConfig(**agent_config))
     try:
         while True:
@@ -128,13 +133,15 @@ def _worker(conn: Any, density: float, agent_config: dict[str, int]) -> None:
 
 
 class WorkerPool:
-    def __init__(self, n: int, density: float, agent_config: AgentNetConfig) -> None:
+    def __init__(
+        self, n: int, density: float, agent_config: AgentNetConfig, env: dict[str, Any]
+    ) -> None:
         ctx = mp.get_context("spawn")
         self.conns, self.procs = [], []
         for _ in range(n):
             parent, child = ctx.Pipe()
-            proc = ctx.Process(target=_worker, args=(child, density, agent_config.as_dict()),
-                               daemon=True)
+            proc = ctx.Process(target=_worker,
+                               args=(child, density, agent_config.as_dict(), env), daemon=True)
             proc.start()
             self.conns.append(parent)
             self.procs.append(proc)
@@ -177,6 +184,7 @@ class Run:
             self.learner.sync_targets()
         self.replay = EpisodeReplay(config.buffer_episodes, seed=config.seed)
         self.env_config = EnvConfig.from_kwargs(density=config.density)
+        EnvConfig.from_kwargs(density=config.density, **config.env)  # reject bad names early
         (self.out / "config.json").write_text(json.dumps(
             {"train": asdict(config), "learner": self.learner_config.as_dict(),
              "env": self.env_config.as_dict()}, indent=1))
@@ -295,7 +303,7 @@ def _normalisation(env_config: EnvConfig):
 
 def train_sim(run: Run) -> None:
     cfg = run.config
-    pool = WorkerPool(cfg.workers, cfg.density, run.learner.agent.config)
+    pool = WorkerPool(cfg.workers, cfg.density, run.learner.agent.config, cfg.env)
     env_steps, episode, next_seed = 0, 0, 0
     stats: dict[str, float] = {}
     try:
@@ -386,13 +394,15 @@ def parse_args(argv: list[str] | None) -> TrainConfig:
     parser.add_argument("--strict", action="store_true", help="stop at an unreadable bag")
     parser.add_argument("--resume", default="", help="checkpoint folder to start from")
     parser.add_argument("--epsilon", type=float, default=None, help="fixed exploration")
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                        help="training environment override, e.g. terminate_on_collision=true")
     a = parser.parse_args(argv)
     return TrainConfig(variant=a.variant, source=a.source, bags=a.bags, steps=a.steps,
                        seed=a.seed, out=a.out, density=a.density, workers=a.workers,
                        batch_size=a.batch_size, episodes_per_update=a.episodes_per_update,
                        eval_every_episodes=a.eval_every,
                        eval_episodes=a.eval_episodes, strict=a.strict, resume=a.resume,
-                       epsilon=a.epsilon)
+                       epsilon=a.epsilon, env=parse_overrides(a.set))
 
 
 def main(argv: list[str] | None = None) -> int:
