@@ -27,7 +27,6 @@ from typing import IO, Any
 
 from cav_nodes.policies import POLICIES, resolve_policy
 from msgs_schema.topics import N_SLOTS
-from sim_bridge.bridge_node import SNAPSHOT_STEP
 from sim_bridge.config import EnvConfig, parse_overrides
 from sim_bridge.metrics import METRIC_KEYS
 from sim_bridge.report import format_table, mean_record, plot_run
@@ -353,7 +352,7 @@ def main(argv: list[str] | None = None) -> int:
         files = generate(EnvConfig.from_kwargs(density=args.density, **args.overrides).scenario)
         plot_run(records, result.results["snapshot"], files.net, args.plot,
                  title=f"{args.policy}, {args.density:g} veh/h/lane",
-                 snapshot_time_s=SNAPSHOT_STEP * 0.1)
+                 snapshot_time_s=result.results["snapshot_time_s"])
         print(f"[launch] wrote {args.plot}", file=sys.stderr)
     return result.code
 

@@ -225,6 +225,7 @@ class BridgeNode(Node):
             "round_trip_s": self.round_trips_s,
             "phase_s": self.phase_s,
             "snapshot": self.snapshot,
+            "snapshot_time_s": SNAPSHOT_STEP * self.dt,
             "config": self.env.config.as_dict(),
         }
         if self.results_path:
