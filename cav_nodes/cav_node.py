@@ -11,7 +11,8 @@ the bridge has gone (left the graph, or silent for ``bridge_timeout_s``).
 Parameters (``--ros-args -p name:=value``): ``slot`` (0..7), ``policy`` (sumo, random, keep,
 untrained), ``epsilon`` (exploration, network policies), ``network_seed``, ``seed`` (the run's
 first episode seed), and the scenario's ``junction_entry_m``, ``position_scale_m``,
-``speed_scale_mps``, ``step_length_s``, ``mask_min_gap_m``, plus ``bridge_timeout_s``.
+``speed_scale_mps``, ``step_length_s``, ``mask_min_gap_m``, ``stop_margin_m`` (the mask's
+stopping rule; negative: off, as with ``safety_shield=false``), plus ``bridge_timeout_s``.
 """
 
 from __future__ import annotations
@@ -58,6 +59,8 @@ class CavNode(Node):
         )
         self.dt = float(p("step_length_s", 0.1).value)
         self.min_gap = float(p("mask_min_gap_m", 5.0).value)
+        stop_margin = float(p("stop_margin_m", 1.0).value)
+        self.stop_margin: float | None = stop_margin if stop_margin >= 0.0 else None
         self.bridge_timeout_s = float(p("bridge_timeout_s", 5.0).value)
         self.policy = make_agent_policy(policy, self.slot, epsilon, network_seed)
         self.odom: dict[int, object] = {}
@@ -113,7 +116,8 @@ class CavNode(Node):
         else:
             obs = np.asarray(EMPTY_OBSERVATION, dtype=np.float32)
         mask = action_mask(
-            occupied, reading.speed_mps, gap, self.dt, self.norm.speed_scale_mps, self.min_gap
+            occupied, reading.speed_mps, gap, self.dt, self.norm.speed_scale_mps, self.min_gap,
+            self.stop_margin,
         )
         action = self.policy.act(obs, mask, reading.vehicle_id)
         if occupied:

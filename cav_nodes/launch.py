@@ -127,6 +127,9 @@ def build_children(args: argparse.Namespace, run_dir: Path, config: EnvConfig) -
                     speed_scale_mps=float(config.scenario.speed_limit_mps),
                     step_length_s=float(config.step_length_s),
                     mask_min_gap_m=float(config.mask_min_gap_m),
+                    stop_margin_m=float(
+                        config.stop_margin_m if config.safety_shield else -1.0
+                    ),
                 )],
                 logs / f"cav_{slot}.log",
             )

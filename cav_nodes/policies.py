@@ -15,7 +15,11 @@ Policies:
   only action; this policy always takes it);
 - ``random``: uniform over the available actions;
 - ``keep``: the no-op (keep the speed) where the mask allows it, otherwise the mildest available
-  deceleration (the mask forbids the no-op only when a vehicle is too close to its leader);
+  deceleration (the mask forbids the no-op only near an obstacle: too close to the leader, or
+  where the stopping rule of the safety shield bites);
+- ``accelerate``: the strongest available acceleration (else the no-op, else the mildest
+  deceleration): the greedy rule "as fast as the mask allows", a floor for what a learnt policy
+  adds under the safety shield;
 - ``untrained``: the QMIX agent network with seeded, untrained weights, greedy (or epsilon-greedy)
   over available actions;
 - a checkpoint folder (:mod:`cav_nodes.checkpoint`): the trained agent network, the same way.
@@ -33,7 +37,7 @@ import torch
 from cav_nodes.agent_net import AgentNetwork, build_inputs, masked_greedy, untrained_network
 from msgs_schema.actions import ACCELERATIONS_MPS2, NOOP_ACTION
 
-BASELINE_POLICIES = ("sumo", "random", "keep")
+BASELINE_POLICIES = ("sumo", "random", "keep", "accelerate")
 POLICIES = (*BASELINE_POLICIES, "untrained", "default")
 DEFAULT_POLICY_DIR = Path(__file__).resolve().parents[1] / "policies" / "qmix-150"
 """The shipped policy (``--policy default`` everywhere): QMIX trained at 150 veh/h/lane."""
@@ -81,6 +85,15 @@ class KeepPolicy:
 
     def act(self, obs: np.ndarray, mask: np.ndarray, vehicle_id: str | None) -> int:
         return NOOP_ACTION if mask[NOOP_ACTION] else _mildest_available(mask)
+
+
+class AcceleratePolicy(KeepPolicy):
+    """The available action with the highest acceleration."""
+
+    name = "accelerate"
+
+    def act(self, obs: np.ndarray, mask: np.ndarray, vehicle_id: str | None) -> int:
+        return int(max(np.flatnonzero(mask), key=lambda i: ACCELERATIONS_MPS2[i]))
 
 
 class SumoPolicy(KeepPolicy):
@@ -173,6 +186,8 @@ def make_agent_policy(
         return RandomPolicy(slot)
     if name == "keep":
         return KeepPolicy(slot)
+    if name == "accelerate":
+        return AcceleratePolicy(slot)
     if name == "untrained":
         return NetworkPolicy(
             untrained_network(network_seed), slot, epsilon, name=f"untrained-seed{network_seed}"

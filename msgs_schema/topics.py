@@ -22,9 +22,13 @@ at the junction centre.
 
 ``/cav_<i>/front_gap`` — ``sensor_msgs/Range``
     ``header``: as the odometry of the same state, ``frame_id`` = the vehicle id (as above).
-    ``range``: head-to-tail distance from the vehicle's front bumper to its leader's rear, m
-    (float32, the input of the action mask); ``+inf`` when no leader is within ``max_range``
-    (REP 117). ``min_range`` 0, ``max_range`` the lookahead (100 m), ``field_of_view`` 0,
+    ``range``: distance from the vehicle's front bumper to the obstacle ahead, m (float32, the
+    input of the action mask): its leader's rear, or, while the junction safety shield holds the
+    vehicle (:mod:`sim_bridge.shield`), its stop line if that is nearer. The bridge plays the
+    road-side unit that grants the junction; the CAV cannot tell the two apart and needs not: its
+    mask keeps it able to stop short of either. ``+inf`` when there is neither within
+    ``max_range`` (REP 117). With ``safety_shield=false`` it is the leader's rear only.
+    ``min_range`` 0, ``max_range`` the lookahead (100 m), ``field_of_view`` 0,
     ``radiation_type`` INFRARED (a stand-in for the CAV's forward range sensor).
 
 ``/cav_<i>/cmd_accel`` — ``geometry_msgs/AccelStamped``, published by the CAV node of slot ``i``

@@ -195,7 +195,7 @@ class BridgeNode(Node):
                 state = env.slot_state(slot)
                 qz, qw = yaw_quaternion(heading_from_sumo_angle(state.angle_deg))
                 reading = OdomReading(stamp, vid, state.x_m, state.y_m, qz, qw, state.speed_mps)
-                gap = state.front_gap_m
+                gap = env.obstacle_gaps_m[slot]
             self.gap_pubs[slot].publish(encode_front_gap(stamp, vid, gap, self._gap_msgs[slot]))
             self.odom_pubs[slot].publish(encode_odometry(reading, self._odom_msgs[slot]))
         # The slots' inputs go first: the CAV nodes wait for them, only the recorder (or a

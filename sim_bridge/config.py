@@ -74,8 +74,10 @@ class ScenarioConfig:
     idm_decel_mps2: float = 4.5
     """IDM comfortable deceleration b (not in the paper; SUMO's default)."""
     initial_vehicles_per_lane: int = 1
-    """Vehicles placed on every incoming lane at time 0 (random position and speed, drawn by SUMO
-    from the episode seed), so that traffic is present from the first step."""
+    """Vehicles placed on every incoming lane at time 0, at rest at a random position (drawn by SUMO
+    from the episode seed), so that traffic is present from the first step. At rest, because a
+    vehicle dropped in at speed close to the junction may be unable to stop for a crossing one:
+    no controller could avoid such a crash, and the safety shield assumes none is inherited."""
     demand_duration_s: float = 3600.0
     """How long the flows run; episodes longer than this see the road empty out."""
 
@@ -134,6 +136,13 @@ class EnvConfig:
     mask_min_gap_m: float = 5.0
     """Minimum head-to-tail distance of the action mask: closer than this to its leader, a CAV may
     only decelerate. The paper gives no value; we take the IDM minimum gap s_0."""
+    safety_shield: bool = True
+    """Junction safety shield (:mod:`sim_bridge.shield`): the road side grants the junction to
+    non-conflicting vehicles and the mask's stopping rule keeps every other one able to stop short
+    of its stop line (and of its leader). ``false``: the paper's mask alone."""
+    stop_margin_m: float = 1.0
+    """Margin of the mask's stopping rule: full braking must stop a CAV at least this far short of
+    its obstacle (leader's rear, or a held stop line). Used only with ``safety_shield``."""
     collision_gap_m: float = 0.2
     """Paper's collision criterion: head-to-tail distance to the leader below this is a collision
     ("safe relative distance at intersection", 0.2 m)."""
@@ -155,7 +164,7 @@ class EnvConfig:
         _require(
             isinstance(self.scenario, ScenarioConfig), "scenario", self.scenario, "ScenarioConfig"
         )
-        for name in ("step_length_s", "v_min_mps", "mask_min_gap_m"):
+        for name in ("step_length_s", "v_min_mps", "mask_min_gap_m", "stop_margin_m"):
             _positive(name, getattr(self, name))
         for name in ("collision_gap_m", "alpha_low_speed", "alpha_speed", "alpha_collision"):
             _non_negative(name, getattr(self, name))
@@ -170,6 +179,12 @@ class EnvConfig:
             "warmup_steps",
             self.warmup_steps,
             "must be an int >= 0",
+        )
+        _require(
+            isinstance(self.safety_shield, bool),
+            "safety_shield",
+            self.safety_shield,
+            "must be true or false",
         )
         _require(self.n_agents == 8, "n_agents", self.n_agents, "must be 8 (one per lane)")
         _require(
@@ -195,6 +210,11 @@ class EnvConfig:
             raise ValueError(f"unknown config value(s): {', '.join(unknown)}")
         scenario = ScenarioConfig(**{k: v for k, v in kwargs.items() if k in scenario_names})
         return cls(scenario=scenario, **{k: v for k, v in kwargs.items() if k in env_names})
+
+    @property
+    def mask_stop_margin_m(self) -> float | None:
+        """The mask's stopping-rule margin, ``None`` when the shield is off."""
+        return self.stop_margin_m if self.safety_shield else None
 
     def as_dict(self) -> dict[str, Any]:
         """Nested plain-dict form, for logs and JSON."""

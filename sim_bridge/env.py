@@ -27,7 +27,7 @@ from msgs_schema.observation import OBS_DIM, ObservationNormalisation
 from msgs_schema.topics import sensed_gap
 from sim_bridge.config import EnvConfig
 from sim_bridge.kinematics import next_speed
-from sim_bridge.layout import OUT_EDGES, SLOT_BY_LANE
+from sim_bridge.layout import ARM_DIRECTIONS, OUT_EDGES, SLOT_BY_LANE, SLOTS
 from sim_bridge.masks import action_masks
 from sim_bridge.metrics import EpisodeMetrics
 from sim_bridge.observe import (
@@ -38,6 +38,7 @@ from sim_bridge.observe import (
 )
 from sim_bridge.rewards import RewardWeights, team_reward
 from sim_bridge.scenario import ScenarioFiles, generate
+from sim_bridge.shield import stop_line_obstacles
 from sim_bridge.sumo_sim import (
     ANGLE,
     POSITION,
@@ -100,6 +101,11 @@ class IntersectionEnv:
         self._leaders: list[tuple[str | None, float]] = [_NO_LEADER] * self.n_agents
         self.front_gaps_m: list[float] = [math.inf] * self.n_agents
         """Head-to-tail distance of each slot vehicle to its leader (``inf``: none/empty)."""
+        self.obstacle_gaps_m: list[float] = [math.inf] * self.n_agents
+        """Distance of each slot vehicle to the obstacle its mask keeps it able to stop short of:
+        its leader, or its stop line while the shield holds it (what ``front_gap`` publishes)."""
+        self._clearing: dict[str, int] = {}
+        """Released vehicles whose rear is still inside the junction -> their origin slot."""
         self._controlled: set[str] = set()
         """Slot vehicles that have not yet reached their exit edge."""
         self._obs = np.zeros((self.n_agents, OBS_DIM), dtype=np.float32)
@@ -122,6 +128,7 @@ class IntersectionEnv:
         self.done = False
         self.holders = [None] * self.n_agents
         self._controlled = set()
+        self._clearing = {}
         self.metrics = EpisodeMetrics(self.config.step_length_s)
         # Time 0 -> first step: vehicles with depart=0 are inserted by SUMO's first step.
         for _ in range(1 + self.config.warmup_steps):
@@ -321,6 +328,7 @@ class IntersectionEnv:
             self._controlled.discard(vid)
             if vid in raw:  # reached its exit edge (the others collided and were removed)
                 crossed += 1
+                self._clearing[vid] = SLOT_BY_LANE[self._sim.departed_lane[vid]]
                 self.metrics.time_loss_s[vid] = self._sim.time_loss(vid)
                 self._sim.release_control(vid, self._policy_driven)
         return crossed
@@ -381,18 +389,55 @@ class IntersectionEnv:
             occupied[slot] = True
             speeds[slot] = speed
         self._obs = np.array(rows, dtype=np.float32)
+        self.obstacle_gaps_m = list(self.front_gaps_m)
+        if self._policy_driven and self.config.safety_shield:
+            walls = stop_line_obstacles(
+                occupied, self._stop_line_distances(), speeds, self._clearing_slots()
+            )
+            pairs = zip(self.front_gaps_m, walls, strict=True)
+            self.obstacle_gaps_m = [min(leader, line) for leader, line in pairs]
         if self._policy_driven:
             self._avail = action_masks(
                 occupied,
                 speeds,
-                [sensed_gap(gap) for gap in self.front_gaps_m],
+                [sensed_gap(gap) for gap in self.obstacle_gaps_m],
                 self.config.step_length_s,
                 self.config.scenario.speed_limit_mps,
                 self.config.mask_min_gap_m,
+                self.config.mask_stop_margin_m,
             )
         else:
             self._avail = np.zeros((self.n_agents, N_ACTIONS), dtype=np.int8)
             self._avail[:, NOOP_ACTION] = 1
+
+    def _stop_line_distances(self) -> list[float]:
+        """Front bumper to stop line of every slot vehicle along its arm (negative: inside)."""
+        entry = self.files.junction_entry_m
+        raw = self._sim.raw
+        distances = [math.inf] * self.n_agents
+        for slot, vid in enumerate(self.holders):
+            if vid is not None:
+                x, y = raw[vid][POSITION]
+                dx, dy = ARM_DIRECTIONS[SLOTS[slot].arm]
+                distances[slot] = x * dx + y * dy - entry
+        return distances
+
+    def _clearing_slots(self) -> list[int]:
+        """Origin slots of released vehicles still in the junction; forgets those that left it.
+
+        A released vehicle's front is on its exit edge; it has left the junction once its front is
+        a vehicle length (plus 0.5 m) beyond the junction's edge.
+        """
+        raw = self._sim.raw
+        clear_at = self.files.junction_entry_m + self.config.scenario.vehicle_length_m + 0.5
+        for vid in list(self._clearing):
+            if vid not in raw:
+                del self._clearing[vid]
+                continue
+            x, y = raw[vid][POSITION]
+            if max(abs(x), abs(y)) >= clear_at:
+                del self._clearing[vid]
+        return list(self._clearing.values())
 
     @property
     def occupied(self) -> list[bool]:

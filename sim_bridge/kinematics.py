@@ -1,10 +1,12 @@
 """The paper's longitudinal kinematics, as pure functions.
 
 ``x(t+1) = x(t) + v(t)*dt + a(t)*dt^2/2`` and ``v(t+1) = v(t) + a(t)*dt`` with the speed clamped to
-``[0, v_max]``. When the clamp bites, the vehicle reaches the bound part-way through the step and
-holds it for the rest, so the distance is that of the exact piecewise motion. SUMO's ballistic
-update (``step-method.ballistic``) integrates the same way, which is why the environment can hand
-SUMO the new speed and get the paper's position back; a scenario test checks that equivalence.
+``[0, v_max]``. When the clamp bites, the acceleration is clamped with it (the paper: accelerations
+are "clamped not to surpass the corresponding extremums"): the effective acceleration is the one
+that lands the speed on the bound at the end of the step, so the distance is always
+``(v(t) + v(t+1)) * dt / 2``. That is exactly SUMO's ballistic update
+(``step-method.ballistic``), which is why the environment can hand SUMO the new speed and get the
+paper's position back; a scenario test checks that equivalence.
 """
 
 from __future__ import annotations
@@ -20,13 +22,9 @@ def next_speed(speed_mps: float, accel_mps2: float, dt_s: float, v_max_mps: floa
 
 
 def step_distance(speed_mps: float, accel_mps2: float, dt_s: float, v_max_mps: float) -> float:
-    """Distance covered in one step: ``v*dt + a*dt^2/2`` until a speed bound is reached."""
-    unclamped = speed_mps + accel_mps2 * dt_s
-    if 0.0 <= unclamped <= v_max_mps or accel_mps2 == 0.0:
-        return speed_mps * dt_s + 0.5 * accel_mps2 * dt_s * dt_s
-    bound = 0.0 if unclamped < 0.0 else v_max_mps
-    t_hit = (bound - speed_mps) / accel_mps2  # in [0, dt)
-    return speed_mps * t_hit + 0.5 * accel_mps2 * t_hit * t_hit + bound * (dt_s - t_hit)
+    """Distance covered in one step: ``v*dt + a'*dt^2/2`` with ``a'`` the clamped acceleration,
+    i.e. the mean of the speeds before and after the step times ``dt``."""
+    return 0.5 * (speed_mps + next_speed(speed_mps, accel_mps2, dt_s, v_max_mps)) * dt_s
 
 
 def apply_action(

@@ -3,16 +3,29 @@
 Rule (checked in this order):
 
 1. An empty slot may only take the no-op.
-2. An action is available only if the speed after one step, ``v + a*dt``, stays inside
-   ``[0, v_max]`` (with a 1e-9 tolerance): nothing the mask admits is ever clamped.
-3. If the head-to-tail distance to the leader is below ``min_gap_m``, only decelerations remain
-   (the paper: "when the vehicle approaches the other within the minimal head-to-tail distance, it
-   must slow down with available discrete deceleration values").
+2. An acceleration is available only if the speed after one step, ``v + a*dt``, stays at most
+   ``v_max`` (with a 1e-9 tolerance). A deceleration that would take the speed below 0 is
+   available only with the stopping rule (5) on, and then only while the vehicle moves: it stops
+   the vehicle part-way through the step (the paper: accelerations "clamped not to surpass the
+   corresponding extremums"). Without rule 5, nothing the mask admits is ever clamped.
+3. If the head-to-tail distance to the obstacle ahead is below ``min_gap_m``, only decelerations
+   remain (the paper: "when the vehicle approaches the other within the minimal head-to-tail
+   distance, it must slow down with available discrete deceleration values").
 4. The no-op never leaves the speed bounds, so it is kept whenever no action survives rules 2-3
-   (a vehicle too close to its leader but already slower than ``1.5 m/s^2 * dt`` cannot brake
-   further without reversing); every mask thus has at least one available action.
+   and 5 (a vehicle too close to its leader but already at rest cannot brake further); every mask
+   thus has at least one available action.
+5. Stopping rule (``stop_margin_m`` set; the safety shield of :mod:`sim_bridge.shield`): an action
+   is available only if, after it, full braking (the table's strongest deceleration, ``b``) still
+   stops the vehicle at least ``stop_margin_m`` short of the obstacle:
+   ``gap - step_distance(v, a) - v'^2 / (2 b) >= stop_margin_m``. The strongest available
+   deceleration is always kept: under the ballistic update it leaves ``gap - v^2 / (2 b)``
+   unchanged, so a vehicle that could stop before the obstacle still can after any step the mask
+   admits. The obstacle is treated as standing still (a leader only moves forward, a stop line not
+   at all), which makes the rule safe without knowing the obstacle's speed.
 
-A missing leader is ``front_gap_m = inf``.
+The obstacle is whatever the CAV's ``front_gap`` reports: its leader's rear, or the junction's stop
+line while the shield has not granted the junction (see :mod:`msgs_schema.topics`). A missing
+obstacle is ``front_gap_m = inf``.
 """
 
 from __future__ import annotations
@@ -22,9 +35,21 @@ from collections.abc import Sequence
 import numpy as np
 
 from msgs_schema.actions import ACCELERATIONS_MPS2, NOOP_ACTION
+from sim_bridge.kinematics import next_speed, step_distance
 
 _SPEED_TOLERANCE = 1e-9
 _NOOP_ONLY = [1 if i == NOOP_ACTION else 0 for i in range(len(ACCELERATIONS_MPS2))]
+MAX_BRAKE_MPS2 = -min(ACCELERATIONS_MPS2)
+"""``b`` of the stopping rule: the strongest deceleration of the action table (m/s^2)."""
+_BRAKING_ORDER = sorted(
+    (i for i, a in enumerate(ACCELERATIONS_MPS2) if a < 0.0), key=lambda i: ACCELERATIONS_MPS2[i]
+)
+"""Deceleration indices, strongest first."""
+
+
+def stopping_slack_m(gap_m: float, speed_mps: float, brake_mps2: float = MAX_BRAKE_MPS2) -> float:
+    """How far short of an obstacle ``gap_m`` ahead full braking stops the vehicle (m)."""
+    return gap_m - speed_mps * speed_mps / (2.0 * brake_mps2)
 
 
 def action_masks(
@@ -34,13 +59,16 @@ def action_masks(
     dt_s: float,
     v_max_mps: float,
     min_gap_m: float,
+    stop_margin_m: float | None = None,
 ) -> np.ndarray:
     """Availability of the 7 actions for a batch of agents.
 
     Args:
         occupied: length ``n``, whether each slot holds a vehicle.
         speeds_mps: length ``n``, current speeds (ignored for empty slots).
-        front_gaps_m: length ``n``, head-to-tail distance to the leader (``inf``: none).
+        front_gaps_m: length ``n``, head-to-tail distance to the obstacle ahead (``inf``: none).
+        stop_margin_m: the stopping rule's margin (rule 5); ``None`` turns rules 5 and the
+            clamped decelerations of rule 2 off (the paper's mask alone).
 
     Returns:
         shape ``(n, N_ACTIONS)``, int8, 1 where the action is available.
@@ -49,6 +77,7 @@ def action_masks(
     overhead, and it runs on every environment step.
     """
     low, high = -_SPEED_TOLERANCE, v_max_mps + _SPEED_TOLERANCE
+    shielded = stop_margin_m is not None
     rows = []
     for present, speed, gap in zip(occupied, speeds_mps, front_gaps_m, strict=True):
         if not present:
@@ -57,10 +86,23 @@ def action_masks(
         if speed != speed or gap != gap:  # NaN
             raise ValueError(f"mask inputs must not be NaN (speed={speed}, gap={gap})")
         too_close = gap < min_gap_m
-        row = [
-            1 if low <= speed + accel * dt_s <= high and (accel < 0.0 or not too_close) else 0
-            for accel in ACCELERATIONS_MPS2
-        ]
+        row = []
+        for accel in ACCELERATIONS_MPS2:
+            after = speed + accel * dt_s
+            if accel < 0.0:
+                ok = low <= after or (shielded and speed > 0.0)
+            else:
+                ok = after <= high and not too_close
+            row.append(1 if ok else 0)
+        if shielded and gap != float("inf"):
+            strongest = next((i for i in _BRAKING_ORDER if row[i]), None)
+            for i, accel in enumerate(ACCELERATIONS_MPS2):
+                if not row[i] or i == strongest:
+                    continue
+                v_next = next_speed(speed, accel, dt_s, v_max_mps)
+                slack = stopping_slack_m(gap - step_distance(speed, accel, dt_s, v_max_mps), v_next)
+                if slack < stop_margin_m:
+                    row[i] = 0
         rows.append(row if 1 in row else _NOOP_ONLY)
     return np.array(rows, dtype=np.int8).reshape(len(rows), len(ACCELERATIONS_MPS2))
 
@@ -72,6 +114,7 @@ def action_mask(
     dt_s: float,
     v_max_mps: float,
     min_gap_m: float,
+    stop_margin_m: float | None = None,
 ) -> np.ndarray:
     """Availability of the 7 actions for one agent, shape ``(N_ACTIONS,)``, int8."""
     return action_masks(
@@ -81,4 +124,5 @@ def action_mask(
         dt_s,
         v_max_mps,
         min_gap_m,
+        stop_margin_m,
     )[0]

@@ -29,7 +29,7 @@ SUMOCFG_NAME = "intersection.sumocfg"
 NET_NAME = "intersection.net.xml"
 ROUTES_NAME = "intersection.rou.xml"
 VTYPES_NAME = "intersection.vtypes.xml"
-GENERATOR_VERSION = 2
+GENERATOR_VERSION = 3
 """Bumped whenever the generated files change, so stale cached scenarios are never reused."""
 HDV_TYPE = "hdv"
 CAV_TYPE = "cav"
@@ -211,7 +211,7 @@ def _demand(cfg: ScenarioConfig, folder: Path) -> None:
                 depart="0",
                 departLane=str(slot.lane_index),
                 departPos="random",
-                departSpeed="random",
+                departSpeed="0",
                 to=slot.out_edge,
                 **{"from": slot.in_edge},
             )

@@ -16,6 +16,7 @@ from msgs_schema.observation import OBS_DIM, OBS_FIELDS
 from sim_bridge import make_env
 from sim_bridge.kinematics import apply_action
 from sim_bridge.layout import SLOTS
+from sim_bridge.sumo_sim import ROAD
 
 pytestmark = pytest.mark.sumo
 IDX = {name: i for i, name in enumerate(OBS_FIELDS)}
@@ -80,9 +81,10 @@ def test_slots_observations_and_masks(make_pymarl_env) -> None:
             heading = np.array([o[IDX["heading_cos"]], o[IDX["heading_sin"]]])
             assert heading @ toward_centre > 0.99
     # With no demand the road empties: every slot becomes empty and shows the empty encoding.
-    keep = TeamPolicy.build("keep")
+    # (The time-0 vehicles start at rest: ``accelerate`` gets them moving.)
+    drive = TeamPolicy.build("accelerate")
     for _ in range(200):
-        _, _, info = env.step(keep.act(env.get_obs(), env.get_avail_actions(), env.holders))
+        _, _, info = env.step(drive.act(env.get_obs(), env.get_avail_actions(), env.holders))
         if info["truncated"]:
             break
     empty = [s for s, v in enumerate(env.holders) if v is None]
@@ -95,7 +97,7 @@ def test_slots_observations_and_masks(make_pymarl_env) -> None:
 def test_slot_passes_to_the_vehicle_behind(make_pymarl_env) -> None:
     env = make_pymarl_env(density=0.0, initial_vehicles_per_lane=2)
     env.reset(seed=0)
-    keep = TeamPolicy.build("keep")
+    keep = TeamPolicy.build("accelerate")
     seen: list[set[str]] = [set() for _ in range(8)]
     for _ in range(200):
         for slot, vid in enumerate(env.holders):
@@ -160,14 +162,16 @@ def test_bad_actions_raise_and_never_reach_sumo(make_pymarl_env) -> None:
 
 
 def test_forced_crossing_conflict_is_a_junction_collision(make_pymarl_env, tmp_path) -> None:
-    """Two CAVs on crossing through paths, placed at the same distance from their conflict point
-    at the same speed, meet in the junction: SUMO detects it, both are penalised, removed and
-    counted once.
+    """Without the safety shield, two CAVs on crossing through paths, placed at the same distance
+    from their conflict point at the same speed, meet in the junction: SUMO detects it, both are
+    penalised, removed and counted once.
 
     Southbound lane 0 runs at x = -4.8 and eastbound lane 0 at y = -4.8; the junction edge is at
     +-10.4, so the conflict point is 15.2 m into the junction for ``a`` and 5.6 m for ``b``.
     """
-    env = make_pymarl_env(density=0.0, initial_vehicles_per_lane=0, sumo_output_dir=tmp_path)
+    env = make_pymarl_env(
+        density=0.0, initial_vehicles_per_lane=0, safety_shield=False, sumo_output_dir=tmp_path
+    )
     env.reset(seed=0)
     assert env.holders == [None] * 8
     env.sumo.add_vehicle("a", ("n_in", "s_out"), lane=0, pos_m=70.0, speed_mps=10.0)
@@ -193,9 +197,10 @@ def test_forced_crossing_conflict_is_a_junction_collision(make_pymarl_env, tmp_p
 
 
 def test_forced_rear_end_is_a_collision(make_pymarl_env) -> None:
-    """A CAV keeping 12 m/s towards a vehicle stalled at the junction exit hits it: the mask
-    forces braking only within 5 m, too late, and the paper's 0.2 m criterion (or SUMO) fires."""
-    env = make_pymarl_env(density=0.0, initial_vehicles_per_lane=0)
+    """Without the safety shield, a CAV keeping 12 m/s towards a vehicle stalled at the junction
+    exit hits it: the paper's mask forces braking only within 5 m, too late, and the paper's
+    0.2 m criterion (or SUMO) fires."""
+    env = make_pymarl_env(density=0.0, initial_vehicles_per_lane=0, safety_shield=False)
     env.reset(seed=0)
     env.sumo.add_vehicle("cav", ("n_in", "s_out"), lane=0, pos_m=80.0, speed_mps=12.0)
     env.sumo.add_vehicle("stalled", ("s_out",), lane=0, pos_m=5.3, speed_mps=0.0)
@@ -210,6 +215,69 @@ def test_forced_rear_end_is_a_collision(make_pymarl_env) -> None:
     assert info["collisions"] == 1 and info["collided_slots"] == [0]
     assert env.metrics.collided_vehicles == {"cav", "stalled"}
     assert "cav" not in env.vehicle_ids and "stalled" not in env.vehicle_ids
+
+
+@pytest.mark.parametrize("policy", ["accelerate", "random"])
+def test_shield_resolves_the_forced_crossing(make_pymarl_env, policy) -> None:
+    """The same crossing as above with the shield on: ``a`` (the more urgent) is granted the
+    junction, ``b`` gets its stop line as obstacle and its mask keeps it able to stop short of it
+    until ``a`` has left the junction; nobody collides and both cross, ``a`` first."""
+    env = make_pymarl_env(density=0.0, initial_vehicles_per_lane=0, episode_steps=400)
+    env.reset(seed=0)
+    env.sumo.add_vehicle("a", ("n_in", "s_out"), lane=0, pos_m=70.0, speed_mps=10.0)
+    env.sumo.add_vehicle("b", ("w_in", "e_out"), lane=0, pos_m=70.0 - 9.6, speed_mps=10.0)
+    env.step([NOOP_ACTION] * 8)
+    team = TeamPolicy.build(policy)
+    team.reset(0)
+    entered: dict[str, int] = {}
+    held_b = False
+    for step in range(399):
+        gaps = env.obstacle_gaps_m
+        if env.holders[2] == "b" and gaps[2] < math.inf:
+            held_b = True
+            to_line = env.files.in_lane_length_m - env.slot_state(2).lane_pos_m
+            assert gaps[2] == pytest.approx(to_line)
+        for vid in ("a", "b"):
+            if vid in env.sumo.raw and env.sumo.raw[vid][ROAD].startswith(":"):
+                entered.setdefault(vid, step)
+        _, _, info = env.step(team.act(env.get_obs(), env.get_avail_actions(), env.holders))
+        assert info["collisions"] == 0
+        if env.holders[0] is None and env.holders[2] is None:
+            break
+    assert held_b, "b must have been held at its stop line while a was granted"
+    assert entered["a"] < entered["b"]
+    assert env.metrics.collisions == 0 and env.holders[0] is None and env.holders[2] is None
+
+
+def test_shield_stops_short_of_a_stalled_vehicle(make_pymarl_env) -> None:
+    """The forced rear-end above with the shield on: the stopping rule brakes in time and the CAV
+    comes to rest at least the margin short of the stalled vehicle."""
+    env = make_pymarl_env(density=0.0, initial_vehicles_per_lane=0)
+    env.reset(seed=0)
+    env.sumo.add_vehicle("cav", ("n_in", "s_out"), lane=0, pos_m=80.0, speed_mps=12.0)
+    env.sumo.add_vehicle("stalled", ("s_out",), lane=0, pos_m=5.3, speed_mps=0.0)
+    env.step([NOOP_ACTION] * 8)
+    env.sumo.hold_speed("stalled", 0.0)
+    team = TeamPolicy.build("accelerate")
+    for _ in range(150):
+        _, _, info = env.step(team.act(env.get_obs(), env.get_avail_actions(), env.holders))
+        assert info["collisions"] == 0
+    state = env.slot_state(0)
+    assert state.speed_mps == 0.0
+    assert env.config.stop_margin_m - 1e-6 <= state.front_gap_m < env.config.mask_min_gap_m
+
+
+def test_shielded_random_traffic_is_collision_free(make_pymarl_env) -> None:
+    """Random (masked) actions at the default demand: the shield alone keeps the junction free of
+    collisions, where the same actions without it crash."""
+    totals = {}
+    for shield in (True, False):
+        env = make_pymarl_env(safety_shield=shield)
+        team = TeamPolicy.build("random")
+        episodes = [run_episode(env, team, seed)[2] for seed in range(5000, 5008)]
+        totals[shield] = sum(episode["collisions"] for episode in episodes)
+        env.close()
+    assert totals[True] == 0 and totals[False] > 0, totals
 
 
 def test_fuel_is_ml_per_second_and_plausible(make_pymarl_env) -> None:

@@ -25,15 +25,13 @@ def test_unclamped_step_is_the_papers_formula() -> None:
     assert speed == pytest.approx(10.35)
 
 
-def test_speed_is_clamped_and_distance_follows_the_piecewise_motion() -> None:
-    # 14.9 m/s + 3.5 m/s^2 hits 15 m/s after 1/35 s, then cruises.
-    t_hit = 0.1 / 3.5
-    expected = 14.9 * t_hit + 0.5 * 3.5 * t_hit**2 + 15.0 * (0.1 - t_hit)
-    assert step_distance(14.9, 3.5, DT, VMAX) == pytest.approx(expected)
+def test_clamped_speed_clamps_the_acceleration_too() -> None:
+    # 14.9 m/s + 3.5 m/s^2 would pass 15 m/s: the effective acceleration is 1 m/s^2.
     assert next_speed(14.9, 3.5, DT, VMAX) == 15.0
-    # Braking to a stop: 0.1 m/s at -3.5 m/s^2 stops after 1/35 s and stays.
+    assert step_distance(14.9, 3.5, DT, VMAX) == pytest.approx(14.9 * 0.1 + 0.5 * 1.0 * 0.01)
+    # Braking to rest: 0.1 m/s at -3.5 m/s^2 lands on 0, effective deceleration -1 m/s^2.
     assert next_speed(0.1, -3.5, DT, VMAX) == 0.0
-    assert step_distance(0.1, -3.5, DT, VMAX) == pytest.approx(0.1**2 / (2 * 3.5))
+    assert step_distance(0.1, -3.5, DT, VMAX) == pytest.approx(0.1 * 0.1 / 2)
 
 
 @given(st.floats(0.0, 15.0), st.sampled_from(range(N_ACTIONS)))

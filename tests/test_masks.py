@@ -71,3 +71,13 @@ def test_batch_equals_single() -> None:
     for i in range(4):
         single = action_mask(occupied[i], speeds[i], gaps[i], DT, VMAX, MIN_GAP)
         assert batch[i].tolist() == single.tolist()
+
+
+def test_without_the_stopping_rule_the_mask_is_the_papers() -> None:
+    """``stop_margin_m=None`` (safety shield off) leaves rules 1-4 exactly as above."""
+    for speed in (0.0, 0.2, 7.0, 14.9):
+        for gap in (1.0, 4.9, 10.0, math.inf):
+            assert (
+                action_mask(True, speed, gap, DT, VMAX, MIN_GAP, None).tolist()
+                == mask(speed, gap)
+            )

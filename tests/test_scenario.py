@@ -61,7 +61,12 @@ def test_demand_and_driver_model(files) -> None:
             "period"
         ).startswith("exp(0.041666")
         assert flow.get("departSpeed") == "random"
-    assert len([v for v in root.iter("vehicle") if v.get("depart") in ("0", "0.00")]) == 8
+    initial = [v for v in root.iter("vehicle") if v.get("depart") in ("0", "0.00")]
+    assert len(initial) == 8
+    # The time-0 vehicles start at rest (at random positions), so none is dropped in unable to
+    # stop before the junction.
+    assert all(float(v.get("departSpeed")) == 0.0 and v.get("departPos") == "random"
+               for v in initial)
 
 
 def test_density_is_configurable(tmp_path) -> None:

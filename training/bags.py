@@ -46,6 +46,7 @@ def read_bag_episodes(
     norm: ObservationNormalisation | None = None,
     step_length_s: float = 0.1,
     mask_min_gap_m: float = 5.0,
+    stop_margin_m: float | None = 1.0,
     n_slots: int = topics.N_SLOTS,
 ) -> list[Episode]:
     """Every complete episode of one bag, in order (a trailing incomplete one is dropped)."""
@@ -94,7 +95,7 @@ def read_bag_episodes(
                 if occupied else EMPTY_OBSERVATION
             )
             avail.append(action_mask(occupied, reading.speed_mps, gap, step_length_s,
-                                     norm.speed_scale_mps, mask_min_gap_m))
+                                     norm.speed_scale_mps, mask_min_gap_m, stop_margin_m))
         if status.step == 0:
             current = []
         current.append((status, np.asarray(obs, dtype=np.float32), np.stack(avail)))

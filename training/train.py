@@ -358,6 +358,7 @@ def train_bags(run: Run) -> None:
     episodes: list[Episode] = read_bag_dir(
         Path(cfg.bags), strict=cfg.strict, junction_entry_m=files.junction_entry_m,
         norm=_normalisation(run.env_config), mask_min_gap_m=run.env_config.mask_min_gap_m,
+        stop_margin_m=run.env_config.mask_stop_margin_m,
     )
     if not episodes:
         raise BagError(f"no readable episode under {cfg.bags}")
