@@ -109,7 +109,7 @@ class CavNode(Node):
             obs = np.asarray(
                 vehicle_observation(
                     self.slot, reading.x_m, reading.y_m, reading.speed_mps,
-                    reading.qz, reading.qw, self.entry_m, self.norm,
+                    reading.qz, reading.qw, self.entry_m, self.norm, gap,
                 ),
                 dtype=np.float32,
             )

@@ -3,8 +3,9 @@
 The paper's text gives the observation as ``[x_i, y_i, v_i]`` (own position in a frame centred on
 the junction and own speed) and its RL table gives 10 entries per agent and 80 for the state. We
 keep the text's three values first and fill the other seven with quantities the vehicle knows about
-*itself* only (its route and where it is on it), so that no human-driven vehicle is observed and
-the state is the concatenation of 8 x 10 = 80 values, as in the table:
+*itself* only (its route, where it is on it, and what its own forward range reading says), so
+that no human-driven vehicle is observed and the state is the concatenation of 8 x 10 = 80
+values, as in the table:
 
 ====  ==================  ==========================================================  =========
 idx   name                meaning                                                     range
@@ -17,14 +18,19 @@ idx   name                meaning                                               
 5     ``dist_to_entry``   distance along the lane to the junction entry / arm length   [0, 1]
 6     ``in_junction``     1 while the vehicle is inside the junction area             {0, 1}
 7     ``route_through``   1 if the vehicle's route goes straight on                   {0, 1}
-8     ``route_left``      1 if the vehicle's route turns left                         {0, 1}
+8     ``obstacle_gap``    ``front_gap`` / arm length, capped at 1 (1: nothing ahead)   [0, 1]
 9     ``occupied``        1 if the slot holds a vehicle; 0 for an empty slot          {0, 1}
 ====  ==================  ==========================================================  =========
 
 An empty slot's observation is all zeros (so ``occupied`` is the only way to tell it from a
 vehicle parked at the centre). Heading and route are not recoverable from ``x, y`` alone near the
 junction, and ``dist_to_entry``/``in_junction`` tell the agent when it is in the conflict area,
-which is what the collision term of the reward depends on.
+which is what the collision term of the reward depends on. ``obstacle_gap`` is the CAV's own
+range reading, the same value its mask reads (:mod:`msgs_schema.topics`, ``front_gap``): the
+distance to its leader or, while the safety shield holds it, to its stop line. Without it the
+network cannot tell a held approach from a free one, which the mask alone then has to enforce by
+braking. (The route's left-turn flag it replaces was redundant: it is ``occupied -
+route_through``, and the agent id fixes the movement anyway.)
 """
 
 from __future__ import annotations
@@ -40,7 +46,7 @@ OBS_FIELDS: tuple[str, ...] = (
     "dist_to_entry",
     "in_junction",
     "route_through",
-    "route_left",
+    "obstacle_gap",
     "occupied",
 )
 OBS_DIM: int = len(OBS_FIELDS)
@@ -51,7 +57,8 @@ class ObservationNormalisation:
     """Scales that turn physical values into observation entries.
 
     Attributes:
-        position_scale_m: divisor of x, y and the distance to the junction entry (the arm length).
+        position_scale_m: divisor of x, y, the distance to the junction entry and the obstacle gap
+            (the arm length).
         speed_scale_mps: divisor of the speed (the speed limit).
     """
 

@@ -373,22 +373,9 @@ class IntersectionEnv:
     def _observe(self) -> None:
         norm = self.normalisation
         entry = self.files.junction_entry_m
-        rows = []
-        occupied = [False] * self.n_agents
-        speeds = [0.0] * self.n_agents
         raw = self._sim.raw
-        for slot, vid in enumerate(self.holders):
-            if vid is None:
-                rows.append(EMPTY_OBSERVATION)
-                continue
-            r = raw[vid]
-            x, y = r[POSITION]
-            speed = r[SPEED]
-            qz, qw = yaw_quaternion(heading_from_sumo_angle(r[ANGLE]))
-            rows.append(vehicle_observation(slot, x, y, speed, qz, qw, entry, norm))
-            occupied[slot] = True
-            speeds[slot] = speed
-        self._obs = np.array(rows, dtype=np.float32)
+        occupied = [vid is not None for vid in self.holders]
+        speeds = [raw[vid][SPEED] if vid is not None else 0.0 for vid in self.holders]
         self.obstacle_gaps_m = list(self.front_gaps_m)
         if self._policy_driven and self.config.safety_shield:
             walls = stop_line_obstacles(
@@ -396,11 +383,24 @@ class IntersectionEnv:
             )
             pairs = zip(self.front_gaps_m, walls, strict=True)
             self.obstacle_gaps_m = [min(leader, line) for leader, line in pairs]
+        sensed = [sensed_gap(gap) for gap in self.obstacle_gaps_m]
+        rows = []
+        for slot, vid in enumerate(self.holders):
+            if vid is None:
+                rows.append(EMPTY_OBSERVATION)
+                continue
+            r = raw[vid]
+            x, y = r[POSITION]
+            qz, qw = yaw_quaternion(heading_from_sumo_angle(r[ANGLE]))
+            rows.append(
+                vehicle_observation(slot, x, y, speeds[slot], qz, qw, entry, norm, sensed[slot])
+            )
+        self._obs = np.array(rows, dtype=np.float32)
         if self._policy_driven:
             self._avail = action_masks(
                 occupied,
                 speeds,
-                [sensed_gap(gap) for gap in self.obstacle_gaps_m],
+                sensed,
                 self.config.step_length_s,
                 self.config.scenario.speed_limit_mps,
                 self.config.mask_min_gap_m,

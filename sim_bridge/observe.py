@@ -7,7 +7,8 @@ the two compute bit-identical observations from the same inputs:
 - heading as the ``(z, w)`` components of the yaw quaternion (what ``nav_msgs/Odometry`` carries):
   the environment turns SUMO's angle into them with :func:`yaw_quaternion`, and the observation's
   cos/sin come from them with :func:`heading_unit`, exactly, on both sides;
-- the slot (which fixes the arm and the movement) and the junction entry offset of the scenario.
+- the slot (which fixes the arm and the movement) and the junction entry offset of the scenario;
+- the forward range reading (``front_gap``, float32 as the message carries it), the mask's input.
 
 The distance to the junction entry and the in-junction flag follow from the position: along the
 arm's axis the approach lane ends ``junction_entry_m`` from the centre (10.4 m here, read from the
@@ -51,8 +52,11 @@ def vehicle_observation(
     qw: float,
     junction_entry_m: float,
     norm: ObservationNormalisation,
+    obstacle_gap_m: float,
 ) -> tuple[float, ...]:
-    """The 10 observation entries of a slot vehicle (layout: :mod:`msgs_schema.observation`)."""
+    """The 10 observation entries of a slot vehicle (layout: :mod:`msgs_schema.observation`).
+
+    ``obstacle_gap_m`` is the sensed (float32) ``front_gap``, ``inf`` for nothing ahead."""
     info = SLOTS[slot]
     dx, dy = ARM_DIRECTIONS[info.arm]
     axial = x_m * dx + y_m * dy  # distance from the centre along the arm's axis
@@ -67,6 +71,6 @@ def vehicle_observation(
         (axial - junction_entry_m) / norm.position_scale_m if on_approach else 0.0,
         0.0 if on_approach else 1.0,
         1.0 if info.movement == "through" else 0.0,
-        1.0 if info.movement == "left" else 0.0,
+        min(obstacle_gap_m, norm.position_scale_m) / norm.position_scale_m,
         1.0,
     )

@@ -71,8 +71,10 @@ def test_slots_observations_and_masks(make_pymarl_env) -> None:
         assert o[IDX["y"]] == pytest.approx(vehicle.y_m / 100, abs=1e-6)
         assert o[IDX["speed"]] == pytest.approx(vehicle.speed_mps / 15, abs=1e-6)
         assert o[IDX["occupied"]] == 1.0
-        assert o[IDX["route_through"]] + o[IDX["route_left"]] == 1.0
-        assert o[IDX["route_left"]] == (SLOTS[slot].movement == "left")
+        assert o[IDX["route_through"]] == (SLOTS[slot].movement == "through")
+        gap = min(env.obstacle_gaps_m[slot], 100.0) / 100.0
+        assert o[IDX["obstacle_gap"]] == pytest.approx(gap, abs=1e-6)
+        assert 0.0 <= o[IDX["obstacle_gap"]] <= 1.0
         if vehicle.road_id == SLOTS[slot].in_edge:
             assert o[IDX["dist_to_entry"]] == pytest.approx(1 - vehicle.lane_pos_m / 100, abs=1e-6)
             # On the approach the heading points from the arm towards the centre.

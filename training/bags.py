@@ -91,7 +91,7 @@ def read_bag_episodes(
             occupied = reading.vehicle_id is not None
             obs.append(
                 vehicle_observation(slot, reading.x_m, reading.y_m, reading.speed_mps,
-                                    reading.qz, reading.qw, junction_entry_m, norm)
+                                    reading.qz, reading.qw, junction_entry_m, norm, gap)
                 if occupied else EMPTY_OBSERVATION
             )
             avail.append(action_mask(occupied, reading.speed_mps, gap, step_length_s,
