@@ -18,8 +18,8 @@ Policies:
   deceleration (the mask forbids the no-op only near an obstacle: too close to the leader, or
   where the stopping rule of the safety shield bites);
 - ``accelerate``: the strongest available acceleration (else the no-op, else the mildest
-  deceleration): the greedy rule "as fast as the mask allows", a floor for what a learnt policy
-  adds under the safety shield;
+  deceleration): the greedy rule "as fast as the mask allows", a hand-written reference for what
+  a policy can gain under the safety shield;
 - ``untrained``: the QMIX agent network with seeded, untrained weights, greedy (or epsilon-greedy)
   over available actions;
 - a checkpoint folder (:mod:`cav_nodes.checkpoint`): the trained agent network, the same way.

@@ -109,3 +109,12 @@ def test_unknown_policy_and_bad_epsilon() -> None:
         make_agent_policy("untrained", 0, epsilon=1.5)
     team = TeamPolicy.build("keep")
     assert team.act([np.zeros(10)] * 8, [ALL] * 8, [None] * 8) == [NOOP_ACTION] * 8
+
+
+def test_accelerate_takes_the_strongest_available_acceleration() -> None:
+    policy = TeamPolicy.build("accelerate").agents[0]
+    obs = np.zeros(10, np.float32)
+    assert policy.act(obs, np.ones(7, np.int8), "v/0") == 2  # +3.5
+    assert policy.act(obs, np.array([1, 1, 0, 1, 1, 1, 1], np.int8), "v/0") == 1  # +2.5
+    assert policy.act(obs, np.array([0, 0, 0, 0, 1, 1, 1], np.int8), "v/0") == 4  # -1.5
+    assert policy.act(obs, np.array([0, 0, 0, 1, 0, 0, 0], np.int8), "v/0") == 3
