@@ -78,6 +78,13 @@ def action_masks(
     """
     low, high = -_SPEED_TOLERANCE, v_max_mps + _SPEED_TOLERANCE
     shielded = stop_margin_m is not None
+    # Beyond this gap no action can break rule 5 (a step covers at most v_max*dt and ends at most
+    # at v_max), so the per-action check is skipped: most obstacles are that far.
+    always_safe_gap = (
+        v_max_mps * dt_s + v_max_mps * v_max_mps / (2.0 * MAX_BRAKE_MPS2) + stop_margin_m
+        if stop_margin_m is not None
+        else 0.0
+    )
     rows = []
     for present, speed, gap in zip(occupied, speeds_mps, front_gaps_m, strict=True):
         if not present:
@@ -94,7 +101,7 @@ def action_masks(
             else:
                 ok = after <= high and not too_close
             row.append(1 if ok else 0)
-        if shielded and gap != float("inf"):
+        if shielded and gap < always_safe_gap:
             strongest = next((i for i in _BRAKING_ORDER if row[i]), None)
             for i, accel in enumerate(ACCELERATIONS_MPS2):
                 if not row[i] or i == strongest:
