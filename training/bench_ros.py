@@ -3,7 +3,8 @@
 - baseline: ``cav_nodes.echo_bench``: one publisher and 8 echo processes exchanging, per round,
   the stack's per-state message set (clock, step status, odometry + range per slot, one command
   back per slot), nothing else;
-- stack: ``cav-launch`` in lockstep with the ``keep`` policy and 8 CAV processes (no recorder);
+- stack: ``cav-launch`` in lockstep with the ``accelerate`` policy (traffic flows: the time-0
+  vehicles start at rest, which ``keep`` would leave standing) and 8 CAV processes (no recorder);
   its bridge times every step (commands in, SUMO step, publishing) and every decision round trip
   (state published -> all commands in);
 - real time: ``cav-launch --mode realtime`` for ``--realtime-steps`` steps at 10 Hz, counting
@@ -65,7 +66,7 @@ def run_stack(
     run_dir = workdir / f"stack_{mode}_{domain}"
     subprocess.run(
         [sys.executable, "-m", "cav_nodes.launch", "--episodes", str(episodes), "--seed", "0",
-         "--policy", "keep", "--mode", mode, "--run-dir", str(run_dir),
+         "--policy", "accelerate", "--mode", mode, "--run-dir", str(run_dir),
          "--domain-id", str(domain), *extra],
         env=_env(domain), check=True, timeout=1800, stdout=subprocess.DEVNULL,
     )
