@@ -27,12 +27,13 @@ from msgs_schema.observation import OBS_DIM, ObservationNormalisation
 from msgs_schema.topics import sensed_gap
 from sim_bridge.config import EnvConfig
 from sim_bridge.kinematics import next_speed
-from sim_bridge.layout import ARM_DIRECTIONS, OUT_EDGES, SLOT_BY_LANE, SLOTS
+from sim_bridge.layout import OUT_EDGES, SLOT_BY_LANE
 from sim_bridge.masks import action_masks
 from sim_bridge.metrics import EpisodeMetrics
 from sim_bridge.observe import (
     EMPTY_OBSERVATION,
     heading_from_sumo_angle,
+    stop_line_distance_m,
     vehicle_observation,
     yaw_quaternion,
 )
@@ -414,13 +415,10 @@ class IntersectionEnv:
         """Front bumper to stop line of every slot vehicle along its arm (negative: inside)."""
         entry = self.files.junction_entry_m
         raw = self._sim.raw
-        distances = [math.inf] * self.n_agents
-        for slot, vid in enumerate(self.holders):
-            if vid is not None:
-                x, y = raw[vid][POSITION]
-                dx, dy = ARM_DIRECTIONS[SLOTS[slot].arm]
-                distances[slot] = x * dx + y * dy - entry
-        return distances
+        return [
+            stop_line_distance_m(slot, *raw[vid][POSITION], entry) if vid is not None else math.inf
+            for slot, vid in enumerate(self.holders)
+        ]
 
     def _clearing_slots(self) -> list[int]:
         """Origin slots of released vehicles still in the junction; forgets those that left it.

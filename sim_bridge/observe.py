@@ -43,6 +43,13 @@ def heading_unit(qz: float, qw: float) -> tuple[float, float]:
     return qw * qw - qz * qz, 2.0 * qw * qz
 
 
+def stop_line_distance_m(slot: int, x_m: float, y_m: float, junction_entry_m: float) -> float:
+    """Front bumper to the end of the slot's approach lane, along the arm's axis (m); negative once
+    the front is inside the junction."""
+    dx, dy = ARM_DIRECTIONS[SLOTS[slot].arm]
+    return x_m * dx + y_m * dy - junction_entry_m
+
+
 def vehicle_observation(
     slot: int,
     x_m: float,
@@ -58,9 +65,8 @@ def vehicle_observation(
 
     ``obstacle_gap_m`` is the sensed (float32) ``front_gap``, ``inf`` for nothing ahead."""
     info = SLOTS[slot]
-    dx, dy = ARM_DIRECTIONS[info.arm]
-    axial = x_m * dx + y_m * dy  # distance from the centre along the arm's axis
-    on_approach = axial >= junction_entry_m
+    to_stop_line = stop_line_distance_m(slot, x_m, y_m, junction_entry_m)
+    on_approach = to_stop_line >= 0.0
     cos_h, sin_h = heading_unit(qz, qw)
     return (
         x_m / norm.position_scale_m,
@@ -68,7 +74,7 @@ def vehicle_observation(
         speed_mps / norm.speed_scale_mps,
         cos_h,
         sin_h,
-        (axial - junction_entry_m) / norm.position_scale_m if on_approach else 0.0,
+        to_stop_line / norm.position_scale_m if on_approach else 0.0,
         0.0 if on_approach else 1.0,
         1.0 if info.movement == "through" else 0.0,
         min(obstacle_gap_m, norm.position_scale_m) / norm.position_scale_m,
