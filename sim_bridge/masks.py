@@ -5,9 +5,10 @@ Rule (checked in this order):
 1. An empty slot may only take the no-op.
 2. An acceleration is available only if the speed after one step, ``v + a*dt``, stays at most
    ``v_max`` (with a 1e-9 tolerance). A deceleration that would take the speed below 0 is
-   available only with the stopping rule (5) on, and then only while the vehicle moves: it stops
-   the vehicle part-way through the step (the paper: accelerations "clamped not to surpass the
-   corresponding extremums"). Without rule 5, nothing the mask admits is ever clamped.
+   available only with the stopping rule (5) on, and then only while the vehicle moves: the
+   acceleration is clamped with the speed and the vehicle comes to rest at the end of the step
+   (the paper: accelerations "clamped not to surpass the corresponding extremums"; see
+   :mod:`sim_bridge.kinematics`). Without rule 5, nothing the mask admits is ever clamped.
 3. If the head-to-tail distance to the obstacle ahead is below ``min_gap_m``, only decelerations
    remain (the paper: "when the vehicle approaches the other within the minimal head-to-tail
    distance, it must slow down with available discrete deceleration values").
@@ -17,11 +18,13 @@ Rule (checked in this order):
 5. Stopping rule (``stop_margin_m`` set; the safety shield of :mod:`sim_bridge.shield`): an action
    is available only if, after it, full braking (the table's strongest deceleration, ``b``) still
    stops the vehicle at least ``stop_margin_m`` short of the obstacle:
-   ``gap - step_distance(v, a) - v'^2 / (2 b) >= stop_margin_m``. The strongest available
-   deceleration is always kept: under the ballistic update it leaves ``gap - v^2 / (2 b)``
-   unchanged, so a vehicle that could stop before the obstacle still can after any step the mask
-   admits. The obstacle is treated as standing still (a leader only moves forward, a stop line not
-   at all), which makes the rule safe without knowing the obstacle's speed.
+   ``gap - step_distance(v, a) - v'^2 / (2 b) >= stop_margin_m``. Full braking is always kept
+   while the vehicle moves (with rule 2 it is then always available): under the ballistic update
+   it leaves ``gap - v^2 / (2 b)`` unchanged while ``v >= b*dt``, and lowers it by at most
+   ``b*dt^2/8`` (4.4 mm) on the step that brings the vehicle to rest, so a vehicle that could stop
+   before the obstacle still can after any step the mask admits. The obstacle is treated as
+   standing still (a leader only moves forward, a stop line not at all), which makes the rule
+   safe without knowing the obstacle's speed.
 
 The obstacle is whatever the CAV's ``front_gap`` reports: its leader's rear, or the junction's stop
 line while the shield has not granted the junction (see :mod:`msgs_schema.topics`). A missing
@@ -41,10 +44,8 @@ _SPEED_TOLERANCE = 1e-9
 _NOOP_ONLY = [1 if i == NOOP_ACTION else 0 for i in range(len(ACCELERATIONS_MPS2))]
 MAX_BRAKE_MPS2 = -min(ACCELERATIONS_MPS2)
 """``b`` of the stopping rule: the strongest deceleration of the action table (m/s^2)."""
-_BRAKING_ORDER = sorted(
-    (i for i, a in enumerate(ACCELERATIONS_MPS2) if a < 0.0), key=lambda i: ACCELERATIONS_MPS2[i]
-)
-"""Deceleration indices, strongest first."""
+_FULL_BRAKE = ACCELERATIONS_MPS2.index(-MAX_BRAKE_MPS2)
+"""Index of full braking, the action rule 5 always keeps."""
 
 
 def stopping_slack_m(gap_m: float, speed_mps: float, brake_mps2: float = MAX_BRAKE_MPS2) -> float:
@@ -82,7 +83,7 @@ def action_masks(
     # at v_max), so the per-action check is skipped: most obstacles are that far.
     always_safe_gap = (
         v_max_mps * dt_s + v_max_mps * v_max_mps / (2.0 * MAX_BRAKE_MPS2) + stop_margin_m
-        if stop_margin_m is not None
+        if shielded
         else 0.0
     )
     rows = []
@@ -102,9 +103,8 @@ def action_masks(
                 ok = after <= high and not too_close
             row.append(1 if ok else 0)
         if shielded and gap < always_safe_gap:
-            strongest = next((i for i in _BRAKING_ORDER if row[i]), None)
             for i, accel in enumerate(ACCELERATIONS_MPS2):
-                if not row[i] or i == strongest:
+                if not row[i] or i == _FULL_BRAKE:
                     continue
                 v_next = next_speed(speed, accel, dt_s, v_max_mps)
                 slack = stopping_slack_m(gap - step_distance(speed, accel, dt_s, v_max_mps), v_next)
