@@ -1,18 +1,33 @@
 """One CAV node per agent slot, each in its own OS process: decentralised action selection.
 
-The node subscribes to its slot's ``odom`` and ``front_gap`` only (its own inputs) and acts on a
-state once it has both messages of that stamp: it builds the observation and the mask with the
-shared code (:mod:`sim_bridge.observe`, :mod:`sim_bridge.masks`), asks its policy for an action
-(keeping the GRU hidden state of the vehicle it drives, reset when the vehicle changes) and
-publishes the stamped command. A new episode shows in the vehicle id (``<SUMO id>/<episode>``):
-the policy is then reset with the episode's seed ``seed + episode``. The node exits cleanly when
-the bridge has gone (left the graph, or silent for ``bridge_timeout_s``).
+A managed (lifecycle) node, like the nodes ``launch_ros`` and nav2's lifecycle manager drive:
+
+- *unconfigured*: subscribed to its slot's ``odom`` and ``front_gap`` and to the latched
+  ``/intersection/spec``; it does nothing with them yet;
+- ``configure``: takes the scenario's :class:`~cav_core.spec.CavSpec` (the ``spec_json``
+  parameter, or the bridge's spec topic if none is given), builds the policy and checks a
+  checkpoint's spec against it. It fails, logging ``configure failed: <reason>`` (the launcher
+  reports that line), on a bad checkpoint or a spec that does not match;
+- ``activate``: starts publishing commands.
+
+While active it acts on a state once it has both messages of that stamp: one call of
+:func:`cav_core.observe.observe` turns the reading into the observation and the mask (the same
+function the environment and the bag reader call), the policy picks an action (keeping the GRU
+hidden state of the vehicle it drives, reset when the vehicle changes) and the node publishes the
+stamped command. A new episode shows in the vehicle id (``<SUMO id>/<episode>``): the policy is
+then reset with the episode's seed ``seed + episode``.
+
+The spec the bridge publishes is checked against the node's: a different spec makes the node stop
+acting and exit with code 3; a description with another ``run_id`` than the node's (a second stack
+on the same ROS domain) makes it exit with code 4. Bad parameters exit with code 2. The node
+exits 0 when the bridge has gone (left the graph, or silent for ``bridge_timeout_s``).
 
 Parameters (``--ros-args -p name:=value``): ``slot`` (0..7), ``policy`` (sumo, random, keep,
-untrained), ``epsilon`` (exploration, network policies), ``network_seed``, ``seed`` (the run's
-first episode seed), and the scenario's ``junction_entry_m``, ``position_scale_m``,
-``speed_scale_mps``, ``step_length_s``, ``mask_min_gap_m``, ``stop_margin_m`` (the mask's
-stopping rule; negative: off, as with ``safety_shield=false``), plus ``bridge_timeout_s``.
+accelerate, untrained, default or a checkpoint folder), ``epsilon`` (exploration, network
+policies), ``network_seed``, ``seed`` (the run's first episode seed), ``spec_json`` (empty: take
+the bridge's), ``run_id`` (empty: accept the first run seen), ``bridge_timeout_s`` and
+``autostart`` (configure and activate on its own once it has a spec: the default when run alone;
+``cav-launch`` passes ``false`` and drives the transitions itself).
 """
 
 from __future__ import annotations
@@ -27,54 +42,129 @@ import torch
 from geometry_msgs.msg import AccelStamped
 from nav_msgs.msg import Odometry
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
-from rclpy.node import Node
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from sensor_msgs.msg import Range
+from std_msgs.msg import String
 
-from cav_nodes.policies import make_agent_policy
+from cav_core.observe import observe
+from cav_core.spec import CavSpec, RunDescription, SpecError
+from cav_nodes.policies import AgentPolicy, make_agent_policy
 from msgs_schema import topics
 from msgs_schema.codec import decode_front_gap, decode_odometry, encode_command
-from msgs_schema.observation import ObservationNormalisation
-from msgs_schema.ros_types import QOS
-from sim_bridge.masks import action_mask
-from sim_bridge.observe import EMPTY_OBSERVATION, vehicle_observation
+from msgs_schema.records import OdomReading
+from msgs_schema.ros_types import LATCHED_QOS, QOS
 
 _KEEP_STATES = 16
 """Unmatched messages kept per topic (older stamps are dropped)."""
+EXIT_BAD_PARAMETERS = 2
+EXIT_SPEC_MISMATCH = 3
+EXIT_FOREIGN_RUN = 4
+WAITING_LOG_PERIOD_S = 5.0
+"""How often a node with no bridge in sight says so."""
 
 
-class CavNode(Node):
+class CavNode(LifecycleNode):
     """Drives whichever vehicle holds one slot."""
 
-    def __init__(self) -> None:
-        super().__init__(f"cav_{sys_slot()}")
+    def __init__(self, slot: int) -> None:
+        super().__init__(f"cav_{slot}")
         p = self.declare_parameter
-        self.slot = int(p("slot", 0).value)
-        policy = str(p("policy", "keep").value)
-        epsilon = float(p("epsilon", 0.0).value)
-        network_seed = int(p("network_seed", 0).value)
+        self.slot = int(p("slot", slot).value)
+        if not 0 <= self.slot < topics.N_SLOTS:
+            raise ValueError(f"slot={self.slot} is out of range [0, {topics.N_SLOTS})")
+        self.policy_name = str(p("policy", "keep").value)
+        self.epsilon = float(p("epsilon", 0.0).value)
+        if not 0.0 <= self.epsilon <= 1.0:
+            raise ValueError(f"epsilon={self.epsilon} must be in [0, 1]")
+        self.network_seed = int(p("network_seed", 0).value)
         self.run_seed = int(p("seed", 0).value)
-        self.entry_m = float(p("junction_entry_m", 10.4).value)
-        self.norm = ObservationNormalisation(
-            float(p("position_scale_m", 100.0).value), float(p("speed_scale_mps", 15.0).value)
-        )
-        self.dt = float(p("step_length_s", 0.1).value)
-        self.min_gap = float(p("mask_min_gap_m", 5.0).value)
-        stop_margin = float(p("stop_margin_m", 1.0).value)
-        self.stop_margin: float | None = stop_margin if stop_margin >= 0.0 else None
+        spec_json = str(p("spec_json", "").value)
+        self.run_id = str(p("run_id", "").value)
         self.bridge_timeout_s = float(p("bridge_timeout_s", 5.0).value)
-        self.policy = make_agent_policy(policy, self.slot, epsilon, network_seed)
-        self.odom: dict[int, object] = {}
+        self.autostart = bool(p("autostart", True).value)
+        self.spec: CavSpec | None = CavSpec.from_json(spec_json, "spec_json") if spec_json else None
+        self.bridge_run: RunDescription | None = None
+        self.fatal: tuple[int, str] | None = None
+        """``(exit code, reason)`` once the node must stop (spec mismatch, foreign run)."""
+        self.policy: AgentPolicy | None = None
+        self.cmd_pub = None
+        self.active = False
+        self.odom: dict[int, OdomReading] = {}
         self.gaps: dict[int, float] = {}
         self.last_acted = -1
         self.episode = -1
         self.decisions = 0
         self.last_message: float | None = None
-        self.cmd_pub = self.create_publisher(AccelStamped, topics.cmd_topic(self.slot), QOS)
         self.create_subscription(Odometry, topics.odom_topic(self.slot), self._on_odom, QOS)
         self.create_subscription(Range, topics.front_gap_topic(self.slot), self._on_gap, QOS)
-        self.get_logger().info(f"slot {self.slot}: policy {self.policy.name}")
+        self.create_subscription(String, topics.SPEC_TOPIC, self._on_spec, LATCHED_QOS)
+        self.get_logger().info(
+            f"slot {self.slot}: policy {self.policy_name}, unconfigured "
+            f"(ROS_DOMAIN_ID={os.environ.get('ROS_DOMAIN_ID', '0')})"
+        )
+
+    # ------------------------------------------------------------------ lifecycle
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Take the spec, build the policy (a checkpoint is checked against the spec)."""
+        spec = self.spec or (self.bridge_run.spec if self.bridge_run is not None else None)
+        if spec is None:
+            self.get_logger().error(
+                f"configure failed: no spec yet (none given and none received on "
+                f"{topics.SPEC_TOPIC})"
+            )
+            return TransitionCallbackReturn.FAILURE
+        try:
+            self.policy = make_agent_policy(
+                self.policy_name, self.slot, self.epsilon, self.network_seed, spec=spec
+            )
+        except (ValueError, OSError) as exc:  # CheckpointError and SpecError are ValueErrors
+            self.get_logger().error(f"configure failed: {exc}")
+            return TransitionCallbackReturn.FAILURE
+        self.spec = spec
+        self.cmd_pub = self.create_lifecycle_publisher(
+            AccelStamped, topics.cmd_topic(self.slot), QOS
+        )
+        self.get_logger().info(f"configured: policy {self.policy.name}")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.active = True
+        self.get_logger().info("active")
+        return super().on_activate(state)
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.active = False
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        if self.cmd_pub is not None:
+            self.destroy_lifecycle_publisher(self.cmd_pub)
+        self.cmd_pub = None
+        self.policy = None
+        return TransitionCallbackReturn.SUCCESS
 
     # ------------------------------------------------------------------ callbacks
+    def _on_spec(self, msg: String) -> None:
+        try:
+            run = RunDescription.from_json(msg.data, topics.SPEC_TOPIC)
+        except SpecError as exc:
+            self.fatal = (EXIT_SPEC_MISMATCH, f"unreadable run description: {exc}")
+            return
+        if self.bridge_run is not None and run.run_id != self.bridge_run.run_id:
+            self.fatal = (EXIT_FOREIGN_RUN, _foreign(self.bridge_run.run_id, run.run_id))
+            return
+        if self.run_id and run.run_id != self.run_id:
+            self.fatal = (EXIT_FOREIGN_RUN, _foreign(self.run_id, run.run_id))
+            return
+        self.bridge_run = run
+        if self.spec is not None and run.spec != self.spec:
+            self.fatal = (
+                EXIT_SPEC_MISMATCH,
+                "the bridge's spec differs from this node's: "
+                f"{'; '.join(self.spec.differences(run.spec))} (this node's != the bridge's); "
+                "refusing to act",
+            )
+
     def _on_odom(self, msg: Odometry) -> None:
         reading = decode_odometry(msg)
         self._store(self.odom, reading.stamp_ns, reading)
@@ -85,7 +175,7 @@ class CavNode(Node):
 
     def _store(self, cache: dict, stamp: int, value: object) -> None:
         self.last_message = time.monotonic()
-        if stamp <= self.last_acted:
+        if not self.active or self.fatal is not None or stamp <= self.last_acted:
             return
         cache[stamp] = value
         if len(cache) > _KEEP_STATES:
@@ -94,37 +184,49 @@ class CavNode(Node):
             self._act(stamp)
 
     def _act(self, stamp: int) -> None:
+        if self.spec is None or self.policy is None or self.cmd_pub is None:
+            return
         reading = self.odom.pop(stamp)
         gap = self.gaps.pop(stamp)
         self.last_acted = stamp
-        for cache in (self.odom, self.gaps):
-            for old in [s for s in cache if s <= stamp]:
-                del cache[old]
-        occupied = reading.vehicle_id is not None
-        if occupied:
-            _, episode = topics.parse_run_vehicle_id(reading.vehicle_id)
+        for old in [s for s in self.odom if s <= stamp]:
+            del self.odom[old]
+        for old in [s for s in self.gaps if s <= stamp]:
+            del self.gaps[old]
+        vehicle = reading.vehicle_id
+        if vehicle is not None:
+            _, episode = topics.parse_run_vehicle_id(vehicle)
             if episode != self.episode:  # first vehicle of a new episode in this slot
                 self.episode = episode
                 self.policy.reset(self.run_seed + episode)
-            obs = np.asarray(
-                vehicle_observation(
-                    self.slot, reading.x_m, reading.y_m, reading.speed_mps,
-                    reading.qz, reading.qw, self.entry_m, self.norm, gap,
-                ),
-                dtype=np.float32,
-            )
-        else:
-            obs = np.asarray(EMPTY_OBSERVATION, dtype=np.float32)
-        mask = action_mask(
-            occupied, reading.speed_mps, gap, self.dt, self.norm.speed_scale_mps, self.min_gap,
-            self.stop_margin,
+        obs, mask = observe(self.spec, self.slot, reading if vehicle is not None else None, gap)
+        action = self.policy.act(
+            np.asarray(obs, dtype=np.float32), np.asarray(mask, dtype=np.int8), vehicle
         )
-        action = self.policy.act(obs, mask, reading.vehicle_id)
-        if occupied:
-            self.cmd_pub.publish(encode_command(stamp, reading.vehicle_id, action))
+        if vehicle is not None:
+            self.cmd_pub.publish(encode_command(stamp, vehicle, action))
             self.decisions += 1
 
     # ------------------------------------------------------------------ lifetime
+    def autostart_step(self) -> None:
+        """Alone (``autostart``), configure and activate once a spec is known."""
+        if not self.autostart or self.active or self.fatal is not None:
+            return
+        if self.spec is None and self.bridge_run is None:
+            return
+        label = self.lifecycle_label()
+        if label == "unconfigured":
+            if self.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+                self.fatal = (EXIT_BAD_PARAMETERS, "could not configure (see above)")
+                return
+            label = "inactive"
+        if label == "inactive":
+            self.trigger_activate()
+
+    def lifecycle_label(self) -> str:
+        """The node's lifecycle state (``unconfigured``, ``inactive``, ``active``...)."""
+        return str(self._state_machine.current_state[1])
+
     def bridge_alive(self) -> bool:
         """False once the bridge has published and then either left the graph or been silent
         for ``bridge_timeout_s`` (a killed process stays in DDS discovery for a while, so
@@ -136,9 +238,17 @@ class CavNode(Node):
         return time.monotonic() - self.last_message < self.bridge_timeout_s
 
 
-def sys_slot() -> int:
+def _foreign(mine: str, theirs: str) -> str:
+    domain = os.environ.get("ROS_DOMAIN_ID", "0")
+    return (
+        f"a foreign run ({theirs}) publishes on ROS_DOMAIN_ID={domain}, where this node belongs "
+        f"to run {mine}: two stacks on one domain would mix their messages; stopping"
+    )
+
+
+def slot_from_argv(argv: list[str]) -> int:
     """Slot from the command line (``slot:=N``), to name the node before parameters exist."""
-    for arg in sys.argv:
+    for arg in argv:
         if arg.startswith("slot:="):
             return int(arg.split(":=", 1)[1])
     return 0
@@ -146,9 +256,11 @@ def sys_slot() -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``cav-node``."""
+    argv = list(argv if argv is not None else sys.argv)
     torch.set_num_threads(1)
-    rclpy.init(args=argv if argv is not None else sys.argv)
-    node = None
+    rclpy.init(args=argv)
+    node: CavNode | None = None
+    code = 0
     profiler = None
     if os.environ.get("CAV_PROFILE_DIR"):  # developer aid: a cProfile dump per node
         import cProfile
@@ -156,18 +268,37 @@ def main(argv: list[str] | None = None) -> int:
         profiler = cProfile.Profile()
         profiler.enable()
     try:
-        node = CavNode()
+        try:
+            node = CavNode(slot_from_argv(argv))
+        except (ValueError, SpecError) as exc:
+            print(f"cav-node: {exc}", file=sys.stderr, flush=True)
+            return EXIT_BAD_PARAMETERS
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         next_check = 0.0
+        next_waiting_log = time.monotonic() + WAITING_LOG_PERIOD_S
         while rclpy.ok():
             executor.spin_once(timeout_sec=0.5)
+            if node.fatal is not None:
+                code, reason = node.fatal
+                node.get_logger().error(reason)
+                break
             now = time.monotonic()
             if now >= next_check:  # a graph query costs more than a step's work: not every spin
+                node.autostart_step()
                 if not node.bridge_alive():
+                    node.get_logger().info(
+                        f"bridge gone: exiting after {node.decisions} decisions"
+                    )
                     break
                 next_check = now + 0.5
-        node.get_logger().info(f"bridge gone: exiting after {node.decisions} decisions")
+            if node.last_message is None and now >= next_waiting_log:
+                node.get_logger().info(
+                    f"waiting for a bridge on ROS_DOMAIN_ID={os.environ.get('ROS_DOMAIN_ID', '0')}"
+                    f" (nothing on {topics.odom_topic(node.slot)} yet; "
+                    f"{'active' if node.active else node.lifecycle_label()})"
+                )
+                next_waiting_log = now + WAITING_LOG_PERIOD_S
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
@@ -178,7 +309,7 @@ def main(argv: list[str] | None = None) -> int:
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
-    return 0
+    return code
 
 
 if __name__ == "__main__":

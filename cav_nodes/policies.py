@@ -34,8 +34,11 @@ from typing import Protocol
 import numpy as np
 import torch
 
+from cav_core.fallback import fallback_action
+from cav_core.spec import CavSpec
 from cav_nodes.agent_net import AgentNetwork, build_inputs, masked_greedy, untrained_network
 from msgs_schema.actions import ACCELERATIONS_MPS2, NOOP_ACTION
+from msgs_schema.topics import N_SLOTS
 
 BASELINE_POLICIES = ("sumo", "random", "keep", "accelerate")
 POLICIES = (*BASELINE_POLICIES, "untrained", "default")
@@ -66,13 +69,9 @@ class AgentPolicy(Protocol):
         """One action index, available in ``mask``."""
 
 
-def _mildest_available(mask: np.ndarray) -> int:
-    available = np.flatnonzero(mask)
-    return int(min(available, key=lambda i: abs(ACCELERATIONS_MPS2[i])))
-
-
 class KeepPolicy:
-    """No-op where available, else the available action closest to zero acceleration."""
+    """No-op where available, else the available action closest to zero acceleration: the
+    bridge's safe fallback (:func:`cav_core.fallback.fallback_action`) as a policy."""
 
     name = "keep"
     cav_driver = "policy"
@@ -84,7 +83,7 @@ class KeepPolicy:
         del episode_seed
 
     def act(self, obs: np.ndarray, mask: np.ndarray, vehicle_id: str | None) -> int:
-        return NOOP_ACTION if mask[NOOP_ACTION] else _mildest_available(mask)
+        return fallback_action(mask)
 
 
 class AcceleratePolicy(KeepPolicy):
@@ -176,9 +175,14 @@ class NetworkPolicy:
 
 
 def make_agent_policy(
-    name: str, slot: int, epsilon: float = 0.0, network_seed: int = 0
+    name: str,
+    slot: int,
+    epsilon: float = 0.0,
+    network_seed: int = 0,
+    spec: CavSpec | None = None,
 ) -> AgentPolicy:
-    """Build the policy ``name`` for slot ``slot``."""
+    """Build the policy ``name`` for slot ``slot``; a checkpoint is checked against ``spec`` (the
+    scenario's) and refused, naming the fields, if it was trained for another."""
     name = resolve_policy(name)
     if name == "sumo":
         return SumoPolicy(slot)
@@ -195,7 +199,7 @@ def make_agent_policy(
     if Path(name).is_dir():
         from cav_nodes.checkpoint import load_checkpoint
 
-        checkpoint = load_checkpoint(Path(name))
+        checkpoint = load_checkpoint(Path(name), spec=spec)
         return NetworkPolicy(checkpoint.agent, slot, epsilon, name=f"checkpoint:{name}")
     raise ValueError(
         f"unknown policy {name!r}: expected one of {POLICIES} or a checkpoint folder"
@@ -212,9 +216,24 @@ class TeamPolicy:
 
     @classmethod
     def build(
-        cls, name: str, n_agents: int = 8, epsilon: float = 0.0, network_seed: int = 0
+        cls,
+        name: str,
+        n_agents: int = N_SLOTS,
+        epsilon: float = 0.0,
+        network_seed: int = 0,
+        spec: CavSpec | None = None,
     ) -> TeamPolicy:
-        return cls([make_agent_policy(name, s, epsilon, network_seed) for s in range(n_agents)])
+        """One policy ``name`` per slot; a checkpoint is loaded once and checked against
+        ``spec``."""
+        if Path(resolve_policy(name)).is_dir():
+            from cav_nodes.checkpoint import load_checkpoint
+
+            checkpoint = load_checkpoint(Path(resolve_policy(name)), spec=spec)
+            label = f"checkpoint:{resolve_policy(name)}"
+            return cls([NetworkPolicy(checkpoint.agent, s, epsilon, name=label)
+                        for s in range(n_agents)])
+        return cls([make_agent_policy(name, s, epsilon, network_seed, spec)
+                    for s in range(n_agents)])
 
     def reset(self, episode_seed: int) -> None:
         for agent in self.agents:
@@ -244,7 +263,9 @@ class NetworkTeam:
 
     cav_driver = "policy"
 
-    def __init__(self, network: AgentNetwork, n_agents: int = 8, epsilon: float = 0.0) -> None:
+    def __init__(
+        self, network: AgentNetwork, n_agents: int = N_SLOTS, epsilon: float = 0.0
+    ) -> None:
         self.network = network.eval()
         self.n = n_agents
         self.epsilon = epsilon

@@ -50,6 +50,9 @@ OBS_FIELDS: tuple[str, ...] = (
     "occupied",
 )
 OBS_DIM: int = len(OBS_FIELDS)
+OBS_VERSION: int = 2
+"""Version of the entries' meaning (2: ``obstacle_gap`` replaced the left-turn flag at index 8);
+carried by every spec, so data and checkpoints of another layout are refused, not misread."""
 
 
 @dataclass(frozen=True)

@@ -12,6 +12,7 @@ from nav_msgs.msg import Odometry
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Range
+from std_msgs.msg import String
 
 from msgs_schema.topics import QOS_DEPTH
 
@@ -20,11 +21,14 @@ QOS = QoSProfile(depth=QOS_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
 LATCHED_QOS = QoSProfile(
     depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
 )
-"""``/recorder/ready``: a late joiner still sees the last value."""
+"""``/recorder/ready``, ``/intersection/spec``, ``/stack/start``: a late joiner still sees the last
+value."""
 MESSAGE_CLASSES: dict[str, type] = {
     "rosgraph_msgs/msg/Clock": Clock,
     "diagnostic_msgs/msg/DiagnosticArray": DiagnosticArray,
     "nav_msgs/msg/Odometry": Odometry,
     "sensor_msgs/msg/Range": Range,
     "geometry_msgs/msg/AccelStamped": AccelStamped,
+    "std_msgs/msg/String": String,
 }
+"""The message class of every contract type (the recorder subscribes by type name)."""

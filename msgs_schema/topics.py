@@ -1,7 +1,9 @@
 """The ROS 2 topic contract between the SUMO bridge, the CAV nodes and the recorder.
 
 Standard interfaces only (a custom interface package cannot be built from the available wheels).
-Every topic uses :data:`QOS`: reliable, keep-last 100, volatile. Times are ROS time: the bridge
+Every topic uses :data:`QOS` (reliable, keep-last 100, volatile) except the latched
+``/intersection/spec``, ``/stack/start`` and ``/recorder/ready`` (reliable, transient local,
+depth 1: a late joiner still gets the last value). Times are ROS time: the bridge
 publishes ``/clock`` and stamps every message with it; it advances by one step length (0.1 s) per
 published state and never goes back, even across episodes, so a command for an old state can
 always be told from one for the current state. Frame ``junction``: x east, y north, metres, origin
@@ -24,7 +26,7 @@ at the junction centre.
     ``header``: as the odometry of the same state, ``frame_id`` = the vehicle id (as above).
     ``range``: distance from the vehicle's front bumper to the obstacle ahead, m (float32, the
     input of the action mask): its leader's rear, or, while the junction safety shield holds the
-    vehicle (:mod:`sim_bridge.shield`), its stop line if that is nearer. The bridge plays the
+    vehicle (:mod:`cav_core.shield`), its stop line if that is nearer. The bridge plays the
     road-side unit that grants the junction; the CAV cannot tell the two apart and needs not: its
     mask keeps it able to stop short of either. ``+inf`` when there is neither within
     ``max_range`` (REP 117). With ``safety_shield=false`` it is the leader's rear only.
@@ -36,6 +38,11 @@ at the junction centre.
     the vehicle it commands (as in the odometry). ``accel.linear.x``: longitudinal acceleration,
     m/s^2, exactly one of the 7 action levels (:mod:`msgs_schema.actions`); every other component
     must be 0. Commands answering a terminal state are ignored (nothing follows it).
+
+``/intersection/spec`` — ``std_msgs/String``, latched, once per run
+    ``data``: JSON of the run's description (:class:`cav_core.spec.RunDescription`): ``run_id``,
+    ``spec`` (every field of :class:`cav_core.spec.CavSpec`: what a CAV must know to turn its
+    readings into an observation and a mask) and ``config`` (the environment's configuration).
 
 ``/intersection/step`` — ``diagnostic_msgs/DiagnosticArray``, one status named ``intersection``,
 for the recorder and monitoring (CAV nodes do not need it: their inputs are their own topics)
@@ -58,10 +65,20 @@ from dataclasses import dataclass
 import numpy as np
 
 N_SLOTS = 8
+"""Agent slots, one per incoming lane of the 4-arm, 2-lanes-per-arm junction: the one place the
+number is defined (:mod:`cav_core.layout` checks its slot table against it)."""
 CLOCK_TOPIC = "/clock"
 STEP_TOPIC = "/intersection/step"
 RECORDER_READY_TOPIC = "/recorder/ready"
 """``std_msgs/Bool``, transient local: the recorder has matched every contract topic."""
+SPEC_TOPIC = "/intersection/spec"
+"""``std_msgs/String``, transient local (latched), published once per run by the bridge: the
+run's description as JSON (:class:`cav_core.spec.RunDescription`: ``run_id``, the CAV spec and the
+environment's configuration). The recorder writes it into every bag; the CAV nodes check it."""
+START_TOPIC = "/stack/start"
+"""``std_msgs/String``, transient local, published by ``cav-launch`` once every managed node is
+active: the run id whose bridge may take its first step (a bridge started with
+``wait_for_start`` waits for it)."""
 JUNCTION_FRAME = "junction"
 STEP_STATUS_NAME = "intersection"
 QOS_DEPTH = 100
@@ -92,6 +109,7 @@ def contract_topics(n_slots: int = N_SLOTS) -> tuple[TopicSpec, ...]:
     topics = [
         TopicSpec(CLOCK_TOPIC, "rosgraph_msgs/msg/Clock"),
         TopicSpec(STEP_TOPIC, "diagnostic_msgs/msg/DiagnosticArray"),
+        TopicSpec(SPEC_TOPIC, "std_msgs/msg/String"),
     ]
     for slot in range(n_slots):
         topics += [

@@ -1,4 +1,11 @@
-"""SUMO side of the stack: scenario generation, the multi-agent environment and (later) the bridge.
+"""SUMO side of the stack: the scenario, the libsumo environment and their ROS adapters.
+
+The scenario generator (:mod:`sim_bridge.scenario`), the libsumo adapter and the environment
+(:mod:`sim_bridge.env`, with PettingZoo's interface in :mod:`sim_bridge.pz_env`), the SUMO bridge
+and recorder nodes, command collection, bag writing and recovery, metrics and reports. What a
+vehicle computes (kinematics, masks, shield, observation, reward, spec) is in :mod:`cav_core`.
+The names below are imported on first use, so ``import sim_bridge.bags`` or
+``sim_bridge.commands`` does not load libsumo.
 
 Public entry point::
 
@@ -11,11 +18,25 @@ Public entry point::
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from sim_bridge.config import EnvConfig, ScenarioConfig
-from sim_bridge.env import IntersectionEnv
-from sim_bridge.pz_env import IntersectionParallelEnv
+
+if TYPE_CHECKING:
+    from sim_bridge.env import IntersectionEnv
+    from sim_bridge.pz_env import IntersectionParallelEnv
+
+
+def __getattr__(name: str) -> Any:
+    if name == "IntersectionEnv":
+        from sim_bridge.env import IntersectionEnv
+
+        return IntersectionEnv
+    if name == "IntersectionParallelEnv":
+        from sim_bridge.pz_env import IntersectionParallelEnv
+
+        return IntersectionParallelEnv
+    raise AttributeError(f"module 'sim_bridge' has no attribute {name!r}")
 
 
 def make_env(
@@ -37,6 +58,9 @@ def make_env(
 
     The pymarl-style interface is ``env.pymarl`` (an :class:`IntersectionEnv`).
     """
+    from sim_bridge.env import IntersectionEnv
+    from sim_bridge.pz_env import IntersectionParallelEnv
+
     env_config = EnvConfig.from_kwargs(density=density, **config)
     inner = IntersectionEnv(
         env_config,

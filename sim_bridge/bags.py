@@ -5,16 +5,21 @@ zstd-compressed chunks and a ``metadata.yaml``. To survive a ``SIGKILL``, the wr
 pending chunk and flushes it to disk every ``flush_interval_s`` (0.25 s); a killed recorder
 therefore leaves an MCAP file without its summary and no ``metadata.yaml``, whose complete
 chunks hold all but the last moments. :func:`recover_bag` reads those chunks back (with the
-independent ``mcap`` reader, which tolerates the missing tail) and writes them into a new,
-complete bag.
+independent ``mcap`` stream reader, stopping at the first damaged or missing record) and writes
+them into a new, complete bag, atomically and only once; every way it can fail raises
+:class:`RecoveryError`.
 """
 
 from __future__ import annotations
 
+import io
 import os
+import shutil
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import IO, Any
 
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
@@ -63,53 +68,261 @@ class BagWriter:
         self.writer.close()
 
 
+#: Key in a recovered bag's ``metadata.yaml`` ``custom_data``: the absolute path of the bag it was
+#: recovered from. A second recovery finds it and leaves the earlier output alone.
+RECOVERED_FROM_KEY = "cav.recovered_from"
+
+_MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+class RecoveryError(RuntimeError):
+    """A bag could not be recovered; the message names the bag and says why."""
+
+
 @dataclass(frozen=True)
 class RecoveryReport:
+    """What :func:`recover_bag` did.
+
+    ``messages`` is the number of messages in ``recovered``; ``already`` is true when
+    ``recovered`` was left as an earlier recovery of the same bag had written it (and
+    ``messages`` was read from it) instead of being written now.
+    """
+
     source: Path
     recovered: Path
     messages: int
+    already: bool = False
 
 
 def mcap_file(bag: Path) -> Path:
+    """The one ``.mcap`` file of a bag folder (raises ``FileNotFoundError`` for none or several)."""
     files = sorted(Path(bag).glob("*.mcap"))
     if len(files) != 1:
         raise FileNotFoundError(f"{bag}: expected one .mcap file, found {len(files)}")
     return files[0]
 
 
+class _ExactReader:
+    """Binary stream that returns exactly the bytes asked for or raises ``EOFError``.
+
+    The ``mcap`` reader accepts short reads silently (a record cut by the truncation would come
+    back with part of its bytes) and allocates whatever length a damaged record declares; this
+    view turns both into an error at the damaged record, before anything is allocated.
+    """
+
+    def __init__(self, raw: IO[bytes], size: int) -> None:
+        self.raw = raw
+        self.left = size
+
+    def read(self, n: int = -1) -> bytes:
+        if n < 0 or n > self.left:
+            raise EOFError(f"record runs past the end of the data ({n} bytes wanted, "
+                           f"{self.left} left)")
+        data = self.raw.read(n)
+        if len(data) != n:
+            raise EOFError(f"short read ({len(data)} of {n} bytes)")
+        self.left -= n
+        return data
+
+
+def _chunk_records(chunk: Any) -> list[Any]:
+    """Decompress a chunk and parse all its records, or raise if any part of it is damaged.
+
+    All or nothing, so that a damaged chunk adds none of its messages.
+    """
+    from mcap.data_stream import ReadDataStream
+    from mcap.opcode import Opcode
+    from mcap.records import Channel, Message, Schema
+    from mcap.stream_reader import get_chunk_data_stream
+
+    decompressed, size = get_chunk_data_stream(chunk)
+    if size != chunk.uncompressed_size:
+        raise ValueError(f"chunk decompresses to {size} bytes, not {chunk.uncompressed_size}")
+    stream = ReadDataStream(_ExactReader(io.BytesIO(decompressed.read(size)), size))
+    readers = {Opcode.CHANNEL: Channel.read, Opcode.SCHEMA: Schema.read}
+    records: list[Any] = []
+    while stream.count < size:
+        opcode = stream.read1()
+        length = stream.read8()
+        start = stream.count
+        if opcode == Opcode.MESSAGE:
+            records.append(Message.read(stream, length))
+        elif opcode in readers:
+            records.append(readers[opcode](stream))
+        else:
+            stream.read(length)
+        if stream.count - start != length:
+            raise ValueError(f"record of opcode {opcode:#x} does not fill its declared length")
+    return records
+
+
+def _read_mcap(
+    bag: Path, source: Path
+) -> tuple[dict[str, str], list[tuple[str, int, bytes]], str]:
+    """Topics (name -> message type, in file order), messages (topic, log time, CDR bytes), and
+    where and why reading stopped.
+
+    Reads up to the first damaged or missing record and keeps everything before it, at chunk
+    granularity: a chunk counts only if all of it reads back. Raises :class:`RecoveryError` if
+    the file cannot be opened, is empty, does not start with the MCAP magic, or uses a
+    compression whose decompressor is not installed (which is no damage: nothing would be read).
+    """
+    from mcap.exceptions import UnsupportedCompressionError
+    from mcap.records import Channel, Chunk, Message, Schema
+    from mcap.stream_reader import StreamReader
+
+    schemas: dict[int, str] = {}
+    channels: dict[int, tuple[str, str]] = {}
+    topics: dict[str, str] = {}
+    messages: list[tuple[str, int, bytes]] = []
+
+    def take(record: Any) -> None:
+        if isinstance(record, Schema):
+            schemas[record.id] = record.name
+        elif isinstance(record, Channel):
+            channels[record.id] = (record.topic, schemas[record.schema_id])
+            topics.setdefault(record.topic, schemas[record.schema_id])
+        elif isinstance(record, Message):
+            topic, _ = channels[record.channel_id]
+            messages.append((topic, record.log_time, bytes(record.data)))
+
+    try:
+        size = source.stat().st_size
+        stream = source.open("rb")
+    except OSError as exc:
+        raise RecoveryError(f"{bag}: cannot read {source.name}: {exc}") from exc
+    with stream:
+        if size == 0:
+            raise RecoveryError(f"{bag}: nothing to recover: {source.name} is empty (its writer "
+                                "died before anything reached the disk)")
+        if stream.read(len(_MCAP_MAGIC)) != _MCAP_MAGIC:
+            raise RecoveryError(f"{bag}: {source.name} is not an MCAP file (no MCAP magic at "
+                                "its start)")
+        stream.seek(0)
+        exact = _ExactReader(stream, size)
+        reader = StreamReader(exact, emit_chunks=True, record_size_limit=size)
+        stopped = "at its end"
+        try:
+            for record in reader.records:
+                # Parse a whole chunk before taking any of it; take() raises (KeyError) on a
+                # message of an unknown channel, which also ends the readable part.
+                for item in _chunk_records(record) if isinstance(record, Chunk) else [record]:
+                    take(item)
+        except UnsupportedCompressionError as exc:
+            raise RecoveryError(f"{bag}: cannot read {source.name}: {exc}") from exc
+        except Exception as exc:
+            # The damaged or missing tail, whatever the error: keep everything before it.
+            stopped = f"at byte {size - exact.left} of {size}: {type(exc).__name__}: {exc}"
+    return topics, messages, stopped
+
+
+def _existing_recovery(bag: Path, out: Path) -> RecoveryReport:
+    """Report on an output folder that exists already, or raise if it is not a finished recovery.
+
+    Finished means: a complete bag (``metadata.yaml``, opens with ``rosbags``) whose metadata
+    says it was recovered from this very bag. Anything else (a half-written folder, another bag)
+    is the user's to remove: recovery never deletes or overwrites it.
+    """
+    from rosbags.rosbag2 import Reader
+
+    remove = "remove it (or choose another output) and recover again"
+    if not out.is_dir():
+        raise RecoveryError(f"{bag}: output {out} exists and is not a bag folder; {remove}")
+    if not (out / "metadata.yaml").exists():
+        raise RecoveryError(f"{bag}: output {out} exists but is not a complete bag (no "
+                            f"metadata.yaml); {remove}")
+    try:
+        with Reader(out) as reader:
+            count = reader.message_count
+            custom = getattr(getattr(reader.storage, "metadata", None), "custom", None) or {}
+    except Exception as exc:
+        raise RecoveryError(f"{bag}: output {out} exists but does not open as a bag ({exc}); "
+                            f"{remove}") from exc
+    if custom.get(RECOVERED_FROM_KEY) != str(bag.resolve()):
+        raise RecoveryError(f"{bag}: output {out} exists and is not a recovery of this bag; "
+                            f"{remove}")
+    return RecoveryReport(bag, out, count, already=True)
+
+
+def _fsync(path: Path) -> None:
+    """Push a file, or (where the file system allows it) a folder, to disk.
+
+    So that the rename into place never publishes a bag whose data is not on disk yet.
+    """
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    except OSError:
+        if not path.is_dir():
+            raise
+    finally:
+        os.close(fd)
+
+
 def recover_bag(bag: Path, out: Path | None = None) -> RecoveryReport:
     """Rebuild a complete bag from the readable part of a bag whose writer died.
 
-    Reads the MCAP stream record by record and stops quietly at the first truncated record.
-    The new bag goes to ``out`` (default: ``<bag>-recovered``).
-    """
-    from mcap.exceptions import McapError
-    from mcap.records import Channel, Message, Schema
-    from mcap.stream_reader import StreamReader
+    Reads the MCAP file of ``bag`` record by record and keeps every message before the first
+    damaged or missing record (whole chunks only: a truncated chunk is dropped entirely), then
+    writes them, in time order, into a new complete bag at ``out`` (default:
+    ``<bag>-recovered``). A bag that is complete already is copied the same way.
 
-    source = mcap_file(bag)
-    out = Path(out) if out is not None else Path(f"{bag}-recovered")
-    schemas: dict[int, str] = {}
-    channels: dict[int, tuple[str, str]] = {}
-    messages: list[tuple[str, str, int, bytes]] = []
-    with source.open("rb") as stream:
-        reader = StreamReader(stream, skip_magic=False, emit_chunks=False)
-        try:
-            for record in reader.records:
-                if isinstance(record, Schema):
-                    schemas[record.id] = record.name
-                elif isinstance(record, Channel):
-                    channels[record.id] = (record.topic, schemas[record.schema_id])
-                elif isinstance(record, Message):
-                    topic, msgtype = channels[record.channel_id]
-                    messages.append((topic, msgtype, record.log_time, bytes(record.data)))
-        except (McapError, EOFError, ValueError, KeyError):
-            pass  # the truncated tail: everything before it is kept
-    topics = tuple(
-        TopicSpec(name, msgtype) for name, msgtype in sorted({(t, m) for t, m, _, _ in messages})
-    )
-    writer = BagWriter(out, topics)
-    for topic, _, stamp, data in sorted(messages, key=lambda m: m[2]):
-        writer.write(topic, stamp, data)
-    writer.close()
+    Safe to repeat and to interrupt: the new bag is written into a hidden temporary sibling of
+    ``out`` and renamed into place only once complete, so ``out`` either does not exist or is
+    whole. If ``out`` exists already and is an earlier recovery of ``bag``, it is left as it is
+    and the report says ``already=True``; if it exists and is anything else, nothing is written.
+    (A recovery killed mid-way may leave a ``.<out name>.*.partial`` folder, never ``out``.)
+
+    Raises :class:`RecoveryError`, and nothing else, for every failure: ``bag`` missing or not
+    a folder, none or several ``.mcap`` files, not an MCAP file, no message readable, ``out``
+    in the way, or the new bag not writable.
+    """
+    try:
+        return _recover(Path(bag), Path(out) if out is not None else Path(f"{bag}-recovered"))
+    except RecoveryError:
+        raise
+    except Exception as exc:  # anything unforeseen still reaches the caller as a RecoveryError
+        raise RecoveryError(f"{bag}: recovery failed: {type(exc).__name__}: {exc}") from exc
+
+
+def _recover(bag: Path, out: Path) -> RecoveryReport:
+    """:func:`recover_bag`, raising :class:`RecoveryError` for every failure it foresees."""
+    if not bag.is_dir():
+        what = "does not exist" if not bag.exists() else "is not a bag folder"
+        raise RecoveryError(f"{bag}: {what}")
+    if out.resolve() == bag.resolve():
+        raise RecoveryError(f"{bag}: the output must be another folder than the bag itself")
+    try:
+        source = mcap_file(bag)
+    except FileNotFoundError as exc:
+        raise RecoveryError(str(exc)) from None
+    if out.exists() or out.is_symlink():
+        return _existing_recovery(bag, out)
+
+    topics, messages, stopped = _read_mcap(bag, source)
+    if not messages:
+        raise RecoveryError(f"{bag}: nothing to recover: no complete message in {source.name} "
+                            f"(reading stopped {stopped})")
+
+    staging: Path | None = None
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial",
+                                        dir=out.parent))
+        staged = staging / out.name  # so the .mcap inside is named after ``out``
+        writer = BagWriter(staged, tuple(TopicSpec(name, t) for name, t in topics.items()))
+        writer.writer.set_custom_data(RECOVERED_FROM_KEY, str(bag.resolve()))
+        for topic, stamp, data in sorted(messages, key=lambda m: m[1]):  # stable: ties keep order
+            writer.write(topic, stamp, data)
+        writer.close()
+        for path in staged.iterdir():
+            _fsync(path)
+        _fsync(staged)
+        os.rename(staged, out)  # atomic: ``out`` appears complete or not at all
+        _fsync(out.parent)
+    except Exception as exc:
+        raise RecoveryError(f"{bag}: cannot write the recovered bag {out}: {exc}") from exc
+    finally:
+        if staging is not None:
+            shutil.rmtree(staging, ignore_errors=True)
     return RecoveryReport(bag, out, len(messages))

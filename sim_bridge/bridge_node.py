@@ -10,9 +10,16 @@ with every safety check on) for that step. Two modes:
 - ``realtime``: steps every ``step_length_s`` of wall time (10 Hz) with whatever has arrived;
   a step whose work overruns its period is a deadline miss.
 
-Before the first step it waits until every CAV node (and the recorder, if expected) has matched
-its topics, so no message of the run is lost. Progress and episode records go to stdout as JSON
-lines (read by ``cav-launch``); the run's records are written to ``results_path``.
+At start-up it publishes the run's description on the latched ``/intersection/spec`` (the run id,
+the :class:`~cav_core.spec.CavSpec` every CAV must share, the configuration) and listens on the
+same topic: a description with another run id means a second stack on this ROS domain, and the
+bridge stops with an error instead of mixing the two runs' messages. Before the first step it
+waits until every CAV node (and the recorder, if expected) has matched its topics, so no message
+of the run is lost, and, with ``wait_for_start``, until the launcher has published this run's id
+on ``/stack/start`` (every managed node is active). Progress and episode records go to stdout as
+JSON lines (read by ``cav-launch``); the run's records are written to ``results_path`` after
+every episode (``complete`` false until the last one, ``interrupted`` true after Ctrl-C), so a run
+that stops early keeps the results of its finished episodes.
 
 Run on its own: ``cav-bridge --ros-args -p episodes:=2 -p seed:=0 -p density:=150.0``.
 """
@@ -20,9 +27,11 @@ Run on its own: ``cav-bridge --ros-args -p episodes:=2 -p seed:=0 -p density:=15
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 import traceback
+import uuid
 from pathlib import Path
 from typing import Any
 
@@ -34,8 +43,9 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Range
-from std_msgs.msg import Bool
+from std_msgs.msg import Bool, String
 
+from cav_core.spec import CavSpec, RunDescription, SpecError
 from msgs_schema import topics
 from msgs_schema.codec import (
     OdomReading,
@@ -49,10 +59,18 @@ from msgs_schema.ros_types import LATCHED_QOS, QOS
 from sim_bridge.commands import CommandCollector
 from sim_bridge.config import EnvConfig
 from sim_bridge.env import IntersectionEnv
-from sim_bridge.observe import heading_from_sumo_angle, yaw_quaternion
 
 SNAPSHOT_STEP = 60
 """Step of the first episode whose vehicle positions are kept for the top-down picture."""
+
+
+class ForeignRunError(RuntimeError):
+    """Another stack's bridge publishes on this ROS domain."""
+
+
+def new_run_id() -> str:
+    """A run id unique enough to tell two stacks on one machine apart."""
+    return uuid.uuid4().hex[:12]
 
 
 def emit(event: str, **fields: Any) -> None:
@@ -79,12 +97,26 @@ class BridgeNode(Node):
         cav_driver = str(p("cav_driver", "policy").value)
         density = float(p("density", 150.0).value)
         overrides = json.loads(str(p("config_json", "{}").value))
+        self.run_id = str(p("run_id", "").value) or new_run_id()
+        expected_spec = str(p("spec_json", "").value)
+        self.wait_for_start = bool(p("wait_for_start", False).value)
         if self.mode not in ("lockstep", "realtime"):
             raise ValueError(f"mode={self.mode!r} must be lockstep or realtime")
+        if self.episodes < 1 or self.seed < 0 or self.deadline_s <= 0:
+            raise ValueError(
+                f"episodes={self.episodes} must be >= 1, seed={self.seed} >= 0 and "
+                f"command_deadline_s={self.deadline_s} > 0"
+            )
         config = EnvConfig.from_kwargs(density=density, cav_driver=cav_driver, **overrides)
         self.env = IntersectionEnv(
             config, sumo_output_dir=Path(self.sumo_output) if self.sumo_output else None
         )
+        if expected_spec:
+            self.env.spec.require_equal(
+                CavSpec.from_json(expected_spec, "spec_json"), "the bridge's scenario",
+                "the launcher's spec",
+            )
+        self.description = RunDescription(self.run_id, self.env.spec, config.as_dict())
         self.n = self.env.n_agents
         self.dt = config.step_length_s
         self.collector = CommandCollector(self.n)
@@ -113,6 +145,13 @@ class BridgeNode(Node):
         self.create_subscription(
             Bool, topics.RECORDER_READY_TOPIC, self._on_recorder_ready, LATCHED_QOS
         )
+        self.foreign: str | None = None
+        """The run id of another stack seen on this domain (the run stops)."""
+        self.started = not self.wait_for_start
+        self.spec_pub = self.create_publisher(String, topics.SPEC_TOPIC, LATCHED_QOS)
+        self.create_subscription(String, topics.SPEC_TOPIC, self._on_spec, LATCHED_QOS)
+        self.create_subscription(String, topics.START_TOPIC, self._on_start, LATCHED_QOS)
+        self.spec_pub.publish(String(data=self.description.to_json()))
         self.executor_ = SingleThreadedExecutor()
         self.executor_.add_node(self)
         self.state_index = 0
@@ -128,8 +167,33 @@ class BridgeNode(Node):
     def _on_recorder_ready(self, msg: Bool) -> None:
         self.recorder_ready = bool(msg.data)
 
+    def _on_spec(self, msg: String) -> None:
+        try:
+            run_id = RunDescription.from_json(msg.data).run_id
+        except SpecError:
+            run_id = "<unreadable>"
+        if run_id != self.run_id:
+            self.foreign = run_id
+
+    def _on_start(self, msg: String) -> None:
+        if msg.data == self.run_id:
+            self.started = True
+
+    def spin_once(self, timeout_s: float) -> None:
+        """One round of callbacks; raises :class:`ForeignRunError` once another stack shows."""
+        self.executor_.spin_once(timeout_sec=timeout_s)
+        if self.foreign is not None:
+            domain = os.environ.get("ROS_DOMAIN_ID", "0")
+            raise ForeignRunError(
+                f"another stack (run {self.foreign}) is on ROS_DOMAIN_ID={domain}, where this "
+                f"bridge runs run {self.run_id}: the two runs would mix their messages; stopping "
+                "(give each stack a domain id of its own)"
+            )
+
     # ------------------------------------------------------------------ start-up
     def _matched(self) -> bool:
+        if not self.started:
+            return False
         n = self.expected_nodes
         extra = 1 if self.expect_recorder else 0
         if self.expect_recorder and not self.recorder_ready:
@@ -151,9 +215,10 @@ class BridgeNode(Node):
         while not self._matched():
             if time.monotonic() - start > self.start_timeout_s:
                 raise TimeoutError(
-                    f"not every CAV node / recorder matched within {self.start_timeout_s:.0f} s"
+                    f"not every CAV node / recorder matched (or no start from the launcher) "
+                    f"within {self.start_timeout_s:.0f} s"
                 )
-            self.executor_.spin_once(timeout_sec=0.05)
+            self.spin_once(0.05)
         emit("matched", after_s=round(time.monotonic() - start, 3))
 
     # ------------------------------------------------------------------ publishing
@@ -188,13 +253,12 @@ class BridgeNode(Node):
             fallback_steps=self.collector.fallback_steps,
         )
         for slot, vid in enumerate(run_ids):
-            if vid is None:
+            own = env.readings[slot]
+            if vid is None or own is None:
                 reading = OdomReading(stamp, None)
                 gap = float("inf")
-            else:
-                state = env.slot_state(slot)
-                qz, qw = yaw_quaternion(heading_from_sumo_angle(state.angle_deg))
-                reading = OdomReading(stamp, vid, state.x_m, state.y_m, qz, qw, state.speed_mps)
+            else:  # the environment's own reading of the slot, with the run's stamp and id
+                reading = OdomReading(stamp, vid, own.x_m, own.y_m, own.qz, own.qw, own.speed_mps)
                 gap = env.obstacle_gaps_m[slot]
             self.gap_pubs[slot].publish(encode_front_gap(stamp, vid, gap, self._gap_msgs[slot]))
             self.odom_pubs[slot].publish(encode_odometry(reading, self._odom_msgs[slot]))
@@ -212,7 +276,19 @@ class BridgeNode(Node):
             self.episode = k
             self.episode_seed = self.seed + k
             self._run_episode(last=k == self.episodes - 1)
-        summary = {
+            self.write_results(complete=k == self.episodes - 1)
+        # Let the last state reach every subscriber (nodes exit on its run_done) before leaving.
+        end = time.monotonic() + 1.0
+        while time.monotonic() < end:
+            self.executor_.spin_once(timeout_sec=0.05)
+        emit("done", episodes=len(self.records))
+
+    def summary(self, complete: bool, interrupted: bool = False) -> dict[str, Any]:
+        """The run's results so far: the finished episodes' records and the run's counters."""
+        return {
+            "run_id": self.run_id,
+            "complete": complete,
+            "interrupted": interrupted,
             "episodes": self.records,
             "late_commands": self.collector.late_commands,
             "invalid_commands": self.collector.invalid_commands,
@@ -227,15 +303,18 @@ class BridgeNode(Node):
             "snapshot": self.snapshot,
             "snapshot_time_s": SNAPSHOT_STEP * self.dt,
             "config": self.env.config.as_dict(),
+            "spec": self.env.spec.as_dict(),
         }
-        if self.results_path:
-            Path(self.results_path).parent.mkdir(parents=True, exist_ok=True)
-            Path(self.results_path).write_text(json.dumps(summary, allow_nan=False))
-        # Let the last state reach every subscriber (nodes exit on its run_done) before leaving.
-        end = time.monotonic() + 1.0
-        while time.monotonic() < end:
-            self.executor_.spin_once(timeout_sec=0.05)
-        emit("done", episodes=len(self.records))
+
+    def write_results(self, complete: bool, interrupted: bool = False) -> None:
+        """Write :meth:`summary` to ``results_path`` atomically (a reader never sees half)."""
+        if not self.results_path:
+            return
+        path = Path(self.results_path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp")
+        tmp.write_text(json.dumps(self.summary(complete, interrupted), allow_nan=False))
+        tmp.replace(path)
 
     def _run_episode(self, last: bool) -> None:
         env = self.env
@@ -296,11 +375,11 @@ class BridgeNode(Node):
         if self.mode == "lockstep":
             deadline = time.monotonic() + self.deadline_s
             while not self.collector.complete() and time.monotonic() < deadline:
-                self.executor_.spin_once(timeout_sec=min(0.01, self.deadline_s))
+                self.spin_once(min(0.01, self.deadline_s))
             return time.monotonic()
         complete_at = None
         while (remaining := next_tick - time.monotonic()) > 0:
-            self.executor_.spin_once(timeout_sec=remaining)
+            self.spin_once(remaining)
             if complete_at is None and self.collector.complete():
                 complete_at = time.monotonic()
         return complete_at if complete_at is not None else time.monotonic()
@@ -327,6 +406,14 @@ def main(argv: list[str] | None = None) -> int:
         node.run()
     except (KeyboardInterrupt, ExternalShutdownException):
         code = 130
+        if node is not None and node.records:
+            node.write_results(complete=False, interrupted=True)
+    except (ForeignRunError, SpecError, TimeoutError) as exc:  # a clear message, no traceback
+        emit("error", message=str(exc))
+        print(f"cav-bridge: {exc}", file=sys.stderr, flush=True)
+        code = 1
+        if node is not None and node.records:
+            node.write_results(complete=False)
     except Exception as exc:  # report and exit non-zero: the launcher watches the code
         emit("error", message=f"{type(exc).__name__}: {exc}")
         traceback.print_exc()

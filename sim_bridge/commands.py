@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from msgs_schema.actions import NOOP_ACTION
-from msgs_schema.codec import CommandError, decode_command, from_time
+from msgs_schema.records import CommandError, decode_command, from_time
 
 
 @dataclass

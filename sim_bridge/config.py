@@ -137,7 +137,7 @@ class EnvConfig:
     """Minimum head-to-tail distance of the action mask: closer than this to its leader, a CAV may
     only decelerate. The paper gives no value; we take the IDM minimum gap s_0."""
     safety_shield: bool = True
-    """Junction safety shield (:mod:`sim_bridge.shield`): the road side grants the junction to
+    """Junction safety shield (:mod:`cav_core.shield`): the road side grants the junction to
     non-conflicting vehicles and the mask's stopping rule keeps every other one able to stop short
     of its stop line (and of its leader). ``false``: the paper's mask alone."""
     stop_margin_m: float = 1.0

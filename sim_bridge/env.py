@@ -2,7 +2,7 @@
 
 One step of 0.1 s is split as in sumo-rl: validate and apply the actions, run SUMO, observe
 (slots, gaps, collisions), score (reward, metrics). Agent slot ``i`` is the front-most vehicle of
-incoming lane ``i`` (see :mod:`sim_bridge.layout`) that has not yet left the junction; when it
+incoming lane ``i`` (see :mod:`cav_core.layout`) that has not yet left the junction; when it
 reaches its exit edge it is handed back to SUMO and the vehicle behind it takes the slot.
 
 Collisions: SUMO detects physical contact, junctions included (``collision.check-junctions``,
@@ -22,24 +22,19 @@ from typing import Any
 
 import numpy as np
 
+from cav_core.fallback import fallback_action
+from cav_core.kinematics import next_speed
+from cav_core.layout import OUT_EDGES, SLOT_BY_LANE
+from cav_core.observe import heading_from_sumo_angle, observe, stop_line_distance_m, yaw_quaternion
+from cav_core.rewards import RewardWeights, team_reward
+from cav_core.shield import stop_line_obstacles
+from cav_core.spec import CavSpec
 from msgs_schema.actions import ACCELERATIONS_MPS2, N_ACTIONS, NOOP_ACTION
 from msgs_schema.observation import OBS_DIM, ObservationNormalisation
-from msgs_schema.topics import sensed_gap
+from msgs_schema.records import LOOKAHEAD_M, OdomReading
 from sim_bridge.config import EnvConfig
-from sim_bridge.kinematics import next_speed
-from sim_bridge.layout import OUT_EDGES, SLOT_BY_LANE
-from sim_bridge.masks import action_masks
 from sim_bridge.metrics import EpisodeMetrics
-from sim_bridge.observe import (
-    EMPTY_OBSERVATION,
-    heading_from_sumo_angle,
-    stop_line_distance_m,
-    vehicle_observation,
-    yaw_quaternion,
-)
-from sim_bridge.rewards import RewardWeights, team_reward
 from sim_bridge.scenario import ScenarioFiles, generate
-from sim_bridge.shield import stop_line_obstacles
 from sim_bridge.sumo_sim import (
     ANGLE,
     POSITION,
@@ -50,8 +45,24 @@ from sim_bridge.sumo_sim import (
 )
 
 _NO_LEADER: tuple[str | None, float] = (None, math.inf)
-LEADER_LOOKAHEAD_M = 100.0
-"""How far ahead a CAV senses its leader (the length of an arm)."""
+LEADER_LOOKAHEAD_M = LOOKAHEAD_M
+"""How far ahead a CAV senses its leader (the range sensor's ``max_range``)."""
+
+
+def spec_for(config: EnvConfig, files: ScenarioFiles) -> CavSpec:
+    """The :class:`CavSpec` of a configuration and its generated scenario: what every CAV of
+    that scenario must know (the one place it is built)."""
+    return CavSpec(
+        junction_entry_m=files.junction_entry_m,
+        step_length_s=config.step_length_s,
+        v_max_mps=config.scenario.speed_limit_mps,
+        mask_min_gap_m=config.mask_min_gap_m,
+        stop_margin_m=config.mask_stop_margin_m,
+        position_scale_m=config.scenario.arm_length_m,
+        speed_scale_mps=config.scenario.speed_limit_mps,
+        lookahead_m=LEADER_LOOKAHEAD_M,
+        n_slots=config.n_agents,
+    )
 
 
 class IntersectionEnv:
@@ -75,10 +86,6 @@ class IntersectionEnv:
         self.n_agents = self.config.n_agents
         self.n_actions = N_ACTIONS
         self.episode_limit = self.config.episode_steps
-        self.normalisation = ObservationNormalisation(
-            position_scale_m=self.config.scenario.arm_length_m,
-            speed_scale_mps=self.config.scenario.speed_limit_mps,
-        )
         self.reward_weights = RewardWeights(
             alpha_low_speed=self.config.alpha_low_speed,
             alpha_speed=self.config.alpha_speed,
@@ -89,11 +96,18 @@ class IntersectionEnv:
         self.files: ScenarioFiles = generate(
             self.config.scenario, scenario_dir, self.config.step_length_s
         )
+        self.spec: CavSpec = spec_for(self.config, self.files)
+        """What every CAV of this scenario knows (published by the bridge, stored in bags and
+        checkpoints)."""
+        self.normalisation: ObservationNormalisation = self.spec.normalisation
+        self.readings: list[OdomReading | None] = [None] * self.n_agents
         self.sumo_output_dir = Path(sumo_output_dir) if sumo_output_dir is not None else None
         self._sim = SumoSimulation(
             self.files, self.config.scenario.idm_min_gap_m, LEADER_LOOKAHEAD_M
         )
         self._policy_driven = self.config.cav_driver == "policy"
+        self._masked_fallback = self.config.safety_shield
+        """The fallback takes an action of the mask (shield on) instead of SUMO's driving."""
         self.seed: int | None = None
         self.steps = 0
         self.done = True
@@ -145,8 +159,10 @@ class IntersectionEnv:
         """Apply one action per agent, advance 0.1 s and return ``(reward, terminated, info)``.
 
         ``fallback_slots`` are driven for this step by the safe fallback instead of their action
-        (used by the ROS bridge for a late or invalid command): SUMO's own car-following with its
-        safety checks on; their entries in ``actions`` are ignored.
+        (used by the ROS bridge for a late or invalid command); their entries in ``actions`` are
+        ignored. With the safety shield on, the fallback is an action of the slot's own mask
+        (:func:`cav_core.fallback.fallback_action`), so it keeps the road side's hold and the
+        stopping rule; without the shield it is SUMO's car-following with its safety checks on.
 
         ``info`` holds ``truncated`` (the step limit was reached: bootstrap from it),
         ``fallback_slots`` (occupied slots the fallback drove),
@@ -168,14 +184,17 @@ class IntersectionEnv:
             if vid is None:
                 continue
             speed = self._sim.speed(vid)
-            if slot in fallback:
+            if slot in fallback and not self._masked_fallback:
                 commanded[slot] = speed
                 if self._policy_driven:
                     self._sim.release_speed(vid)
             elif self._policy_driven:
+                action = (
+                    fallback_action(self._avail[slot]) if slot in fallback else chosen[slot]
+                )
                 commanded[slot] = next_speed(
                     speed,
-                    ACCELERATIONS_MPS2[chosen[slot]],
+                    ACCELERATIONS_MPS2[action],
                     self.config.step_length_s,
                     self.config.scenario.speed_limit_mps,
                 )
@@ -184,7 +203,7 @@ class IntersectionEnv:
                 commanded[slot] = speed
         sumo_collisions = self._sim.step()
         self.steps += 1
-        if self._policy_driven:
+        if self._policy_driven and not self._masked_fallback:
             for slot in fallback:
                 if acting[slot] in self._sim.raw:
                     self._sim.resume_control(acting[slot])
@@ -252,7 +271,7 @@ class IntersectionEnv:
         return self.n_agents * OBS_DIM
 
     def get_avail_actions(self) -> list[np.ndarray]:
-        """Per-agent action masks, each shape ``(N_ACTIONS,)`` int8 (rule: sim_bridge.masks)."""
+        """Per-agent action masks, each shape ``(N_ACTIONS,)`` int8 (rule: cav_core.masks)."""
         return [row.copy() for row in self._avail]
 
     def get_avail_agent_actions(self, agent_id: int) -> np.ndarray:
@@ -272,6 +291,7 @@ class IntersectionEnv:
             "accelerations_mps2": list(ACCELERATIONS_MPS2),
             "obs_normalisation": self.normalisation.as_dict(),
             "step_length_s": self.config.step_length_s,
+            "spec": self.spec.as_dict(),
         }
 
     def get_stats(self) -> dict[str, Any]:
@@ -372,8 +392,6 @@ class IntersectionEnv:
         return pairs
 
     def _observe(self) -> None:
-        norm = self.normalisation
-        entry = self.files.junction_entry_m
         raw = self._sim.raw
         occupied = [vid is not None for vid in self.holders]
         speeds = [raw[vid][SPEED] if vid is not None else 0.0 for vid in self.holders]
@@ -384,29 +402,27 @@ class IntersectionEnv:
             )
             pairs = zip(self.front_gaps_m, walls, strict=True)
             self.obstacle_gaps_m = [min(leader, line) for leader, line in pairs]
-        sensed = [sensed_gap(gap) for gap in self.obstacle_gaps_m]
-        rows = []
+        spec = self.spec
+        readings: list[OdomReading | None] = []
+        obs_rows: list[tuple[float, ...]] = []
+        mask_rows: list[list[int]] = []
         for slot, vid in enumerate(self.holders):
-            if vid is None:
-                rows.append(EMPTY_OBSERVATION)
-                continue
-            r = raw[vid]
-            x, y = r[POSITION]
-            qz, qw = yaw_quaternion(heading_from_sumo_angle(r[ANGLE]))
-            rows.append(
-                vehicle_observation(slot, x, y, speeds[slot], qz, qw, entry, norm, sensed[slot])
-            )
-        self._obs = np.array(rows, dtype=np.float32)
+            reading = None
+            if vid is not None:
+                r = raw[vid]
+                x, y = r[POSITION]
+                qz, qw = yaw_quaternion(heading_from_sumo_angle(r[ANGLE]))
+                reading = OdomReading(0, vid, x, y, qz, qw, speeds[slot])
+            readings.append(reading)
+            obs, mask = observe(spec, slot, reading, self.obstacle_gaps_m[slot])
+            obs_rows.append(obs)
+            mask_rows.append(mask)
+        self.readings = readings
+        """Each slot's own odometry after the last step, as the bridge publishes it (stamp 0,
+        SUMO's vehicle id; ``None``: empty slot)."""
+        self._obs = np.array(obs_rows, dtype=np.float32)
         if self._policy_driven:
-            self._avail = action_masks(
-                occupied,
-                speeds,
-                sensed,
-                self.config.step_length_s,
-                self.config.scenario.speed_limit_mps,
-                self.config.mask_min_gap_m,
-                self.config.mask_stop_margin_m,
-            )
+            self._avail = np.array(mask_rows, dtype=np.int8)
         else:
             self._avail = np.zeros((self.n_agents, N_ACTIONS), dtype=np.int8)
             self._avail[:, NOOP_ACTION] = 1

@@ -1,7 +1,11 @@
 """The recorder node: every contract topic into a rosbag2 bag (MCAP, zstd, metadata.yaml).
 
 Subscribes to each topic with raw (serialized) messages and writes the CDR bytes unchanged,
-stamped with the receive time. Once every subscription has matched a publisher it publishes
+stamped with the receive time, the latched ``/intersection/spec`` included, so every bag carries
+the spec and configuration of the run that made it. A managed (lifecycle) node: ``configure``
+opens the bag (refusing an existing folder) and subscribes, ``activate`` lets it announce
+readiness; alone (``autostart``, the default) it takes both transitions itself, ``cav-launch``
+drives them. Once active and every subscription has matched a publisher it publishes
 ``/recorder/ready`` (latched) so the bridge starts stepping only when no message can be lost. It
 stops at the end of the run (the step status says ``run_done``), on SIGINT/SIGTERM, or when the
 bridge has gone; a ``SIGKILL`` leaves a bag that :func:`sim_bridge.bags.recover_bag` reads back.
@@ -15,45 +19,70 @@ import signal
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
-from rclpy.node import Node
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.serialization import deserialize_message
 from std_msgs.msg import Bool
 
 from msgs_schema import topics
-from msgs_schema.codec import decode_step_status
+from msgs_schema.records import decode_step_status
 from msgs_schema.ros_types import LATCHED_QOS, MESSAGE_CLASSES, QOS
 from sim_bridge.bags import BagWriter
 
 
-class RecorderNode(Node):
+class RecorderNode(LifecycleNode):
+    """Managed: ``configure`` opens the bag and subscribes, ``activate`` announces readiness."""
+
     def __init__(self) -> None:
         super().__init__("recorder")
-        output = str(self.declare_parameter("output", "bags/run").value)
-        self.n_slots = int(self.declare_parameter("n_slots", topics.N_SLOTS).value)
+        self.output = Path(str(self.declare_parameter("output", "bags/run").value))
         self.bridge_timeout_s = float(self.declare_parameter("bridge_timeout_s", 5.0).value)
-        self.specs = topics.contract_topics(self.n_slots)
-        self.bag = BagWriter(Path(output), self.specs)
+        self.autostart = bool(self.declare_parameter("autostart", True).value)
+        self.specs = topics.contract_topics()
+        self.bag: BagWriter | None = None
         self.run_done = False
+        self.subs: list[Any] = []
+        self.ready_pub = self.create_publisher(Bool, topics.RECORDER_READY_TOPIC, LATCHED_QOS)
+        self.active = False
+        self.ready = False
+        self.last_message: float | None = None
+
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        if self.output.exists():
+            self.get_logger().error(
+                f"configure failed: {self.output} exists already; bags are never overwritten"
+            )
+            return TransitionCallbackReturn.FAILURE
+        try:
+            self.bag = BagWriter(self.output, self.specs)
+        except OSError as exc:
+            self.get_logger().error(f"configure failed: cannot create {self.output}: {exc}")
+            return TransitionCallbackReturn.FAILURE
         self.subs = [
             self.create_subscription(
                 MESSAGE_CLASSES[spec.msgtype],
                 spec.name,
                 lambda data, name=spec.name: self._on_message(name, data),
-                QOS,
+                LATCHED_QOS if spec.name == topics.SPEC_TOPIC else QOS,
                 raw=True,
             )
             for spec in self.specs
         ]
-        self.ready_pub = self.create_publisher(Bool, topics.RECORDER_READY_TOPIC, LATCHED_QOS)
-        self.ready = False
-        self.last_message: float | None = None
-        self.get_logger().info(f"recording {len(self.specs)} topics into {output}")
+        self.get_logger().info(f"recording {len(self.specs)} topics into {self.output}")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.active = True
+        return super().on_activate(state)
 
     def _on_message(self, topic: str, data: bytes) -> None:
-        self.last_message = time.monotonic()
+        if topic != topics.SPEC_TOPIC:  # latched, sent before the first step: not a sign of life
+            self.last_message = time.monotonic()
+        if self.bag is None:
+            return
         self.bag.write(topic, time.time_ns(), data)
         if topic == topics.STEP_TOPIC:
             status_class = MESSAGE_CLASSES["diagnostic_msgs/msg/DiagnosticArray"]
@@ -61,7 +90,17 @@ class RecorderNode(Node):
                 self.run_done = True
 
     def check_matched(self) -> None:
-        if not self.ready and all(sub.get_publisher_count() > 0 for sub in self.subs):
+        if self.autostart and not self.active:
+            label = self._state_machine.current_state[1]
+            if label == "unconfigured" and (
+                self.trigger_configure() != TransitionCallbackReturn.SUCCESS
+            ):
+                raise RuntimeError(f"could not open {self.output}")
+            if self._state_machine.current_state[1] == "inactive":
+                self.trigger_activate()
+        if self.active and not self.ready and self.subs and all(
+            sub.get_publisher_count() > 0 for sub in self.subs
+        ):
             self.ready = True
             self.ready_pub.publish(Bool(data=True))
             self.get_logger().info("all contract topics matched")
@@ -100,9 +139,10 @@ def main(argv: list[str] | None = None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        if node is not None:
+        if node is not None and node.bag is not None:
             node.bag.close()
             node.get_logger().info(f"bag closed: {node.bag.count} messages")
+        if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
     return 0

@@ -22,8 +22,8 @@ import xml.etree.ElementTree as ET
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from cav_core.layout import ARM_DIRECTIONS, ARMS, LANES_PER_ARM, SLOTS
 from sim_bridge.config import ScenarioConfig
-from sim_bridge.layout import ARM_DIRECTIONS, ARMS, LANES_PER_ARM, SLOTS
 
 SUMOCFG_NAME = "intersection.sumocfg"
 NET_NAME = "intersection.net.xml"

@@ -63,7 +63,7 @@ def _launched_pids(argv: list[str]) -> list[int]:
 
 
 def launch_argv(*args: str) -> list[str]:
-    return [sys.executable, "-m", "cav_nodes.launch", *args]
+    return [sys.executable, "-m", "stack.launch", *args]
 
 
 def wait_for_line(stream, needle: str, timeout_s: float) -> list[str]:

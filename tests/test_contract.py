@@ -9,6 +9,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from cav_core.observe import heading_from_sumo_angle, heading_unit, yaw_quaternion
 from msgs_schema import topics
 from msgs_schema.actions import ACCELERATIONS_MPS2, NOOP_ACTION
 from msgs_schema.codec import (
@@ -28,7 +29,6 @@ from msgs_schema.codec import (
 )
 from msgs_schema.topics import sensed_gap
 from sim_bridge.commands import CommandCollector
-from sim_bridge.observe import heading_from_sumo_angle, heading_unit, yaw_quaternion
 
 STAMP = 12_300_000_000
 ALL = [1] * 7
@@ -74,8 +74,9 @@ def test_step_status_round_trip() -> None:
 
 def test_every_contract_topic_is_listed() -> None:
     names = {spec.name for spec in topics.contract_topics()}
-    assert len(names) == 2 + 3 * 8
-    assert {"/clock", "/intersection/step", "/cav_0/odom", "/cav_7/cmd_accel"} <= names
+    assert len(names) == 3 + 3 * 8
+    assert {"/clock", "/intersection/step", "/intersection/spec", "/cav_0/odom",
+            "/cav_7/cmd_accel"} <= names
 
 
 def _command(stamp: int, vehicle: str, accel: float, others: tuple[float, ...] = (0.0,) * 5):

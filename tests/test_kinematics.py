@@ -8,8 +8,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from cav_core.kinematics import apply_action, next_speed, step_distance
 from msgs_schema.actions import ACCELERATIONS_MPS2, N_ACTIONS, NOOP_ACTION, action_index
-from sim_bridge.kinematics import apply_action, next_speed, step_distance
 
 DT, VMAX = 0.1, 15.0
 

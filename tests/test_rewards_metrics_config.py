@@ -6,9 +6,9 @@ import math
 
 import pytest
 
+from cav_core.rewards import RewardWeights, team_reward
 from sim_bridge.config import EnvConfig, ScenarioConfig
 from sim_bridge.metrics import EpisodeMetrics
-from sim_bridge.rewards import RewardWeights, team_reward
 
 W = RewardWeights()
 

@@ -18,13 +18,13 @@ import numpy as np
 import pytest
 import yaml
 
-from cav_nodes.launch import build_children
 from cav_nodes.policies import TeamPolicy
 from msgs_schema import topics
 from sim_bridge.bags import recover_bag
 from sim_bridge.config import EnvConfig
 from sim_bridge.env import IntersectionEnv
 from sim_bridge.metrics import METRIC_KEYS
+from stack.launch import build_children
 from tests.ros_helpers import (
     fresh_domain_id,
     launch_argv,
@@ -69,11 +69,10 @@ def test_lockstep_stack_equals_the_environment_and_records_a_bag(tmp_path: Path,
             assert episode["speed_series"] == [
                 None if v != v else v for v in env.metrics.speed_series
             ]
-        entry = env.files.junction_entry_m
     finally:
         env.close()
 
-    decoded = read_bag_episodes(bag, junction_entry_m=entry)
+    decoded = read_bag_episodes(bag)
     assert [e.seed for e in decoded] == [31, 32]
     for got, want in zip(decoded, reference, strict=True):
         assert got.equals(want) == []
@@ -220,7 +219,7 @@ def test_bridge_death_leaves_nodes_exiting_cleanly_and_a_killed_recorder_a_reada
     # Killed just after step 100 (101 states) with a 0.25 s flush period, at ~100 states/s: all
     # but the last moments are there.
     assert 101 - 60 <= steps <= 102
-    episodes = read_bag_episodes(recovered, junction_entry_m=10.4)
+    episodes = read_bag_episodes(recovered)
     assert episodes == []  # the only episode was cut short, so none is complete
 
 

@@ -8,8 +8,8 @@ import xml.etree.ElementTree as ET
 import pytest
 import sumolib
 
+from cav_core.layout import SLOTS
 from sim_bridge.config import ScenarioConfig
-from sim_bridge.layout import SLOTS
 from sim_bridge.scenario import generate, sumo_binary
 
 pytestmark = pytest.mark.sumo

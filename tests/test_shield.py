@@ -13,11 +13,11 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from cav_core.kinematics import apply_action
+from cav_core.layout import SLOTS
+from cav_core.masks import MAX_BRAKE_MPS2, action_masks, stopping_slack_m
+from cav_core.shield import CONFLICTS, movements_conflict, stop_line_obstacles
 from msgs_schema.actions import ACCELERATIONS_MPS2, N_ACTIONS
-from sim_bridge.kinematics import apply_action
-from sim_bridge.layout import SLOTS
-from sim_bridge.masks import MAX_BRAKE_MPS2, action_masks, stopping_slack_m
-from sim_bridge.shield import CONFLICTS, movements_conflict, stop_line_obstacles
 
 DT, VMAX, MIN_GAP, MARGIN = 0.1, 15.0, 5.0, 1.0
 STRONGEST = ACCELERATIONS_MPS2.index(-MAX_BRAKE_MPS2)

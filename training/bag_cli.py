@@ -1,43 +1,67 @@
 """``cav-bag``: look into and repair bags recorded by the stack.
 
-- ``cav-bag info BAG``: the episodes a bag decodes into (seed, steps, return, collisions,
-  fallback slot-steps, how it ended);
+- ``cav-bag info BAG [--set NAME=VALUE ...]``: the run that recorded the bag (run id, the spec it
+  is decoded with, the configuration) and the episodes it decodes into (seed, steps, return,
+  collisions, fallback slot-steps, how it ended). ``--set`` gives the configuration of a bag
+  recorded before bags carried their spec; on a bag that carries one, a contradicting value is an
+  error naming both;
 - ``cav-bag recover BAG [--out DIR]``: rebuild a complete bag from one whose recorder was killed
-  (no ``metadata.yaml``), keeping every message that reached the disk.
+  (no ``metadata.yaml``), keeping every message that reached the disk. It fails (exit 1) when
+  nothing is recoverable, and running it again finds the recovered bag and leaves it as it is.
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 from pathlib import Path
 
-from sim_bridge.bags import recover_bag
-from sim_bridge.config import ScenarioConfig
-from sim_bridge.scenario import generate
-from training.bags import BagError, read_bag_episodes
+from sim_bridge.bags import RecoveryError, recover_bag
+from sim_bridge.config import parse_overrides
+from training.bags import BagError, read_bag
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="cav-bag", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
-    info = sub.add_parser("info", help="episodes in a bag")
+    info = sub.add_parser("info", help="the run and the episodes in a bag")
     info.add_argument("bag", type=Path)
+    info.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                      help="configuration of a bag without a spec (older bags)")
     recover = sub.add_parser("recover", help="rebuild a bag whose recorder was killed")
     recover.add_argument("bag", type=Path)
     recover.add_argument("--out", type=Path)
     args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="cav-bag: %(message)s")
     if args.command == "recover":
-        report = recover_bag(args.bag, args.out)
-        print(f"recovered {report.messages} messages from {args.bag} into {report.recovered}")
+        try:
+            report = recover_bag(args.bag, args.out)
+        except RecoveryError as exc:
+            print(f"cav-bag: {exc}", file=sys.stderr)
+            return 1
+        if report.already:
+            print(f"{report.recovered} already holds the recovery of {args.bag} "
+                  f"({report.messages} messages); left as it is")
+        else:
+            print(f"recovered {report.messages} messages from {args.bag} into {report.recovered}")
         return 0
-    entry = generate(ScenarioConfig()).junction_entry_m
     try:
-        episodes = read_bag_episodes(args.bag, junction_entry_m=entry)
-    except BagError as exc:
+        contents = read_bag(args.bag, overrides=parse_overrides(args.set))
+    except (BagError, ValueError) as exc:
         print(f"cav-bag: {exc}", file=sys.stderr)
         return 1
-    print(f"{args.bag}: {len(episodes)} complete episode(s)")
+    run = contents.run
+    if run is None:
+        print(f"{args.bag}: no spec in the bag (an older recording); decoded with the "
+              "configuration given")
+    else:
+        shield = "on" if run.spec.shielded else "off"
+        print(f"{args.bag}: run {run.run_id}, safety shield {shield}, density "
+              f"{run.flat_config().get('density_veh_h_lane')} veh/h/lane")
+    print(f"  spec: {contents.spec.to_json()}")
+    episodes = contents.episodes
+    print(f"  {len(episodes)} complete episode(s)")
     for k, ep in enumerate(episodes):
         end = "terminated" if ep.terminated else "truncated" if ep.truncated else "?"
         print(f"  episode {k}: seed {ep.seed}, {ep.length} steps, return {ep.reward.sum():.2f}, "

@@ -1,31 +1,42 @@
 """Decode rosbag2 bags recorded by the stack into :class:`~msgs_schema.episode.Episode` records.
 
-Reads with ``rosbags`` (pure Python: no ROS installation, no ``rclpy.init``), groups the messages
-by stamp (every message of one state carries the state's ROS time), rebuilds each state's
-observations and masks from the slot's odometry and front gap with the same shared code the CAV
-nodes use, and takes rewards, applied actions, fallback flags and episode boundaries from the
-step status. A bag that cannot be read is named in a warning and skipped, or raises with
-``strict``.
+Reads with ``rosbags`` (pure Python: no ROS installation, no ``rclpy``; the CDR is decoded by its
+typestore and the messages go through :mod:`msgs_schema.records`, which imports no ROS either).
+Messages are grouped by stamp (every message of one state carries the state's ROS time); each
+state's observations and masks are rebuilt from the slot's odometry and front gap by
+:func:`cav_core.observe.observe`, the same function the CAV nodes and the environment call, under
+the spec **the bag carries** (the bridge's latched ``/intersection/spec``, which the recorder
+writes into every bag). Rewards, applied actions, fallback flags and episode boundaries come from
+the step status.
+
+- A bag without a spec (recorded before specs travelled with the data) is decoded with the spec
+  the caller gives (``default_spec``, built from the command line's configuration), with a
+  warning; with none given, with the default scenario's.
+- ``overrides`` are the ``--set NAME=VALUE`` values of the command line: one that contradicts the
+  configuration recorded in the bag is an error naming both values.
+- A bag that cannot be read, or a folder with an MCAP file but no ``metadata.yaml`` (what a killed
+  recorder leaves: ``cav-bag recover`` repairs it), is named in a warning and skipped by
+  :func:`read_bag_dir`, or raises :class:`BagError` with ``strict``.
 """
 
 from __future__ import annotations
 
 import logging
 from collections import defaultdict
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from rosbags.rosbag2 import Reader
 
+from cav_core.observe import observe
+from cav_core.spec import CavSpec, RunDescription, SpecError
 from msgs_schema import topics
-from msgs_schema.codec import decode_front_gap, decode_odometry, decode_step_status
 from msgs_schema.episode import Episode
-from msgs_schema.observation import ObservationNormalisation
+from msgs_schema.records import StepStatus, decode_front_gap, decode_odometry, decode_step_status
 from sim_bridge.bags import TYPESTORE
-from sim_bridge.masks import action_mask
-from sim_bridge.observe import EMPTY_OBSERVATION, vehicle_observation
 
 log = logging.getLogger(__name__)
 
@@ -34,30 +45,66 @@ class BagError(RuntimeError):
     """A bag that cannot be decoded; the message names it and says why."""
 
 
+@dataclass
+class BagContents:
+    """What one bag decodes into."""
+
+    episodes: list[Episode]
+    spec: CavSpec
+    """The spec the episodes were decoded with."""
+    run: RunDescription | None
+    """The run description the bag carries (``None``: an older bag without one)."""
+
+
 def _messages(bag: Path) -> Iterator[tuple[str, Any]]:
     with Reader(bag) as reader:
         for connection, _, raw in reader.messages():
             yield connection.topic, TYPESTORE.deserialize_cdr(raw, connection.msgtype)
 
 
-def read_bag_episodes(
+def default_scenario_spec(overrides: Mapping[str, Any] | None = None) -> CavSpec:
+    """The spec of the default scenario with ``overrides`` (generates the scenario's files,
+    cached, to know where its junction begins)."""
+    from sim_bridge.config import EnvConfig
+    from sim_bridge.env import spec_for
+    from sim_bridge.scenario import generate
+
+    config = EnvConfig.from_kwargs(**dict(overrides or {}))
+    return spec_for(config, generate(config.scenario, step_length_s=config.step_length_s))
+
+
+def check_overrides(run: RunDescription, overrides: Mapping[str, Any], source: str) -> None:
+    """Raise :class:`BagError` if a ``--set`` value contradicts the recorded configuration."""
+    recorded = run.flat_config()
+    for name, value in overrides.items():
+        key = "density_veh_h_lane" if name == "density" else name
+        if key in recorded and recorded[key] != value:
+            raise BagError(
+                f"{source}: --set {name}={value!r} contradicts the bag's recorded "
+                f"{key}={recorded[key]!r} (the bag is decoded with its own configuration)"
+            )
+
+
+def read_bag(
     bag: Path,
-    junction_entry_m: float,
-    norm: ObservationNormalisation | None = None,
-    step_length_s: float = 0.1,
-    mask_min_gap_m: float = 5.0,
-    stop_margin_m: float | None = 1.0,
-    n_slots: int = topics.N_SLOTS,
-) -> list[Episode]:
-    """Every complete episode of one bag, in order (a trailing incomplete one is dropped)."""
-    norm = norm or ObservationNormalisation()
-    odom_slot = {topics.odom_topic(i): i for i in range(n_slots)}
-    gap_slot = {topics.front_gap_topic(i): i for i in range(n_slots)}
+    default_spec: CavSpec | None = None,
+    overrides: Mapping[str, Any] | None = None,
+) -> BagContents:
+    """Every complete episode of one bag, in order (a trailing incomplete one is dropped), with
+    the spec they were decoded with."""
+    bag = Path(bag)
+    if not (bag / "metadata.yaml").exists():
+        hint = " (a killed recorder's bag: repair it with `cav-bag recover`)" if any(
+            bag.glob("*.mcap")) else ""
+        raise BagError(f"bag {bag} has no metadata.yaml{hint}")
+    odom_slot = {topics.odom_topic(i): i for i in range(topics.N_SLOTS)}
+    gap_slot = {topics.front_gap_topic(i): i for i in range(topics.N_SLOTS)}
     states: dict[int, dict[str, Any]] = defaultdict(dict)
+    runs: list[RunDescription] = []
     try:
-        for topic, msg in _messages(Path(bag)):
+        for topic, msg in _messages(bag):
             if topic == topics.STEP_TOPIC:
-                status = decode_step_status(msg, n_slots)
+                status = decode_step_status(msg)
                 states[status.stamp_ns]["status"] = status
             elif topic in odom_slot:
                 reading = decode_odometry(msg)
@@ -65,9 +112,39 @@ def read_bag_episodes(
             elif topic in gap_slot:
                 stamp, gap = decode_front_gap(msg)
                 states[stamp][f"gap{gap_slot[topic]}"] = gap
+            elif topic == topics.SPEC_TOPIC:
+                runs.append(RunDescription.from_json(msg.data, f"bag {bag} {topic}"))
+    except SpecError as exc:
+        raise BagError(f"bag {bag}: {exc}") from exc
     except Exception as exc:  # rosbags raises several types for damaged files
         raise BagError(f"bag {bag} cannot be read: {type(exc).__name__}: {exc}") from exc
 
+    run = runs[0] if runs else None
+    if any(r != run for r in runs):
+        raise BagError(f"bag {bag} holds {len({r.run_id for r in runs})} different runs' specs")
+    if run is not None:
+        check_overrides(run, overrides or {}, f"bag {bag}")
+        spec = run.spec
+    else:
+        spec = default_spec if default_spec is not None else default_scenario_spec(overrides)
+        log.warning("bag %s carries no spec (recorded before specs were): decoding it with the "
+                    "configuration given (%s)", bag, spec.to_json())
+    if spec.n_slots != topics.N_SLOTS:
+        raise BagError(f"bag {bag}: spec has {spec.n_slots} slots, the contract {topics.N_SLOTS}")
+    return BagContents(_episodes(bag, states, spec), spec, run)
+
+
+def read_bag_episodes(
+    bag: Path,
+    default_spec: CavSpec | None = None,
+    overrides: Mapping[str, Any] | None = None,
+) -> list[Episode]:
+    """Every complete episode of one bag (see :func:`read_bag`)."""
+    return read_bag(bag, default_spec, overrides).episodes
+
+
+def _episodes(bag: Path, states: dict[int, dict[str, Any]], spec: CavSpec) -> list[Episode]:
+    n_slots = spec.n_slots
     needed = {"status"} | {f"{k}{i}" for i in range(n_slots) for k in ("odom", "gap")}
     stamps = sorted(states)
     complete = [needed <= states[s].keys() for s in stamps]
@@ -81,31 +158,28 @@ def read_bag_episodes(
         raise BagError(f"bag {bag}: state at {first} ns lacks {missing}")
 
     episodes: list[Episode] = []
-    current: list[tuple[Any, np.ndarray, np.ndarray]] = []
+    current: list[tuple[StepStatus, np.ndarray, np.ndarray]] = []
     for stamp in stamps:
         entry = states[stamp]
         status = entry["status"]
-        obs, avail = [], []
+        obs_rows, mask_rows = [], []
         for slot in range(n_slots):
-            reading, gap = entry[f"odom{slot}"], entry[f"gap{slot}"]
-            occupied = reading.vehicle_id is not None
-            obs.append(
-                vehicle_observation(slot, reading.x_m, reading.y_m, reading.speed_mps,
-                                    reading.qz, reading.qw, junction_entry_m, norm, gap)
-                if occupied else EMPTY_OBSERVATION
-            )
-            avail.append(action_mask(occupied, reading.speed_mps, gap, step_length_s,
-                                     norm.speed_scale_mps, mask_min_gap_m, stop_margin_m))
+            reading = entry[f"odom{slot}"]
+            present = reading if reading.vehicle_id is not None else None
+            obs, mask = observe(spec, slot, present, entry[f"gap{slot}"])
+            obs_rows.append(obs)
+            mask_rows.append(mask)
         if status.step == 0:
             current = []
-        current.append((status, np.asarray(obs, dtype=np.float32), np.stack(avail)))
+        current.append((status, np.asarray(obs_rows, dtype=np.float32),
+                        np.asarray(mask_rows, dtype=np.int8)))
         if status.step > 0 and (status.terminated or status.truncated):
             episodes.append(_episode(current))
             current = []
     return episodes
 
 
-def _episode(states: list[tuple[Any, np.ndarray, np.ndarray]]) -> Episode:
+def _episode(states: list[tuple[StepStatus, np.ndarray, np.ndarray]]) -> Episode:
     statuses = [s for s, _, _ in states]
     transitions = statuses[1:]
     return Episode(
@@ -122,14 +196,41 @@ def _episode(states: list[tuple[Any, np.ndarray, np.ndarray]]) -> Episode:
     )
 
 
-def read_bag_dir(bags: Path, strict: bool = False, **kwargs: Any) -> list[Episode]:
-    """Episodes of every bag under ``bags`` (folders holding a ``metadata.yaml``)."""
-    episodes = []
-    for bag in sorted(p.parent for p in Path(bags).rglob("metadata.yaml")):
+def bag_folders(bags: Path) -> list[Path]:
+    """Every bag under ``bags``: folders holding a ``metadata.yaml`` or an ``.mcap`` file."""
+    root = Path(bags)
+    found = {p.parent for p in root.rglob("metadata.yaml")}
+    found |= {p.parent for p in root.rglob("*.mcap")}
+    return sorted(found)
+
+
+def read_bag_dir(
+    bags: Path,
+    strict: bool = False,
+    default_spec: CavSpec | None = None,
+    overrides: Mapping[str, Any] | None = None,
+) -> list[Episode]:
+    """Episodes of every bag under ``bags``; see :func:`read_bags`."""
+    return [ep for contents in read_bags(bags, strict, default_spec, overrides)
+            for ep in contents.episodes]
+
+
+def read_bags(
+    bags: Path,
+    strict: bool = False,
+    default_spec: CavSpec | None = None,
+    overrides: Mapping[str, Any] | None = None,
+) -> list[BagContents]:
+    """Every readable bag under ``bags``. An unreadable bag, or one without ``metadata.yaml``,
+    is named in a warning and skipped, or raises :class:`BagError` with ``strict``."""
+    if not Path(bags).is_dir():
+        raise BagError(f"{bags} is not a folder of bags")
+    contents = []
+    for bag in bag_folders(bags):
         try:
-            episodes += read_bag_episodes(bag, **kwargs)
+            contents.append(read_bag(bag, default_spec, overrides))
         except BagError as exc:
             if strict:
                 raise
             log.warning("skipping %s", exc)
-    return episodes
+    return contents

@@ -65,7 +65,7 @@ def run_stack(
     """One ``cav-launch`` run; steps/s, round-trip percentiles, deadline misses, fallbacks."""
     run_dir = workdir / f"stack_{mode}_{domain}"
     subprocess.run(
-        [sys.executable, "-m", "cav_nodes.launch", "--episodes", str(episodes), "--seed", "0",
+        [sys.executable, "-m", "stack.launch", "--episodes", str(episodes), "--seed", "0",
          "--policy", "accelerate", "--mode", mode, "--run-dir", str(run_dir),
          "--domain-id", str(domain), *extra],
         env=_env(domain), check=True, timeout=1800, stdout=subprocess.DEVNULL,

@@ -15,9 +15,10 @@ from typing import Any
 
 from cav_nodes.policies import POLICIES, TeamPolicy
 from sim_bridge.config import EnvConfig, parse_overrides
-from sim_bridge.env import IntersectionEnv
+from sim_bridge.env import IntersectionEnv, spec_for
 from sim_bridge.metrics import METRIC_KEYS
 from sim_bridge.report import format_table, mean_record, plot_series
+from sim_bridge.scenario import generate
 
 
 def run_episodes(
@@ -107,11 +108,18 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     try:
-        policy = TeamPolicy.build(args.policy, epsilon=args.epsilon, network_seed=args.network_seed)
-        config = EnvConfig.from_kwargs(
-            density=args.density, cav_driver=policy.cav_driver, **parse_overrides(args.set)
+        if args.episodes < 1 or args.seed < 0:
+            raise ValueError(f"--episodes {args.episodes} must be >= 1 and --seed {args.seed} >= 0")
+        overrides = parse_overrides(args.set)
+        config = EnvConfig.from_kwargs(density=args.density, **overrides)
+        spec = spec_for(config, generate(config.scenario, step_length_s=config.step_length_s))
+        policy = TeamPolicy.build(
+            args.policy, epsilon=args.epsilon, network_seed=args.network_seed, spec=spec
         )
-    except ValueError as exc:  # CheckpointError included
+        config = EnvConfig.from_kwargs(
+            density=args.density, cav_driver=policy.cav_driver, **overrides
+        )
+    except ValueError as exc:  # CheckpointError and SpecError included: the file and the field
         print(f"cav-eval: {exc}", file=sys.stderr)
         return 2
     print(

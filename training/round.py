@@ -31,13 +31,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--variant", default="qmix")
     parser.add_argument("--domain-id", type=int)
-    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE")
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                        help="environment override, for the collection and the training alike")
     args = parser.parse_args(argv)
     bag = args.bags / f"round-{time.strftime('%Y%m%d-%H%M%S')}-seed{args.seed}"
-    launch = [sys.executable, "-m", "cav_nodes.launch", "--policy", args.policy,
+    launch = [sys.executable, "-m", "stack.launch", "--policy", args.policy,
               "--epsilon", str(args.epsilon), "--episodes", str(args.episodes),
               "--seed", str(args.seed), "--record", str(bag),
-              "--run-dir", str(args.out / "collect" / bag.name)]
+              "--run-dir", str(args.bags / "logs" / bag.name)]
     if args.domain_id is not None:
         launch += ["--domain-id", str(args.domain_id)]
     for pair in args.set:
@@ -49,6 +50,8 @@ def main(argv: list[str] | None = None) -> int:
     train_args = ["--source", "bags", "--bags", str(args.bags), "--steps", str(args.steps),
                   "--batch-size", str(args.batch_size), "--variant", args.variant,
                   "--out", str(args.out), "--seed", str(args.seed)]
+    for pair in args.set:  # the bags carry their spec: a contradicting --set is an error
+        train_args += ["--set", pair]
     if Path(args.policy).is_dir():
         train_args += ["--resume", args.policy]
     code = train_main(train_args)

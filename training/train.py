@@ -23,6 +23,7 @@ import csv
 import json
 import multiprocessing as mp
 import random
+import shutil
 import sys
 import time
 from dataclasses import asdict, dataclass, field
@@ -32,10 +33,12 @@ from typing import Any
 import numpy as np
 import torch
 
+from cav_core.spec import CavSpec
 from cav_nodes.agent_net import AgentNetConfig, AgentNetwork
-from cav_nodes.checkpoint import save_checkpoint
+from cav_nodes.checkpoint import Checkpoint, save_checkpoint
 from cav_nodes.policies import NetworkPolicy, NetworkTeam, TeamPolicy
 from msgs_schema.episode import Episode
+from msgs_schema.topics import N_SLOTS
 from sim_bridge.config import EnvConfig, parse_overrides
 from training.learner import VARIANTS, Learner, LearnerConfig
 from training.replay import EpisodeReplay
@@ -73,14 +76,18 @@ class TrainConfig:
     eval_episodes: int = 10
     strict: bool = False
     resume: str = ""
-    """A checkpoint folder to start from (agent and, if present, mixer weights)."""
+    """A checkpoint folder to start from (agent and, if present, mixer weights); also what lets
+    ``--out`` name an existing run folder (the run continues it: rows are appended)."""
+    overwrite: bool = False
+    """Replace an existing ``--out`` run folder (without it, or ``--resume``, it is refused)."""
     epsilon: float | None = None
     """Fixed exploration instead of the annealing schedule (e.g. for resumed rounds)."""
     learner: dict[str, Any] = field(default_factory=dict)
     """Overrides of :class:`LearnerConfig` fields."""
     env: dict[str, Any] = field(default_factory=dict)
-    """Overrides of the training environment's config (e.g. ``terminate_on_collision``);
-    evaluations always run the default scenario, so their figures compare across runs."""
+    """``--set`` overrides of the environment's config, on every path: the training scenario
+    (sim), the configuration bags are checked against (bags; a contradiction is an error), and the
+    evaluations, which run the same scenario with ``terminate_on_collision`` off."""
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -91,6 +98,24 @@ class TrainConfig:
             raise ValueError("--source bags needs --bags DIR")
         if self.steps < 1 or self.workers < 1 or self.batch_size < 1:
             raise ValueError("--steps, --workers and --batch-size must be >= 1")
+        if self.seed < 0:
+            raise ValueError(f"--seed {self.seed} must be >= 0")
+        if self.epsilon is not None and not 0.0 <= self.epsilon <= 1.0:
+            raise ValueError(f"--epsilon {self.epsilon} must be in [0, 1]")
+        EnvConfig.from_kwargs(density=self.density, **self.env)  # unknown or bad --set values
+
+    @property
+    def env_config(self) -> EnvConfig:
+        """The scenario of the run (``--density`` and ``--set``)."""
+        return EnvConfig.from_kwargs(density=self.density, **self.env)
+
+    @property
+    def eval_config(self) -> EnvConfig:
+        """The evaluations' scenario: the run's, episodes never cut short at a collision (so the
+        figures compare across runs)."""
+        return EnvConfig.from_kwargs(
+            density=self.density, **{**self.env, "terminate_on_collision": False}
+        )
 
 
 def seed_everything(seed: int) -> None:
@@ -161,42 +186,72 @@ def _weights(agent: AgentNetwork) -> dict[str, np.ndarray]:
 
 
 # ---------------------------------------------------------------------- the run
+def check_out_folder(config: TrainConfig) -> None:
+    """Refuse to touch an existing run folder unless ``--resume`` or ``--overwrite`` says so."""
+    out = Path(config.out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()) and not (config.resume or config.overwrite):
+        raise ValueError(
+            f"--out {out} holds a run already; give --resume CHECKPOINT to continue it or "
+            "--overwrite to replace it"
+        )
+
+
+def sim_spec(config: TrainConfig) -> CavSpec:
+    """The spec of the run's scenario (generates its files, cached)."""
+    from sim_bridge.env import spec_for
+    from sim_bridge.scenario import generate
+
+    env = config.env_config
+    return spec_for(env, generate(env.scenario, step_length_s=env.step_length_s))
+
+
 class Run:
-    def __init__(self, config: TrainConfig) -> None:
+    """One training run's folder, learner, replay and logs. Everything that can fail on the
+    user's input (the folder, the resumed checkpoint, the data) is checked before the folder is
+    touched: see :func:`main`."""
+
+    def __init__(
+        self, config: TrainConfig, spec: CavSpec, resume: Checkpoint | None = None
+    ) -> None:
         self.config = config
+        self.spec = spec
         self.out = Path(config.out)
+        if config.overwrite and self.out.is_dir() and not config.resume:
+            shutil.rmtree(self.out)
         self.out.mkdir(parents=True, exist_ok=True)
         seed_everything(config.seed)
-        episodes_budget = max(1, config.steps // 200 // config.episodes_per_update)
+        self.env_config = config.env_config
+        self.episode_steps = self.env_config.episode_steps
+        episodes_budget = max(1, config.steps // self.episode_steps // config.episodes_per_update)
         learner_overrides = dict(config.learner)
         learner_overrides.setdefault(
             "lr_decay_period", max(1, episodes_budget // LR_DECAYS_OVER_BUDGET)
         )
         self.learner_config = LearnerConfig.for_variant(config.variant, **learner_overrides)
         self.learner = Learner(self.learner_config, AgentNetConfig(), seed=config.seed)
-        if config.resume:
-            from cav_nodes.checkpoint import load_checkpoint
-
-            checkpoint = load_checkpoint(Path(config.resume))
-            self.learner.agent.load_state_dict(checkpoint.agent.state_dict())
-            if checkpoint.mixer_state and self.learner.mixer is not None:
-                self.learner.mixer.load_state_dict(checkpoint.mixer_state)
+        if resume is not None:
+            self.learner.agent.load_state_dict(resume.agent.state_dict())
+            if resume.mixer_state and self.learner.mixer is not None:
+                self.learner.mixer.load_state_dict(resume.mixer_state)
             self.learner.sync_targets()
         self.replay = EpisodeReplay(config.buffer_episodes, seed=config.seed)
-        self.env_config = EnvConfig.from_kwargs(density=config.density)
-        EnvConfig.from_kwargs(density=config.density, **config.env)  # reject bad names early
         (self.out / "config.json").write_text(json.dumps(
             {"train": asdict(config), "learner": self.learner_config.as_dict(),
-             "env": self.env_config.as_dict()}, indent=1))
+             "env": self.env_config.as_dict(), "spec": spec.as_dict()}, indent=1))
         from torch.utils.tensorboard import SummaryWriter
 
         self.tb = SummaryWriter(str(self.out / "tb"))
-        self.csv_file = (self.out / "metrics.csv").open("w", newline="")
+        metrics = self.out / "metrics.csv"
+        append = bool(config.resume) and metrics.exists() and metrics.stat().st_size > 0
+        self.csv_file = metrics.open("a" if append else "w", newline="")
         self.csv = csv.DictWriter(self.csv_file, fieldnames=[
             "episode", "env_steps", "updates", "episode_reward", "collisions", "epsilon",
             "loss", "learning_rate", "mean_q", "eval_reward", "eval_collisions", "eval_speed",
         ])
-        self.csv.writeheader()
+        if not append:
+            self.csv.writeheader()
         self.best: tuple[float, float] | None = None
         self.started = time.monotonic()
 
@@ -216,7 +271,7 @@ class Run:
         return save_checkpoint(
             self.out / "checkpoints" / name, self.learner.agent, self.learner.mixer,
             variant=self.config.variant, steps=env_steps, seed=self.config.seed,
-            normalisation=_normalisation(self.env_config), extra=extra,
+            spec=self.spec, extra=extra,
         )
 
     def evaluate(self, env_steps: int) -> dict[str, float]:
@@ -224,8 +279,10 @@ class Run:
         then highest reward)."""
         from training.evaluate import run_episodes
 
-        team = TeamPolicy([NetworkPolicy(self.learner.agent, s) for s in range(8)])
-        records = run_episodes(team, self.config.eval_episodes, EVAL_SEED_BASE, self.env_config)
+        team = TeamPolicy([NetworkPolicy(self.learner.agent, s) for s in range(N_SLOTS)])
+        records = run_episodes(
+            team, self.config.eval_episodes, EVAL_SEED_BASE, self.config.eval_config
+        )
         result = {
             "eval_reward": float(np.mean([r["episode_reward"] for r in records])),
             "eval_collisions": float(np.mean([r["collisions"] for r in records])),
@@ -294,13 +351,6 @@ def plot_learning_curve(csv_path: Path, png_path: Path, title: str) -> Path | No
     return png_path
 
 
-def _normalisation(env_config: EnvConfig):
-    from msgs_schema.observation import ObservationNormalisation
-
-    return ObservationNormalisation(env_config.scenario.arm_length_m,
-                                    env_config.scenario.speed_limit_mps)
-
-
 def train_sim(run: Run) -> None:
     cfg = run.config
     pool = WorkerPool(cfg.workers, cfg.density, run.learner.agent.config, cfg.env)
@@ -336,7 +386,7 @@ def train_sim(run: Run) -> None:
                     run.progress(env_steps, cfg.steps, episode,
                                  f"reward {summary['episode_reward']:.1f}, "
                                  f"collisions {summary['collisions']}")
-                if env_steps + in_flight * 200 < cfg.steps:
+                if env_steps + in_flight * run.episode_steps < cfg.steps:
                     conn.send((_weights(run.learner.agent), epsilon_at(cfg, env_steps),
                                cfg.seed * 100_000 + next_seed))
                     next_seed += 1
@@ -348,32 +398,40 @@ def train_sim(run: Run) -> None:
     run.save("last", env_steps)
 
 
-def train_bags(run: Run) -> None:
-    from training.bags import BagError, read_bag_dir
+def load_bags(config: TrainConfig) -> tuple[list[Episode], CavSpec]:
+    """Every readable episode under ``--bags`` and the one spec they were recorded with (a bag
+    without a spec is decoded with the configuration of the command line, with a warning)."""
+    from training.bags import BagError, read_bags
 
+    contents = read_bags(Path(config.bags), strict=config.strict,
+                         overrides={"density": config.density, **config.env})
+    contents = [c for c in contents if c.episodes]
+    if not contents:
+        raise BagError(f"no readable episode under {config.bags}")
+    spec = contents[0].spec
+    for other in contents[1:]:
+        if other.spec != spec:
+            raise BagError(f"the bags under {config.bags} were recorded with different specs: "
+                           f"{'; '.join(spec.differences(other.spec))}")
+    return [ep for c in contents for ep in c.episodes], spec
+
+
+def train_bags(run: Run, episodes: list[Episode]) -> None:
+    """Updates on recorded episodes (fallback steps are kept out of the loss): ``--steps`` worth
+    of data, one update per episode length."""
     cfg = run.config
-    from sim_bridge.scenario import generate
-
-    files = generate(run.env_config.scenario)
-    episodes: list[Episode] = read_bag_dir(
-        Path(cfg.bags), strict=cfg.strict, junction_entry_m=files.junction_entry_m,
-        norm=_normalisation(run.env_config), mask_min_gap_m=run.env_config.mask_min_gap_m,
-        stop_margin_m=run.env_config.mask_stop_margin_m,
-    )
-    if not episodes:
-        raise BagError(f"no readable episode under {cfg.bags}")
     for ep in episodes:
         run.replay.add(ep)
     data_steps = sum(ep.length for ep in episodes)
     print(f"[train] {len(episodes)} episodes ({data_steps} steps, "
           f"{int(sum(ep.fallback.sum() for ep in episodes))} fallback slot-steps) from {cfg.bags}",
           file=sys.stderr)
-    updates = max(1, cfg.steps // 200)
+    updates = max(1, cfg.steps // run.episode_steps)
     for k in range(updates):
         stats = run.learner.update(run.replay.sample(cfg.batch_size))
-        run.log({"episode": k + 1, "env_steps": (k + 1) * 200, "updates": run.learner.updates,
-                 "loss": stats["loss"], "learning_rate": stats["lr"],
-                 "mean_q": stats["q_taken_mean"]})
+        run.log({"episode": k + 1, "env_steps": (k + 1) * run.episode_steps,
+                 "updates": run.learner.updates, "loss": stats["loss"],
+                 "learning_rate": stats["lr"], "mean_q": stats["q_taken_mean"]})
     run.save("last", data_steps)
     run.save("best", data_steps)
 
@@ -393,7 +451,10 @@ def parse_args(argv: list[str] | None) -> TrainConfig:
     parser.add_argument("--eval-every", type=int, default=200, help="episodes (0: only at end)")
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--strict", action="store_true", help="stop at an unreadable bag")
-    parser.add_argument("--resume", default="", help="checkpoint folder to start from")
+    parser.add_argument("--resume", default="",
+                        help="checkpoint folder to start from (continues an existing --out)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an existing --out run folder")
     parser.add_argument("--epsilon", type=float, default=None, help="fixed exploration")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                         help="training environment override, e.g. terminate_on_collision=true")
@@ -403,24 +464,38 @@ def parse_args(argv: list[str] | None) -> TrainConfig:
                        batch_size=a.batch_size, episodes_per_update=a.episodes_per_update,
                        eval_every_episodes=a.eval_every,
                        eval_episodes=a.eval_episodes, strict=a.strict, resume=a.resume,
+                       overwrite=a.overwrite,
                        epsilon=a.epsilon, env=parse_overrides(a.set))
 
 
 def main(argv: list[str] | None = None) -> int:
-    try:
-        config = parse_args(argv)
-    except ValueError as exc:
-        print(f"cav-train: {exc}", file=sys.stderr)
-        return 2
-    torch.set_num_threads(1)
+    """Entry point of ``cav-train``: every input is checked (flags, ``--set``, the run folder, the
+    resumed checkpoint, the bags) before the run folder is created or touched."""
+    from cav_nodes.checkpoint import load_checkpoint
     from training.bags import BagError
 
-    run = Run(config)
+    torch.set_num_threads(1)
     try:
-        (train_sim if config.source == "sim" else train_bags)(run)
+        config = parse_args(argv)
+        check_out_folder(config)
+        episodes: list[Episode] = []
+        if config.source == "bags":
+            episodes, spec = load_bags(config)
+        else:
+            spec = sim_spec(config)
+        resume = load_checkpoint(Path(config.resume), spec=spec) if config.resume else None
     except BagError as exc:
         print(f"cav-train: {exc}", file=sys.stderr)
         return 1
+    except ValueError as exc:  # CheckpointError and SpecError included: the file and the field
+        print(f"cav-train: {exc}", file=sys.stderr)
+        return 2
+    run = Run(config, spec, resume)
+    try:
+        if config.source == "sim":
+            train_sim(run)
+        else:
+            train_bags(run, episodes)
     finally:
         run.close()
     print(f"[train] done: checkpoints in {run.out / 'checkpoints'}", file=sys.stderr)

@@ -23,6 +23,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from msgs_schema.topics import N_SLOTS
+
 ARMS: tuple[str, ...] = ("n", "w", "s", "e")
 """Arm names, counter-clockwise from north."""
 ARM_DIRECTIONS: dict[str, tuple[float, float]] = {
@@ -35,7 +37,6 @@ ARM_DIRECTIONS: dict[str, tuple[float, float]] = {
 MOVEMENTS: tuple[str, ...] = ("through", "left")
 """Movement of incoming lane 0 and lane 1."""
 LANES_PER_ARM = len(MOVEMENTS)
-N_SLOTS = len(ARMS) * LANES_PER_ARM
 
 
 @dataclass(frozen=True)
@@ -88,6 +89,8 @@ def build_slots() -> tuple[Slot, ...]:
 
 
 SLOTS: tuple[Slot, ...] = build_slots()
+if len(SLOTS) != N_SLOTS:  # pragma: no cover - the layout and the contract must agree
+    raise RuntimeError(f"the layout has {len(SLOTS)} slots, the contract {N_SLOTS}")
 SLOT_BY_LANE: dict[str, int] = {slot.in_lane: slot.index for slot in SLOTS}
 """Incoming lane id -> slot index."""
 IN_EDGES: frozenset[str] = frozenset(slot.in_edge for slot in SLOTS)

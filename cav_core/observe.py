@@ -1,7 +1,8 @@
-"""One agent's observation and mask inputs from what its vehicle senses about itself.
+"""One agent's observation and action mask from what its vehicle senses about itself.
 
-This is the single implementation both the in-process environment and each ROS CAV node use, so
-the two compute bit-identical observations from the same inputs:
+:func:`observe` is the single implementation the in-process environment, each ROS CAV node and
+the bag reader call, so the three compute bit-identical observations and masks from the same
+inputs, under the same :class:`~cav_core.spec.CavSpec`:
 
 - position ``x, y`` (front bumper, junction-centred frame, m) and ``speed`` (m/s);
 - heading as the ``(z, w)`` components of the yaw quaternion (what ``nav_msgs/Odometry`` carries):
@@ -19,9 +20,13 @@ that, and inside the junction once below it.
 from __future__ import annotations
 
 import math
+from typing import Protocol
 
+from cav_core.layout import ARM_DIRECTIONS, SLOTS
+from cav_core.masks import mask_row
+from cav_core.spec import CavSpec
 from msgs_schema.observation import OBS_DIM, ObservationNormalisation
-from sim_bridge.layout import ARM_DIRECTIONS, SLOTS
+from msgs_schema.topics import sensed_gap
 
 EMPTY_OBSERVATION: tuple[float, ...] = (0.0,) * OBS_DIM
 
@@ -80,3 +85,46 @@ def vehicle_observation(
         min(obstacle_gap_m, norm.position_scale_m) / norm.position_scale_m,
         1.0,
     )
+
+
+class VehicleReading(Protocol):
+    """What a slot vehicle's odometry says about it (:class:`msgs_schema.records.OdomReading`)."""
+
+    @property
+    def x_m(self) -> float: ...
+    @property
+    def y_m(self) -> float: ...
+    @property
+    def qz(self) -> float: ...
+    @property
+    def qw(self) -> float: ...
+    @property
+    def speed_mps(self) -> float: ...
+
+
+def observe(
+    spec: CavSpec, slot: int, reading: VehicleReading | None, front_gap_m: float
+) -> tuple[tuple[float, ...], list[int]]:
+    """The observation (``OBS_DIM`` entries) and action mask (7 entries, 1: available) of a slot.
+
+    Args:
+        spec: the scenario as the CAV knows it.
+        slot: the agent slot (fixes the arm and the movement).
+        reading: the vehicle's own odometry; ``None`` for an empty slot (zero observation, only
+            the no-op available).
+        front_gap_m: the forward range reading (leader's rear or held stop line; ``inf``: none);
+            taken as the float32 the ``front_gap`` message carries, whoever calls.
+    """
+    if not 0 <= slot < spec.n_slots:
+        raise ValueError(f"slot {slot} is out of range [0, {spec.n_slots})")
+    gap = sensed_gap(front_gap_m)
+    if reading is None:
+        return EMPTY_OBSERVATION, mask_row(False, 0.0, gap, spec.step_length_s, spec.v_max_mps,
+                                           spec.mask_min_gap_m, spec.stop_margin_m)
+    obs = vehicle_observation(
+        slot, reading.x_m, reading.y_m, reading.speed_mps, reading.qz, reading.qw,
+        spec.junction_entry_m, spec.normalisation, gap,
+    )
+    mask = mask_row(True, reading.speed_mps, gap, spec.step_length_s, spec.v_max_mps,
+                    spec.mask_min_gap_m, spec.stop_margin_m)
+    return obs, mask

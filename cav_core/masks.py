@@ -8,14 +8,14 @@ Rule (checked in this order):
    available only with the stopping rule (5) on, and then only while the vehicle moves: the
    acceleration is clamped with the speed and the vehicle comes to rest at the end of the step
    (the paper: accelerations "clamped not to surpass the corresponding extremums"; see
-   :mod:`sim_bridge.kinematics`). Without rule 5, nothing the mask admits is ever clamped.
+   :mod:`cav_core.kinematics`). Without rule 5, nothing the mask admits is ever clamped.
 3. If the head-to-tail distance to the obstacle ahead is below ``min_gap_m``, only decelerations
    remain (the paper: "when the vehicle approaches the other within the minimal head-to-tail
    distance, it must slow down with available discrete deceleration values").
 4. The no-op never leaves the speed bounds, so it is kept whenever no action survives rules 2-3
    and 5 (a vehicle too close to its leader but already at rest cannot brake further); every mask
    thus has at least one available action.
-5. Stopping rule (``stop_margin_m`` set; the safety shield of :mod:`sim_bridge.shield`): an action
+5. Stopping rule (``stop_margin_m`` set; the safety shield of :mod:`cav_core.shield`): an action
    is available only if, after it, full braking (the table's strongest deceleration, ``b``) still
    stops the vehicle at least ``stop_margin_m`` short of the obstacle:
    ``gap - step_distance(v, a) - v'^2 / (2 b) >= stop_margin_m``. Full braking is always kept
@@ -37,8 +37,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from cav_core.kinematics import next_speed, step_distance
 from msgs_schema.actions import ACCELERATIONS_MPS2, NOOP_ACTION
-from sim_bridge.kinematics import next_speed, step_distance
 
 _SPEED_TOLERANCE = 1e-9
 _NOOP_ONLY = [1 if i == NOOP_ACTION else 0 for i in range(len(ACCELERATIONS_MPS2))]
@@ -51,6 +51,48 @@ _FULL_BRAKE = ACCELERATIONS_MPS2.index(-MAX_BRAKE_MPS2)
 def stopping_slack_m(gap_m: float, speed_mps: float, brake_mps2: float = MAX_BRAKE_MPS2) -> float:
     """How far short of an obstacle ``gap_m`` ahead full braking stops the vehicle (m)."""
     return gap_m - speed_mps * speed_mps / (2.0 * brake_mps2)
+
+
+def mask_row(
+    occupied: bool,
+    speed_mps: float,
+    front_gap_m: float,
+    dt_s: float,
+    v_max_mps: float,
+    min_gap_m: float,
+    stop_margin_m: float | None = None,
+) -> list[int]:
+    """Availability of the 7 actions of one agent as a plain list (1: available); the rule is
+    the module's. Plain Python on purpose: for one vehicle it is several times faster than
+    numpy's small-array overhead, and it runs for every slot on every step."""
+    if not occupied:
+        return _NOOP_ONLY
+    if speed_mps != speed_mps or front_gap_m != front_gap_m:  # NaN
+        raise ValueError(f"mask inputs must not be NaN (speed={speed_mps}, gap={front_gap_m})")
+    low, high = -_SPEED_TOLERANCE, v_max_mps + _SPEED_TOLERANCE
+    shielded = stop_margin_m is not None
+    too_close = front_gap_m < min_gap_m
+    row = []
+    for accel in ACCELERATIONS_MPS2:
+        after = speed_mps + accel * dt_s
+        if accel < 0.0:
+            ok = low <= after or (shielded and speed_mps > 0.0)
+        else:
+            ok = after <= high and not too_close
+        row.append(1 if ok else 0)
+    # Beyond this gap no action can break rule 5 (a step covers at most v_max*dt and ends at most
+    # at v_max), so the per-action check is skipped: most obstacles are that far.
+    if stop_margin_m is not None and front_gap_m < (
+        v_max_mps * dt_s + v_max_mps * v_max_mps / (2.0 * MAX_BRAKE_MPS2) + stop_margin_m
+    ):
+        for i, accel in enumerate(ACCELERATIONS_MPS2):
+            if not row[i] or i == _FULL_BRAKE:
+                continue
+            v_next = next_speed(speed_mps, accel, dt_s, v_max_mps)
+            after_step = front_gap_m - step_distance(speed_mps, accel, dt_s, v_max_mps)
+            if stopping_slack_m(after_step, v_next) < stop_margin_m:
+                row[i] = 0
+    return row if 1 in row else _NOOP_ONLY
 
 
 def action_masks(
@@ -74,43 +116,12 @@ def action_masks(
     Returns:
         shape ``(n, N_ACTIONS)``, int8, 1 where the action is available.
 
-    Plain Python on purpose: for 8 agents it is several times faster than numpy's small-array
-    overhead, and it runs on every environment step.
+    One :func:`mask_row` per agent.
     """
-    low, high = -_SPEED_TOLERANCE, v_max_mps + _SPEED_TOLERANCE
-    shielded = stop_margin_m is not None
-    # Beyond this gap no action can break rule 5 (a step covers at most v_max*dt and ends at most
-    # at v_max), so the per-action check is skipped: most obstacles are that far.
-    always_safe_gap = (
-        v_max_mps * dt_s + v_max_mps * v_max_mps / (2.0 * MAX_BRAKE_MPS2) + stop_margin_m
-        if shielded
-        else 0.0
-    )
-    rows = []
-    for present, speed, gap in zip(occupied, speeds_mps, front_gaps_m, strict=True):
-        if not present:
-            rows.append(_NOOP_ONLY)
-            continue
-        if speed != speed or gap != gap:  # NaN
-            raise ValueError(f"mask inputs must not be NaN (speed={speed}, gap={gap})")
-        too_close = gap < min_gap_m
-        row = []
-        for accel in ACCELERATIONS_MPS2:
-            after = speed + accel * dt_s
-            if accel < 0.0:
-                ok = low <= after or (shielded and speed > 0.0)
-            else:
-                ok = after <= high and not too_close
-            row.append(1 if ok else 0)
-        if shielded and gap < always_safe_gap:
-            for i, accel in enumerate(ACCELERATIONS_MPS2):
-                if not row[i] or i == _FULL_BRAKE:
-                    continue
-                v_next = next_speed(speed, accel, dt_s, v_max_mps)
-                slack = stopping_slack_m(gap - step_distance(speed, accel, dt_s, v_max_mps), v_next)
-                if slack < stop_margin_m:
-                    row[i] = 0
-        rows.append(row if 1 in row else _NOOP_ONLY)
+    rows = [
+        mask_row(present, speed, gap, dt_s, v_max_mps, min_gap_m, stop_margin_m)
+        for present, speed, gap in zip(occupied, speeds_mps, front_gaps_m, strict=True)
+    ]
     return np.array(rows, dtype=np.int8).reshape(len(rows), len(ACCELERATIONS_MPS2))
 
 

@@ -5,7 +5,7 @@ crossing vehicle coming; trained with the paper's reward alone it learns to acce
 crashes. The shield is the road-side half of the safety design. Each step it grants the junction to
 a set of slot vehicles whose movements do not conflict, and gives every other slot vehicle a
 virtual obstacle at its stop line (the end of its approach lane), which the mask's stopping rule
-(:mod:`sim_bridge.masks`, rule 5) makes it able to stop short of. The CAV's own network still
+(:mod:`cav_core.masks`, rule 5) makes it able to stop short of. The CAV's own network still
 chooses every acceleration; the shield only narrows the available ones.
 
 Rule, every step:
@@ -35,8 +35,8 @@ from __future__ import annotations
 import math
 from collections.abc import Collection, Sequence
 
-from sim_bridge.layout import ARMS, SLOTS
-from sim_bridge.masks import MAX_BRAKE_MPS2, stopping_slack_m
+from cav_core.layout import ARMS, SLOTS
+from cav_core.masks import MAX_BRAKE_MPS2, stopping_slack_m
 
 
 def movements_conflict(slot_a: int, slot_b: int) -> bool:

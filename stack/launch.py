@@ -1,0 +1,562 @@
+"""``cav-launch``: the whole decentralised stack as separate OS processes.
+
+Before anything starts it checks every flag (``--episodes >= 1``, ``--seed >= 0``,
+``--deadline > 0``, ``--epsilon`` in [0, 1], a domain id DDS allows, a writable ``--json``, a
+``--record`` folder that does not exist yet) and builds the scenario's
+:class:`~cav_core.spec.CavSpec`; a checkpoint policy is loaded and checked against it, so a bad or
+mismatched checkpoint fails here, naming the file and the field, not in ten processes.
+
+Then it starts the recorder (with ``--record``), one CAV node per slot and the SUMO bridge, in a
+ROS domain of the run's own with ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless the user chose
+otherwise, and drives the managed nodes (CAV nodes, recorder) through their lifecycle
+(:mod:`stack.lifecycle`): configure (the node loads its policy and checks the spec), activate.
+A node that cannot configure fails the launch before the first step, naming the node and the
+reason. Once every node is active the launcher publishes the run id on ``/stack/start`` and the
+bridge (started with ``wait_for_start``) takes its first step.
+
+During the run it shows progress (episode, step, mean speed, collisions). A CAV node that dies is
+covered by the bridge's safe fallback and respawned (as ``launch_ros`` does with
+``respawn=True``), configured and activated again; ``--no-restart`` stops the run instead. A node
+that refuses its spec or sees a foreign run (exit codes 3, 4) is not respawned: the run stops. A
+dead bridge or recorder stops the run with a non-zero exit. Ctrl-C reaches every child at once;
+the results of the finished episodes are still written, marked ``interrupted``.
+
+At the end it prints the metrics table (the one of ``cav-eval`` plus ``fallback_steps``,
+``late_commands`` and ``invalid_commands``) and writes JSON (``status``: ``complete``,
+``interrupted`` or ``failed``; ``restarts`` per node) and PNG like ``cav-eval``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+from cav_core.spec import CavSpec
+from cav_nodes.policies import POLICIES, resolve_policy
+from msgs_schema.topics import N_SLOTS
+from sim_bridge.config import EnvConfig, parse_overrides
+from sim_bridge.env import spec_for
+from sim_bridge.metrics import METRIC_KEYS
+from sim_bridge.report import format_table, mean_record, plot_run
+from sim_bridge.scenario import generate
+
+ROS_EXTRA_KEYS = ("fallback_steps", "late_commands", "invalid_commands")
+MAX_DOMAIN_ID = 232
+"""The largest ROS domain id Fast DDS maps to valid UDP ports (ROS 2 documents 0-232)."""
+FATAL_NODE_CODES = {2: "bad parameters", 3: "spec mismatch", 4: "foreign run on the domain"}
+"""Exit codes of a CAV node that a respawn would not cure."""
+MAX_RESTARTS = 5
+"""Respawns per node; beyond that its slot stays on the fallback for the rest of the run."""
+START_TIMEOUT_S = 120.0
+
+
+@dataclass
+class Child:
+    """One started process and what it is."""
+
+    name: str
+    argv: list[str]
+    log_path: Path | None
+    proc: subprocess.Popen | None = None
+    restarts: int = 0
+    log: IO[bytes] | None = None
+    given_up: bool = False
+
+    def start(self, env: dict[str, str]) -> None:
+        if self.log_path is not None:
+            self.log = self.log_path.open("ab")
+        self.proc = subprocess.Popen(
+            self.argv,
+            env=env,
+            stdout=subprocess.PIPE if self.log is None else self.log,
+            stderr=subprocess.STDOUT if self.log is not None else None,
+            start_new_session=True,  # Ctrl-C reaches the launcher only; it stops the children
+        )
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def signal(self, sig: int) -> None:
+        if self.proc is not None and self.alive():
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(self.proc.pid, sig)
+
+    @property
+    def returncode(self) -> int | None:
+        return None if self.proc is None else self.proc.returncode
+
+    def last_error(self) -> str | None:
+        """The reason a managed node logged for a failed transition or a fatal stop."""
+        if self.log_path is None or not self.log_path.exists():
+            return None
+        text = self.log_path.read_text(errors="replace")
+        hits = re.findall(r"configure failed: (.*)", text)
+        if hits:
+            return hits[-1].strip()
+        errors = re.findall(r"\[ERROR\][^\]]*\]: (.*)", text)
+        return errors[-1].strip() if errors else None
+
+
+@dataclass
+class LaunchResult:
+    code: int
+    results: dict[str, Any] | None
+    status: str = "complete"
+    failures: list[str] = field(default_factory=list)
+    restarts: dict[str, int] = field(default_factory=dict)
+
+
+def ros_environment(domain_id: int | None) -> dict[str, str]:
+    """The children's environment: a domain id of this run's own and localhost-only discovery,
+    unless the user set them."""
+    env = dict(os.environ)
+    if domain_id is not None:
+        env["ROS_DOMAIN_ID"] = str(domain_id)
+    elif "ROS_DOMAIN_ID" not in env:
+        env["ROS_DOMAIN_ID"] = str(1 + os.getpid() % 200)
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    env.setdefault("PYTHONUNBUFFERED", "1")
+    return env
+
+
+def _params(**values: Any) -> list[str]:
+    argv = ["--ros-args"]
+    for name, value in values.items():
+        if isinstance(value, bool):
+            value = "true" if value else "false"
+        elif isinstance(value, float):
+            value = repr(value)
+        elif isinstance(value, str):
+            value = "'" + value.replace("'", "''") + "'"  # a YAML string, whatever it holds
+        argv += ["-p", f"{name}:={value}"]
+    return argv
+
+
+def build_children(
+    args: argparse.Namespace, run_dir: Path, spec: CavSpec, run_id: str
+) -> list[Child]:
+    """The processes of one run: recorder, CAV nodes, bridge (in start order)."""
+    logs = run_dir / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    py = sys.executable
+    spec_json = spec.to_json()
+    children = []
+    if args.record:
+        children.append(
+            Child("recorder", [py, "-m", "sim_bridge.recorder_node",
+                               *_params(output=str(args.record), autostart=False)],
+                  logs / "recorder.log")
+        )
+    for slot in range(N_SLOTS):
+        children.append(
+            Child(
+                f"cav_{slot}",
+                [py, "-m", "cav_nodes.cav_node", *_params(
+                    slot=slot,
+                    seed=args.seed,
+                    policy=args.policy,
+                    epsilon=float(args.epsilon),
+                    network_seed=args.network_seed,
+                    spec_json=spec_json,
+                    run_id=run_id,
+                    autostart=False,
+                )],
+                logs / f"cav_{slot}.log",
+            )
+        )
+    children.append(
+        Child(
+            "bridge",
+            [py, "-m", "sim_bridge.bridge_node", *_params(
+                episodes=args.episodes,
+                seed=args.seed,
+                density=float(args.density),
+                mode=args.mode,
+                cav_driver="sumo" if args.policy == "sumo" else "policy",
+                expect_recorder=bool(args.record),
+                results_path=str(run_dir / "bridge_results.json"),
+                sumo_output_dir=str(args.sumo_output or ""),
+                command_deadline_s=float(args.deadline),
+                config_json=json.dumps(args.overrides),
+                run_id=run_id,
+                spec_json=spec_json,
+                wait_for_start=True,
+            )],
+            None,
+        )
+    )
+    return children
+
+
+def _reader(stream: IO[bytes], lines: list[dict[str, Any]], echo: IO[str]) -> None:
+    for raw in iter(stream.readline, b""):
+        text = raw.decode(errors="replace").rstrip()
+        try:
+            lines.append(json.loads(text))
+        except json.JSONDecodeError:
+            print(f"[bridge] {text}", file=echo, flush=True)
+
+
+def _say(text: str) -> None:
+    print(f"[launch] {text}", file=sys.stderr, flush=True)
+
+
+class Supervisor:
+    """Starts, brings up, watches and stops the processes of one run."""
+
+    def __init__(self, args: argparse.Namespace, run_dir: Path, spec: CavSpec) -> None:
+        self.args = args
+        self.run_dir = run_dir
+        self.run_id = uuid.uuid4().hex[:12]
+        self.env = ros_environment(args.domain_id)
+        self.children = build_children(args, run_dir, spec, self.run_id)
+        self.bridge = self.children[-1]
+        self.managed = {c.name: c for c in self.children[:-1]}
+        self.events: list[dict[str, Any]] = []
+        self.result = LaunchResult(code=0, results=None)
+        self.interrupted = False
+        self.manager: Any = None
+
+    # ------------------------------------------------------------------ the run
+    def run(self) -> LaunchResult:
+        previous_handler = signal.getsignal(signal.SIGINT)
+        signal.signal(signal.SIGINT, self._on_sigint)
+        _say(f"run {self.run_id}: ROS_DOMAIN_ID={self.env['ROS_DOMAIN_ID']} "
+             f"ROS_AUTOMATIC_DISCOVERY_RANGE={self.env['ROS_AUTOMATIC_DISCOVERY_RANGE']} "
+             f"logs in {self.run_dir / 'logs'}")
+        try:
+            for child in self.children:
+                child.start(self.env)
+            self._write_pids()
+            self._start_manager()
+            assert self.bridge.proc is not None and self.bridge.proc.stdout is not None
+            reader = threading.Thread(
+                target=_reader, args=(self.bridge.proc.stdout, self.events, sys.stderr),
+                daemon=True,
+            )
+            reader.start()
+            if self._bring_up():
+                self._supervise()
+            if self.interrupted:  # Ctrl-C: every child at once, the bridge writes its results
+                self._signal_all(signal.SIGINT)
+            reader.join(timeout=10 if self.interrupted else 5)
+            self._show_progress()
+            self._stop(grace_s=0.0 if self.result.status != "complete" else 15.0)
+            self._finish()
+        finally:
+            self._stop(grace_s=0.0)
+            if self.manager is not None:
+                self._stop_manager()
+            signal.signal(signal.SIGINT, previous_handler)
+            for child in self.children:
+                if child.log is not None:
+                    child.log.close()
+        self.result.restarts = {c.name: c.restarts for c in self.children if c.restarts}
+        return self.result
+
+    def _on_sigint(self, *_: object) -> None:
+        self.interrupted = True
+        self._signal_all(signal.SIGINT)  # at once: no child keeps stepping
+
+    def _fail(self, message: str, status: str = "failed") -> None:
+        if self.result.status == "complete":
+            self.result.status = status
+        self.result.failures.append(message)
+        self.result.code = self.result.code or 1
+        _say(message)
+
+    def _start_manager(self) -> None:
+        # The launcher's own node joins the run's domain (rclpy reads it from the environment).
+        os.environ["ROS_DOMAIN_ID"] = self.env["ROS_DOMAIN_ID"]
+        os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = self.env["ROS_AUTOMATIC_DISCOVERY_RANGE"]
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.signals import SignalHandlerOptions
+
+        from stack.lifecycle import LifecycleManager
+
+        self._rclpy = rclpy
+        rclpy.init(args=[], signal_handler_options=SignalHandlerOptions.NO)
+        self.manager = LifecycleManager(list(self.managed), self.run_id)
+        self.executor = SingleThreadedExecutor()
+        self.executor.add_node(self.manager)
+
+    def _stop_manager(self) -> None:
+        self.manager.destroy_node()
+        self._rclpy.try_shutdown()
+
+    def _spin(self, timeout_s: float = 0.05) -> None:
+        self.executor.spin_once(timeout_sec=timeout_s)
+        self.manager.poll()
+        if self.manager.foreign is not None and self.result.status == "complete":
+            self._fail(f"another stack (run {self.manager.foreign}) is on ROS_DOMAIN_ID="
+                       f"{self.env['ROS_DOMAIN_ID']}: stopping this run (give each stack a "
+                       "domain id of its own)")
+
+    def _bring_up(self) -> bool:
+        """Configure and activate every managed node, then let the bridge start. False if the
+        run cannot start (a node failed, a process died, Ctrl-C)."""
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while not self.manager.all_active():
+            self._spin()
+            self._show_progress()
+            if self.interrupted or self.result.status != "complete":
+                return False
+            for name, reason in self.manager.failures().items():
+                detail = self.managed[name].last_error() or reason
+                self._fail(f"{name} could not configure: {detail}; stopping before the "
+                           "first step")
+                return False
+            for child in self.children:
+                if not child.alive():
+                    detail = child.last_error()
+                    self._fail(f"{child.name} exited with {child.returncode} before the first "
+                               f"step" + (f": {detail}" if detail else ""))
+                    return False
+            if time.monotonic() > deadline:
+                pending = [n for n, m in self.manager.managed.items() if not m.active]
+                self._fail(f"not active within {START_TIMEOUT_S:.0f} s: {', '.join(pending)}")
+                return False
+        self.manager.publish_start()
+        _say("every managed node is active; starting the bridge")
+        return True
+
+    def _supervise(self) -> None:
+        while self.bridge.alive() and not self.interrupted:
+            self._spin()
+            self._show_progress()
+            if self.result.status != "complete":
+                return
+            for child in self.children[:-1]:
+                if child.alive() or child.given_up or child.returncode == 0:
+                    continue  # nodes exit 0 only when the run is over (or the bridge has gone)
+                code = child.returncode
+                reason = child.last_error()
+                if code in FATAL_NODE_CODES or child.name == "recorder" or self.args.no_restart:
+                    what = FATAL_NODE_CODES.get(code or 0, "died")
+                    self._fail(f"{child.name} exited with {code} ({what})"
+                               + (f": {reason}" if reason else "") + "; stopping the run")
+                    return
+                if child.restarts >= MAX_RESTARTS:
+                    child.given_up = True
+                    _say(f"{child.name} died {child.restarts + 1} times; its slot stays on the "
+                         "fallback")
+                    continue
+                child.restarts += 1
+                _say(f"{child.name} died (code {code}); its slot is on the fallback; "
+                     f"respawning ({child.restarts})")
+                child.start(self.env)
+                self.manager.restart(child.name)
+                self._write_pids()
+        if self.interrupted:
+            self.result.status = "interrupted"
+            self.result.code = 130
+        elif self.bridge.returncode != 0:
+            errors = [e["message"] for e in self.events if e.get("event") == "error"]
+            self._fail(f"bridge exited with {self.bridge.returncode}"
+                       + (f": {errors[-1]}" if errors else ""))
+
+    def _finish(self) -> None:
+        if self.interrupted and self.result.status == "complete":
+            self.result.status, self.result.code = "interrupted", 130
+        path = self.run_dir / "bridge_results.json"
+        if path.exists():
+            self.result.results = json.loads(path.read_text())
+            if self.result.status == "complete" and not self.result.results.get("complete"):
+                self._fail("the bridge ended before its last episode")
+
+    # ------------------------------------------------------------------ helpers
+    def _signal_all(self, sig: int) -> None:
+        for child in self.children:
+            child.signal(sig)
+
+    def _write_pids(self) -> None:
+        """``pids.json``: the process id of every child, for whoever supervises or tests it."""
+        pids = {c.name: c.proc.pid for c in self.children if c.proc is not None}
+        tmp = self.run_dir / "pids.json.tmp"
+        tmp.write_text(json.dumps(pids))
+        tmp.replace(self.run_dir / "pids.json")
+
+    def _stop(self, grace_s: float) -> None:
+        """Let the children finish on their own for ``grace_s``, then SIGINT, then SIGKILL."""
+        children = self.children
+        deadline = time.monotonic() + grace_s
+        while any(c.alive() for c in children) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        for child in children:
+            child.signal(signal.SIGINT)
+        deadline = time.monotonic() + 10.0
+        while any(c.alive() for c in children) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        for child in children:
+            child.signal(signal.SIGKILL)
+            if child.proc is not None:
+                child.proc.wait()
+
+    def _show_progress(self) -> None:
+        start = getattr(self, "_seen", 0)
+        for event in self.events[start:]:
+            kind = event.get("event")
+            if kind == "progress":
+                speed = event["mean_speed"]
+                _say(f"episode {event['episode'] + 1}/{self.args.episodes} step "
+                     f"{event['step']:3d} mean speed "
+                     f"{speed if speed is None else round(speed, 2)} m/s, "
+                     f"collisions {event['collisions']}")
+            elif kind == "matched":
+                _say(f"all topics matched after {event['after_s']} s; stepping")
+            elif kind == "error":
+                _say(f"bridge error: {event['message']}")
+        self._seen = len(self.events)
+
+
+def run_stack(args: argparse.Namespace, run_dir: Path, spec: CavSpec) -> LaunchResult:
+    """Start every process, bring the managed nodes up, supervise until the bridge ends."""
+    return Supervisor(args, run_dir, spec).run()
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="cav-launch", description=__doc__.splitlines()[0])
+    parser.add_argument("--episodes", type=int, default=3)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--density", type=float, default=150.0)
+    parser.add_argument("--policy", default="keep", help=f"one of {', '.join(POLICIES)}")
+    parser.add_argument("--epsilon", type=float, default=0.0)
+    parser.add_argument("--network-seed", type=int, default=0)
+    parser.add_argument("--record", type=Path, help="record a rosbag2 bag into this new folder")
+    parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    parser.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID (default: derived)")
+    parser.add_argument("--deadline", type=float, default=1.0,
+                        help="lockstep: seconds to wait for commands before the fallback")
+    parser.add_argument("--restart", action="store_true",
+                        help="respawn CAV nodes that die (the default; kept for old scripts)")
+    parser.add_argument("--no-restart", action="store_true",
+                        help="stop the run when a CAV node dies instead of respawning it")
+    parser.add_argument("--json", type=Path)
+    parser.add_argument("--plot", type=Path)
+    parser.add_argument("--sumo-output", type=Path)
+    parser.add_argument("--run-dir", type=Path, default=None, help="logs and bridge results")
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE")
+    return parser.parse_args(argv)
+
+
+def _check_writable(path: Path, flag: str) -> None:
+    """Raise ``ValueError`` unless ``path`` can be written (its folder is created if needed)."""
+    if path.is_dir():
+        raise ValueError(f"{flag} {path} is a folder, not a file")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        existed = path.exists()
+        with path.open("a"):
+            pass
+        if not existed:
+            path.unlink()
+    except OSError as exc:
+        raise ValueError(f"{flag} {path} is not writable: {exc}") from None
+
+
+def validate(args: argparse.Namespace) -> CavSpec:
+    """Check every flag before anything starts; the scenario's spec. ``ValueError`` on the first
+    problem, naming the flag."""
+    if args.episodes < 1:
+        raise ValueError(f"--episodes {args.episodes} must be >= 1")
+    if args.seed < 0:
+        raise ValueError(f"--seed {args.seed} must be >= 0")
+    if not args.deadline > 0:
+        raise ValueError(f"--deadline {args.deadline} must be > 0 seconds")
+    if not 0.0 <= args.epsilon <= 1.0:
+        raise ValueError(f"--epsilon {args.epsilon} must be in [0, 1]")
+    if args.network_seed < 0:
+        raise ValueError(f"--network-seed {args.network_seed} must be >= 0")
+    if args.domain_id is not None and not 0 <= args.domain_id <= MAX_DOMAIN_ID:
+        raise ValueError(f"--domain-id {args.domain_id} must be in [0, {MAX_DOMAIN_ID}]")
+    if args.restart and args.no_restart:
+        raise ValueError("--restart and --no-restart contradict each other")
+    args.overrides = parse_overrides(args.set)
+    args.policy = resolve_policy(args.policy)
+    if args.policy not in POLICIES and not Path(args.policy).is_dir():
+        raise ValueError(
+            f"unknown policy {args.policy!r}: expected one of {POLICIES} or a checkpoint"
+        )
+    if args.record is not None and args.record.exists():
+        raise ValueError(f"--record {args.record} exists already; bags are never overwritten")
+    for flag, path in (("--json", args.json), ("--plot", args.plot)):
+        if path is not None:
+            _check_writable(path, flag)
+    config = EnvConfig.from_kwargs(density=args.density, **args.overrides)
+    spec = spec_for(config, generate(config.scenario, step_length_s=config.step_length_s))
+    if Path(args.policy).is_dir():
+        from cav_nodes.checkpoint import load_checkpoint
+
+        load_checkpoint(Path(args.policy), spec=spec)  # fail here, not in 8 node processes
+        args.policy = str(Path(args.policy).resolve())
+    return spec
+
+
+def write_report(args: argparse.Namespace, result: LaunchResult) -> None:
+    """The JSON of the run: whatever episodes finished, with the run's status."""
+    results = result.results or {}
+    records = results.get("episodes", [])
+    report = {
+        "policy": args.policy,
+        "mode": args.mode,
+        "status": result.status,
+        "failures": result.failures,
+        "config": results.get("config"),
+        "spec": results.get("spec"),
+        "episodes": records,
+        "mean": mean_record(records, [*METRIC_KEYS, *ROS_EXTRA_KEYS]) if records else None,
+        "fallback_steps": results.get("fallback_steps"),
+        "deadline_misses": results.get("deadline_misses"),
+        "restarts": result.restarts,
+    }
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(report, indent=1, allow_nan=False))
+    _say(f"wrote {args.json} ({len(records)} episode(s), {result.status})")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``cav-launch``."""
+    args = parse_args(argv)
+    try:
+        spec = validate(args)
+    except ValueError as exc:  # CheckpointError and SpecError included
+        print(f"cav-launch: {exc}", file=sys.stderr)
+        return 2
+    run_dir = args.run_dir or Path("out") / "launch" / time.strftime("%Y%m%d-%H%M%S")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    result = run_stack(args, run_dir, spec)
+    if result.restarts:
+        _say(f"restarts: {result.restarts}")
+    records = (result.results or {}).get("episodes", [])
+    if records:
+        print(format_table(records, extra_keys=ROS_EXTRA_KEYS,
+                           title=f"policy={args.policy} density={args.density:g} (ROS stack, "
+                                 f"{args.mode}, {result.status})"))
+    else:
+        _say("no finished episode")
+    if args.json and (records or result.status != "complete"):
+        write_report(args, result)
+    if args.plot and records and result.results is not None:
+        files = generate(EnvConfig.from_kwargs(density=args.density, **args.overrides).scenario)
+        plot_run(records, result.results["snapshot"], files.net, args.plot,
+                 title=f"{args.policy}, {args.density:g} veh/h/lane",
+                 snapshot_time_s=result.results["snapshot_time_s"])
+        _say(f"wrote {args.plot}")
+    return result.code
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

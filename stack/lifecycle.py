@@ -1,0 +1,142 @@
+"""The launcher's lifecycle manager: drives managed nodes to *active* through their services.
+
+Like nav2's lifecycle manager (and ``launch_ros``' lifecycle events): for every managed node
+(the CAV nodes and the recorder) it asks ``/<name>/get_state`` and requests the next transition
+on ``/<name>/change_state`` (``configure`` from *unconfigured*, ``activate`` from *inactive*) until
+the node is active. Asking the state before every request makes it safe to retry: a request or
+an answer lost while a respawned node's services are still being discovered is simply asked
+again, and a transition is never requested twice. A node whose ``configure`` fails is reported
+as failed (the launcher then reads the reason from its log). The manager never blocks: the
+launcher calls :meth:`LifecycleManager.poll` from its supervision loop.
+
+It also watches the latched ``/intersection/spec``: a run description with another run id than
+this launch's is a second stack on the same ROS domain.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+from lifecycle_msgs.msg import Transition
+from lifecycle_msgs.srv import ChangeState, GetState
+from rclpy.node import Node
+from std_msgs.msg import String
+
+from cav_core.spec import RunDescription, SpecError
+from msgs_schema import topics
+from msgs_schema.ros_types import LATCHED_QOS
+
+REQUEST_TIMEOUT_S = 3.0
+"""A request unanswered for this long is asked again (after a fresh state query)."""
+NEXT_TRANSITION = {
+    "unconfigured": (Transition.TRANSITION_CONFIGURE, "configure"),
+    "inactive": (Transition.TRANSITION_ACTIVATE, "activate"),
+}
+
+
+@dataclass
+class ManagedNode:
+    """One managed node and where the manager is with it."""
+
+    name: str
+    get_state: Any
+    change_state: Any
+    label: str = "unknown"
+    """Last known lifecycle state (``unknown`` until asked)."""
+    failed: str | None = None
+    """Why the node cannot be brought up (its ``configure`` failed)."""
+    pending: Any = None
+    pending_kind: str = ""
+    pending_since: float = 0.0
+    transitions: list[str] = field(default_factory=list)
+
+    @property
+    def active(self) -> bool:
+        return self.label == "active"
+
+
+class LifecycleManager(Node):
+    """Brings a set of managed nodes to *active*; see the module docstring."""
+
+    def __init__(self, names: list[str], run_id: str) -> None:
+        super().__init__("cav_launch_lifecycle_manager")
+        self.run_id = run_id
+        self.managed = {
+            name: ManagedNode(
+                name,
+                self.create_client(GetState, f"/{name}/get_state"),
+                self.create_client(ChangeState, f"/{name}/change_state"),
+            )
+            for name in names
+        }
+        self.foreign: str | None = None
+        self.start_pub = self.create_publisher(String, topics.START_TOPIC, LATCHED_QOS)
+        self.create_subscription(String, topics.SPEC_TOPIC, self._on_spec, LATCHED_QOS)
+
+    def _on_spec(self, msg: String) -> None:
+        try:
+            run_id = RunDescription.from_json(msg.data).run_id
+        except SpecError:
+            run_id = "<unreadable>"
+        if run_id != self.run_id:
+            self.foreign = run_id
+
+    def restart(self, name: str) -> None:
+        """The node's process was started again: bring the new one up from scratch."""
+        node = self.managed[name]
+        node.label, node.failed, node.pending, node.pending_kind = "unknown", None, None, ""
+
+    def all_active(self) -> bool:
+        return all(n.active for n in self.managed.values())
+
+    def failures(self) -> dict[str, str]:
+        return {n.name: n.failed for n in self.managed.values() if n.failed is not None}
+
+    def publish_start(self) -> None:
+        """Let the bridge of this run take its first step."""
+        self.start_pub.publish(String(data=self.run_id))
+
+    def poll(self) -> None:
+        """Advance every node by at most one request; call it between spins."""
+        now = time.monotonic()
+        for node in self.managed.values():
+            if node.active or node.failed is not None:
+                continue
+            if node.pending is not None:
+                if node.pending.done():
+                    self._answered(node)
+                elif now - node.pending_since > REQUEST_TIMEOUT_S:
+                    # Unanswered: it may still have happened, so ask the state before retrying.
+                    node.pending, node.pending_kind, node.label = None, "", "unknown"
+                continue
+            if not node.get_state.service_is_ready():
+                continue
+            if node.label in NEXT_TRANSITION and node.transitions and (
+                node.transitions[-1] == f"ask:{node.label}"
+            ):
+                transition_id, label = NEXT_TRANSITION[node.label]
+                node.pending = node.change_state.call_async(
+                    ChangeState.Request(transition=Transition(id=transition_id))
+                )
+                node.pending_kind = label
+            else:
+                node.pending = node.get_state.call_async(GetState.Request())
+                node.pending_kind = "get_state"
+            node.pending_since = now
+
+    def _answered(self, node: ManagedNode) -> None:
+        result = node.pending.result()
+        kind = node.pending_kind
+        node.pending, node.pending_kind = None, ""
+        if result is None:
+            return
+        if kind == "get_state":
+            node.label = str(result.current_state.label)
+            node.transitions.append(f"ask:{node.label}")
+            return
+        node.transitions.append(f"{kind}:{'ok' if result.success else 'failed'}")
+        if not result.success and kind == "configure":
+            node.failed = "configure failed"
+        node.label = "unknown"  # ask again before the next request
