@@ -23,6 +23,7 @@ from torch import nn
 
 from msgs_schema.actions import N_ACTIONS
 from msgs_schema.observation import OBS_DIM
+from msgs_schema.topics import N_SLOTS
 
 
 @dataclass(frozen=True)
@@ -31,7 +32,7 @@ class AgentNetConfig:
 
     obs_dim: int = OBS_DIM
     n_actions: int = N_ACTIONS
-    n_agents: int = 8
+    n_agents: int = N_SLOTS
     hidden_dim: int = 64
 
     @property

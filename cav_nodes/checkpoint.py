@@ -28,6 +28,7 @@ from cav_core.spec import CavSpec, SpecError
 from cav_nodes.agent_net import AgentNetConfig, AgentNetwork
 from msgs_schema.actions import ACCELERATIONS_MPS2, N_ACTIONS
 from msgs_schema.observation import OBS_DIM, OBS_FIELDS, OBS_VERSION, ObservationNormalisation
+from msgs_schema.topics import N_SLOTS
 
 WEIGHTS = "model.safetensors"
 META = "meta.json"
@@ -195,7 +196,7 @@ def _read_weights(folder: Path) -> dict[str, torch.Tensor]:
 def load_checkpoint(
     folder: Path,
     normalisation: ObservationNormalisation | None = None,
-    n_agents: int = 8,
+    n_agents: int = N_SLOTS,
     spec: CavSpec | None = None,
 ) -> Checkpoint:
     """Load a checkpoint and check it against this project's contract and the scenario.

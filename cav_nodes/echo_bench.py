@@ -26,8 +26,9 @@ from sensor_msgs.msg import Range
 
 from msgs_schema import topics
 from msgs_schema.ros_types import QOS
+from msgs_schema.topics import N_SLOTS
 
-ECHO_SLOTS = 8
+ECHO_SLOTS = N_SLOTS
 
 
 def run_echo(slot: int) -> None:

@@ -2,8 +2,8 @@
 
 Per state it publishes ``/clock``, every slot's ``odom`` and ``front_gap`` and the step status,
 then collects the slots' commands (:mod:`sim_bridge.commands`) and steps the environment with
-them; a slot whose command is late or invalid runs on the safe fallback (SUMO's car-following
-with every safety check on) for that step. Two modes:
+them; a slot whose command is late or invalid runs on the safe fallback for that step (with the
+shield on, an action of its own mask: :mod:`cav_core.fallback`). Two modes:
 
 - ``lockstep`` (default): steps as soon as every occupied slot has answered, or when
   ``command_deadline_s`` of wall time has passed;

@@ -23,6 +23,7 @@ from typing import Any
 
 from msgs_schema.actions import NOOP_ACTION
 from msgs_schema.records import CommandError, decode_command, from_time
+from msgs_schema.topics import N_SLOTS
 
 
 @dataclass
@@ -38,7 +39,7 @@ class StepCommands:
 
 @dataclass
 class CommandCollector:
-    n_slots: int = 8
+    n_slots: int = N_SLOTS
     late_commands: int = 0
     invalid_commands: int = 0
     fallback_steps: int = 0

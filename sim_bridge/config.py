@@ -14,6 +14,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+from msgs_schema.topics import N_SLOTS
+
 JUNCTION_TYPES = ("priority", "right_before_left", "allway_stop")
 CAV_DRIVERS = ("policy", "sumo")
 
@@ -131,7 +133,7 @@ class EnvConfig:
     """Steps per episode (paper: 200); reaching it is a truncation, not a termination."""
     warmup_steps: int = 0
     """SUMO-driven steps run before step 0 of an episode (0: the episode starts at time 0)."""
-    n_agents: int = 8
+    n_agents: int = N_SLOTS
     """Number of agent slots; must be 8, one per incoming lane of the 4-arm, 2-lane junction."""
     mask_min_gap_m: float = 5.0
     """Minimum head-to-tail distance of the action mask: closer than this to its leader, a CAV may
@@ -186,7 +188,10 @@ class EnvConfig:
             self.safety_shield,
             "must be true or false",
         )
-        _require(self.n_agents == 8, "n_agents", self.n_agents, "must be 8 (one per lane)")
+        _require(
+            self.n_agents == N_SLOTS, "n_agents", self.n_agents,
+            f"must be {N_SLOTS} (one per incoming lane)",
+        )
         _require(
             self.cav_driver in CAV_DRIVERS,
             "cav_driver",

@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 from collections.abc import Collection, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -206,7 +206,7 @@ class IntersectionEnv:
         if self._policy_driven and not self._masked_fallback:
             for slot in fallback:
                 if acting[slot] in self._sim.raw:
-                    self._sim.resume_control(acting[slot])
+                    self._sim.resume_control(cast(str, acting[slot]))
         pairs = [(c.collider, c.victim) for c in sumo_collisions]
         crossed = self._mark_left()
         self._assign_slots()
@@ -358,6 +358,7 @@ class IntersectionEnv:
         best_pos = [-math.inf] * self.n_agents
         holders: list[str | None] = [None] * self.n_agents
         departed_lane = self._sim.departed_lane
+        vid: str | None
         for vid, road_id, route_pos in self._sim.road_and_position():
             if road_id in OUT_EDGES:
                 continue
@@ -383,6 +384,7 @@ class IntersectionEnv:
             if self.front_gaps_m[slot] >= self.config.collision_gap_m:
                 continue
             leader = self._leaders[slot][0]
+            assert leader is not None  # a finite front gap means a leader
             pairs.append((vid, leader))
             for gone in (vid, leader):
                 if gone is not None and gone in self._sim.raw:
@@ -432,7 +434,9 @@ class IntersectionEnv:
         entry = self.files.junction_entry_m
         raw = self._sim.raw
         return [
-            stop_line_distance_m(slot, *raw[vid][POSITION], entry) if vid is not None else math.inf
+            stop_line_distance_m(slot, *cast("tuple[float, float]", raw[vid][POSITION]), entry)
+            if vid is not None
+            else math.inf
             for slot, vid in enumerate(self.holders)
         ]
 

@@ -15,6 +15,7 @@ import math
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import libsumo
 from libsumo import constants as tc
@@ -80,7 +81,7 @@ class SumoSimulation:
         self.files = files
         self.follower_min_gap_m = follower_min_gap_m
         self.leader_lookahead_m = leader_lookahead_m
-        self.raw: dict[str, dict[int, object]] = {}
+        self.raw: dict[str, dict[int, Any]] = {}
         """Subscription results of the vehicles on the road after the last step."""
         self.leaders: dict[str, dict[int, tuple[str, float]]] = {}
         """Leader subscription results of the slot vehicles: ``{vid: {LEADER: (id, gap)}}``."""

@@ -10,12 +10,12 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 
+from cav_core.kinematics import apply_action
+from cav_core.layout import SLOTS
 from cav_nodes.policies import TeamPolicy
 from msgs_schema.actions import N_ACTIONS, NOOP_ACTION
 from msgs_schema.observation import OBS_DIM, OBS_FIELDS
 from sim_bridge import make_env
-from sim_bridge.kinematics import apply_action
-from sim_bridge.layout import SLOTS
 from sim_bridge.sumo_sim import ROAD
 
 pytestmark = pytest.mark.sumo
@@ -75,13 +75,15 @@ def test_slots_observations_and_masks(make_pymarl_env) -> None:
         gap = min(env.obstacle_gaps_m[slot], 100.0) / 100.0
         assert o[IDX["obstacle_gap"]] == pytest.approx(gap, abs=1e-6)
         assert 0.0 <= o[IDX["obstacle_gap"]] <= 1.0
-        if vehicle.road_id == SLOTS[slot].in_edge:
-            assert o[IDX["dist_to_entry"]] == pytest.approx(1 - vehicle.lane_pos_m / 100, abs=1e-6)
-            # On the approach the heading points from the arm towards the centre.
-            toward_centre = -np.array([vehicle.x_m, vehicle.y_m])
-            toward_centre /= np.linalg.norm(toward_centre)
-            heading = np.array([o[IDX["heading_cos"]], o[IDX["heading_sin"]]])
-            assert heading @ toward_centre > 0.99
+        # The time-0 vehicles stand on their approach lane: every slot is checked here.
+        assert vehicle.road_id == SLOTS[slot].in_edge, (slot, vehicle.road_id)
+        assert o[IDX["dist_to_entry"]] == pytest.approx(1 - vehicle.lane_pos_m / 100, abs=1e-6)
+        assert o[IDX["in_junction"]] == 0.0
+        # On the approach the heading points from the arm towards the centre.
+        toward_centre = -np.array([vehicle.x_m, vehicle.y_m])
+        toward_centre /= np.linalg.norm(toward_centre)
+        heading = np.array([o[IDX["heading_cos"]], o[IDX["heading_sin"]]])
+        assert heading @ toward_centre > 0.99
     # With no demand the road empties: every slot becomes empty and shows the empty encoding.
     # (The time-0 vehicles start at rest: ``accelerate`` gets them moving.)
     drive = TeamPolicy.build("accelerate")
@@ -151,14 +153,16 @@ def test_bad_actions_raise_and_never_reach_sumo(make_pymarl_env) -> None:
     with pytest.raises(ValueError, match="agent 0"):
         env.step([1.5, *[NOOP_ACTION] * 7])
     masks = env.get_avail_actions()
+    # The time-0 vehicles start at rest, so at least their decelerations are unavailable.
     unavailable = [(s, a) for s in range(8) for a in range(7) if not masks[s][a]]
-    if unavailable:
-        slot, action = unavailable[0]
-        actions = [NOOP_ACTION] * 8
+    assert len(unavailable) >= 3, "the test needs unavailable actions after the reset"
+    for slot, action in unavailable:
+        actions = [int(np.flatnonzero(m)[0]) for m in masks]
         actions[slot] = action
         with pytest.raises(ValueError, match=f"agent {slot}: action {action} .* not available"):
             env.step(actions)
     assert env.sumo.time_s == time_before
+    assert [m.tolist() for m in env.get_avail_actions()] == [m.tolist() for m in masks]
     env.step([int(np.flatnonzero(m)[0]) for m in masks])
     assert env.sumo.time_s == pytest.approx(time_before + 0.1)
 

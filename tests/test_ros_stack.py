@@ -22,8 +22,9 @@ from cav_nodes.policies import TeamPolicy
 from msgs_schema import topics
 from sim_bridge.bags import recover_bag
 from sim_bridge.config import EnvConfig
-from sim_bridge.env import IntersectionEnv
+from sim_bridge.env import IntersectionEnv, spec_for
 from sim_bridge.metrics import METRIC_KEYS
+from sim_bridge.scenario import generate
 from stack.launch import build_children
 from tests.ros_helpers import (
     fresh_domain_id,
@@ -100,10 +101,12 @@ def test_lockstep_stack_equals_the_environment_and_records_a_bag(tmp_path: Path,
     assert "2 complete episode(s)" in capsys.readouterr().out
 
 
-def test_killed_cav_node_is_covered_by_the_fallback_and_rejoins(tmp_path: Path) -> None:
+def test_killed_cav_node_is_covered_by_the_fallback_and_respawned(tmp_path: Path) -> None:
+    """Without any flag: SIGKILL a CAV node mid-run; the fallback drives its slot, the launcher
+    respawns, configures and activates it again, and the run completes with exit 0."""
     out, run_dir = tmp_path / "out.json", tmp_path / "run"
     domain = fresh_domain_id()
-    argv = launch_argv("--episodes", "1", "--seed", "4", "--policy", "keep", "--restart",
+    argv = launch_argv("--episodes", "1", "--seed", "4", "--policy", "keep",
                        "--json", str(out), "--run-dir", str(run_dir), "--domain-id", str(domain))
     with process_group(argv, ros_env(domain), stderr=PIPE, text=True) as proc:
         wait_for_line(proc.stderr, "step  40", timeout_s=180)
@@ -116,19 +119,21 @@ def test_killed_cav_node_is_covered_by_the_fallback_and_rejoins(tmp_path: Path) 
         assert proc.wait(timeout=240) == 0, rest
     report = json.loads(out.read_text())
     episode = report["episodes"][0]
-    assert episode["steps"] == 200
+    assert report["status"] == "complete" and episode["steps"] == 200
     assert report["restarts"] == {"cav_2": 1}
+    assert report["fallback_steps"] == episode["fallback_steps"]
     assert 1 <= episode["fallback_steps"] < 150  # covered from the next step, then rejoined
     assert episode["late_commands"] == episode["fallback_steps"]
     log = (run_dir / "logs" / "cav_2.log").read_text()
-    assert log.count("slot 2: policy keep") >= 2 and "exiting after" in log
+    assert log.count("slot 2: policy keep") == 2 and log.count("] active") == 2
+    assert "exiting after" in log
 
 
-def test_launcher_fails_when_a_node_dies_without_restart(tmp_path: Path) -> None:
-    run_dir = tmp_path / "run"
+def test_launcher_fails_when_a_node_dies_with_no_restart(tmp_path: Path) -> None:
+    run_dir, out = tmp_path / "run", tmp_path / "out.json"
     domain = fresh_domain_id()
-    argv = launch_argv("--episodes", "1", "--seed", "4", "--policy", "keep",
-                       "--run-dir", str(run_dir), "--domain-id", str(domain))
+    argv = launch_argv("--episodes", "1", "--seed", "4", "--policy", "keep", "--no-restart",
+                       "--json", str(out), "--run-dir", str(run_dir), "--domain-id", str(domain))
     with process_group(argv, ros_env(domain), stderr=PIPE, text=True) as proc:
         wait_for_line(proc.stderr, "step  20", timeout_s=180)
         pids = json.loads((run_dir / "pids.json").read_text())
@@ -137,8 +142,9 @@ def test_launcher_fails_when_a_node_dies_without_restart(tmp_path: Path) -> None
         os.kill(pids["cav_5"], signal.SIGKILL)
         rest = proc.stderr.read()
         assert proc.wait(timeout=120) != 0
-    assert "cav_5 failed" in rest
+    assert "cav_5 exited with -9" in rest and "stopping the run" in rest
     assert not any(pid_alive(pid) for pid in pids.values())
+    assert json.loads(out.read_text())["status"] == "failed"
 
 
 def test_malformed_and_stale_commands_are_rejected_and_counted(tmp_path: Path) -> None:
@@ -177,7 +183,13 @@ def test_bridge_death_leaves_nodes_exiting_cleanly_and_a_killed_recorder_a_reada
         record=bag, policy="keep", epsilon=0.0, network_seed=0, overrides={}, episodes=2,
         seed=8, density=150.0, mode="lockstep", sumo_output=None, deadline=1.0,
     )
-    children = build_children(args, tmp_path / "run", EnvConfig())
+    config = EnvConfig()
+    spec = spec_for(config, generate(config.scenario))
+    children = build_children(args, tmp_path / "run", spec, "run-under-test")
+    for child in children:  # no launcher here: the nodes bring themselves up, the bridge starts
+        child.argv = [a.replace("autostart:=false", "autostart:=true")
+                      .replace("wait_for_start:=true", "wait_for_start:=false")
+                      for a in child.argv]
     bridge = children[-1]
     try:
         for child in children:
@@ -223,7 +235,12 @@ def test_bridge_death_leaves_nodes_exiting_cleanly_and_a_killed_recorder_a_reada
     assert episodes == []  # the only episode was cut short, so none is complete
 
 
-def test_realtime_mode_runs_at_10_hz_and_counts_deadline_misses(tmp_path: Path) -> None:
+def test_realtime_mode_paces_steps_by_the_clock_and_accounts_for_every_command(
+    tmp_path: Path,
+) -> None:
+    """Real time: the bridge steps on a 10 Hz schedule with whatever has arrived. What must hold
+    whatever the machine's load: it never runs ahead of the clock, every occupied slot-step is
+    either a node's command or counted on the fallback, and a deadline miss is counted as one."""
     out, run_dir = tmp_path / "out.json", tmp_path / "run"
     domain = fresh_domain_id()
     argv = launch_argv("--episodes", "1", "--seed", "3", "--policy", "keep", "--mode",
@@ -232,10 +249,19 @@ def test_realtime_mode_runs_at_10_hz_and_counts_deadline_misses(tmp_path: Path) 
     with process_group(argv, ros_env(domain)) as proc:
         assert proc.wait(timeout=240) == 0
     report = json.loads(out.read_text())
-    assert report["mode"] == "realtime" and report["episodes"][0]["steps"] == 40
-    assert isinstance(report["deadline_misses"], int)
+    episode = report["episodes"][0]
+    assert report["mode"] == "realtime" and episode["steps"] == 40
     results = json.loads((run_dir / "bridge_results.json").read_text())
     assert len(results["step_wall_s"]) == 40
+    # The loop waits for each tick: 40 steps can never take less than 39 periods.
+    assert sum(results["step_wall_s"]) >= 39 * 0.1
+    assert 0 <= results["deadline_misses"] <= 40
+    slow_steps = sum(1 for wall in results["step_wall_s"] if wall > 2 * 0.1)
+    assert results["deadline_misses"] >= slow_steps  # a step longer than 2 periods missed one
+    stale = results["rejections"].get("stale", 0)
+    assert results["fallback_steps"] == results["late_commands"] + (
+        results["invalid_commands"] - stale
+    )
 
 
 def test_train_from_a_tiny_recorded_bag_and_drive_the_nodes_with_the_checkpoint(
@@ -268,3 +294,180 @@ def test_train_from_a_tiny_recorded_bag_and_drive_the_nodes_with_the_checkpoint(
     assert "checkpoint:" in (tmp_path / "r2" / "logs" / "cav_0.log").read_text()
     assert train_main(["--source", "bags", "--bags", str(bags), "--steps", "200",
                        "--out", str(tmp_path / "t2"), "--strict"]) == 1
+
+
+_BLOCK_ROS = r"""
+import importlib.abc, pickle, sys
+BLOCKED = ("rclpy", "rosidl_runtime_py", "rpyutils", "nav_msgs", "geometry_msgs", "sensor_msgs",
+           "std_msgs", "diagnostic_msgs", "rosgraph_msgs", "builtin_interfaces", "lifecycle_msgs")
+class Block(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in BLOCKED:
+            raise ImportError(f"{name} is blocked: no ROS installation here")
+        return None
+sys.meta_path.insert(0, Block())
+try:
+    import rclpy  # noqa: F401
+except ImportError:
+    pass
+else:
+    raise SystemExit("rclpy imported although blocked")
+from training.bags import read_bag_episodes
+episodes = read_bag_episodes(sys.argv[1])
+assert not any(m.split(".")[0] in BLOCKED for m in sys.modules), "a ROS module was imported"
+with open(sys.argv[2], "wb") as f:
+    pickle.dump(episodes, f)
+"""
+
+
+def test_bag_without_the_shield_decodes_with_its_own_spec_and_trains_with_those_masks(
+    tmp_path: Path, capsys
+) -> None:
+    """A round recorded with ``--set safety_shield=false``: the bag carries its spec, so it
+    decodes (also where rclpy cannot be imported) into exactly the in-process environment's
+    observations and masks under that configuration, whatever the reader's defaults; training on
+    it uses those masks and stores that spec; a contradicting ``--set`` is refused."""
+    import pickle
+
+    from training.train import TrainConfig, load_bags
+    from training.train import main as train_main
+
+    bags = tmp_path / "bags"
+    bag, run_dir = bags / "noshield", tmp_path / "run"
+    domain = fresh_domain_id()
+    argv = launch_argv("--episodes", "1", "--seed", "41", "--policy", "untrained",
+                       "--epsilon", "0.3", "--set", "safety_shield=false",
+                       "--record", str(bag), "--run-dir", str(run_dir),
+                       "--domain-id", str(domain))
+    with process_group(argv, ros_env(domain)) as proc:
+        assert proc.wait(timeout=300) == 0
+
+    env = IntersectionEnv(EnvConfig.from_kwargs(safety_shield=False))
+    try:
+        reference = collect_episode(env, TeamPolicy.build("untrained", epsilon=0.3), 41)
+    finally:
+        env.close()
+    decoded = read_bag_episodes(bag)  # no spec given: the bag's own is used
+    assert len(decoded) == 1 and decoded[0].equals(reference) == []
+
+    # The same decode in a process where importing rclpy (or any ROS message package) fails.
+    out = tmp_path / "episodes.pkl"
+    subprocess.run([sys.executable, "-c", _BLOCK_ROS, str(bag), str(out)], check=True)
+    with out.open("rb") as f:
+        assert pickle.load(f)[0].equals(reference) == []
+
+    episodes, spec = load_bags(TrainConfig(source="bags", bags=str(bags),
+                                           env={"safety_shield": False}))
+    assert spec.stop_margin_m is None and episodes[0].equals(reference) == []
+    run = tmp_path / "train"
+    assert train_main(["--source", "bags", "--bags", str(bags), "--steps", "200",
+                       "--batch-size", "1", "--out", str(run)]) == 0
+    meta = json.loads((run / "checkpoints" / "last" / "meta.json").read_text())
+    assert meta["spec"]["stop_margin_m"] is None
+    capsys.readouterr()
+    assert train_main(["--source", "bags", "--bags", str(bags), "--steps", "200", "--strict",
+                       "--out", str(tmp_path / "t2"), "--set", "safety_shield=true"]) == 1
+    err = capsys.readouterr().err
+    assert "safety_shield=True" in err and "safety_shield=False" in err
+    assert not (tmp_path / "t2").exists()
+    assert bag_cli.main(["info", str(bag)]) == 0
+    assert "safety shield off" in capsys.readouterr().out
+
+
+def _broken_checkpoint(folder: Path) -> Path:
+    """A copy of the shipped policy whose weights file is cut in half."""
+    import shutil
+
+    from cav_nodes.policies import DEFAULT_POLICY_DIR
+
+    shutil.copytree(DEFAULT_POLICY_DIR, folder)
+    weights = folder / "model.safetensors"
+    weights.write_bytes(weights.read_bytes()[: weights.stat().st_size // 2])
+    return folder
+
+
+def test_a_node_that_cannot_configure_fails_the_launch_before_the_first_step(
+    tmp_path: Path, capsys
+) -> None:
+    """The launcher's own check is bypassed (the checkpoint breaks after it), so the CAV nodes
+    meet the broken checkpoint in ``configure``: the launch fails naming the node and the file,
+    and the bridge never steps."""
+    from stack.launch import parse_args, run_stack, validate
+
+    run_dir = tmp_path / "run"
+    domain = fresh_domain_id()
+    args = parse_args(["--episodes", "1", "--policy", "default", "--domain-id", str(domain),
+                       "--run-dir", str(run_dir)])
+    spec = validate(args)
+    args.policy = str(_broken_checkpoint(tmp_path / "ckpt"))
+    os_environ = dict(__import__("os").environ)
+    try:
+        result = run_stack(args, run_dir, spec)
+    finally:
+        __import__("os").environ.clear()
+        __import__("os").environ.update(os_environ)
+    assert result.code != 0 and result.status == "failed"
+    message = " ".join(result.failures)
+    assert "could not configure" in message and "before the first step" in message
+    assert any(f"cav_{slot} could not configure" in message for slot in range(8))
+    assert "model.safetensors" in message
+    assert not (run_dir / "bridge_results.json").exists()  # no episode was run
+
+
+def test_a_cav_node_refuses_a_checkpoint_trained_for_another_spec(tmp_path: Path) -> None:
+    """A CAV node alone, told the scenario runs without the shield, refuses the shipped policy
+    (trained with it) in ``configure``, naming the field, and exits non-zero."""
+    config = EnvConfig.from_kwargs(safety_shield=False)
+    spec = spec_for(config, generate(config.scenario))
+    domain = fresh_domain_id()
+    argv = [sys.executable, "-m", "cav_nodes.cav_node", "--ros-args", "-p", "slot:=3",
+            "-p", "policy:=default", "-p", f"spec_json:='{spec.to_json()}'"]
+    with process_group(argv, ros_env(domain), stdout=PIPE, stderr=subprocess.STDOUT,
+                       text=True) as proc:
+        output, _ = proc.communicate(timeout=60)
+    assert proc.returncode != 0
+    assert "configure failed" in output and "stop_margin_m" in output
+
+
+def test_two_stacks_on_one_domain_stop_with_a_clear_message(tmp_path: Path) -> None:
+    """A second stack started on the domain of a running one sees the first's run id on the
+    latched spec topic and stops, saying why, before any of its nodes acts; the first run is
+    untouched (its commands are never mixed with another's: no invalid or fallback step)."""
+    domain = fresh_domain_id()
+    out = tmp_path / "a.json"
+    first = launch_argv("--episodes", "2", "--seed", "1", "--policy", "accelerate",
+                        "--json", str(out),
+                        "--run-dir", str(tmp_path / "a"), "--domain-id", str(domain))
+    second = launch_argv("--episodes", "2", "--seed", "1", "--policy", "accelerate",
+                         "--run-dir", str(tmp_path / "b"), "--domain-id", str(domain))
+    with process_group(first, ros_env(domain), stderr=PIPE, text=True) as a:
+        wait_for_line(a.stderr, "step  20", timeout_s=180)
+        with process_group(second, ros_env(domain), stderr=PIPE, text=True) as b:
+            _, err_b = b.communicate(timeout=180)
+        _, err_a = a.communicate(timeout=180)
+    assert b.returncode != 0
+    assert "another stack" in err_b and f"ROS_DOMAIN_ID={domain}" in err_b
+    assert a.returncode == 0, err_a
+    report = json.loads(out.read_text())
+    assert report["status"] == "complete" and len(report["episodes"]) == 2
+    assert all(e["invalid_commands"] == 0 and e["fallback_steps"] == 0
+               for e in report["episodes"])
+
+
+def test_ctrl_c_stops_at_once_and_keeps_the_finished_episodes(tmp_path: Path) -> None:
+    out, run_dir = tmp_path / "out.json", tmp_path / "run"
+    domain = fresh_domain_id()
+    argv = launch_argv("--episodes", "3", "--seed", "6", "--policy", "keep",
+                       "--set", "episode_steps=40", "--json", str(out),
+                       "--run-dir", str(run_dir), "--domain-id", str(domain))
+    with process_group(argv, ros_env(domain), stderr=PIPE, text=True) as proc:
+        wait_for_line(proc.stderr, "episode 2/3 step  20", timeout_s=180)
+        proc.send_signal(signal.SIGINT)
+        rest = proc.stderr.read()
+        assert proc.wait(timeout=60) == 130, rest
+        pids = json.loads((run_dir / "pids.json").read_text())
+    report = json.loads(out.read_text())
+    assert report["status"] == "interrupted"
+    assert [e["seed"] for e in report["episodes"]] == [6]  # the finished one, and only it
+    assert report["episodes"][0]["steps"] == 40
+    assert not any(pid_alive(pid) for pid in pids.values())

@@ -25,6 +25,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+from msgs_schema.topics import N_SLOTS
+
 ECHO_MODULE = "cav_nodes.echo_bench"
 
 
@@ -41,7 +43,7 @@ def run_echo(rounds: int, domain: int, workdir: Path) -> dict[str, float]:
     env = _env(domain)
     echoes = [
         subprocess.Popen([sys.executable, "-m", ECHO_MODULE, "echo", "--slot", str(i)], env=env)
-        for i in range(8)
+        for i in range(N_SLOTS)
     ]
     try:
         subprocess.run(

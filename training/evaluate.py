@@ -107,6 +107,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    import torch
+
+    torch.set_num_threads(1)  # one thread per process (a network of 64 units gains nothing more)
     try:
         if args.episodes < 1 or args.seed < 0:
             raise ValueError(f"--episodes {args.episodes} must be >= 1 and --seed {args.seed} >= 0")
