@@ -14,11 +14,15 @@ zero acceleration (the mildest braking the mask leaves). It is also the ``keep``
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 from msgs_schema.actions import ACCELERATIONS_MPS2, NOOP_ACTION
 
+if TYPE_CHECKING:
+    import numpy as np
 
-def fallback_action(mask: Sequence[int]) -> int:
+
+def fallback_action(mask: Sequence[int] | np.ndarray) -> int:
     """The fallback's action index for a 7-entry mask (1: available); always available in it."""
     if mask[NOOP_ACTION]:
         return NOOP_ACTION

@@ -41,6 +41,7 @@ import rclpy
 import torch
 from geometry_msgs.msg import AccelStamped
 from nav_msgs.msg import Odometry
+from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from sensor_msgs.msg import Range
@@ -73,7 +74,7 @@ class CavNode(LifecycleNode):
         if not 0 <= self.slot < topics.N_SLOTS:
             raise ValueError(f"slot={self.slot} is out of range [0, {topics.N_SLOTS})")
         self.policy_name = str(p("policy", "keep").value)
-        self.epsilon = float(p("epsilon", 0.0).value)
+        self.epsilon = float(p("epsilon", 0.0, ParameterDescriptor(dynamic_typing=True)).value)
         if not 0.0 <= self.epsilon <= 1.0:
             raise ValueError(f"epsilon={self.epsilon} must be in [0, 1]")
         self.network_seed = int(p("network_seed", 0).value)
@@ -247,10 +248,14 @@ def _foreign(mine: str, theirs: str) -> str:
 
 
 def slot_from_argv(argv: list[str]) -> int:
-    """Slot from the command line (``slot:=N``), to name the node before parameters exist."""
+    """Slot from the command line (``slot:=N``), to name the node before parameters exist;
+    ``ValueError`` naming ``slot`` unless it is an int in range."""
     for arg in argv:
         if arg.startswith("slot:="):
-            return int(arg.split(":=", 1)[1])
+            text = arg.split(":=", 1)[1]
+            if not text.lstrip("-").isdigit() or not 0 <= int(text) < topics.N_SLOTS:
+                raise ValueError(f"slot={text!r} must be an int in [0, {topics.N_SLOTS})")
+            return int(text)
     return 0
 
 
@@ -258,7 +263,12 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of ``cav-node``."""
     argv = list(argv if argv is not None else sys.argv)
     torch.set_num_threads(1)
-    rclpy.init(args=argv)
+    try:
+        slot = slot_from_argv(argv)
+        rclpy.init(args=argv)
+    except Exception as exc:  # malformed --ros-args: rclpy raises RCLError and friends
+        print(f"cav-node: bad arguments: {exc}", file=sys.stderr, flush=True)
+        return EXIT_BAD_PARAMETERS
     node: CavNode | None = None
     code = 0
     profiler = None
@@ -269,9 +279,10 @@ def main(argv: list[str] | None = None) -> int:
         profiler.enable()
     try:
         try:
-            node = CavNode(slot_from_argv(argv))
-        except (ValueError, SpecError) as exc:
-            print(f"cav-node: {exc}", file=sys.stderr, flush=True)
+            node = CavNode(slot)
+        except Exception as exc:  # a wrong type or value of a parameter: one line, exit 2
+            print(f"cav-node: bad parameter: {type(exc).__name__}: {exc}", file=sys.stderr,
+                  flush=True)
             return EXIT_BAD_PARAMETERS
         executor = SingleThreadedExecutor()
         executor.add_node(node)

@@ -15,6 +15,8 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from collections.abc import Callable
+from typing import cast
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
@@ -53,11 +55,13 @@ def run_echo(slot: int) -> None:
         reply.header.frame_id = vehicle
         pub.publish(reply)
 
+    # rclpy leaves create_subscription's msg_type unannotated, so its callback's message type
+    # (a TypeVar) is never bound and a lambda's parameter has no attributes for mypy.
     node.create_subscription(
-        Odometry, f"/bench_{slot}/odom", lambda m: on_message(m, m.child_frame_id), QOS
+        Odometry, f"/bench_{slot}/odom", lambda m: on_message(m, m.child_frame_id), QOS  # type: ignore[attr-defined]
     )
     node.create_subscription(
-        Range, f"/bench_{slot}/range", lambda m: on_message(m, m.header.frame_id), QOS
+        Range, f"/bench_{slot}/range", lambda m: on_message(m, m.header.frame_id), QOS  # type: ignore[attr-defined]
     )
     executor = SingleThreadedExecutor()
     executor.add_node(node)
@@ -86,7 +90,11 @@ def run_publisher(rounds: int, out: str, timeout_s: float) -> None:
 
     subs = [
         node.create_subscription(
-            AccelStamped, f"/bench_{i}/cmd", lambda m, s=i: on_cmd(m, s), QOS
+            AccelStamped,
+            f"/bench_{i}/cmd",
+            # cast: mypy cannot infer a lambda with a default argument (python/mypy#15459)
+            cast("Callable[[AccelStamped], None]", lambda m, s=i: on_cmd(m, s)),
+            QOS,
         )
         for i in range(ECHO_SLOTS)
     ]

@@ -17,15 +17,20 @@ import os
 import shutil
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any, cast
 
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
 from rosbags.typesys import Stores, get_typestore
 
 from msgs_schema.topics import TopicSpec
+
+if TYPE_CHECKING:
+    from mcap.data_stream import ReadDataStream
+    from rosbags.rosbag2.storage_mcap import McapWriter
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 
@@ -56,7 +61,8 @@ class BagWriter:
 
     def flush(self) -> None:
         """Close the pending chunk and push it to disk (crash safety; see the module doc)."""
-        storage = self.writer.storage
+        # The MCAP storage plugin (opened in __init__); chunk and bio are its own.
+        storage = cast("McapWriter | None", self.writer.storage)
         if storage is not None and storage.chunk.bio.tell():
             storage.close_chunk()
             storage.bio.flush()
@@ -138,8 +144,12 @@ def _chunk_records(chunk: Any) -> list[Any]:
     decompressed, size = get_chunk_data_stream(chunk)
     if size != chunk.uncompressed_size:
         raise ValueError(f"chunk decompresses to {size} bytes, not {chunk.uncompressed_size}")
-    stream = ReadDataStream(_ExactReader(io.BytesIO(decompressed.read(size)), size))
-    readers = {Opcode.CHANNEL: Channel.read, Opcode.SCHEMA: Schema.read}
+    # mcap declares IO[bytes] but only ever calls read(n), which _ExactReader has.
+    stream = ReadDataStream(_ExactReader(io.BytesIO(decompressed.read(size)), size))  # type: ignore[arg-type]
+    readers: dict[int, Callable[[ReadDataStream], Any]] = {
+        Opcode.CHANNEL: Channel.read,
+        Opcode.SCHEMA: Schema.read,
+    }
     records: list[Any] = []
     while stream.count < size:
         opcode = stream.read1()
@@ -200,7 +210,8 @@ def _read_mcap(
                                 "its start)")
         stream.seek(0)
         exact = _ExactReader(stream, size)
-        reader = StreamReader(exact, emit_chunks=True, record_size_limit=size)
+        # mcap declares IO[bytes] but only ever calls read(n), which _ExactReader has.
+        reader = StreamReader(exact, emit_chunks=True, record_size_limit=size)  # type: ignore[arg-type]
         stopped = "at its end"
         try:
             for record in reader.records:

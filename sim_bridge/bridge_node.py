@@ -32,8 +32,9 @@ import sys
 import time
 import traceback
 import uuid
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
@@ -134,7 +135,11 @@ class BridgeNode(Node):
             self.create_subscription(
                 AccelStamped,
                 topics.cmd_topic(i),
-                lambda msg, slot=i: self.collector.offer(slot, msg),
+                # cast: mypy cannot infer a lambda with a default argument (python/mypy#15459)
+                cast(
+                    "Callable[[AccelStamped], None]",
+                    lambda msg, slot=i: self.collector.offer(slot, msg),
+                ),
                 QOS,
             )
             for i in range(self.n)
@@ -162,7 +167,7 @@ class BridgeNode(Node):
         """Decision round trip of each step: state published -> every command in (lockstep)."""
         self.phase_s = {"collect": 0.0, "env_step": 0.0, "publish": 0.0}
         self.records: list[dict[str, Any]] = []
-        self.snapshot: list[dict[str, float]] = []
+        self.snapshot: list[dict[str, Any]] = []
 
     def _on_recorder_ready(self, msg: Bool) -> None:
         self.recorder_ready = bool(msg.data)
@@ -384,7 +389,7 @@ class BridgeNode(Node):
                 complete_at = time.monotonic()
         return complete_at if complete_at is not None else time.monotonic()
 
-    def _snapshot(self) -> list[dict[str, float]]:
+    def _snapshot(self) -> list[dict[str, Any]]:
         holders = set(self.env.holders)
         return [
             {"id": vid, "cav": vid in holders, **self.env.sumo.pose(vid)}

@@ -19,11 +19,14 @@ from __future__ import annotations
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from msgs_schema.actions import NOOP_ACTION
 from msgs_schema.records import CommandError, decode_command, from_time
 from msgs_schema.topics import N_SLOTS
+
+if TYPE_CHECKING:
+    import numpy as np
 
 
 @dataclass
@@ -57,7 +60,7 @@ class CommandCollector:
         self,
         stamp_ns: int,
         holders: tuple[str | None, ...],
-        masks: Sequence[Sequence[int]],
+        masks: Sequence[Sequence[int] | np.ndarray],
         expect_commands: bool = True,
     ) -> None:
         """Start collecting for the state ``stamp_ns`` whose slots hold ``holders`` (vehicle ids

@@ -18,8 +18,9 @@ from __future__ import annotations
 import signal
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -65,7 +66,11 @@ class RecorderNode(LifecycleNode):
             self.create_subscription(
                 MESSAGE_CLASSES[spec.msgtype],
                 spec.name,
-                lambda data, name=spec.name: self._on_message(name, data),
+                # cast: mypy cannot infer a lambda with a default argument (python/mypy#15459)
+                cast(
+                    "Callable[[bytes], None]",
+                    lambda data, name=spec.name: self._on_message(name, data),
+                ),
                 LATCHED_QOS if spec.name == topics.SPEC_TOPIC else QOS,
                 raw=True,
             )

@@ -21,6 +21,7 @@ import tempfile
 import xml.etree.ElementTree as ET
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any, cast
 
 from cav_core.layout import ARM_DIRECTIONS, ARMS, LANES_PER_ARM, SLOTS
 from sim_bridge.config import ScenarioConfig
@@ -117,14 +118,28 @@ def _plain_network(cfg: ScenarioConfig, folder: Path, arm_node_distance: float) 
     # The major road of a priority junction is east-west.
     priority = {"n": 1, "s": 1, "w": 2, "e": 2}
     for arm in ARMS:
-        common = {
+        common: dict[str, Any] = {
             "numLanes": str(LANES_PER_ARM),
             "speed": f"{cfg.speed_limit_mps}",
             "width": f"{cfg.lane_width_m}",
             "priority": str(priority[arm]),
         }
-        ET.SubElement(edges, "edge", id=f"{arm}_in", to="C", **{"from": arm.upper()}, **common)
-        ET.SubElement(edges, "edge", id=f"{arm}_out", to=arm.upper(), **{"from": "C"}, **common)
+        ET.SubElement(
+            edges,
+            "edge",
+            id=f"{arm}_in",
+            to="C",
+            **cast("dict[str, Any]", {"from": arm.upper()}),
+            **common,
+        )
+        ET.SubElement(
+            edges,
+            "edge",
+            id=f"{arm}_out",
+            to=arm.upper(),
+            **cast("dict[str, Any]", {"from": "C"}),
+            **common,
+        )
     _write_xml(edges, folder / "intersection.edg.xml")
 
     connections = ET.Element("connections")
@@ -135,7 +150,7 @@ def _plain_network(cfg: ScenarioConfig, folder: Path, arm_node_distance: float) 
             to=slot.out_edge,
             fromLane=str(slot.lane_index),
             toLane=str(slot.lane_index),
-            **{"from": slot.in_edge},
+            **cast("dict[str, Any]", {"from": slot.in_edge}),
         )
     _write_xml(connections, folder / "intersection.con.xml")
 
@@ -159,7 +174,7 @@ def _netconvert(folder: Path) -> None:
 def _in_lane_length(net: Path) -> float:
     root = ET.parse(net).getroot()
     lengths = [
-        float(lane.get("length"))
+        float(cast(str, lane.get("length")))
         for edge in root.iter("edge")
         if edge.get("id", "").endswith("_in")
         for lane in edge.iter("lane")
@@ -174,7 +189,7 @@ def _junction_entry(net: Path) -> float:
     for edge in root.iter("edge"):
         if edge.get("id", "").endswith("_in"):
             for lane in edge.iter("lane"):
-                x, y = (float(v) for v in lane.get("shape").split()[-1].split(","))
+                x, y = (float(v) for v in cast(str, lane.get("shape")).split()[-1].split(","))
                 ends.append(max(abs(x), abs(y)))
     if max(ends) - min(ends) > 1e-6:
         raise RuntimeError(f"incoming lanes end at different distances: {sorted(set(ends))}")
@@ -183,7 +198,7 @@ def _junction_entry(net: Path) -> float:
 
 def _demand(cfg: ScenarioConfig, folder: Path) -> None:
     routes = ET.Element("routes")
-    vtype = dict(
+    vtype: dict[str, Any] = dict(
         carFollowModel="IDM",
         length=f"{cfg.vehicle_length_m}",
         minGap=f"{cfg.idm_min_gap_m}",
@@ -213,7 +228,7 @@ def _demand(cfg: ScenarioConfig, folder: Path) -> None:
                 departPos="random",
                 departSpeed="0",
                 to=slot.out_edge,
-                **{"from": slot.in_edge},
+                **cast("dict[str, Any]", {"from": slot.in_edge}),
             )
     if cfg.density_veh_h_lane > 0:
         rate = cfg.density_veh_h_lane / 3600.0
@@ -230,7 +245,7 @@ def _demand(cfg: ScenarioConfig, folder: Path) -> None:
                 departPos="base",
                 departSpeed="random",
                 to=slot.out_edge,
-                **{"from": slot.in_edge},
+                **cast("dict[str, Any]", {"from": slot.in_edge}),
             )
     _write_xml(routes, folder / "intersection.trips.xml")
     if len(routes) == 0:  # no demand at all: duarouter refuses an empty input
@@ -251,8 +266,8 @@ def _demand(cfg: ScenarioConfig, folder: Path) -> None:
     )
     routes_path = folder / ROUTES_NAME
     tree = ET.parse(routes_path)
-    for vtype in tree.getroot().findall("vType"):
-        tree.getroot().remove(vtype)
+    for vtype_element in tree.getroot().findall("vType"):
+        tree.getroot().remove(vtype_element)
     tree.write(routes_path, encoding="UTF-8", xml_declaration=True)
     (folder / "intersection.rou.alt.xml").unlink(missing_ok=True)
 

@@ -452,19 +452,19 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
-def _check_writable(path: Path, flag: str) -> None:
-    """Raise ``ValueError`` unless ``path`` can be written (its folder is created if needed)."""
-    if path.is_dir():
-        raise ValueError(f"{flag} {path} is a folder, not a file")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        existed = path.exists()
-        with path.open("a"):
-            pass
-        if not existed:
-            path.unlink()
-    except OSError as exc:
-        raise ValueError(f"{flag} {path} is not writable: {exc}") from None
+def check_writable(path: Path, flag: str, folder: bool = False) -> None:
+    """Raise ``ValueError`` unless ``path`` (a file, or a folder with ``folder``) could be
+    created or written: it is not of the other kind and its nearest existing ancestor is a
+    writable folder. Creates nothing."""
+    if path.exists() and path.is_dir() != folder:
+        raise ValueError(f"{flag} {path} is {'a file' if folder else 'a folder'}")
+    ancestor = path.parent
+    while not ancestor.exists():
+        ancestor = ancestor.parent
+    if not ancestor.is_dir() or not os.access(ancestor, os.W_OK | os.X_OK):
+        raise ValueError(f"{flag} {path} is not writable: {ancestor} is not a writable folder")
+    if path.exists() and not os.access(path, os.W_OK):
+        raise ValueError(f"{flag} {path} is not writable")
 
 
 def validate(args: argparse.Namespace) -> CavSpec:
@@ -492,9 +492,11 @@ def validate(args: argparse.Namespace) -> CavSpec:
         )
     if args.record is not None and args.record.exists():
         raise ValueError(f"--record {args.record} exists already; bags are never overwritten")
-    for flag, path in (("--json", args.json), ("--plot", args.plot)):
+    for flag, path, folder in (("--json", args.json, False), ("--plot", args.plot, False),
+                               ("--record", args.record, True),
+                               ("--sumo-output", args.sumo_output, True)):
         if path is not None:
-            _check_writable(path, flag)
+            check_writable(path, flag, folder)
     config = EnvConfig.from_kwargs(density=args.density, **args.overrides)
     spec = spec_for(config, generate(config.scenario, step_length_s=config.step_length_s))
     if Path(args.policy).is_dir():

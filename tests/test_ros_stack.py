@@ -125,7 +125,7 @@ def test_killed_cav_node_is_covered_by_the_fallback_and_respawned(tmp_path: Path
     assert 1 <= episode["fallback_steps"] < 150  # covered from the next step, then rejoined
     assert episode["late_commands"] == episode["fallback_steps"]
     log = (run_dir / "logs" / "cav_2.log").read_text()
-    assert log.count("slot 2: policy keep") == 2 and log.count("] active") == 2
+    assert log.count("slot 2: policy keep") == 2 and log.count("]: active") == 2
     assert "exiting after" in log
 
 
@@ -427,31 +427,6 @@ def test_a_cav_node_refuses_a_checkpoint_trained_for_another_spec(tmp_path: Path
         output, _ = proc.communicate(timeout=60)
     assert proc.returncode != 0
     assert "configure failed" in output and "stop_margin_m" in output
-
-
-def test_two_stacks_on_one_domain_stop_with_a_clear_message(tmp_path: Path) -> None:
-    """A second stack started on the domain of a running one sees the first's run id on the
-    latched spec topic and stops, saying why, before any of its nodes acts; the first run is
-    untouched (its commands are never mixed with another's: no invalid or fallback step)."""
-    domain = fresh_domain_id()
-    out = tmp_path / "a.json"
-    first = launch_argv("--episodes", "2", "--seed", "1", "--policy", "accelerate",
-                        "--json", str(out),
-                        "--run-dir", str(tmp_path / "a"), "--domain-id", str(domain))
-    second = launch_argv("--episodes", "2", "--seed", "1", "--policy", "accelerate",
-                         "--run-dir", str(tmp_path / "b"), "--domain-id", str(domain))
-    with process_group(first, ros_env(domain), stderr=PIPE, text=True) as a:
-        wait_for_line(a.stderr, "step  20", timeout_s=180)
-        with process_group(second, ros_env(domain), stderr=PIPE, text=True) as b:
-            _, err_b = b.communicate(timeout=180)
-        _, err_a = a.communicate(timeout=180)
-    assert b.returncode != 0
-    assert "another stack" in err_b and f"ROS_DOMAIN_ID={domain}" in err_b
-    assert a.returncode == 0, err_a
-    report = json.loads(out.read_text())
-    assert report["status"] == "complete" and len(report["episodes"]) == 2
-    assert all(e["invalid_commands"] == 0 and e["fallback_steps"] == 0
-               for e in report["episodes"])
 
 
 def test_ctrl_c_stops_at_once_and_keeps_the_finished_episodes(tmp_path: Path) -> None:

@@ -113,6 +113,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.episodes < 1 or args.seed < 0:
             raise ValueError(f"--episodes {args.episodes} must be >= 1 and --seed {args.seed} >= 0")
+        from stack.launch import check_writable
+
+        for flag, path in (("--json", args.json), ("--plot", args.plot)):
+            if path is not None:
+                check_writable(path, flag)
         overrides = parse_overrides(args.set)
         config = EnvConfig.from_kwargs(density=args.density, **overrides)
         spec = spec_for(config, generate(config.scenario, step_length_s=config.step_length_s))

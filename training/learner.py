@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import copy
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import torch
 from torch import nn
@@ -55,7 +56,7 @@ class LearnerConfig:
             raise ValueError(f"variant {self.variant!r} must be one of {VARIANTS}")
 
     @classmethod
-    def for_variant(cls, variant: str, **overrides: object) -> LearnerConfig:
+    def for_variant(cls, variant: str, **overrides: Any) -> LearnerConfig:
         """The variant's defaults (``qmix-original``: one-step, RMSProp, no clipping)."""
         if variant == "qmix-original":
             base = {"td_lambda": 0.0, "reward_clip": None, "lr": 5e-4, "lr_decay": 1.0}
@@ -204,4 +205,5 @@ class Learner:
     def sync_targets(self) -> None:
         self.target_agent.load_state_dict(self.agent.state_dict())
         if self.mixer is not None:
+            assert self.target_mixer is not None  # a copy of the mixer
             self.target_mixer.load_state_dict(self.mixer.state_dict())

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from cav_nodes.policies import TeamPolicy
+from cav_nodes.policies import NetworkTeam, TeamPolicy
 from msgs_schema.episode import Episode
 from sim_bridge.env import IntersectionEnv
 
 
-def collect_episode(env: IntersectionEnv, policy: TeamPolicy, seed: int) -> Episode:
+def collect_episode(env: IntersectionEnv, policy: TeamPolicy | NetworkTeam, seed: int) -> Episode:
     """One episode of ``policy`` on ``env`` seeded with ``seed``, as the episode schema."""
     env.reset(seed=seed)
     policy.reset(seed)

@@ -28,7 +28,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -100,6 +100,11 @@ class TrainConfig:
             raise ValueError("--steps, --workers and --batch-size must be >= 1")
         if self.seed < 0:
             raise ValueError(f"--seed {self.seed} must be >= 0")
+        if self.episodes_per_update < 1 or self.eval_episodes < 1 or self.eval_every_episodes < 0:
+            raise ValueError(
+                f"--episodes-per-update {self.episodes_per_update} and --eval-episodes "
+                f"{self.eval_episodes} must be >= 1, --eval-every {self.eval_every_episodes} >= 0"
+            )
         if self.epsilon is not None and not 0.0 <= self.epsilon <= 1.0:
             raise ValueError(f"--epsilon {self.epsilon} must be in [0, 1]")
         EnvConfig.from_kwargs(density=self.density, **self.env)  # unknown or bad --set values
@@ -363,7 +368,8 @@ def train_sim(run: Run) -> None:
             next_seed += 1
         in_flight = len(pool.conns)
         while in_flight:
-            ready = mp.connection.wait(pool.conns)
+            # wait() returns some of the objects it was given: here, pipe connections.
+            ready = cast("list[mp.connection.Connection[Any, Any]]", mp.connection.wait(pool.conns))
             for conn in ready:
                 ep, summary = conn.recv()
                 in_flight -= 1
