@@ -41,7 +41,9 @@ from cav_core.kinematics import next_speed, step_distance
 from msgs_schema.actions import ACCELERATIONS_MPS2, NOOP_ACTION
 
 _SPEED_TOLERANCE = 1e-9
-_NOOP_ONLY = [1 if i == NOOP_ACTION else 0 for i in range(len(ACCELERATIONS_MPS2))]
+NOOP_ONLY_MASK: list[int] = [1 if i == NOOP_ACTION else 0 for i in range(len(ACCELERATIONS_MPS2))]
+"""The mask of an empty slot (and the last resort of every mask): only the no-op; shared, never
+mutate it."""
 MAX_BRAKE_MPS2 = -min(ACCELERATIONS_MPS2)
 """``b`` of the stopping rule: the strongest deceleration of the action table (m/s^2)."""
 _FULL_BRAKE = ACCELERATIONS_MPS2.index(-MAX_BRAKE_MPS2)
@@ -66,7 +68,7 @@ def mask_row(
     the module's. Plain Python on purpose: for one vehicle it is several times faster than
     numpy's small-array overhead, and it runs for every slot on every step."""
     if not occupied:
-        return _NOOP_ONLY
+        return NOOP_ONLY_MASK
     if speed_mps != speed_mps or front_gap_m != front_gap_m:  # NaN
         raise ValueError(f"mask inputs must not be NaN (speed={speed_mps}, gap={front_gap_m})")
     low, high = -_SPEED_TOLERANCE, v_max_mps + _SPEED_TOLERANCE
@@ -92,7 +94,7 @@ def mask_row(
             after_step = front_gap_m - step_distance(speed_mps, accel, dt_s, v_max_mps)
             if stopping_slack_m(after_step, v_next) < stop_margin_m:
                 row[i] = 0
-    return row if 1 in row else _NOOP_ONLY
+    return row if 1 in row else NOOP_ONLY_MASK
 
 
 def action_masks(

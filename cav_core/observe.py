@@ -23,7 +23,7 @@ import math
 from typing import Protocol
 
 from cav_core.layout import ARM_DIRECTIONS, SLOTS
-from cav_core.masks import mask_row
+from cav_core.masks import NOOP_ONLY_MASK, mask_row
 from cav_core.spec import CavSpec
 from msgs_schema.observation import OBS_DIM, ObservationNormalisation
 from msgs_schema.topics import sensed_gap
@@ -117,10 +117,9 @@ def observe(
     """
     if not 0 <= slot < spec.n_slots:
         raise ValueError(f"slot {slot} is out of range [0, {spec.n_slots})")
-    gap = sensed_gap(front_gap_m)
     if reading is None:
-        return EMPTY_OBSERVATION, mask_row(False, 0.0, gap, spec.step_length_s, spec.v_max_mps,
-                                           spec.mask_min_gap_m, spec.stop_margin_m)
+        return EMPTY_OBSERVATION, NOOP_ONLY_MASK
+    gap = sensed_gap(front_gap_m)
     obs = vehicle_observation(
         slot, reading.x_m, reading.y_m, reading.speed_mps, reading.qz, reading.qw,
         spec.junction_entry_m, spec.normalisation, gap,

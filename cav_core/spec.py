@@ -31,6 +31,13 @@ class SpecError(ValueError):
     """A spec that cannot be read, or two specs that do not agree; the message names the fields."""
 
 
+def _load_json(text: str, source: str) -> Any:
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise SpecError(f"{source}: not JSON ({exc})") from None
+
+
 @dataclass(frozen=True)
 class CavSpec:
     """What a CAV needs to know about its scenario (see the module docstring)."""
@@ -128,11 +135,7 @@ class CavSpec:
 
     @classmethod
     def from_json(cls, text: str, source: str = "spec") -> CavSpec:
-        try:
-            values = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise SpecError(f"{source}: not JSON ({exc})") from None
-        return cls.from_dict(values, source)
+        return cls.from_dict(_load_json(text, source), source)
 
     # ------------------------------------------------------------------ comparison
     def differences(self, other: CavSpec) -> list[str]:
@@ -176,16 +179,22 @@ class RunDescription:
 
     @classmethod
     def from_json(cls, text: str, source: str = "run description") -> RunDescription:
-        try:
-            values = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise SpecError(f"{source}: not JSON ({exc})") from None
+        values = _load_json(text, source)
         if not isinstance(values, dict) or not isinstance(values.get("run_id"), str):
             raise SpecError(f"{source}: expected an object with a string run_id")
         config = values.get("config", {})
         if not isinstance(config, dict):
             raise SpecError(f"{source}: config must be an object")
         return cls(values["run_id"], CavSpec.from_dict(values.get("spec"), source), config)
+
+    @staticmethod
+    def run_id_of(text: str) -> str:
+        """The run id of a description as the spec topic carries it (``<unreadable>`` if it is
+        not one): what every process compares with its own to spot a second stack."""
+        try:
+            return RunDescription.from_json(text).run_id
+        except SpecError:
+            return "<unreadable>"
 
     def flat_config(self) -> dict[str, Any]:
         """The configuration with the scenario's fields lifted to the top level (the names

@@ -151,11 +151,9 @@ class CavNode(LifecycleNode):
         except SpecError as exc:
             self.fatal = (EXIT_SPEC_MISMATCH, f"unreadable run description: {exc}")
             return
-        if self.bridge_run is not None and run.run_id != self.bridge_run.run_id:
-            self.fatal = (EXIT_FOREIGN_RUN, _foreign(self.bridge_run.run_id, run.run_id))
-            return
-        if self.run_id and run.run_id != self.run_id:
-            self.fatal = (EXIT_FOREIGN_RUN, _foreign(self.run_id, run.run_id))
+        expected = self.run_id or (self.bridge_run.run_id if self.bridge_run else run.run_id)
+        if run.run_id != expected:
+            self.fatal = (EXIT_FOREIGN_RUN, _foreign(expected, run.run_id))
             return
         self.bridge_run = run
         if self.spec is not None and run.spec != self.spec:

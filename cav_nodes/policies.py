@@ -174,15 +174,24 @@ class NetworkPolicy:
         return action
 
 
+def load_checkpoint_network(folder: Path, spec: CavSpec | None) -> AgentNetwork:
+    """The agent network of a checkpoint folder, checked against ``spec``."""
+    from cav_nodes.checkpoint import load_checkpoint
+
+    return load_checkpoint(folder, spec=spec).agent
+
+
 def make_agent_policy(
     name: str,
     slot: int,
     epsilon: float = 0.0,
     network_seed: int = 0,
     spec: CavSpec | None = None,
+    loaded: AgentNetwork | None = None,
 ) -> AgentPolicy:
     """Build the policy ``name`` for slot ``slot``; a checkpoint is checked against ``spec`` (the
-    scenario's) and refused, naming the fields, if it was trained for another."""
+    scenario's) and refused, naming the fields, if it was trained for another. ``loaded``: the
+    checkpoint's network, already loaded (a team shares one)."""
     name = resolve_policy(name)
     if name == "sumo":
         return SumoPolicy(slot)
@@ -197,10 +206,8 @@ def make_agent_policy(
             untrained_network(network_seed), slot, epsilon, name=f"untrained-seed{network_seed}"
         )
     if Path(name).is_dir():
-        from cav_nodes.checkpoint import load_checkpoint
-
-        checkpoint = load_checkpoint(Path(name), spec=spec)
-        return NetworkPolicy(checkpoint.agent, slot, epsilon, name=f"checkpoint:{name}")
+        network = loaded if loaded is not None else load_checkpoint_network(Path(name), spec)
+        return NetworkPolicy(network, slot, epsilon, name=f"checkpoint:{name}")
     raise ValueError(
         f"unknown policy {name!r}: expected one of {POLICIES} or a checkpoint folder"
     )
@@ -225,14 +232,9 @@ class TeamPolicy:
     ) -> TeamPolicy:
         """One policy ``name`` per slot; a checkpoint is loaded once and checked against
         ``spec``."""
-        if Path(resolve_policy(name)).is_dir():
-            from cav_nodes.checkpoint import load_checkpoint
-
-            checkpoint = load_checkpoint(Path(resolve_policy(name)), spec=spec)
-            label = f"checkpoint:{resolve_policy(name)}"
-            return cls([NetworkPolicy(checkpoint.agent, s, epsilon, name=label)
-                        for s in range(n_agents)])
-        return cls([make_agent_policy(name, s, epsilon, network_seed, spec)
+        folder = Path(resolve_policy(name))
+        loaded = load_checkpoint_network(folder, spec) if folder.is_dir() else None
+        return cls([make_agent_policy(name, s, epsilon, network_seed, spec, loaded)
                     for s in range(n_agents)])
 
     def reset(self, episode_seed: int) -> None:

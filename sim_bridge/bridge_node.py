@@ -173,10 +173,7 @@ class BridgeNode(Node):
         self.recorder_ready = bool(msg.data)
 
     def _on_spec(self, msg: String) -> None:
-        try:
-            run_id = RunDescription.from_json(msg.data).run_id
-        except SpecError:
-            run_id = "<unreadable>"
+        run_id = RunDescription.run_id_of(msg.data)
         if run_id != self.run_id:
             self.foreign = run_id
 

@@ -228,6 +228,8 @@ class Supervisor:
         self.result = LaunchResult(code=0, results=None)
         self.interrupted = False
         self.manager: Any = None
+        self._seen = 0
+        """Bridge events already shown."""
 
     # ------------------------------------------------------------------ the run
     def run(self) -> LaunchResult:
@@ -406,8 +408,7 @@ class Supervisor:
                 child.proc.wait()
 
     def _show_progress(self) -> None:
-        start = getattr(self, "_seen", 0)
-        for event in self.events[start:]:
+        for event in self.events[self._seen:]:
             kind = event.get("event")
             if kind == "progress":
                 speed = event["mean_speed"]
@@ -498,7 +499,8 @@ def validate(args: argparse.Namespace) -> CavSpec:
         if path is not None:
             check_writable(path, flag, folder)
     config = EnvConfig.from_kwargs(density=args.density, **args.overrides)
-    spec = spec_for(config, generate(config.scenario, step_length_s=config.step_length_s))
+    args.files = generate(config.scenario, step_length_s=config.step_length_s)
+    spec = spec_for(config, args.files)
     if Path(args.policy).is_dir():
         from cav_nodes.checkpoint import load_checkpoint
 
@@ -552,8 +554,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.json and (records or result.status != "complete"):
         write_report(args, result)
     if args.plot and records and result.results is not None:
-        files = generate(EnvConfig.from_kwargs(density=args.density, **args.overrides).scenario)
-        plot_run(records, result.results["snapshot"], files.net, args.plot,
+        plot_run(records, result.results["snapshot"], args.files.net, args.plot,
                  title=f"{args.policy}, {args.density:g} veh/h/lane",
                  snapshot_time_s=result.results["snapshot_time_s"])
         _say(f"wrote {args.plot}")

@@ -16,7 +16,7 @@ this launch's is a second stack on the same ROS domain.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 from lifecycle_msgs.msg import Transition
@@ -24,7 +24,7 @@ from lifecycle_msgs.srv import ChangeState, GetState
 from rclpy.node import Node
 from std_msgs.msg import String
 
-from cav_core.spec import RunDescription, SpecError
+from cav_core.spec import RunDescription
 from msgs_schema import topics
 from msgs_schema.ros_types import LATCHED_QOS
 
@@ -50,7 +50,6 @@ class ManagedNode:
     pending: Any = None
     pending_kind: str = ""
     pending_since: float = 0.0
-    transitions: list[str] = field(default_factory=list)
 
     @property
     def active(self) -> bool:
@@ -76,10 +75,7 @@ class LifecycleManager(Node):
         self.create_subscription(String, topics.SPEC_TOPIC, self._on_spec, LATCHED_QOS)
 
     def _on_spec(self, msg: String) -> None:
-        try:
-            run_id = RunDescription.from_json(msg.data).run_id
-        except SpecError:
-            run_id = "<unreadable>"
+        run_id = RunDescription.run_id_of(msg.data)
         if run_id != self.run_id:
             self.foreign = run_id
 
@@ -113,9 +109,9 @@ class LifecycleManager(Node):
                 continue
             if not node.get_state.service_is_ready():
                 continue
-            if node.label in NEXT_TRANSITION and node.transitions and (
-                node.transitions[-1] == f"ask:{node.label}"
-            ):
+            # ``label`` is only known right after a state query (every answer and every timeout
+            # resets it), so a transition is requested only from a freshly asked state.
+            if node.label in NEXT_TRANSITION:
                 transition_id, label = NEXT_TRANSITION[node.label]
                 node.pending = node.change_state.call_async(
                     ChangeState.Request(transition=Transition(id=transition_id))
@@ -134,9 +130,7 @@ class LifecycleManager(Node):
             return
         if kind == "get_state":
             node.label = str(result.current_state.label)
-            node.transitions.append(f"ask:{node.label}")
             return
-        node.transitions.append(f"{kind}:{'ok' if result.success else 'failed'}")
         if not result.success and kind == "configure":
             node.failed = "configure failed"
         node.label = "unknown"  # ask again before the next request

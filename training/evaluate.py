@@ -7,6 +7,7 @@ traffic (the same SUMO random streams) and their figures compare episode by epis
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -124,9 +125,7 @@ def main(argv: list[str] | None = None) -> int:
         policy = TeamPolicy.build(
             args.policy, epsilon=args.epsilon, network_seed=args.network_seed, spec=spec
         )
-        config = EnvConfig.from_kwargs(
-            density=args.density, cav_driver=policy.cav_driver, **overrides
-        )
+        config = dataclasses.replace(config, cav_driver=policy.cav_driver)
     except ValueError as exc:  # CheckpointError and SpecError included: the file and the field
         print(f"cav-eval: {exc}", file=sys.stderr)
         return 2
