@@ -429,6 +429,42 @@ def test_a_cav_node_refuses_a_checkpoint_trained_for_another_spec(tmp_path: Path
     assert "configure failed" in output and "stop_margin_m" in output
 
 
+def test_a_second_stack_on_the_domain_of_a_running_one_stops_with_a_clear_message(
+    tmp_path: Path,
+) -> None:
+    """Two stacks on one ROS domain used to run together undetected, each accepting the other's
+    commands. Now the second one sees the first's run id on the latched spec topic and stops,
+    saying why, before any of its nodes acts. The first is still running when the second has
+    ended (it is long), and its commands were never mixed with another run's: no invalid
+    command, no fallback step. (If the second bridge got as far as publishing its own spec, the
+    first stops as well, with the same message: both are the fault being caught.)"""
+    domain = fresh_domain_id()
+    out = tmp_path / "a.json"
+    first = launch_argv("--episodes", "60", "--seed", "1", "--policy", "accelerate",
+                        "--json", str(out),
+                        "--run-dir", str(tmp_path / "a"), "--domain-id", str(domain))
+    second = launch_argv("--episodes", "1", "--seed", "1", "--policy", "accelerate",
+                         "--run-dir", str(tmp_path / "b"), "--domain-id", str(domain))
+    with process_group(first, ros_env(domain), stderr=PIPE, text=True) as a:
+        wait_for_line(a.stderr, "step  20", timeout_s=180)
+        with process_group(second, ros_env(domain), stderr=PIPE, text=True) as b:
+            _, err_b = b.communicate(timeout=180)
+        first_still_running = a.poll() is None
+        if first_still_running:
+            a.send_signal(signal.SIGINT)
+        _, err_a = a.communicate(timeout=120)
+    assert b.returncode != 0
+    assert "another stack" in err_b and f"ROS_DOMAIN_ID={domain}" in err_b
+    if first_still_running:
+        assert a.returncode == 130, err_a
+    else:
+        assert a.returncode != 0 and "another stack" in err_a
+    report = json.loads(out.read_text())
+    assert report["episodes"], "the first stack finished no episode"
+    assert all(e["invalid_commands"] == 0 and e["fallback_steps"] == 0
+               for e in report["episodes"])
+
+
 def test_ctrl_c_stops_at_once_and_keeps_the_finished_episodes(tmp_path: Path) -> None:
     out, run_dir = tmp_path / "out.json", tmp_path / "run"
     domain = fresh_domain_id()
