@@ -251,7 +251,9 @@ class Supervisor:
             reader.start()
             if self._bring_up():
                 self._supervise()
-            if self.interrupted:  # Ctrl-C: every child at once, the bridge writes its results
+            if self.interrupted or self.result.status != "complete":
+                # Ctrl-C or a failure: every child at once (the bridge writes its results), so
+                # no episode goes on after the run has been called off.
                 self._signal_all(signal.SIGINT)
             reader.join(timeout=10 if self.interrupted else 5)
             self._show_progress()

@@ -482,3 +482,22 @@ def test_ctrl_c_stops_at_once_and_keeps_the_finished_episodes(tmp_path: Path) ->
     assert [e["seed"] for e in report["episodes"]] == [6]  # the finished one, and only it
     assert report["episodes"][0]["steps"] == 40
     assert not any(pid_alive(pid) for pid in pids.values())
+
+
+def test_a_killed_recorder_stops_the_run_but_keeps_the_finished_episodes(tmp_path: Path) -> None:
+    out, run_dir = tmp_path / "out.json", tmp_path / "run"
+    domain = fresh_domain_id()
+    argv = launch_argv("--episodes", "3", "--seed", "9", "--policy", "keep",
+                       "--record", str(tmp_path / "bag"),
+                       "--json", str(out), "--run-dir", str(run_dir), "--domain-id", str(domain))
+    with process_group(argv, ros_env(domain), stderr=PIPE, text=True) as proc:
+        wait_for_line(proc.stderr, "episode 2/3 step  20", timeout_s=180)
+        pids = json.loads((run_dir / "pids.json").read_text())
+        __import__("os").kill(pids["recorder"], signal.SIGKILL)
+        rest = proc.stderr.read()
+        assert proc.wait(timeout=60) not in (0, 130), rest
+    assert "recorder exited with -9" in rest
+    report = json.loads(out.read_text())
+    assert report["status"] == "failed"
+    assert [e["seed"] for e in report["episodes"]] == [9]
+    assert not any(pid_alive(pid) for pid in pids.values())
