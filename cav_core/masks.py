@@ -97,6 +97,41 @@ def mask_row(
     return row if 1 in row else NOOP_ONLY_MASK
 
 
+class MaskTable:
+    """:func:`mask_row` of occupied slots under one spec, memoised on ``(speed, gap)``.
+
+    Why: the mask is a pure function of the speed and the sensed gap once the spec is fixed, and
+    the same pairs come back step after step (vehicles at rest or at the speed limit with nothing
+    ahead), so a dict lookup replaces most of the rule's work. The stored rows are the very lists
+    :func:`mask_row` returned (shared: never mutate them). Signed zeros need no care: the rule only
+    compares and adds its inputs, so ``0.0`` and ``-0.0`` give the same row; NaN is never stored
+    (:func:`mask_row` raises on it). The table is emptied when it reaches ``max_size`` entries.
+    """
+
+    def __init__(
+        self,
+        dt_s: float,
+        v_max_mps: float,
+        min_gap_m: float,
+        stop_margin_m: float | None = None,
+        max_size: int = 1 << 16,
+    ) -> None:
+        self._args = (dt_s, v_max_mps, min_gap_m, stop_margin_m)
+        self._rows: dict[tuple[float, float], list[int]] = {}
+        self._max_size = max_size
+
+    def row(self, speed_mps: float, front_gap_m: float) -> list[int]:
+        """``mask_row(True, speed_mps, front_gap_m, *spec values)``."""
+        key = (speed_mps, front_gap_m)
+        found = self._rows.get(key)
+        if found is None:
+            found = mask_row(True, speed_mps, front_gap_m, *self._args)
+            if len(self._rows) >= self._max_size:
+                self._rows.clear()
+            self._rows[key] = found
+        return found
+
+
 def action_masks(
     occupied: Sequence[bool],
     speeds_mps: Sequence[float],

@@ -20,10 +20,11 @@ that, and inside the junction once below it.
 from __future__ import annotations
 
 import math
+import struct
 from typing import Protocol
 
 from cav_core.layout import ARM_DIRECTIONS, SLOTS
-from cav_core.masks import NOOP_ONLY_MASK, mask_row
+from cav_core.masks import NOOP_ONLY_MASK, MaskTable, mask_row
 from cav_core.spec import CavSpec
 from msgs_schema.observation import OBS_DIM, ObservationNormalisation
 from msgs_schema.topics import sensed_gap
@@ -40,6 +41,13 @@ def heading_from_sumo_angle(angle_deg: float) -> float:
 def yaw_quaternion(heading_rad: float) -> tuple[float, float]:
     """``(z, w)`` of the unit quaternion of a rotation by ``heading_rad`` about the vertical."""
     half = 0.5 * heading_rad
+    return math.sin(half), math.cos(half)
+
+
+def sumo_angle_quaternion(angle_deg: float) -> tuple[float, float]:
+    """``yaw_quaternion(heading_from_sumo_angle(angle_deg))`` in one call (the same operations in
+    the same order, so the same bits): what the environment does for every slot on every step."""
+    half = 0.5 * math.radians(90.0 - angle_deg)
     return math.sin(half), math.cos(half)
 
 
@@ -127,3 +135,96 @@ def observe(
     mask = mask_row(True, reading.speed_mps, gap, spec.step_length_s, spec.v_max_mps,
                     spec.mask_min_gap_m, spec.stop_margin_m)
     return obs, mask
+
+
+_INF = math.inf
+_INPUT_BITS = struct.Struct("6d").pack
+"""The exact bits of a slot's inputs: the memo's key (``==`` on floats would take ``-0.0`` for
+``0.0``, which divide to different observation entries)."""
+
+
+class SlotObserver:
+    """:func:`observe` for the slots of one spec, with the per-slot constants looked up once and
+    the mask memoised (:class:`~cav_core.masks.MaskTable`): the environment's per-step form.
+
+    Why: the environment observes every slot on every step, and the calls, attribute look-ups and
+    the float32 round trip of :func:`observe` cost several times its arithmetic. The arithmetic
+    here is :func:`vehicle_observation`'s and :func:`stop_line_distance_m`'s, operation for
+    operation, so the results are bit-identical to :func:`observe` (``tests/test_env_fast.py``
+    checks it on random inputs); :func:`observe` stays the implementation the CAV nodes and the
+    bag reader call. Each slot also remembers its last inputs (bit for bit) and result: a vehicle
+    at rest or cruising with nothing ahead gets the very same tuple and list back, which lets the
+    environment reuse its arrays too.
+    """
+
+    def __init__(self, spec: CavSpec) -> None:
+        if spec.n_slots > len(SLOTS):
+            raise ValueError(f"spec has {spec.n_slots} slots, the layout {len(SLOTS)}")
+        self.spec = spec
+        self._entry_m = spec.junction_entry_m
+        self._scale_m = spec.normalisation.position_scale_m
+        self._scale_mps = spec.normalisation.speed_scale_mps
+        self._axes = [ARM_DIRECTIONS[SLOTS[s].arm] for s in range(spec.n_slots)]
+        self._through = [1.0 if SLOTS[s].movement == "through" else 0.0
+                         for s in range(spec.n_slots)]
+        self.masks = MaskTable(
+            spec.step_length_s, spec.v_max_mps, spec.mask_min_gap_m, spec.stop_margin_m
+        )
+        self._last: list[tuple[bytes, tuple[tuple[float, ...], list[int]]] | None] = (
+            [None] * spec.n_slots
+        )
+
+    def stop_line_distance_m(self, slot: int, x_m: float, y_m: float) -> float:
+        """:func:`stop_line_distance_m` of ``slot`` under this spec."""
+        dx, dy = self._axes[slot]
+        return x_m * dx + y_m * dy - self._entry_m
+
+    def observe(
+        self,
+        slot: int,
+        x_m: float,
+        y_m: float,
+        qz: float,
+        qw: float,
+        speed_mps: float,
+        front_gap_m: float,
+    ) -> tuple[tuple[float, ...], list[int]]:
+        """``observe(spec, slot, reading, front_gap_m)`` for an occupied slot whose reading has
+        these fields (the mask row is shared: never mutate it)."""
+        key = _INPUT_BITS(x_m, y_m, qz, qw, speed_mps, front_gap_m)
+        last = self._last[slot]
+        if last is not None and last[0] == key:
+            return last[1]
+        result = self._observe(slot, x_m, y_m, qz, qw, speed_mps, front_gap_m)
+        self._last[slot] = (key, result)
+        return result
+
+    def _observe(
+        self,
+        slot: int,
+        x_m: float,
+        y_m: float,
+        qz: float,
+        qw: float,
+        speed_mps: float,
+        front_gap_m: float,
+    ) -> tuple[tuple[float, ...], list[int]]:
+        # sensed_gap: float32 round trip, skipped for inf (float32 keeps it).
+        gap = front_gap_m if front_gap_m == _INF else sensed_gap(front_gap_m)
+        scale = self._scale_m
+        dx, dy = self._axes[slot]
+        to_stop_line = x_m * dx + y_m * dy - self._entry_m
+        on_approach = to_stop_line >= 0.0
+        obs = (
+            x_m / scale,
+            y_m / scale,
+            speed_mps / self._scale_mps,
+            qw * qw - qz * qz,
+            2.0 * qw * qz,
+            to_stop_line / scale if on_approach else 0.0,
+            0.0 if on_approach else 1.0,
+            self._through[slot],
+            min(gap, scale) / scale,
+            1.0,
+        )
+        return obs, self.masks.row(speed_mps, gap)

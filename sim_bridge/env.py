@@ -25,7 +25,8 @@ import numpy as np
 from cav_core.fallback import fallback_action
 from cav_core.kinematics import next_speed
 from cav_core.layout import OUT_EDGES, SLOT_BY_LANE
-from cav_core.observe import heading_from_sumo_angle, observe, stop_line_distance_m, yaw_quaternion
+from cav_core.masks import NOOP_ONLY_MASK
+from cav_core.observe import EMPTY_OBSERVATION, SlotObserver, sumo_angle_quaternion
 from cav_core.rewards import RewardWeights, team_reward
 from cav_core.shield import stop_line_obstacles
 from cav_core.spec import CavSpec
@@ -37,6 +38,8 @@ from sim_bridge.metrics import EpisodeMetrics
 from sim_bridge.scenario import ScenarioFiles, generate
 from sim_bridge.sumo_sim import (
     ANGLE,
+    FUEL,
+    ODOMETER,
     POSITION,
     ROAD,
     SPEED,
@@ -63,6 +66,11 @@ def spec_for(config: EnvConfig, files: ScenarioFiles) -> CavSpec:
         lookahead_m=LEADER_LOOKAHEAD_M,
         n_slots=config.n_agents,
     )
+
+
+def _same_items(new: Sequence[object], old: Sequence[object]) -> bool:
+    """Whether two lists hold the very same objects, position by position."""
+    return len(new) == len(old) and all(a is b for a, b in zip(new, old, strict=True))
 
 
 class IntersectionEnv:
@@ -100,7 +108,13 @@ class IntersectionEnv:
         """What every CAV of this scenario knows (published by the bridge, stored in bags and
         checkpoints)."""
         self.normalisation: ObservationNormalisation = self.spec.normalisation
-        self.readings: list[OdomReading | None] = [None] * self.n_agents
+        self._observer = SlotObserver(self.spec)
+        """:func:`cav_core.observe.observe` for every slot, in its per-step form."""
+        self._sensed: list[tuple[str, float, float, float, float, float] | None] = (
+            [None] * self.n_agents
+        )
+        """Each slot's ``(vid, x, y, qz, qw, speed)`` after the last step (``None``: empty)."""
+        self._readings: list[OdomReading | None] | None = None
         self.sumo_output_dir = Path(sumo_output_dir) if sumo_output_dir is not None else None
         self._sim = SumoSimulation(
             self.files, self.config.scenario.idm_min_gap_m, LEADER_LOOKAHEAD_M
@@ -108,6 +122,8 @@ class IntersectionEnv:
         self._policy_driven = self.config.cav_driver == "policy"
         self._masked_fallback = self.config.safety_shield
         """The fallback takes an action of the mask (shield on) instead of SUMO's driving."""
+        self._shielded = self._policy_driven and self.config.safety_shield
+        """The junction shield holds slot vehicles at their stop lines."""
         self.seed: int | None = None
         self.steps = 0
         self.done = True
@@ -125,6 +141,12 @@ class IntersectionEnv:
         """Slot vehicles that have not yet reached their exit edge."""
         self._obs = np.zeros((self.n_agents, OBS_DIM), dtype=np.float32)
         self._avail = np.zeros((self.n_agents, N_ACTIONS), dtype=np.int8)
+        self._mask_rows: list[list[int]] = [[0] * N_ACTIONS for _ in range(self.n_agents)]
+        """The rows of ``_avail`` as plain lists (validation and the fallback read them)."""
+        self._obs_rows: list[tuple[float, ...]] = []
+        """The rows ``_obs`` was built from."""
+        self._noop_avail = np.zeros((self.n_agents, N_ACTIONS), dtype=np.int8)
+        self._noop_avail[:, NOOP_ACTION] = 1
         self.metrics = EpisodeMetrics(self.config.step_length_s)
 
     # ------------------------------------------------------------------ pymarl interface
@@ -180,24 +202,21 @@ class IntersectionEnv:
         chosen = self._validate(actions, skip=fallback)
         acting = list(self.holders)
         commanded = [0.0] * self.n_agents
+        raw = self._sim.raw
+        dt, v_max = self.config.step_length_s, self.config.scenario.speed_limit_mps
         for slot, vid in enumerate(acting):
             if vid is None:
                 continue
-            speed = self._sim.speed(vid)
+            speed = raw[vid][SPEED]
             if slot in fallback and not self._masked_fallback:
                 commanded[slot] = speed
                 if self._policy_driven:
                     self._sim.release_speed(vid)
             elif self._policy_driven:
                 action = (
-                    fallback_action(self._avail[slot]) if slot in fallback else chosen[slot]
+                    fallback_action(self._mask_rows[slot]) if slot in fallback else chosen[slot]
                 )
-                commanded[slot] = next_speed(
-                    speed,
-                    ACCELERATIONS_MPS2[action],
-                    self.config.step_length_s,
-                    self.config.scenario.speed_limit_mps,
-                )
+                commanded[slot] = next_speed(speed, ACCELERATIONS_MPS2[action], dt, v_max)
                 self._sim.command_speed(vid, commanded[slot])
             else:
                 commanded[slot] = speed
@@ -216,8 +235,9 @@ class IntersectionEnv:
             self._assign_slots()
         self._observe()
 
+        raw = self._sim.raw
         speeds_after = [
-            self._sim.speed(vid) if vid in self._sim.raw else commanded[slot]
+            raw[vid][SPEED] if vid in raw else commanded[slot]
             for slot, vid in enumerate(acting)
             if vid is not None
         ]
@@ -228,10 +248,11 @@ class IntersectionEnv:
             [True] * len(speeds_after),
             self.reward_weights,
         )
+        on_road = raw.values()
         self.metrics.add_step(
-            self._sim.speeds(),
-            self._sim.fuel_rates(),
-            (self._sim.speed(vid) for vid in self.holders if vid is not None),
+            [r[SPEED] for r in on_road],
+            [r[FUEL] for r in on_road],
+            [sensed[5] for sensed in self._sensed if sensed is not None],
             pairs,
             crossed,
             reward,
@@ -321,10 +342,14 @@ class IntersectionEnv:
     def _validate(self, actions: Sequence[int], skip: Collection[int] = ()) -> list[int]:
         if len(actions) != self.n_agents:
             raise ValueError(f"expected {self.n_agents} actions, got {len(actions)}")
+        rows = self._mask_rows
         chosen = []
         for agent, action in enumerate(actions):
             if agent in skip:
                 chosen.append(NOOP_ACTION)
+                continue
+            if type(action) is int and 0 <= action < N_ACTIONS and rows[agent][action]:
+                chosen.append(action)  # the common case, decided as below
                 continue
             if isinstance(action, (bool, np.bool_)) or not isinstance(
                 action, (int, np.integer)
@@ -332,10 +357,11 @@ class IntersectionEnv:
                 raise ValueError(f"agent {agent}: action {action!r} is not an integer index")
             if not 0 <= action < N_ACTIONS:
                 raise ValueError(f"agent {agent}: action {action} is out of range [0, {N_ACTIONS})")
-            if not self._avail[agent, action]:
+            if not rows[agent][action]:
+                available = [i for i, ok in enumerate(rows[agent]) if ok]
                 raise ValueError(
                     f"agent {agent}: action {action} ({ACCELERATIONS_MPS2[action]:+} m/s^2) is not "
-                    f"available; available: {np.flatnonzero(self._avail[agent]).tolist()}"
+                    f"available; available: {available}"
                 )
             chosen.append(int(action))
         return chosen
@@ -351,19 +377,25 @@ class IntersectionEnv:
                 crossed += 1
                 self._clearing[vid] = SLOT_BY_LANE[self._sim.departed_lane[vid]]
                 self.metrics.time_loss_s[vid] = self._sim.time_loss(vid)
-                self._sim.release_control(vid, self._policy_driven)
+                self._sim.release_control(vid, self._policy_driven, track_position=self._shielded)
         return crossed
 
     def _assign_slots(self) -> None:
+        """Give each slot to the front-most vehicle of its incoming lane (largest distance from
+        the lane's start) that has not reached its exit edge; take control of newcomers."""
         best_pos = [-math.inf] * self.n_agents
         holders: list[str | None] = [None] * self.n_agents
         departed_lane = self._sim.departed_lane
+        offsets = self._sim.route_offset_m
         vid: str | None
-        for vid, road_id, route_pos in self._sim.road_and_position():
-            if road_id in OUT_EDGES:
+        for vid, r in self._sim.raw.items():
+            if r[ROAD] in OUT_EDGES:
                 continue
             slot = SLOT_BY_LANE.get(departed_lane[vid])
-            if slot is not None and route_pos > best_pos[slot]:
+            if slot is None:
+                continue
+            route_pos = offsets[vid] + r[ODOMETER]
+            if route_pos > best_pos[slot]:
                 best_pos[slot] = route_pos
                 holders[slot] = vid
         for vid in holders:
@@ -394,51 +426,69 @@ class IntersectionEnv:
         return pairs
 
     def _observe(self) -> None:
+        """Observations, masks, obstacle gaps and readings of the slots after a step.
+
+        Each slot's observation and mask are :func:`cav_core.observe.observe` of its reading and
+        obstacle gap, computed by its per-step form :class:`~cav_core.observe.SlotObserver`."""
         raw = self._sim.raw
-        occupied = [vid is not None for vid in self.holders]
-        speeds = [raw[vid][SPEED] if vid is not None else 0.0 for vid in self.holders]
-        self.obstacle_gaps_m = list(self.front_gaps_m)
-        if self._policy_driven and self.config.safety_shield:
+        tracked = self._sim.tracked
+        observer = self._observer
+        sensed: list[tuple[str, float, float, float, float, float] | None] = []
+        for vid in self.holders:
+            if vid is None:
+                sensed.append(None)
+                continue
+            t = tracked[vid]
+            x, y = t[POSITION]
+            qz, qw = sumo_angle_quaternion(t[ANGLE])
+            sensed.append((vid, x, y, qz, qw, raw[vid][SPEED]))
+        self._sensed = sensed
+        self._readings = None
+        gaps = self.obstacle_gaps_m = list(self.front_gaps_m)
+        if self._shielded:
+            stop_lines = [
+                observer.stop_line_distance_m(slot, v[1], v[2]) if v is not None else math.inf
+                for slot, v in enumerate(sensed)
+            ]
             walls = stop_line_obstacles(
-                occupied, self._stop_line_distances(), speeds, self._clearing_slots()
+                [v is not None for v in sensed],
+                stop_lines,
+                [v[5] if v is not None else 0.0 for v in sensed],
+                self._clearing_slots(),
             )
-            pairs = zip(self.front_gaps_m, walls, strict=True)
-            self.obstacle_gaps_m = [min(leader, line) for leader, line in pairs]
-        spec = self.spec
-        readings: list[OdomReading | None] = []
+            pairs = zip(gaps, walls, strict=True)
+            gaps = self.obstacle_gaps_m = [min(leader, line) for leader, line in pairs]
         obs_rows: list[tuple[float, ...]] = []
         mask_rows: list[list[int]] = []
-        for slot, vid in enumerate(self.holders):
-            reading = None
-            if vid is not None:
-                r = raw[vid]
-                x, y = r[POSITION]
-                qz, qw = yaw_quaternion(heading_from_sumo_angle(r[ANGLE]))
-                reading = OdomReading(0, vid, x, y, qz, qw, speeds[slot])
-            readings.append(reading)
-            obs, mask = observe(spec, slot, reading, self.obstacle_gaps_m[slot])
+        for slot, v in enumerate(sensed):
+            if v is None:
+                obs_rows.append(EMPTY_OBSERVATION)
+                mask_rows.append(NOOP_ONLY_MASK)
+                continue
+            obs, mask = observer.observe(slot, v[1], v[2], v[3], v[4], v[5], gaps[slot])
             obs_rows.append(obs)
             mask_rows.append(mask)
-        self.readings = readings
-        """Each slot's own odometry after the last step, as the bridge publishes it (stamp 0,
-        SUMO's vehicle id; ``None``: empty slot)."""
-        self._obs = np.array(obs_rows, dtype=np.float32)
+        # Rows the observer handed back unchanged (the same objects) leave the arrays as they are.
+        if not _same_items(obs_rows, self._obs_rows):
+            self._obs = np.array(obs_rows, dtype=np.float32)
+            self._obs_rows = obs_rows
         if self._policy_driven:
-            self._avail = np.array(mask_rows, dtype=np.int8)
+            if not _same_items(mask_rows, self._mask_rows):
+                self._avail = np.array(mask_rows, dtype=np.int8)
+                self._mask_rows = mask_rows
         else:
-            self._avail = np.zeros((self.n_agents, N_ACTIONS), dtype=np.int8)
-            self._avail[:, NOOP_ACTION] = 1
+            self._mask_rows = [NOOP_ONLY_MASK] * self.n_agents
+            self._avail = self._noop_avail  # never written: get_* hand out copies
 
-    def _stop_line_distances(self) -> list[float]:
-        """Front bumper to stop line of every slot vehicle along its arm (negative: inside)."""
-        entry = self.files.junction_entry_m
-        raw = self._sim.raw
-        return [
-            stop_line_distance_m(slot, *cast("tuple[float, float]", raw[vid][POSITION]), entry)
-            if vid is not None
-            else math.inf
-            for slot, vid in enumerate(self.holders)
-        ]
+    @property
+    def readings(self) -> list[OdomReading | None]:
+        """Each slot's own odometry after the last step, as the bridge publishes it (stamp 0,
+        SUMO's vehicle id; ``None``: empty slot). Built on first use after each step."""
+        if self._readings is None:
+            self._readings = [
+                OdomReading(0, *v) if v is not None else None for v in self._sensed
+            ]
+        return self._readings
 
     def _clearing_slots(self) -> list[int]:
         """Origin slots of released vehicles still in the junction; forgets those that left it.
@@ -452,9 +502,10 @@ class IntersectionEnv:
             if vid not in raw:
                 del self._clearing[vid]
                 continue
-            x, y = raw[vid][POSITION]
+            x, y = self._sim.position(vid)
             if max(abs(x), abs(y)) >= clear_at:
                 del self._clearing[vid]
+                self._sim.untrack(vid)
         return list(self._clearing.values())
 
     @property

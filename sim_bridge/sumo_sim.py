@@ -1,9 +1,16 @@
 """Thin adapter over libsumo: start or reload a seeded run, read vehicles, command speeds.
 
 Every SUMO call of the project goes through this class, so the environment's logic reads as plain
-Python. Vehicle values come from one context subscription on the junction that covers the whole
-network (SUMO fills it during the step and one Python call fetches it): measured here, it costs
-about half as much as per-vehicle subscriptions of the same variables, and far less than getters.
+Python. What is read every step, and why it is split in two:
+
+- every vehicle: road, speed, odometer and fuel rate (slot tracking and the metrics), from one
+  context subscription on the junction that covers the whole network (SUMO fills it during the
+  step and one Python call fetches it; measured here, as cheap as per-vehicle subscriptions of
+  the same variables and far cheaper than getters): :attr:`SumoSimulation.raw`;
+- slot vehicles only: leader, position and angle (observations, shield), and released vehicles
+  still clearing the junction: position (shield), from per-vehicle subscriptions:
+  :attr:`SumoSimulation.tracked`. Reading position and angle for every vehicle cost about as
+  much as the rest of the subscription; the lane position is only read at departure.
 
 libsumo holds one simulation per process; a process-wide owner makes a second live instance fail
 loudly instead of silently sharing the simulation.
@@ -30,7 +37,12 @@ ROAD, SPEED, ODOMETER, FUEL = (
 )
 LANE_POS, POSITION, ANGLE = tc.VAR_LANEPOSITION, tc.VAR_POSITION, tc.VAR_ANGLE
 LEADER = tc.VAR_LEADER
-_CONTEXT_VARS = (ROAD, SPEED, ODOMETER, FUEL, LANE_POS, POSITION, ANGLE)
+_CONTEXT_VARS = (ROAD, SPEED, ODOMETER, FUEL)
+"""Read for every vehicle on every step."""
+_SLOT_VARS = (LEADER, POSITION, ANGLE)
+"""Read for every slot vehicle on every step (the leader up to the lookahead)."""
+_CLEARING_VARS = (POSITION,)
+"""Read for a released vehicle until the environment stops tracking it (:meth:`untrack`)."""
 _JUNCTION = "C"
 _CONTEXT_RANGE_M = 1000.0
 """Radius of the context subscription around the junction centre: the whole network."""
@@ -82,9 +94,13 @@ class SumoSimulation:
         self.follower_min_gap_m = follower_min_gap_m
         self.leader_lookahead_m = leader_lookahead_m
         self.raw: dict[str, dict[int, Any]] = {}
-        """Subscription results of the vehicles on the road after the last step."""
-        self.leaders: dict[str, dict[int, tuple[str, float]]] = {}
-        """Leader subscription results of the slot vehicles: ``{vid: {LEADER: (id, gap)}}``."""
+        """Subscription results of the vehicles on the road after the last step (``ROAD``,
+        ``SPEED``, ``ODOMETER``, ``FUEL``), in SUMO's order (sorted by id)."""
+        self.tracked: dict[str, dict[int, Any]] = {}
+        """Per-vehicle subscription results: ``{LEADER: (id, gap), POSITION: (x, y), ANGLE: a}``
+        for slot vehicles, ``{POSITION: (x, y)}`` for released ones still tracked."""
+        self._commanded: dict[str, float] = {}
+        """Speed last given to ``setSpeed`` per vehicle, while SUMO still applies it."""
         self.departed_lane: dict[str, str] = {}
         """Lane each vehicle departed on (its incoming lane, which fixes its slot)."""
         self.route_offset_m: dict[str, float] = {}
@@ -125,7 +141,8 @@ class SumoSimulation:
             _JUNCTION, tc.CMD_GET_VEHICLE_VARIABLE, _CONTEXT_RANGE_M, _CONTEXT_VARS
         )
         self.raw = {}
-        self.leaders = {}
+        self.tracked = {}
+        self._commanded = {}
         self.departed_lane = {}
         self.route_offset_m = {}
 
@@ -148,12 +165,12 @@ class SumoSimulation:
         libsumo.simulationStep()
         # libsumo's own dict of dicts, kept as is: converting every vehicle every step would cost
         # as much as the step itself.
-        self.raw = libsumo.junction.getContextSubscriptionResults(_JUNCTION)
-        self.leaders = libsumo.vehicle.getAllSubscriptionResults()
+        raw = self.raw = libsumo.junction.getContextSubscriptionResults(_JUNCTION)
+        self.tracked = libsumo.vehicle.getAllSubscriptionResults()
+        vehicle = libsumo.vehicle
         for vid in libsumo.simulation.getDepartedIDList():
-            r = self.raw[vid]
-            self.departed_lane[vid] = libsumo.vehicle.getLaneID(vid)
-            self.route_offset_m[vid] = r[LANE_POS] - r[ODOMETER]
+            self.departed_lane[vid] = vehicle.getLaneID(vid)
+            self.route_offset_m[vid] = vehicle.getLanePosition(vid) - raw[vid][ODOMETER]
         return [
             CollisionEvent(c.collider, c.victim, c.type)
             for c in libsumo.simulation.getCollisions()
@@ -167,25 +184,31 @@ class SumoSimulation:
         is the physical distance from ``vid``'s front bumper to the leader's rear. ``(None, inf)``
         when there is no leader within the lookahead.
         """
-        leader, gap = self.leaders[vid][LEADER]
+        leader, gap = self.tracked[vid][LEADER]
         if leader:
             return leader, gap + self.follower_min_gap_m
         return None, math.inf
 
     def slot_state(self, vid: str) -> VehicleState:
-        """Full record of a slot vehicle."""
+        """Full record of a slot vehicle (the lane position is read from SUMO now)."""
         r = self.raw[vid]
-        x, y = r[POSITION]
+        t = self.tracked[vid]
+        x, y = t[POSITION]
         leader, front_gap = self.leader(vid)
         return VehicleState(
-            r[ROAD], r[LANE_POS], r[SPEED], x, y, r[ANGLE], r[ODOMETER], leader, front_gap
+            r[ROAD], libsumo.vehicle.getLanePosition(vid), r[SPEED], x, y, t[ANGLE], r[ODOMETER],
+            leader, front_gap,
         )
 
+    def position(self, vid: str) -> tuple[float, float]:
+        """Front-bumper position (m) of a slot vehicle or a tracked released one."""
+        return self.tracked[vid][POSITION]
+
     def pose(self, vid: str) -> dict[str, float]:
-        """Position (m), SUMO angle (degrees) and speed (m/s) of any vehicle on the road."""
-        r = self.raw[vid]
-        x, y = r[POSITION]
-        return {"x": x, "y": y, "angle": r[ANGLE], "speed": r[SPEED]}
+        """Position (m), SUMO angle (degrees) and speed (m/s) of any vehicle on the road (read
+        from SUMO now: position and angle are subscribed for slot vehicles only)."""
+        x, y = libsumo.vehicle.getPosition(vid)
+        return {"x": x, "y": y, "angle": libsumo.vehicle.getAngle(vid), "speed": self.speed(vid)}
 
     def speed(self, vid: str) -> float:
         return self.raw[vid][SPEED]
@@ -220,16 +243,35 @@ class SumoSimulation:
         vehicle.setLaneChangeMode(vid, 0)
         if policy_driven:
             vehicle.setSpeedMode(vid, 0)
-        vehicle.subscribeLeader(vid, self.leader_lookahead_m)
-        # The subscription fills at the next step; the leader is wanted now.
+        vehicle.subscribe(
+            vid, _SLOT_VARS, parameters={LEADER: self.leader_lookahead_m}
+        )
+        self._commanded.pop(vid, None)
+        # This step's values are wanted now (read from SUMO, as the subscription would give them).
         found = vehicle.getLeader(vid, self.leader_lookahead_m)
-        self.leaders[vid] = {LEADER: found if found else ("", -1.0)}
+        self.tracked[vid] = {
+            LEADER: found if found else ("", -1.0),
+            POSITION: vehicle.getPosition(vid),
+            ANGLE: vehicle.getAngle(vid),
+        }
 
-    def release_control(self, vid: str, policy_driven: bool) -> None:
-        """Give ``vid`` back to SUMO's car-following with every safety check on."""
+    def release_control(self, vid: str, policy_driven: bool, track_position: bool = False) -> None:
+        """Give ``vid`` back to SUMO's car-following with every safety check on.
+
+        With ``track_position`` its position stays subscribed (in :attr:`tracked`) until
+        :meth:`untrack`: the shield watches released vehicles clear the junction.
+        """
         if policy_driven:
             libsumo.vehicle.setSpeed(vid, -1.0)
             libsumo.vehicle.setSpeedMode(vid, DEFAULT_SPEED_MODE)
+        self._commanded.pop(vid, None)
+        if track_position:
+            libsumo.vehicle.subscribe(vid, _CLEARING_VARS)
+        else:
+            libsumo.vehicle.unsubscribe(vid)
+
+    def untrack(self, vid: str) -> None:
+        """Stop reading the position of released vehicle ``vid`` (it has cleared the junction)."""
         libsumo.vehicle.unsubscribe(vid)
 
     def release_speed(self, vid: str) -> None:
@@ -237,14 +279,25 @@ class SumoSimulation:
         on (the fallback); :meth:`resume_control` hands it back afterwards."""
         libsumo.vehicle.setSpeed(vid, -1.0)
         libsumo.vehicle.setSpeedMode(vid, DEFAULT_SPEED_MODE)
+        self._commanded.pop(vid, None)
 
     def resume_control(self, vid: str) -> None:
         """Speed mode 0 again after a fallback step."""
         libsumo.vehicle.setSpeedMode(vid, 0)
 
     def command_speed(self, vid: str, speed_mps: float) -> None:
-        """Speed ``vid`` will have after the next step (ballistic update: exact kinematics)."""
-        libsumo.vehicle.setSpeed(vid, speed_mps)
+        """Speed ``vid`` will have after the next step (ballistic update: exact kinematics).
+
+        SUMO keeps applying a ``setSpeed`` until it is changed, so the call is skipped when the
+        speed equals the one already in force (the no-op at a constant speed, rest, the speed
+        limit); every other speed command (:meth:`release_speed`, :meth:`release_control`,
+        :meth:`hold_speed`, :meth:`take_control`, :meth:`remove`) forgets it. (The environment's
+        speeds come from :func:`cav_core.kinematics.next_speed`, never ``-0.0``, so ``==`` is
+        identity here.)
+        """
+        if self._commanded.get(vid) != speed_mps:
+            libsumo.vehicle.setSpeed(vid, speed_mps)
+            self._commanded[vid] = speed_mps
 
     def add_vehicle(
         self, vid: str, edges: tuple[str, ...], lane: int, pos_m: float, speed_mps: float
@@ -268,8 +321,11 @@ class SumoSimulation:
         """Pin a (scripted) vehicle's speed with every check off: a stalled obstacle at 0."""
         libsumo.vehicle.setSpeedMode(vid, 0)
         libsumo.vehicle.setSpeed(vid, speed_mps)
+        self._commanded.pop(vid, None)
 
     def remove(self, vid: str) -> None:
         """Take ``vid`` off the road now (a collided vehicle)."""
         libsumo.vehicle.remove(vid, tc.REMOVE_VAPORIZED)
         self.raw.pop(vid, None)
+        self.tracked.pop(vid, None)
+        self._commanded.pop(vid, None)

@@ -25,8 +25,9 @@ class EnvBenchResult:
     raw_steps_per_s: float
     steps: int
     read_only_steps_per_s: float
-    """libsumo stepping plus fetching the environment's vehicle subscription, nothing else: the
-    ceiling of any environment that reads this state from SUMO every step."""
+    """libsumo stepping plus fetching the environment's subscriptions with no slot vehicle (so no
+    leader, position or angle subscriptions), nothing else: the ceiling of any environment that
+    reads every vehicle's road, speed, odometer and fuel rate from SUMO every step."""
 
     @property
     def ratio(self) -> float:
