@@ -254,13 +254,16 @@ class TeamPolicy:
 
 
 class NetworkTeam:
-    """All slots' network policies in one batched forward per step (training data collection).
+    """All slots' network policies in one batched NumPy forward per step (training collection).
 
     Behaves like ``TeamPolicy([NetworkPolicy(network, s, epsilon) ...])`` (per-slot hidden
     states reset on vehicle change, per-slot random streams seeded ``(episode_seed, slot)``,
-    empty slots take the no-op without drawing), but runs the network once for the 8 agents.
-    Greedy choices can differ from the one-by-one forward only by float rounding between batched
-    and single matrix products; the CAV nodes and evaluation use :class:`NetworkPolicy`.
+    empty slots take the no-op without drawing), but runs the network once for the 8 agents, in
+    float32 NumPy with the weights the network holds at :meth:`reset`: the same GRU equations as
+    ``torch.nn.GRUCell`` (gates r, z, n), about 20 small array operations per step where the torch
+    forward of 8 agents costs several times more in per-call overhead. Greedy choices can differ
+    from the torch forward only by float rounding; the CAV nodes and the evaluations use
+    :class:`NetworkPolicy`.
     """
 
     cav_driver = "policy"
@@ -268,36 +271,75 @@ class NetworkTeam:
     def __init__(
         self, network: AgentNetwork, n_agents: int = N_SLOTS, epsilon: float = 0.0
     ) -> None:
+        if not 0.0 <= epsilon <= 1.0:
+            raise ValueError(f"epsilon={epsilon} must be in [0, 1]")
         self.network = network.eval()
         self.n = n_agents
         self.epsilon = epsilon
         self.name = "network-team"
         self.reset(0)
 
+    def _read_weights(self) -> None:
+        """The network's current weights as float32 arrays, transposed for ``x @ W``."""
+        weights = {k: v.detach().cpu().numpy().astype(np.float32)
+                   for k, v in self.network.state_dict().items()}
+        c = self.network.config
+        self._w_in = weights["fc_in.weight"].T.copy()  # (input_dim, H)
+        self._b_in = weights["fc_in.bias"]  # (H,)
+        self._w_ih = weights["gru.weight_ih"].T.copy()  # (H, 3H): gates r | z | n
+        self._b_ih = weights["gru.bias_ih"]
+        self._w_hh = weights["gru.weight_hh"].T.copy()  # (H, 3H)
+        self._b_hh = weights["gru.bias_hh"]
+        self._w_out = weights["fc_out.weight"].T.copy()  # (H, A)
+        self._b_out = weights["fc_out.bias"]
+        self._hidden_dim = c.hidden_dim
+        self._obs_dim = c.obs_dim
+        # The input layout of build_inputs: obs | one-hot previous action | one-hot slot.
+        self._inputs = np.zeros((self.n, c.input_dim), dtype=np.float32)
+        self._inputs[np.arange(self.n), c.obs_dim + c.n_actions + np.arange(self.n)] = 1.0
+
     def reset(self, episode_seed: int) -> None:
+        self._read_weights()
         self._rngs = [np.random.default_rng([episode_seed, s]) for s in range(self.n)]
         self._vehicles: list[str | None] = [None] * self.n
-        self._hidden = self.network.initial_hidden(self.n)
-        self._last = torch.full((self.n,), -1, dtype=torch.long)
+        self._hidden = np.zeros((self.n, self._hidden_dim), dtype=np.float32)  # (n, H)
+        self._last = np.full(self.n, -1, dtype=np.int64)
 
-    @torch.no_grad()
+    def q_values(self, observations: np.ndarray, changed: np.ndarray) -> np.ndarray:
+        """One forward of the ``n`` agents: ``observations`` ``(n, obs_dim)``, ``changed`` ``(n,)``
+        bool (a new vehicle: zero hidden state, no previous action) -> Q-values ``(n, A)``; the
+        hidden states advance."""
+        self._hidden[changed] = 0.0
+        self._last[changed] = -1
+        inputs = self._inputs
+        o = self._obs_dim
+        inputs[:, o:o + self._w_out.shape[1]] = 0.0
+        inputs[:, :o] = observations
+        has_last = self._last >= 0
+        inputs[has_last, o + self._last[has_last]] = 1.0
+        x = np.maximum(inputs @ self._w_in + self._b_in, 0.0)  # (n, H)
+        gi = x @ self._w_ih + self._b_ih  # (n, 3H)
+        gh = self._hidden @ self._w_hh + self._b_hh  # (n, 3H)
+        h = self._hidden_dim
+        r = 1.0 / (1.0 + np.exp(-(gi[:, :h] + gh[:, :h])))
+        z = 1.0 / (1.0 + np.exp(-(gi[:, h:2 * h] + gh[:, h:2 * h])))
+        candidate = np.tanh(gi[:, 2 * h:] + r * gh[:, 2 * h:])
+        self._hidden = (1.0 - z) * candidate + z * self._hidden
+        return self._hidden @ self._w_out + self._b_out  # (n, A)
+
     def act(
         self,
         observations: Sequence[np.ndarray],
         masks: Sequence[np.ndarray],
         vehicle_ids: Sequence[str | None],
     ) -> list[int]:
-        changed = torch.tensor([v != old for v, old in zip(vehicle_ids, self._vehicles,
-                                                            strict=True)])
+        changed = np.fromiter((v != old for v, old in zip(vehicle_ids, self._vehicles,
+                                                          strict=True)), dtype=bool,
+                              count=self.n)
         self._vehicles = list(vehicle_ids)
-        self._hidden[changed] = 0.0
-        self._last[changed] = -1
-        inputs = build_inputs(
-            torch.as_tensor(np.stack(observations).astype(np.float32)),
-            self._last, torch.arange(self.n), self.network.config,
-        )
-        q_values, self._hidden = self.network(inputs, self._hidden)
-        greedy = masked_greedy(q_values, torch.as_tensor(np.stack(masks))).tolist()
+        q = self.q_values(np.asarray(observations, dtype=np.float32), changed)
+        mask = np.asarray(masks)
+        greedy = np.where(mask != 0, q, -np.inf).argmax(axis=1).tolist()
         actions = []
         for slot, vid in enumerate(vehicle_ids):
             if vid is None:
@@ -305,8 +347,9 @@ class NetworkTeam:
                 continue
             rng = self._rngs[slot]
             explore = self.epsilon > 0.0 and rng.random() < self.epsilon
-            actions.append(int(rng.choice(np.flatnonzero(masks[slot]))) if explore
-                           else int(greedy[slot]))
-        self._last = torch.tensor(actions, dtype=torch.long)
-        self._last[torch.tensor([v is None for v in vehicle_ids])] = -1
+            actions.append(int(rng.choice(np.flatnonzero(mask[slot]))) if explore
+                           else greedy[slot])
+        self._last = np.array([a if v is not None else -1
+                               for a, v in zip(actions, vehicle_ids, strict=True)],
+                              dtype=np.int64)
         return actions

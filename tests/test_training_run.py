@@ -94,3 +94,82 @@ def test_cav_node_policy_and_trainer_greedy_pick_the_same_actions(tmp_path) -> N
     occupied = episode.actions >= 0
     assert occupied.sum() > 500
     assert np.array_equal(greedy[occupied], episode.actions[occupied])
+
+
+def _loss_at(folder, batch, seed: int, **learner_config) -> float:
+    """The TD loss of a checkpoint's networks (targets = the same networks) on ``batch``, or of
+    the trainer's initial networks for ``seed`` when ``folder`` is None."""
+    from training.learner import Learner, LearnerConfig
+
+    learner = Learner(LearnerConfig(**learner_config), seed=seed)
+    if folder is not None:
+        checkpoint = load_checkpoint(folder)
+        learner.agent.load_state_dict(checkpoint.agent.state_dict())
+        assert learner.mixer is not None and checkpoint.mixer_state
+        learner.mixer.load_state_dict(checkpoint.mixer_state)
+        learner.sync_targets()
+    return learner.update(batch)["loss"]  # the loss before its own step
+
+
+def test_overlapped_loop_lowers_the_loss_on_a_fixed_batch(tmp_path) -> None:
+    """Collectors and learner overlapped: the run makes the recipe's updates and its checkpoint
+    has a lower TD loss than the initial networks on episodes it never saw. A short horizon
+    (gamma 0.5) lets 57 updates fit the values; with the paper's 0.99 the first updates raise the
+    loss while the values grow towards returns of hundreds of steps."""
+    from cav_nodes.policies import NetworkTeam
+    from sim_bridge.config import EnvConfig
+    from sim_bridge.env import IntersectionEnv
+    from training.replay import collate
+    from training.rollout import collect_episode
+    from training.train import Run, TrainConfig, sim_spec, train_sim
+
+    out = tmp_path / "run"
+    config = TrainConfig(steps=3000, workers=2, batch_size=4, episodes_per_update=1,
+                         eval_every_episodes=30, eval_episodes=2, out=str(out), seed=4,
+                         env={"episode_steps": 50}, learner={"lr": 1e-3, "gamma": 0.5})
+    run = Run(config, sim_spec(config))
+    try:
+        train_sim(run)
+    finally:
+        run.close()
+    rows = list(csv.DictReader((out / "metrics.csv").open()))
+    train_rows = [r for r in rows if r["episode_reward"] != ""]
+    assert len(train_rows) == 60 and int(train_rows[-1]["env_steps"]) == 3000
+    assert int(rows[-1]["updates"]) == 60 - 3  # one per episode once 4 are stored
+    evals = [r for r in rows if r["eval_reward"] != ""]
+    assert [int(r["episode"]) for r in evals] == [30, 60]
+    assert all(float(r["wall_s"]) >= 0 for r in rows)
+
+    env = IntersectionEnv(EnvConfig.from_kwargs(episode_steps=50))
+    try:
+        team = NetworkTeam(untrained_network(99), 8, epsilon=1.0)
+        batch = collate([collect_episode(env, team, 5000 + k) for k in range(4)])
+    finally:
+        env.close()
+    before = _loss_at(None, batch, seed=4, gamma=0.5)
+    after = _loss_at(out / "checkpoints" / "last", batch, seed=4, gamma=0.5)
+    assert after < 0.8 * before, (before, after)
+
+
+@pytest.mark.ros
+def test_a_checkpoint_of_the_overlapped_loop_drives_the_cav_nodes(tmp_path) -> None:
+    """A tiny run with its collectors as separate processes writes a checkpoint that the eight
+    CAV node processes load and drive a lockstep episode with, without a fallback step."""
+    from tests.ros_helpers import fresh_domain_id, launch_argv, process_group, ros_env
+
+    out = tmp_path / "run"
+    assert train_main(["--steps", "300", "--workers", "2", "--batch-size", "2",
+                       "--eval-every", "0", "--eval-episodes", "1", "--out", str(out),
+                       "--set", "episode_steps=30"]) == 0
+    checkpoint = out / "checkpoints" / "best"
+    assert json.loads((checkpoint / "meta.json").read_text())["steps"] == 300
+    domain = fresh_domain_id()
+    report = tmp_path / "drive.json"
+    drive = launch_argv("--episodes", "1", "--seed", "13", "--policy", str(checkpoint),
+                        "--set", "episode_steps=30", "--json", str(report),
+                        "--run-dir", str(tmp_path / "stack"), "--domain-id", str(domain))
+    with process_group(drive, ros_env(domain)) as proc:
+        assert proc.wait(timeout=300) == 0
+    episode = json.loads(report.read_text())["episodes"][0]
+    assert episode["steps"] == 30 and episode["fallback_steps"] == 0
+    assert "checkpoint:" in (tmp_path / "stack" / "logs" / "cav_3.log").read_text()

@@ -3,13 +3,17 @@
 ``cav-bench env``: environment steps/s with 8 agents against raw libsumo on the same scenario
 files; ``cav-bench ros``: the lockstep ROS stack against a raw rclpy echo baseline, plus the
 real-time mode's deadline misses. The last line of each reads ``ratio=<float>``.
-``cav-bench train``: steps/s and updates/s, and the projected time of the 1.5 M-step budget;
-its last line reads ``projected_minutes=<float>``.
+``cav-bench train``: the learner's updates/s (fused recurrence against the ``GRUCell`` loop), a
+real ``cav-train`` run of a short budget timed end to end, and the 1.5 M-step budget projected
+from its measured rate; its last line reads ``projected_minutes=<float>``.
+``cav-bench collect``: collection steps/s with 1, 2, ... collectors (local processes or Ray
+actors) and how many collectors the learner can feed; its last line reads ``ratio=<float>``.
 """
 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -23,8 +27,18 @@ def main(argv: list[str] | None = None) -> int:
     ros.add_argument("--repeats", type=int, default=3)
     ros.add_argument("--episodes", type=int, default=2, help="stack episodes per repeat")
     ros.add_argument("--realtime-steps", type=int, default=2000, help="0 to skip")
-    train = sub.add_parser("train", help="env steps/s, updates/s, projected budget time")
-    train.add_argument("--steps", type=int, default=1_500_000)
+    train = sub.add_parser("train", help="a short real cav-train run; projected budget time")
+    train.add_argument("--steps", type=int, default=100_000, help="the measured run's budget")
+    train.add_argument("--budget", type=int, default=1_500_000, help="the projected budget")
+    train.add_argument("--workers", type=int, default=2, help="collectors")
+    train.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                       help="collectors as Ray actors (local Ray, or the cluster at ADDRESS)")
+    train.add_argument("--keep", type=Path, help="keep the measured run's folder here")
+    collect = sub.add_parser("collect", help="collection scaling over collector counts")
+    collect.add_argument("--workers", default="1,2", help="comma-separated collector counts")
+    collect.add_argument("--episodes", type=int, default=6, help="episodes per collector")
+    collect.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                         help="collectors as Ray actors (local Ray, or the cluster at ADDRESS)")
     args = parser.parse_args(argv)
     if args.which == "env":
         from training.bench_env import main_env
@@ -37,7 +51,15 @@ def main(argv: list[str] | None = None) -> int:
     elif args.which == "train":
         from training.bench_train import main_train
 
-        main_train(steps=args.steps)
+        main_train(steps=args.steps, budget=args.budget, workers=args.workers, ray=args.ray,
+                   keep=args.keep)
+    elif args.which == "collect":
+        from training.bench_train import main_collect
+
+        counts = [int(n) for n in args.workers.split(",") if n.strip()]
+        if not counts or min(counts) < 1:
+            parser.error(f"--workers {args.workers!r}: comma-separated counts >= 1")
+        main_collect(counts, args.episodes, args.ray)
     return 0
 
 

@@ -1,17 +1,26 @@
-"""``cav-bench train``: environment steps/s and learner updates/s here, and the projected wall
-time of the full 1.5 M-step budget with the default recipe.
+"""``cav-bench train``: a real ``cav-train`` run of a short budget, timed end to end, and the
+1.5 M-step budget projected from its measured rate; ``cav-bench collect``: collection throughput
+with 1, 2, ... collectors (local processes or Ray actors) and what the learner's rate means for
+the largest useful cluster.
 
-Measured in one process each (1 thread, as in a run): collection with the batched agent network
-(epsilon-greedy) on the real scenario, and ``qmix`` updates on batches of 64 episodes of 200
-steps. Projection for ``steps`` with one update every ``episodes_per_update`` episodes on
-``cores`` cores: the learner's updates are one serial chain and collection runs beside it, so the
-run takes at least the updates' time and at least the total work divided by the cores. The last
+``train`` first times the learner on one batch of 64 real episodes of 200 steps (the fused
+recurrence against the ``GRUCell`` loop it replaced, same batch, same process, interleaved),
+then runs ``cav-train --steps STEPS`` in a subprocess with its evaluations (every 200 episodes,
+10 episodes, and the final one), exactly as a user would. From the run's ``metrics.csv``
+(``wall_s`` per row) it takes the rate of the run's second half, which excludes the start-up
+(process spawn, imports, SUMO start) and the first, fully random episodes, and projects
+``budget`` steps as the measured run's wall time plus the remaining steps at that rate. The last
 line reads ``projected_minutes=<float>``.
 """
 
 from __future__ import annotations
 
+import csv
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import torch
 
@@ -19,39 +28,131 @@ from cav_nodes.agent_net import untrained_network
 from cav_nodes.policies import NetworkTeam
 from sim_bridge.config import EnvConfig
 from sim_bridge.env import IntersectionEnv
-from training.learner import Learner, LearnerConfig
 from training.replay import collate
 from training.rollout import collect_episode
 
 
-def main_train(episodes: int = 6, updates: int = 4, steps: int = 1_500_000,
-               episodes_per_update: int = 2, cores: int = 2) -> float:
+def learner_rates(episodes: int = 4, batch_size: int = 64, updates: int = 3) -> dict[str, float]:
+    """Updates/s of the learner's fused recurrence and of the ``GRUCell`` loop on one batch of
+    ``batch_size`` real episodes (1 thread)."""
+    from training.learner import time_updates
+
     torch.set_num_threads(1)
     env = IntersectionEnv(EnvConfig())
     try:
         team = NetworkTeam(untrained_network(0), 8, epsilon=0.3)
-        collected, start = [], time.perf_counter()
-        for k in range(episodes):
-            collected.append(collect_episode(env, team, k))
-        collect_s = time.perf_counter() - start
+        collected = [collect_episode(env, team, k) for k in range(episodes)]
     finally:
         env.close()
-    env_rate = sum(e.length for e in collected) / collect_s
-    learner = Learner(LearnerConfig())
-    batch = collate([collected[i % len(collected)] for i in range(64)])
-    learner.update(batch)  # warm-up
+    batch = collate([collected[i % len(collected)] for i in range(batch_size)])
+    return time_updates(batch, updates)
+
+
+def _train_rows(metrics: Path) -> list[tuple[float, float]]:
+    """``(wall_s, env_steps)`` of the training rows of a run's ``metrics.csv``."""
+    rows = []
+    with metrics.open(newline="") as f:
+        for row in csv.DictReader(f):
+            if row.get("episode_reward", "") != "" and row.get("wall_s", "") != "":
+                rows.append((float(row["wall_s"]), float(row["env_steps"])))
+    return rows
+
+
+def timed_run(steps: int, workers: int, out: Path, ray: str | None = None,
+              extra: tuple[str, ...] = ()) -> dict[str, float]:
+    """Run ``cav-train --steps steps`` in a subprocess; wall time, end-to-end and second-half
+    rates (steps/s)."""
+    argv = [sys.executable, "-m", "training.train", "--steps", str(steps), "--workers",
+            str(workers), "--out", str(out), "--overwrite", *extra]
+    if ray is not None:
+        argv += ["--ray", *([ray] if ray else [])]
     start = time.perf_counter()
-    for _ in range(updates):
-        learner.update(batch)
-    update_s = (time.perf_counter() - start) / updates
-    n_updates = steps / 200 / episodes_per_update
-    learner_min = n_updates * update_s / 60
-    collect_min = steps / env_rate / 60
-    projected = max(learner_min, (learner_min + collect_min) / cores)
-    print(f"collection (batched agent network, 1 process): {env_rate:,.0f} env steps/s")
-    print(f"learner (qmix, batch 64 x 200 steps): {1 / update_s:.2f} updates/s "
-          f"({update_s:.2f} s each)")
-    print(f"budget {steps:,} steps = {n_updates:,.0f} updates: learner {learner_min:.1f} min, "
-          f"collection {collect_min:.1f} min of one core, on {cores} cores")
-    print(f"projected_minutes={projected:.1f}")
-    return projected
+    subprocess.run(argv, check=True)
+    wall_s = time.perf_counter() - start
+    rows = _train_rows(out / "metrics.csv")
+    total_steps = rows[-1][1]
+    mid = next(r for r in rows if r[1] >= total_steps / 2)
+    late_rate = (rows[-1][1] - mid[1]) / max(rows[-1][0] - mid[0], 1e-9)
+    return {"wall_s": wall_s, "steps": total_steps, "rate": total_steps / wall_s,
+            "late_rate": late_rate}
+
+
+def main_train(steps: int = 100_000, budget: int = 1_500_000, workers: int = 2,
+               ray: str | None = None, keep: Path | None = None) -> float:
+    """Print the learner's rates, the measured run and the projection; return the projection."""
+    rates = learner_rates()
+    print(f"learner (qmix, batch 64 x 200 steps, 1 thread, same batch, interleaved): fused "
+          f"{rates['fused_updates_per_s']:.2f} updates/s, GRUCell loop "
+          f"{rates['reference_updates_per_s']:.2f} updates/s (x{rates['speedup']:.2f})",
+          flush=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        out = keep if keep is not None else Path(tmp) / "run"
+        run = timed_run(steps, workers, out, ray)
+    remaining = max(0.0, budget - run["steps"])
+    projected_s = run["wall_s"] + remaining / run["late_rate"]
+    where = "local processes" if ray is None else f"Ray actors ({ray or 'local Ray'})"
+    print(f"cav-train --steps {steps:,} with its evaluations, {workers} collectors as {where}: "
+          f"{run['wall_s']:.1f} s wall, {run['rate']:,.0f} steps/s end to end, "
+          f"{run['late_rate']:,.0f} steps/s over its second half")
+    print(f"budget {budget:,} steps: {run['wall_s']:.0f} s measured + "
+          f"{remaining:,.0f} steps at {run['late_rate']:,.0f} steps/s")
+    print(f"projected_minutes={projected_s / 60:.1f}")
+    return projected_s / 60
+
+
+def collection_rate(workers: int, episodes_each: int, ray: str | None) -> float:
+    """Env steps/s of ``workers`` collectors running ``episodes_each`` epsilon-greedy episodes
+    each, timed from the first job out to the last episode in (pool start-up excluded)."""
+    from training.collect import CollectorSpec, Job, make_pool
+    from training.train import _weights
+
+    spec = CollectorSpec(150.0, {}, untrained_network(0).config.as_dict())
+    pool = make_pool(workers, spec, ray)
+    weights = _weights(untrained_network(0))
+    try:
+        for index in range(workers):  # warm-up: every collector starts its SUMO
+            pool.submit(index, Job("train", 10_000 + index, 0, epsilon=0.3), weights)
+        done = 0
+        while done < workers:
+            done += len(pool.poll(1.0))
+        start, steps = time.perf_counter(), 0
+        for index in range(workers):
+            for k in range(episodes_each):
+                pool.submit(index, Job("train", index * 1000 + k, 0, epsilon=0.3), None)
+        done = 0
+        while done < workers * episodes_each:
+            for _, result in pool.poll(1.0):
+                done += 1
+                steps += result.episode.length
+        return steps / (time.perf_counter() - start)
+    finally:
+        pool.close()
+
+
+def main_collect(workers: list[int], episodes_each: int = 6, ray: str | None = None) -> float:
+    """Print collection steps/s for each collector count, the scaling against one collector and
+    how many collectors the learner can feed from; the last line is ``ratio=<float>`` (the rate
+    of the largest count over one collector's)."""
+    rates = {n: collection_rate(n, episodes_each, ray) for n in workers}
+    where = "local processes" if ray is None else f"Ray actors ({ray or 'local Ray'})"
+    base = rates[workers[0]] / workers[0]
+    for n, rate in rates.items():
+        print(f"{n} collector(s) as {where}: {rate:,.0f} env steps/s "
+              f"(x{rate / base:.2f} one collector's)")
+    from training.learner import time_updates
+
+    env = IntersectionEnv(EnvConfig())
+    try:
+        team = NetworkTeam(untrained_network(0), 8, epsilon=0.3)
+        episodes = [collect_episode(env, team, k) for k in range(4)]
+    finally:
+        env.close()
+    update_rate = time_updates(collate([episodes[i % 4] for i in range(64)]),
+                               2)["fused_updates_per_s"]
+    absorbed = update_rate * 2 * 200  # the recipe: one update per 2 episodes of 200 steps
+    print(f"learner: {update_rate:.2f} updates/s absorbs {absorbed:,.0f} env steps/s at the "
+          f"recipe's 2 episodes per update: about {absorbed / base:.1f} collectors' worth; more "
+          "collectors than that wait for the learner")
+    ratio = rates[workers[-1]] / rates[workers[0]]
+    print(f"ratio={ratio:.2f}")
+    return ratio

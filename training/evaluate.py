@@ -2,6 +2,8 @@
 
 Episode ``k`` uses seed ``S + k``, so two policies evaluated with the same ``--seed`` see the same
 traffic (the same SUMO random streams) and their figures compare episode by episode.
+``--ray [ADDRESS]`` fans the episodes out over ``--workers`` Ray tasks (a local Ray instance, or
+an existing cluster) with the same records as one serial run.
 """
 
 from __future__ import annotations
@@ -14,7 +16,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from cav_nodes.policies import POLICIES, TeamPolicy
+from cav_core.spec import CavSpec
+from cav_nodes.policies import POLICIES, NetworkTeam, TeamPolicy
 from sim_bridge.config import EnvConfig, parse_overrides
 from sim_bridge.env import IntersectionEnv, spec_for
 from sim_bridge.metrics import METRIC_KEYS
@@ -23,7 +26,7 @@ from sim_bridge.scenario import generate
 
 
 def run_episodes(
-    policy: TeamPolicy,
+    policy: TeamPolicy | NetworkTeam,
     episodes: int,
     seed: int,
     config: EnvConfig,
@@ -66,6 +69,52 @@ def run_episodes(
     return records
 
 
+def _episodes_chunk(
+    policy_name: str, epsilon: float, network_seed: int, spec: CavSpec, count: int,
+    first_seed: int, config: EnvConfig, sumo_output_dir: Path | None,
+) -> list[dict[str, Any]]:
+    """Build the policy here (in a Ray worker) and run ``count`` episodes from ``first_seed``."""
+    import torch
+
+    torch.set_num_threads(1)
+    policy = TeamPolicy.build(policy_name, epsilon=epsilon, network_seed=network_seed, spec=spec)
+    return run_episodes(policy, count, first_seed, config, sumo_output_dir)
+
+
+def run_episodes_on_ray(
+    policy_name: str, epsilon: float, network_seed: int, spec: CavSpec, episodes: int,
+    seed: int, config: EnvConfig, workers: int, address: str = "",
+    sumo_output_dir: Path | None = None,
+) -> list[dict[str, Any]]:
+    """:func:`run_episodes` fanned out over ``workers`` Ray tasks (``num_cpus=1`` each, one
+    libsumo per worker process), on a local Ray instance or the cluster at ``address``.
+
+    Each task builds the policy itself (a checkpoint folder must exist at the same path on every
+    machine) and runs a contiguous block of seeds; every episode depends on its seed only, so
+    the records equal those of one serial run (a test checks it).
+    """
+    import ray
+
+    from training.collect import init_ray
+
+    owns = not ray.is_initialized()
+    if owns:
+        init_ray(address, workers)
+    try:
+        task = ray.remote(num_cpus=1)(_episodes_chunk)
+        parts = min(workers, episodes)
+        refs, first = [], seed
+        for index in range(parts):
+            count = episodes // parts + (index < episodes % parts)
+            refs.append(task.remote(policy_name, epsilon, network_seed, spec, count, first,
+                                    config, sumo_output_dir))
+            first += count
+        return [record for part in ray.get(refs) for record in part]
+    finally:
+        if owns:
+            ray.shutdown()
+
+
 def _nan_to_none(values: list[float]) -> list[float | None]:
     return [None if math.isnan(v) else v for v in values]
 
@@ -96,6 +145,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--sumo-output", type=Path, help="folder for SUMO's XML outputs")
     parser.add_argument("--json", type=Path, help="write the per-episode records and mean here")
     parser.add_argument("--plot", type=Path, help="write a PNG of speed and fuel over time here")
+    parser.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                        help="fan the episodes out over Ray tasks: on a local Ray instance, or "
+                             "on the cluster at ADDRESS (HEAD:6379 or auto)")
+    parser.add_argument("--workers", type=int, default=2,
+                        help="parallel Ray tasks with --ray (default 2)")
     parser.add_argument(
         "--set",
         action="append",
@@ -112,8 +166,9 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(1)  # one thread per process (a network of 64 units gains nothing more)
     try:
-        if args.episodes < 1 or args.seed < 0:
-            raise ValueError(f"--episodes {args.episodes} must be >= 1 and --seed {args.seed} >= 0")
+        if args.episodes < 1 or args.seed < 0 or args.workers < 1:
+            raise ValueError(f"--episodes {args.episodes} and --workers {args.workers} must be "
+                             f">= 1 and --seed {args.seed} >= 0")
         from stack.launch import check_writable
 
         for flag, path in (("--json", args.json), ("--plot", args.plot)):
@@ -134,9 +189,15 @@ def main(argv: list[str] | None = None) -> int:
         f"{args.episodes} episodes from seed {args.seed}",
         file=sys.stderr,
     )
-    records = run_episodes(
-        policy, args.episodes, args.seed, config, args.sumo_output, progress=True
-    )
+    if args.ray is None:
+        records = run_episodes(
+            policy, args.episodes, args.seed, config, args.sumo_output, progress=True
+        )
+    else:
+        records = run_episodes_on_ray(
+            args.policy, args.epsilon, args.network_seed, spec, args.episodes, args.seed, config,
+            args.workers, args.ray, args.sumo_output,
+        )
     print(format_table(records, title=f"policy={policy.name} density={args.density:g}"))
     report = build_report(policy.name, config, records)
     if args.json:

@@ -1,9 +1,11 @@
 """``cav-train``: learn the agent network and the mixer, from the in-process scenario or from bags.
 
-``--source sim``: ``--workers`` processes (libsumo runs one simulation per process) each run the
-scenario with the current agent network, epsilon-greedy (epsilon 1.0 -> 0.05 over 100,000 steps),
-and send back whole episodes; the learner adds them to the replay and makes one update per
-episode received once ``batch_size`` episodes are stored. ``--steps`` is the budget of
+``--source sim``: ``--workers`` collector processes (libsumo runs one simulation per process; Ray
+actors with ``--ray [ADDRESS]``) run the scenario with the agent network, epsilon-greedy (epsilon
+1.0 -> 0.05 over 100,000 steps), and send back whole episodes while the learner updates: one
+update per ``--episodes-per-update`` episodes received once ``min(batch_size, 8)`` are stored,
+with the collectors' weights refreshed every ``--weights-every`` updates (see :func:`train_sim`).
+Evaluations run in the collectors too. ``--steps`` is the budget of
 environment steps (the paper: 1.5 M). ``--source bags``: every bag under ``--bags`` is decoded
 (fallback steps are kept out of the loss), and ``--steps`` worth of episodes (steps / 200 updates)
 are trained on; an unreadable bag is named and skipped, or stops the run with ``--strict``.
@@ -18,17 +20,16 @@ collisions, then highest reward, over the evaluation episodes).
 from __future__ import annotations
 
 import argparse
-import contextlib
+import copy
 import csv
 import json
-import multiprocessing as mp
 import random
 import shutil
 import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, cast
+from typing import Any
 
 import numpy as np
 import torch
@@ -36,13 +37,14 @@ import torch
 from cav_core.spec import CavSpec
 from cav_nodes.agent_net import AgentNetConfig, AgentNetwork
 from cav_nodes.checkpoint import Checkpoint, save_checkpoint
-from cav_nodes.policies import NetworkPolicy, NetworkTeam, TeamPolicy
 from msgs_schema.episode import Episode
-from msgs_schema.topics import N_SLOTS
 from sim_bridge.config import EnvConfig, parse_overrides
+from training.collect import CollectorPool, CollectorSpec, Job, Result, make_pool
 from training.learner import VARIANTS, Learner, LearnerConfig
 from training.replay import EpisodeReplay
 
+Snapshot = tuple[AgentNetwork, Any]
+"""A frozen copy of the agent network and the mixer (``None`` for IQL)."""
 EVAL_SEED_BASE = 1_000_000
 """Held-out evaluation seeds start here; training episodes use ``seed * 100_000 + k``."""
 LR_DECAYS_OVER_BUDGET = 509
@@ -64,6 +66,12 @@ class TrainConfig:
     out: str = "runs/qmix"
     density: float = 150.0
     workers: int = 2
+    """Collectors (sim): local processes, or Ray actors with ``ray``."""
+    ray: str | None = None
+    """Run the collectors as Ray actors: ``""`` on a local Ray instance, else the address of an
+    existing cluster (``HEAD:6379`` or ``auto``); ``None``: local processes."""
+    weights_every: int = 1
+    """K: updates between two publications of the learner's weights to the collectors."""
     batch_size: int = 64
     buffer_episodes: int = 5000
     epsilon_start: float = 1.0
@@ -96,8 +104,8 @@ class TrainConfig:
             raise ValueError(f"--source {self.source!r} must be sim or bags")
         if self.source == "bags" and not self.bags:
             raise ValueError("--source bags needs --bags DIR")
-        if self.steps < 1 or self.workers < 1 or self.batch_size < 1:
-            raise ValueError("--steps, --workers and --batch-size must be >= 1")
+        if self.steps < 1 or self.workers < 1 or self.batch_size < 1 or self.weights_every < 1:
+            raise ValueError("--steps, --workers, --batch-size and --weights-every must be >= 1")
         if self.seed < 0:
             raise ValueError(f"--seed {self.seed} must be >= 0")
         if self.episodes_per_update < 1 or self.eval_episodes < 1 or self.eval_every_episodes < 0:
@@ -105,6 +113,9 @@ class TrainConfig:
                 f"--episodes-per-update {self.episodes_per_update} and --eval-episodes "
                 f"{self.eval_episodes} must be >= 1, --eval-every {self.eval_every_episodes} >= 0"
             )
+        lr = self.learner.get("lr", 1.0)
+        if not (isinstance(lr, (int, float)) and lr > 0.0):
+            raise ValueError(f"--lr {lr} must be > 0")
         if self.epsilon is not None and not 0.0 <= self.epsilon <= 1.0:
             raise ValueError(f"--epsilon {self.epsilon} must be in [0, 1]")
         EnvConfig.from_kwargs(density=self.density, **self.env)  # unknown or bad --set values
@@ -137,53 +148,14 @@ def epsilon_at(config: TrainConfig, steps: int) -> float:
     return config.epsilon_start + frac * (config.epsilon_end - config.epsilon_start)
 
 
-# ---------------------------------------------------------------------- sim workers
-def _worker(
-    conn: Any, density: float, agent_config: dict[str, int], env_overrides: dict[str, Any]
-) -> None:
-    """Worker process: one environment; episodes on request with the weights it is sent."""
-    torch.set_num_threads(1)
-    from sim_bridge.env import IntersectionEnv
-    from training.rollout import collect_episode
-
-    env = IntersectionEnv(EnvConfig.from_kwargs(density=density, **env_overrides))
-    network = AgentNetwork(AgentNetConfig(**agent_config))
-    try:
-        while True:
-            job = conn.recv()
-            if job is None:
-                break
-            weights, epsilon, seed = job
-            network.load_state_dict({k: torch.from_numpy(v) for k, v in weights.items()})
-            team = NetworkTeam(network, env.n_agents, epsilon)
-            episode = collect_episode(env, team, seed)
-            conn.send((episode, env.metrics.summary()))
-    finally:
-        env.close()
-
-
-class WorkerPool:
-    def __init__(
-        self, n: int, density: float, agent_config: AgentNetConfig, env: dict[str, Any]
-    ) -> None:
-        ctx = mp.get_context("spawn")
-        self.conns, self.procs = [], []
-        for _ in range(n):
-            parent, child = ctx.Pipe()
-            proc = ctx.Process(target=_worker,
-                               args=(child, density, agent_config.as_dict(), env), daemon=True)
-            proc.start()
-            self.conns.append(parent)
-            self.procs.append(proc)
-
-    def close(self) -> None:
-        for conn in self.conns:
-            with contextlib.suppress(BrokenPipeError, OSError):
-                conn.send(None)
-        for proc in self.procs:
-            proc.join(timeout=10)
-            if proc.is_alive():
-                proc.kill()
+# ---------------------------------------------------------------------- sim collection
+def _target_updates(config: TrainConfig, episodes: int) -> int:
+    """Updates the recipe makes after ``episodes`` episodes: one per ``episodes_per_update``
+    episodes once the replay holds ``min(batch_size, 8)`` (the same count as a loop that stops
+    collection during each update)."""
+    warm = min(config.batch_size, 8)
+    epu = config.episodes_per_update
+    return max(0, episodes // epu - (warm - 1) // epu)
 
 
 def _weights(agent: AgentNetwork) -> dict[str, np.ndarray]:
@@ -251,16 +223,24 @@ class Run:
         metrics = self.out / "metrics.csv"
         append = bool(config.resume) and metrics.exists() and metrics.stat().st_size > 0
         self.csv_file = metrics.open("a" if append else "w", newline="")
-        self.csv = csv.DictWriter(self.csv_file, fieldnames=[
+        fields = [
             "episode", "env_steps", "updates", "episode_reward", "collisions", "epsilon",
             "loss", "learning_rate", "mean_q", "eval_reward", "eval_collisions", "eval_speed",
-        ])
+            "wall_s",
+        ]
+        if append:  # a resumed run keeps the columns its file has
+            with metrics.open(newline="") as existing:
+                fields = next(csv.reader(existing), fields)
+        self.csv = csv.DictWriter(self.csv_file, fieldnames=fields)
         if not append:
             self.csv.writeheader()
         self.best: tuple[float, float] | None = None
         self.started = time.monotonic()
 
     def log(self, row: dict[str, Any]) -> None:
+        """One row of ``metrics.csv`` (``wall_s``: seconds since the run started) and its
+        TensorBoard scalars."""
+        row = {"wall_s": f"{time.monotonic() - self.started:.3f}", **row}
         self.csv.writerow({k: row.get(k, "") for k in self.csv.fieldnames})
         self.csv_file.flush()
         step = int(row["env_steps"])
@@ -272,22 +252,27 @@ class Run:
             if row.get(key, "") != "":
                 self.tb.add_scalar(tag, float(row[key]), step)
 
-    def save(self, name: str, env_steps: int, extra: dict[str, Any] | None = None) -> Path:
+    def save(self, name: str, env_steps: int, extra: dict[str, Any] | None = None,
+             snapshot: Snapshot | None = None) -> Path:
+        """Write checkpoint ``name`` of the learner's networks now, or of ``snapshot``."""
+        agent, mixer = snapshot if snapshot is not None else (self.learner.agent,
+                                                              self.learner.mixer)
         return save_checkpoint(
-            self.out / "checkpoints" / name, self.learner.agent, self.learner.mixer,
+            self.out / "checkpoints" / name, agent, mixer,
             variant=self.config.variant, steps=env_steps, seed=self.config.seed,
             spec=self.spec, extra=extra,
         )
 
-    def evaluate(self, env_steps: int) -> dict[str, float]:
-        """Greedy episodes on held-out seeds; keeps the best checkpoint (fewest collisions,
-        then highest reward)."""
-        from training.evaluate import run_episodes
+    def snapshot(self) -> Snapshot:
+        """A frozen copy of the agent network and the mixer (what an evaluation judges while
+        the learner moves on)."""
+        mixer = self.learner.mixer
+        return copy.deepcopy(self.learner.agent), copy.deepcopy(mixer) if mixer else None
 
-        team = TeamPolicy([NetworkPolicy(self.learner.agent, s) for s in range(N_SLOTS)])
-        records = run_episodes(
-            team, self.config.eval_episodes, EVAL_SEED_BASE, self.config.eval_config
-        )
+    def judge(self, records: list[dict[str, Any]], env_steps: int,
+              snapshot: Snapshot) -> dict[str, float]:
+        """The figures of greedy episodes on held-out seeds; keeps ``snapshot`` as the best
+        checkpoint if it is (fewest collisions, then highest reward)."""
         result = {
             "eval_reward": float(np.mean([r["episode_reward"] for r in records])),
             "eval_collisions": float(np.mean([r["collisions"] for r in records])),
@@ -296,7 +281,7 @@ class Run:
         key = (-result["eval_collisions"], result["eval_reward"])
         if self.best is None or key > self.best:
             self.best = key
-            self.save("best", env_steps, extra={"eval": result})
+            self.save("best", env_steps, extra={"eval": result}, snapshot=snapshot)
         return result
 
     def progress(self, env_steps: int, total: int, episode: int, extra: str) -> None:
@@ -356,52 +341,184 @@ def plot_learning_curve(csv_path: Path, png_path: Path, title: str) -> Path | No
     return png_path
 
 
+JOBS_AHEAD = 2
+"""Train jobs queued per collector, so that none idles while the learner updates."""
+
+
+@dataclass
+class _Evaluation:
+    """An evaluation under way: its figures arrive in parts, one per collector."""
+
+    episode: int
+    env_steps: int
+    updates: int
+    snapshot: Snapshot
+    parts: int
+    records: list[dict[str, Any]] = field(default_factory=list)
+
+
+class OverlappedLoop:
+    """Collection and learning at once: collectors keep filling the replay while the learner
+    updates (see :func:`train_sim`)."""
+
+    def __init__(self, run: Run, pool: CollectorPool) -> None:
+        self.run = run
+        self.cfg = run.config
+        self.pool = pool
+        self.version = 0
+        self.weights = _weights(run.learner.agent)
+        self.collector_version = [-1] * pool.size
+        self.train_in_flight = [0] * pool.size
+        self.issued = self.episodes = self.env_steps = 0
+        self.stats: dict[str, float] = {}
+        self.evaluations: dict[int, _Evaluation] = {}
+        self.next_tag = 0
+        self.last_evaluated = -1
+        self.learn_s = 0.0
+
+    # ------------------------------------------------------------ jobs out
+    def _submit(self, index: int, job: Job) -> None:
+        stale = self.collector_version[index] != self.version
+        self.pool.submit(index, job, self.weights if stale else None)
+        self.collector_version[index] = self.version
+
+    def _publish(self) -> None:
+        """A new weights version: jobs issued from now on run with the learner's weights."""
+        self.version += 1
+        self.weights = _weights(self.run.learner.agent)
+
+    def _top_up(self) -> None:
+        """Issue train jobs: at most ``JOBS_AHEAD`` per collector, within the step budget, and
+        at most ``JOBS_AHEAD`` per collector ahead of what the updates have consumed (so a slow
+        learner makes the collectors wait instead of changing the updates-per-episode ratio)."""
+        cfg = self.cfg
+        ahead = JOBS_AHEAD * self.pool.size
+        for index in range(self.pool.size):
+            while self.train_in_flight[index] < JOBS_AHEAD:
+                in_flight = sum(self.train_in_flight)
+                if self.env_steps + in_flight * self.run.episode_steps >= cfg.steps:
+                    return
+                consumed = self.run.learner.updates * cfg.episodes_per_update
+                if self.issued >= min(cfg.batch_size, 8) + consumed + ahead:
+                    return
+                self._submit(index, Job("train", cfg.seed * 100_000 + self.issued,
+                                        self.version, epsilon=epsilon_at(cfg, self.env_steps)))
+                self.issued += 1
+                self.train_in_flight[index] += 1
+
+    def _start_evaluation(self) -> None:
+        """Greedy episodes on the held-out seeds with the weights of now, split over the
+        collectors; the last checkpoint is written now."""
+        self._publish()
+        run, cfg = self.run, self.cfg
+        run.save("last", self.env_steps)
+        self.last_evaluated = self.episodes
+        parts = min(self.pool.size, cfg.eval_episodes)
+        tag = self.next_tag
+        self.next_tag += 1
+        self.evaluations[tag] = _Evaluation(self.episodes, self.env_steps, run.learner.updates,
+                                            run.snapshot(), parts)
+        first = EVAL_SEED_BASE
+        for index in range(parts):
+            count = cfg.eval_episodes // parts + (index < cfg.eval_episodes % parts)
+            self._submit(index, Job("eval", first, self.version, count=count, tag=tag))
+            first += count
+
+    # ------------------------------------------------------------ results in
+    def _receive(self, index: int, result: Result) -> None:
+        if result.job.kind == "eval":
+            self._receive_evaluation(result)
+            return
+        run, cfg = self.run, self.cfg
+        self.train_in_flight[index] -= 1
+        episode, summary = result.episode, result.summary
+        run.replay.add(episode)
+        self.env_steps += episode.length
+        self.episodes += 1
+        self._learn()
+        run.log({"episode": self.episodes, "env_steps": self.env_steps,
+                 "updates": run.learner.updates, "episode_reward": summary["episode_reward"],
+                 "collisions": summary["collisions"],
+                 "epsilon": epsilon_at(cfg, self.env_steps),
+                 "loss": self.stats.get("loss", ""), "learning_rate": self.stats.get("lr", ""),
+                 "mean_q": self.stats.get("q_taken_mean", "")})
+        if cfg.eval_every_episodes and self.episodes % cfg.eval_every_episodes == 0:
+            self._start_evaluation()
+        if self.episodes % 20 == 0:
+            run.progress(self.env_steps, cfg.steps, self.episodes,
+                         f"reward {summary['episode_reward']:.1f}, "
+                         f"collisions {summary['collisions']}, {run.learner.updates} updates")
+
+    def _receive_evaluation(self, result: Result) -> None:
+        evaluation = self.evaluations[result.job.tag]
+        evaluation.records += result.records
+        evaluation.parts -= 1
+        if evaluation.parts:
+            return
+        del self.evaluations[result.job.tag]
+        records = sorted(evaluation.records, key=lambda r: r["seed"])
+        figures = self.run.judge(records, evaluation.env_steps, evaluation.snapshot)
+        self.run.log({"episode": evaluation.episode, "env_steps": evaluation.env_steps,
+                      "updates": evaluation.updates, **figures})
+
+    def _learn(self) -> None:
+        """One update if the recipe's count is ahead of the learner's."""
+        run, cfg = self.run, self.cfg
+        if run.learner.updates < _target_updates(cfg, self.episodes):
+            start = time.perf_counter()
+            self.stats = run.learner.update(run.replay.sample(cfg.batch_size))
+            self.learn_s += time.perf_counter() - start
+            if run.learner.updates % cfg.weights_every == 0:
+                self._publish()
+
+    # ------------------------------------------------------------ the loop
+    def run_all(self) -> None:
+        """Until the budget is collected, learned from and evaluated."""
+        while True:
+            self._top_up()
+            behind = self.run.learner.updates < _target_updates(self.cfg, self.episodes)
+            if not (sum(self.train_in_flight) or self.evaluations or behind):
+                break  # nothing was issued: the budget is spent (the throttle implies behind)
+            for index, result in self.pool.poll(0.0 if behind else 0.05):
+                self._receive(index, result)
+            self._learn()
+        if self.last_evaluated != self.episodes:
+            self._start_evaluation()  # the final one
+        while self.evaluations:
+            for index, result in self.pool.poll(0.05):
+                self._receive(index, result)
+
+
 def train_sim(run: Run) -> None:
+    """Train from the in-process scenario with ``--workers`` collectors (local processes, or Ray
+    actors with ``--ray``) and the learner overlapped.
+
+    The learner makes the recipe's updates (one per ``episodes_per_update`` episodes received)
+    while the collectors run episodes: each collector holds up to :data:`JOBS_AHEAD` jobs, and
+    no job is issued more than ``JOBS_AHEAD * workers`` episodes ahead of what the updates have
+    consumed. Every ``weights_every`` (K) updates the learner publishes its weights; a job runs
+    with the newest weights when it is issued. An episode therefore comes from a policy at most
+    ``K - 1 + JOBS_AHEAD * workers / episodes_per_update`` updates behind the learner (2 with
+    the defaults, against 0-1 for a loop that stops collecting during updates): QMIX learns off
+    policy from a replay of 5,000 episodes, so this lag is far smaller than the replay's own, and
+    it changes the exploration data only through the epsilon schedule, which follows the steps
+    received. Evaluations (greedy, held-out seeds) run in the collectors with a snapshot of the
+    networks; the best checkpoint is that snapshot.
+    """
     cfg = run.config
-    pool = WorkerPool(cfg.workers, cfg.density, run.learner.agent.config, cfg.env)
-    env_steps, episode, next_seed = 0, 0, 0
-    stats: dict[str, float] = {}
+    pool = make_pool(cfg.workers, CollectorSpec(cfg.density, dict(cfg.env),
+                                                run.learner.agent.config.as_dict()), cfg.ray)
+    loop = OverlappedLoop(run, pool)
     try:
-        weights = _weights(run.learner.agent)
-        for conn in pool.conns:
-            conn.send((weights, epsilon_at(cfg, env_steps), cfg.seed * 100_000 + next_seed))
-            next_seed += 1
-        in_flight = len(pool.conns)
-        while in_flight:
-            # wait() returns some of the objects it was given: here, pipe connections.
-            ready = cast("list[mp.connection.Connection[Any, Any]]", mp.connection.wait(pool.conns))
-            for conn in ready:
-                ep, summary = conn.recv()
-                in_flight -= 1
-                run.replay.add(ep)
-                env_steps += ep.length
-                episode += 1
-                if (len(run.replay) >= min(cfg.batch_size, 8)
-                        and episode % cfg.episodes_per_update == 0):
-                    stats = run.learner.update(run.replay.sample(cfg.batch_size))
-                row = {"episode": episode, "env_steps": env_steps,
-                       "updates": run.learner.updates, "episode_reward": summary["episode_reward"],
-                       "collisions": summary["collisions"], "epsilon": epsilon_at(cfg, env_steps),
-                       "loss": stats.get("loss", ""), "learning_rate": stats.get("lr", ""),
-                       "mean_q": stats.get("q_taken_mean", "")}
-                if cfg.eval_every_episodes and episode % cfg.eval_every_episodes == 0:
-                    row.update(run.evaluate(env_steps))
-                    run.save("last", env_steps)
-                run.log(row)
-                if episode % 20 == 0:
-                    run.progress(env_steps, cfg.steps, episode,
-                                 f"reward {summary['episode_reward']:.1f}, "
-                                 f"collisions {summary['collisions']}")
-                if env_steps + in_flight * run.episode_steps < cfg.steps:
-                    conn.send((_weights(run.learner.agent), epsilon_at(cfg, env_steps),
-                               cfg.seed * 100_000 + next_seed))
-                    next_seed += 1
-                    in_flight += 1
+        loop.run_all()
     finally:
         pool.close()
-    run.log({"episode": episode, "env_steps": env_steps, "updates": run.learner.updates,
-             **run.evaluate(env_steps)})
-    run.save("last", env_steps)
+    run.save("last", loop.env_steps)
+    elapsed = time.monotonic() - run.started
+    print(f"[train] {loop.env_steps:,} steps, {loop.episodes} episodes, "
+          f"{run.learner.updates} updates in {elapsed:.1f} s: "
+          f"{loop.env_steps / max(elapsed, 1e-9):,.0f} steps/s end to end, learner busy "
+          f"{100 * loop.learn_s / max(elapsed, 1e-9):.0f} %", file=sys.stderr, flush=True)
 
 
 def load_bags(config: TrainConfig) -> tuple[list[Episode], CavSpec]:
@@ -451,7 +568,12 @@ def parse_args(argv: list[str] | None) -> TrainConfig:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="runs/qmix")
     parser.add_argument("--density", type=float, default=150.0)
-    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--workers", type=int, default=2, help="collectors (sim)")
+    parser.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                        help="run the collectors as Ray actors: on a local Ray instance, or on "
+                             "the cluster at ADDRESS (HEAD:6379 or auto)")
+    parser.add_argument("--weights-every", type=int, default=1, metavar="K",
+                        help="updates between two weight refreshes of the collectors")
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--episodes-per-update", type=int, default=2)
     parser.add_argument("--eval-every", type=int, default=200, help="episodes (0: only at end)")
@@ -462,16 +584,20 @@ def parse_args(argv: list[str] | None) -> TrainConfig:
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an existing --out run folder")
     parser.add_argument("--epsilon", type=float, default=None, help="fixed exploration")
+    parser.add_argument("--lr", type=float, default=None,
+                        help="initial learning rate (default: the variant's)")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                         help="training environment override, e.g. terminate_on_collision=true")
     a = parser.parse_args(argv)
     return TrainConfig(variant=a.variant, source=a.source, bags=a.bags, steps=a.steps,
                        seed=a.seed, out=a.out, density=a.density, workers=a.workers,
+                       ray=a.ray, weights_every=a.weights_every,
                        batch_size=a.batch_size, episodes_per_update=a.episodes_per_update,
                        eval_every_episodes=a.eval_every,
                        eval_episodes=a.eval_episodes, strict=a.strict, resume=a.resume,
                        overwrite=a.overwrite,
-                       epsilon=a.epsilon, env=parse_overrides(a.set))
+                       epsilon=a.epsilon, env=parse_overrides(a.set),
+                       learner={} if a.lr is None else {"lr": a.lr})
 
 
 def main(argv: list[str] | None = None) -> int:

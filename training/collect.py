@@ -1,0 +1,313 @@
+"""Episode collectors for the trainer and the evaluation, as local processes or as Ray actors.
+
+A :class:`Collector` owns one environment (libsumo runs one simulation per process, so one
+collector per process) and a copy of the agent network. It runs :class:`Job` s:
+
+- ``train``: one epsilon-greedy episode of the batched network (:class:`NetworkTeam`) on the
+  training scenario, returned as an :class:`~msgs_schema.episode.Episode` with its metrics;
+- ``eval``: ``count`` greedy episodes of the same batched network on the evaluation scenario,
+  from seed ``seed`` on, returned as the records of :func:`training.evaluate.run_episodes`
+  (greedy, the batched forward picks the actions of the nodes' per-slot :class:`NetworkPolicy`
+  up to float rounding, at a fraction of its cost).
+
+A job names the weights version it must run with; the weights travel beside a job only when the
+collector's copy is older. What a job returns depends only on the job and its weights, never on
+which collector ran it or where: the same job gives the same episode in a local process and in a
+Ray actor (a test checks it), and an evaluation split over collectors gives the records of one
+serial run.
+
+Two pools run collectors behind the same three calls (``submit``, ``poll``, ``close``):
+
+- :class:`LocalPool`: ``spawn`` processes on this machine, jobs in per-collector queues, results in
+  one shared queue;
+- :class:`RayPool`: Ray actors (``num_cpus=1`` each, so each one is its own process with its own
+  libsumo), on a local Ray instance or an existing cluster (``address``). Every machine of the
+  cluster needs the project installed at the same path (``./scripts/setup-venv.sh``) and the
+  same Python (see the README).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing as mp
+import os
+import queue
+import traceback
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+Weights = dict[str, np.ndarray]
+"""An agent network's state dict as NumPy arrays (what crosses process boundaries)."""
+
+
+@dataclass(frozen=True)
+class Job:
+    """One unit of collection work. ``kind`` is ``train`` (one episode of seed ``seed`` at
+    ``epsilon``) or ``eval`` (``count`` greedy episodes from seed ``seed``); ``version`` is the
+    weights version it runs with; ``tag`` is the learner's bookkeeping (which evaluation)."""
+
+    kind: str
+    seed: int
+    version: int
+    epsilon: float = 0.0
+    count: int = 1
+    tag: int = 0
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("train", "eval"):
+            raise ValueError(f"job kind {self.kind!r} must be train or eval")
+
+
+@dataclass
+class Result:
+    """What a job returns: ``episode`` and ``summary`` (train) or ``records`` (eval)."""
+
+    job: Job
+    episode: Any = None
+    """The :class:`~msgs_schema.episode.Episode` of a train job."""
+    summary: dict[str, Any] = field(default_factory=dict)
+    """The environment's metrics summary of a train job's episode."""
+    records: list[dict[str, Any]] = field(default_factory=list)
+    """The per-episode records of an eval job, in seed order."""
+
+
+@dataclass(frozen=True)
+class CollectorSpec:
+    """Everything a collector process needs to build its environment and network (picklable)."""
+
+    density: float
+    env_overrides: dict[str, Any]
+    agent_config: dict[str, int]
+
+
+class Collector:
+    """One environment and one agent network; runs jobs (see the module docstring)."""
+
+    def __init__(self, spec: CollectorSpec) -> None:
+        import torch
+
+        from cav_nodes.agent_net import AgentNetConfig, AgentNetwork
+        from sim_bridge.config import EnvConfig
+
+        torch.set_num_threads(1)
+        self.train_config = EnvConfig.from_kwargs(density=spec.density, **spec.env_overrides)
+        self.eval_config = EnvConfig.from_kwargs(
+            density=spec.density, **{**spec.env_overrides, "terminate_on_collision": False}
+        )
+        self.network = AgentNetwork(AgentNetConfig(**spec.agent_config))
+        self.version = -1
+        self._env: Any = None
+
+    def load(self, version: int, weights: Weights) -> None:
+        """Take the learner's weights ``version``."""
+        import torch
+
+        # A copy: arrays from Ray's object store are read-only.
+        self.network.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in
+                                      weights.items()})
+        self.version = version
+
+    def run(self, job: Job) -> Result:
+        """Run ``job`` with the loaded weights (which must be the job's version)."""
+        if job.version != self.version:
+            raise RuntimeError(f"job needs weights version {job.version}, the collector holds "
+                               f"{self.version}")
+        if job.kind == "train":
+            return self._train(job)
+        return self._eval(job)
+
+    def _train(self, job: Job) -> Result:
+        from cav_nodes.policies import NetworkTeam
+        from sim_bridge.env import IntersectionEnv
+        from training.rollout import collect_episode
+
+        if self._env is None:
+            self._env = IntersectionEnv(self.train_config)
+        team = NetworkTeam(self.network, self._env.n_agents, job.epsilon)
+        episode = collect_episode(self._env, team, job.seed)
+        return Result(job, episode=episode, summary=self._env.metrics.summary())
+
+    def _eval(self, job: Job) -> Result:
+        from cav_nodes.policies import NetworkTeam
+        from training.evaluate import run_episodes
+
+        self.close()  # the process's one libsumo goes to the evaluation's environment
+        team = NetworkTeam(self.network, self.eval_config.n_agents, epsilon=0.0)
+        return Result(job, records=run_episodes(team, job.count, job.seed, self.eval_config))
+
+    def close(self) -> None:
+        if self._env is not None:
+            self._env.close()
+            self._env = None
+
+
+class CollectorPool(Protocol):
+    """Collectors behind one interface: the trainer's loop does not know where they run."""
+
+    size: int
+
+    def submit(self, index: int, job: Job, weights: Weights | None) -> None:
+        """Queue ``job`` on collector ``index``; ``weights`` (the job's version) when its copy is
+        older. Jobs of one collector run in the order they were submitted."""
+        ...
+
+    def poll(self, timeout_s: float) -> list[tuple[int, Result]]:
+        """Results finished so far, waiting at most ``timeout_s`` for the first one."""
+        ...
+
+    def close(self) -> None: ...
+
+
+# ---------------------------------------------------------------------- local processes
+def _serve(index: int, spec: CollectorSpec, jobs: Any, results: Any) -> None:
+    """A local collector process: jobs from its queue until ``None``; an error is sent back
+    (with its traceback) instead of a result, and ends the process."""
+    collector = Collector(spec)
+    try:
+        while True:
+            item = jobs.get()
+            if item is None:
+                break
+            job, weights = item
+            if weights is not None:
+                collector.load(job.version, weights)
+            results.put((index, collector.run(job)))
+    except Exception:  # reported to the learner, which stops the run naming the collector
+        results.put((index, traceback.format_exc()))
+    finally:
+        collector.close()
+
+
+class CollectorError(RuntimeError):
+    """A collector failed; the message names it and carries its traceback."""
+
+
+class LocalPool:
+    """``size`` collector processes on this machine (``spawn``: a clean libsumo in each)."""
+
+    def __init__(self, size: int, spec: CollectorSpec) -> None:
+        if size < 1:
+            raise ValueError(f"a pool needs at least one collector, got {size}")
+        ctx = mp.get_context("spawn")
+        self.size = size
+        self._results = ctx.Queue()
+        self._jobs = [ctx.Queue() for _ in range(size)]
+        self._procs = [
+            ctx.Process(target=_serve, args=(i, spec, self._jobs[i], self._results),
+                        daemon=True, name=f"collector-{i}")
+            for i in range(size)
+        ]
+        for proc in self._procs:
+            proc.start()
+
+    def submit(self, index: int, job: Job, weights: Weights | None) -> None:
+        self._jobs[index].put((job, weights))
+
+    def poll(self, timeout_s: float) -> list[tuple[int, Result]]:
+        out: list[tuple[int, Result]] = []
+        try:
+            out.append(self._results.get(timeout=timeout_s) if timeout_s > 0
+                       else self._results.get_nowait())
+            while True:
+                out.append(self._results.get_nowait())
+        except queue.Empty:
+            pass
+        for index, result in out:
+            if isinstance(result, str):
+                raise CollectorError(f"collector {index} failed:\n{result}")
+        if not out:
+            for index, proc in enumerate(self._procs):
+                if not proc.is_alive():
+                    raise CollectorError(f"collector {index} died (exit code {proc.exitcode})")
+        return out
+
+    def close(self) -> None:
+        for jobs in self._jobs:
+            with contextlib.suppress(Exception):
+                jobs.put(None)
+        for proc in self._procs:
+            proc.join(timeout=15)
+            if proc.is_alive():
+                proc.kill()
+                proc.join(timeout=5)
+
+
+# ---------------------------------------------------------------------- Ray actors
+class RayPool:
+    """``size`` collectors as Ray actors (``num_cpus=1`` each).
+
+    Args:
+        address: an existing cluster (``ray start --head`` on one machine,
+            ``ray start --address=HEAD:6379`` on the others; then ``HEAD:6379`` or ``auto``
+            here); empty for a local Ray instance started (and shut down) by this pool, with one
+            CPU per collector or the machine's count, whichever is larger.
+    """
+
+    def __init__(self, size: int, spec: CollectorSpec, address: str = "") -> None:
+        import ray
+
+        if size < 1:
+            raise ValueError(f"a pool needs at least one collector, got {size}")
+        self.size = size
+        self._ray = ray
+        self._owns_ray = not ray.is_initialized()
+        if self._owns_ray:
+            init_ray(address, size)
+        actor: Any = ray.remote(num_cpus=1)(Collector)  # an ActorClass: its methods gain .remote
+        self._actors: list[Any] = [actor.remote(spec) for _ in range(size)]
+        self._pending: dict[Any, int] = {}
+
+    def submit(self, index: int, job: Job, weights: Weights | None) -> None:
+        actor = self._actors[index]
+        if weights is not None:
+            actor.load.remote(job.version, weights)  # a caller's calls run in order
+        self._pending[actor.run.remote(job)] = index
+
+    def poll(self, timeout_s: float) -> list[tuple[int, Result]]:
+        ray = self._ray
+        if not self._pending:
+            return []
+        refs = list(self._pending)
+        ready, rest = ray.wait(refs, num_returns=1, timeout=max(timeout_s, 0.0))
+        if ready and rest:
+            more, _ = ray.wait(rest, num_returns=len(rest), timeout=0)
+            ready += more
+        out = []
+        for ref in ready:
+            index = self._pending.pop(ref)
+            try:
+                out.append((index, ray.get(ref)))
+            except Exception as exc:  # RayTaskError / RayActorError: name the collector
+                raise CollectorError(f"collector {index} (Ray actor) failed: {exc}") from exc
+        return out
+
+    def close(self) -> None:
+        ray = self._ray
+        for actor in self._actors:
+            with contextlib.suppress(Exception):
+                ray.kill(actor)
+        if self._owns_ray:
+            ray.shutdown()
+
+
+def init_ray(address: str, size: int) -> None:
+    """Connect to the cluster at ``address``, or start a local Ray instance with CPUs for
+    ``size`` single-CPU actors (at least the machine's count), no dashboard and a small object
+    store (episodes and weights are a few MB)."""
+    import ray
+
+    if address:
+        ray.init(address=address, log_to_driver=True)
+        return
+    ray.init(num_cpus=max(size, os.cpu_count() or 1), include_dashboard=False,
+             object_store_memory=256 * 1024 * 1024, log_to_driver=True)
+
+
+def make_pool(size: int, spec: CollectorSpec, ray_address: str | None) -> CollectorPool:
+    """Local processes (``ray_address`` ``None``) or Ray actors (``""``: a local Ray instance,
+    else the cluster at that address)."""
+    if ray_address is None:
+        return LocalPool(size, spec)
+    return RayPool(size, spec, ray_address)
