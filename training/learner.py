@@ -22,6 +22,7 @@ action ``-1``), as the CAV node does.
 from __future__ import annotations
 
 import copy
+import time
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -30,6 +31,7 @@ from torch import nn
 
 from cav_nodes.agent_net import AgentNetConfig, AgentNetwork, build_inputs
 from training.mixers import QMixer, VDNMixer
+from training.recurrence import Workspace, unroll_agent
 from training.replay import Batch
 from training.targets import one_step_targets, q_lambda_targets
 
@@ -81,11 +83,41 @@ def init_weights(module: nn.Module) -> None:
             nn.init.zeros_(sub.bias_hh)
 
 
+@dataclass(frozen=True)
+class _UnrollInputs:
+    """A batch's network inputs in time-major order, built once per update and shared by the
+    online and the target unroll."""
+
+    features: torch.Tensor
+    """``(T+1, B*n, input_dim)``: observation | one-hot last action | one-hot slot id."""
+    keep: torch.Tensor
+    """``(T+1, B*n, 1)`` float: 0 where a new vehicle takes the slot (last action ``-1``)."""
+    batch: int
+
+    @classmethod
+    def of(cls, batch: Batch, config: AgentNetConfig) -> _UnrollInputs:
+        b, steps, n, _ = batch.obs.shape
+        obs = batch.obs.transpose(0, 1).reshape(steps * b * n, -1)  # time-major rows
+        last = batch.last_actions.transpose(0, 1).reshape(-1)  # (T+1 * B * n,)
+        ids = torch.arange(n).repeat(steps * b)
+        features = build_inputs(obs, last, ids, config).view(steps, b * n, -1)
+        keep = (last >= 0).float().view(steps, b * n, 1)
+        return cls(features=features, keep=keep, batch=b)
+
+
 class Learner:
+    """Online and target agent networks (and mixers) with their optimiser.
+
+    ``fused`` picks the GRU unroll: the fused recurrence (:mod:`training.recurrence`, default)
+    or the reference cell loop (:meth:`agent_qs_cell_loop`); both compute the same maths.
+    """
+
     def __init__(self, config: LearnerConfig, agent_config: AgentNetConfig | None = None,
-                 seed: int = 0) -> None:
+                 seed: int = 0, fused: bool = True) -> None:
         torch.manual_seed(seed)
         self.config = config
+        self.fused = fused
+        self._workspace = Workspace()  # the fused unroll's buffers, reused across updates
         self.agent = AgentNetwork(agent_config)
         c = self.agent.config
         self.state_dim = c.n_agents * c.obs_dim
@@ -120,7 +152,24 @@ class Learner:
 
     # ---------------------------------------------------------------- forward passes
     def agent_qs(self, network: AgentNetwork, batch: Batch) -> torch.Tensor:
-        """Q-values of every state, ``(B, T+1, n, n_actions)``, unrolling the GRU over time."""
+        """Q-values of every state, ``(B, T+1, n, n_actions)``, unrolling the GRU over time.
+
+        Uses the fused unroll (:func:`training.recurrence.reset_gru`) unless the learner was
+        built with ``fused=False``, in which case it steps the cell (:meth:`agent_qs_cell_loop`).
+        """
+        if not self.fused:
+            return self.agent_qs_cell_loop(network, batch)
+        return self._fused_qs(network, _UnrollInputs.of(batch, network.config))
+
+    def _fused_qs(self, network: AgentNetwork, inputs: _UnrollInputs) -> torch.Tensor:
+        """The fused unroll on prepared inputs, ``(B, T+1, n, A)`` (a time-major view)."""
+        steps, rows = inputs.keep.shape[:2]
+        qs = unroll_agent(network, inputs.features, inputs.keep, self._workspace)  # (T+1, B*n, A)
+        return qs.view(steps, inputs.batch, rows // inputs.batch, -1).transpose(0, 1)
+
+    def agent_qs_cell_loop(self, network: AgentNetwork, batch: Batch) -> torch.Tensor:
+        """The reference unroll: the GRU cell stepped in a Python loop under autograd,
+        ``(B, T+1, n, n_actions)``. Kept to test the fused path against (same maths)."""
         b, steps, n, _ = batch.obs.shape
         c = network.config
         ids = torch.arange(n).repeat(b * steps)
@@ -151,12 +200,22 @@ class Learner:
         return mixer(qs.reshape(b * t, n), states.reshape(b * t, -1)).view(b, t)
 
     # ---------------------------------------------------------------- one update
-    def update(self, batch: Batch) -> dict[str, float]:
+    def loss(self, batch: Batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """The TD loss of ``batch`` (a scalar with its graph) and the tensors the update
+        reports: ``q_taken``, ``targets`` and the transition weights ``filled``, ``(B, T)``
+        (``(B*n, T)`` for IQL)."""
         cfg = self.config
-        qs = self.agent_qs(self.agent, batch)  # (B, T+1, n, A)
+        if self.fused:
+            inputs = _UnrollInputs.of(batch, self.agent.config)
+            qs = self._fused_qs(self.agent, inputs)  # (B, T+1, n, A)
+        else:
+            qs = self.agent_qs_cell_loop(self.agent, batch)
         chosen = torch.gather(qs[:, :-1], 3, batch.actions.unsqueeze(-1)).squeeze(-1)
         with torch.no_grad():
-            target_qs = self.agent_qs(self.target_agent, batch)[:, 1:]
+            if self.fused:
+                target_qs = self._fused_qs(self.target_agent, inputs)[:, 1:]
+            else:
+                target_qs = self.agent_qs_cell_loop(self.target_agent, batch)[:, 1:]
             target_qs = target_qs.masked_fill(batch.avail[:, 1:] == 0, float("-inf"))
             next_max = target_qs.max(dim=-1).values  # (B, T, n)
             next_values = self._mix(self.target_mixer, next_max, batch.state[:, 1:])
@@ -185,6 +244,13 @@ class Learner:
                                        cfg.td_lambda)
         error = (q_taken - targets.detach()) * filled_
         loss = (error**2).sum() / filled_.sum().clamp(min=1.0)
+        return loss, {"q_taken": q_taken, "targets": targets, "filled": filled_}
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        """One gradient step on ``batch`` (and the schedules: learning rate, target copies)."""
+        cfg = self.config
+        loss, parts = self.loss(batch)
+        q_taken, targets, filled_ = parts["q_taken"], parts["targets"], parts["filled"]
         self.optimizer.zero_grad()
         loss.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(self.params, cfg.grad_clip)
@@ -207,3 +273,40 @@ class Learner:
         if self.mixer is not None:
             assert self.target_mixer is not None  # a copy of the mixer
             self.target_mixer.load_state_dict(self.mixer.state_dict())
+
+
+def time_updates(batch: Batch, updates: int = 3) -> dict[str, float]:
+    """Updates/s of the fused unroll and of the reference cell loop on the same ``batch``.
+
+    Two ``qmix`` learners from one seed, one per path, each warmed up by one update, then
+    ``updates`` updates each, alternating fused and reference so that a machine whose speed
+    drifts slows both alike. Runs on one thread, as the trainer's learner does (the previous
+    thread count is restored). Returns ``fused_updates_per_s``, ``reference_updates_per_s``,
+    ``speedup`` (fused over reference) and the mean seconds per update of each path
+    (``fused_s``, ``reference_s``).
+    """
+    if updates < 1:
+        raise ValueError(f"updates must be at least 1, got {updates}")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        learners = {"fused": Learner(LearnerConfig(), fused=True),
+                    "reference": Learner(LearnerConfig(), fused=False)}
+        spent = dict.fromkeys(learners, 0.0)
+        for learner in learners.values():
+            learner.update(batch)  # warm-up: buffers, allocator, lazy initialisation
+        for _ in range(updates):
+            for name, learner in learners.items():
+                start = time.perf_counter()
+                learner.update(batch)
+                spent[name] += time.perf_counter() - start
+    finally:
+        torch.set_num_threads(threads)
+    fused_s, reference_s = spent["fused"] / updates, spent["reference"] / updates
+    return {
+        "fused_updates_per_s": 1.0 / fused_s,
+        "reference_updates_per_s": 1.0 / reference_s,
+        "speedup": reference_s / fused_s,
+        "fused_s": fused_s,
+        "reference_s": reference_s,
+    }
