@@ -338,6 +338,9 @@ def test_train_refuses_an_empty_bag_folder(train, tmp_path) -> None:
         (["--source", "nosuch"], "--source"),
         (["--source", "bags"], "--bags"),
         (["--epsilon", "1.5"], "--epsilon"),
+        (["--weights-every", "0"], "--weights-every"),
+        (["--workers", "0"], "--workers"),
+        (["--lr", "0"], "--lr"),
     ],
 )
 def test_train_refuses_a_bad_flag(train, tmp_path, args, named) -> None:

@@ -38,6 +38,10 @@ from typing import Any, Protocol
 
 import numpy as np
 
+COLLECTOR_NICENESS = 10
+"""Collector processes run at this lower CPU priority: the learner is the loop's serial chain, so
+on a machine it shares with collectors it takes a core first and they use what is left (on 2
+cores, equal priority left the learner about 70 % of a core)."""
 Weights = dict[str, np.ndarray]
 """An agent network's state dict as NumPy arrays (what crosses process boundaries)."""
 
@@ -164,6 +168,7 @@ class CollectorPool(Protocol):
 def _serve(index: int, spec: CollectorSpec, jobs: Any, results: Any) -> None:
     """A local collector process: jobs from its queue until ``None``; an error is sent back
     (with its traceback) instead of a result, and ends the process."""
+    os.nice(COLLECTOR_NICENESS)
     collector = Collector(spec)
     try:
         while True:
@@ -235,6 +240,14 @@ class LocalPool:
 
 
 # ---------------------------------------------------------------------- Ray actors
+class _NiceCollector(Collector):
+    """A collector that lowers its own process's priority (a Ray actor is its own process)."""
+
+    def __init__(self, spec: CollectorSpec) -> None:
+        os.nice(COLLECTOR_NICENESS)
+        super().__init__(spec)
+
+
 class RayPool:
     """``size`` collectors as Ray actors (``num_cpus=1`` each).
 
@@ -255,7 +268,7 @@ class RayPool:
         self._owns_ray = not ray.is_initialized()
         if self._owns_ray:
             init_ray(address, size)
-        actor: Any = ray.remote(num_cpus=1)(Collector)  # an ActorClass: its methods gain .remote
+        actor: Any = ray.remote(num_cpus=1)(_NiceCollector)  # methods gain .remote
         self._actors: list[Any] = [actor.remote(spec) for _ in range(size)]
         self._pending: dict[Any, int] = {}
 
