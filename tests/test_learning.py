@@ -121,3 +121,28 @@ def test_last_actions_reset_when_the_vehicle_changes() -> None:
     assert last[0].tolist() == [-1, -1]
     assert last[1].tolist() == ep.actions[0].tolist()
     assert last[2, 0] == ep.actions[1, 0] and last[2, 1] == -1
+
+
+def test_last_actions_equal_a_step_by_step_reading() -> None:
+    """The vectorised previous actions equal the rule read one step at a time: the action of the
+    step before if the same vehicle (or the same empty slot) holds the slot and that action was
+    its own (>= 0), else -1."""
+    from msgs_schema.episode import Episode
+
+    rng = np.random.default_rng(4)
+    steps, n = 30, 8
+    ids = np.array([None, "a", "b", "c"], dtype=object)
+    vehicles = ids[rng.integers(0, 4, (steps + 1, n))]
+    actions = rng.integers(-1, 7, (steps, n))
+    ep = Episode(seed=0, obs=np.zeros((steps + 1, n, 10), np.float32),
+                 avail=np.ones((steps + 1, n, 7), np.int8), actions=actions,
+                 fallback=np.zeros((steps, n), bool), reward=np.zeros(steps),
+                 collisions=np.zeros(steps, np.int64), vehicles=vehicles,
+                 terminated=False, truncated=True)
+    expected = np.full((steps + 1, n), -1)
+    for t in range(1, steps + 1):
+        for slot in range(n):
+            if vehicles[t, slot] == vehicles[t - 1, slot] and actions[t - 1, slot] >= 0:
+                expected[t, slot] = actions[t - 1, slot]
+    assert (expected[1:] >= 0).any() and (expected[1:] == -1).any()
+    assert np.array_equal(last_actions_of(ep), expected)

@@ -50,10 +50,12 @@ def last_actions_of(episode: Episode) -> np.ndarray:
     """Previous action per state, ``(T+1, n)``: ``-1`` at the first step of each vehicle."""
     n = episode.actions.shape[1]
     last = np.full((episode.length + 1, n), -1, dtype=np.int64)
-    for t in range(1, episode.length + 1):
-        same = episode.vehicles[t] == episode.vehicles[t - 1]
-        previous = episode.actions[t - 1]
-        last[t] = np.where(same & (previous >= 0), previous, -1)
+    # One elementwise comparison of the ids (object arrays: Python ==, None == None) for all
+    # steps at once; a loop over the steps cost about 1 ms per episode, a tenth of an update.
+    vehicles = np.asarray(episode.vehicles, dtype=object)
+    same = np.asarray(vehicles[1:] == vehicles[:-1], dtype=bool)  # (T, n)
+    previous = episode.actions[: episode.length]
+    last[1:] = np.where(same & (previous >= 0), previous, -1)
     return last
 
 
