@@ -137,8 +137,10 @@ class IntersectionEnv:
         its leader, or its stop line while the shield holds it (what ``front_gap`` publishes)."""
         self._clearing: dict[str, int] = {}
         """Released vehicles whose rear is still inside the junction -> their origin slot."""
-        self._controlled: set[str] = set()
-        """Slot vehicles that have not yet reached their exit edge."""
+        self._controlled: dict[str, None] = {}
+        """Slot vehicles that have not yet reached their exit edge, in the order they took their
+        slots (a dict, not a set: a set's order follows the per-process string hash, and the
+        order vehicles leave in one step is the order their delays are summed)."""
         self._obs = np.zeros((self.n_agents, OBS_DIM), dtype=np.float32)
         self._avail = np.zeros((self.n_agents, N_ACTIONS), dtype=np.int8)
         self._mask_rows: list[list[int]] = [[0] * N_ACTIONS for _ in range(self.n_agents)]
@@ -164,7 +166,7 @@ class IntersectionEnv:
         self.steps = 0
         self.done = False
         self.holders = [None] * self.n_agents
-        self._controlled = set()
+        self._controlled = {}
         self._clearing = {}
         self.metrics = EpisodeMetrics(self.config.step_length_s)
         # Time 0 -> first step: vehicles with depart=0 are inserted by SUMO's first step.
@@ -372,7 +374,7 @@ class IntersectionEnv:
         done = [vid for vid in self._controlled if vid not in raw or raw[vid][ROAD] in OUT_EDGES]
         crossed = 0
         for vid in done:
-            self._controlled.discard(vid)
+            self._controlled.pop(vid, None)
             if vid in raw:  # reached its exit edge (the others collided and were removed)
                 crossed += 1
                 self._clearing[vid] = SLOT_BY_LANE[self._sim.departed_lane[vid]]
@@ -401,7 +403,7 @@ class IntersectionEnv:
         for vid in holders:
             if vid is not None and vid not in self._controlled:
                 self._sim.take_control(vid, self._policy_driven)
-                self._controlled.add(vid)
+                self._controlled[vid] = None
         self.holders = holders
         leader_of = self._sim.leader
         self._leaders = [leader_of(vid) if vid is not None else _NO_LEADER for vid in holders]
@@ -422,7 +424,7 @@ class IntersectionEnv:
                 if gone is not None and gone in self._sim.raw:
                     self._sim.remove(gone)
                     already.add(gone)
-                    self._controlled.discard(gone)
+                    self._controlled.pop(gone, None)
         return pairs
 
     def _observe(self) -> None:
