@@ -195,25 +195,10 @@ class SlotObserver:
         last = self._last[slot]
         if last is not None and last[0] == key:
             return last[1]
-        result = self._observe(slot, x_m, y_m, qz, qw, speed_mps, front_gap_m)
-        self._last[slot] = (key, result)
-        return result
-
-    def _observe(
-        self,
-        slot: int,
-        x_m: float,
-        y_m: float,
-        qz: float,
-        qw: float,
-        speed_mps: float,
-        front_gap_m: float,
-    ) -> tuple[tuple[float, ...], list[int]]:
         # sensed_gap: float32 round trip, skipped for inf (float32 keeps it).
         gap = front_gap_m if front_gap_m == _INF else sensed_gap(front_gap_m)
         scale = self._scale_m
-        dx, dy = self._axes[slot]
-        to_stop_line = x_m * dx + y_m * dy - self._entry_m
+        to_stop_line = self.stop_line_distance_m(slot, x_m, y_m)
         on_approach = to_stop_line >= 0.0
         obs = (
             x_m / scale,
@@ -227,4 +212,6 @@ class SlotObserver:
             min(gap, scale) / scale,
             1.0,
         )
-        return obs, self.masks.row(speed_mps, gap)
+        result = obs, self.masks.row(speed_mps, gap)
+        self._last[slot] = (key, result)
+        return result

@@ -139,16 +139,7 @@ def main_collect(workers: list[int], episodes_each: int = 6, ray: str | None = N
     for n, rate in rates.items():
         print(f"{n} collector(s) as {where}: {rate:,.0f} env steps/s "
               f"(x{rate / base:.2f} one collector's)")
-    from training.learner import time_updates
-
-    env = IntersectionEnv(EnvConfig())
-    try:
-        team = NetworkTeam(untrained_network(0), 8, epsilon=0.3)
-        episodes = [collect_episode(env, team, k) for k in range(4)]
-    finally:
-        env.close()
-    update_rate = time_updates(collate([episodes[i % 4] for i in range(64)]),
-                               2)["fused_updates_per_s"]
+    update_rate = learner_rates(updates=2)["fused_updates_per_s"]
     absorbed = update_rate * 2 * 200  # the recipe: one update per 2 episodes of 200 steps
     print(f"learner: {update_rate:.2f} updates/s absorbs {absorbed:,.0f} env steps/s at the "
           f"recipe's 2 episodes per update: about {absorbed / base:.1f} collectors' worth; more "

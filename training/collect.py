@@ -147,6 +147,18 @@ class Collector:
             self._env = None
 
 
+def seed_blocks(first_seed: int, episodes: int, parts: int) -> list[tuple[int, int]]:
+    """``episodes`` consecutive seeds from ``first_seed`` in at most ``parts`` contiguous blocks
+    of near-equal size, as ``(first seed, count)``: how evaluations are split over workers."""
+    parts = min(parts, episodes)
+    blocks, first = [], first_seed
+    for index in range(parts):
+        count = episodes // parts + (index < episodes % parts)
+        blocks.append((first, count))
+        first += count
+    return blocks
+
+
 class CollectorPool(Protocol):
     """Collectors behind one interface: the trainer's loop does not know where they run."""
 

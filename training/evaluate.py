@@ -95,20 +95,16 @@ def run_episodes_on_ray(
     """
     import ray
 
-    from training.collect import init_ray
+    from training.collect import init_ray, seed_blocks
 
     owns = not ray.is_initialized()
     if owns:
         init_ray(address, workers)
     try:
         task = ray.remote(num_cpus=1)(_episodes_chunk)
-        parts = min(workers, episodes)
-        refs, first = [], seed
-        for index in range(parts):
-            count = episodes // parts + (index < episodes % parts)
-            refs.append(task.remote(policy_name, epsilon, network_seed, spec, count, first,
-                                    config, sumo_output_dir))
-            first += count
+        refs = [task.remote(policy_name, epsilon, network_seed, spec, count, first, config,
+                            sumo_output_dir)
+                for first, count in seed_blocks(seed, episodes, workers)]
         return [record for part in ray.get(refs) for record in part]
     finally:
         if owns:

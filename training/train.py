@@ -39,7 +39,14 @@ from cav_nodes.agent_net import AgentNetConfig, AgentNetwork
 from cav_nodes.checkpoint import Checkpoint, save_checkpoint
 from msgs_schema.episode import Episode
 from sim_bridge.config import EnvConfig, parse_overrides
-from training.collect import CollectorPool, CollectorSpec, Job, Result, make_pool
+from training.collect import (
+    CollectorPool,
+    CollectorSpec,
+    Job,
+    Result,
+    make_pool,
+    seed_blocks,
+)
 from training.learner import VARIANTS, Learner, LearnerConfig
 from training.replay import EpisodeReplay
 
@@ -413,16 +420,13 @@ class OverlappedLoop:
         run, cfg = self.run, self.cfg
         run.save("last", self.env_steps)
         self.last_evaluated = self.episodes
-        parts = min(self.pool.size, cfg.eval_episodes)
+        blocks = seed_blocks(EVAL_SEED_BASE, cfg.eval_episodes, self.pool.size)
         tag = self.next_tag
         self.next_tag += 1
         self.evaluations[tag] = _Evaluation(self.episodes, self.env_steps, run.learner.updates,
-                                            run.snapshot(), parts)
-        first = EVAL_SEED_BASE
-        for index in range(parts):
-            count = cfg.eval_episodes // parts + (index < cfg.eval_episodes % parts)
+                                            run.snapshot(), len(blocks))
+        for index, (first, count) in enumerate(blocks):
             self._submit(index, Job("eval", first, self.version, count=count, tag=tag))
-            first += count
 
     # ------------------------------------------------------------ results in
     def _receive(self, index: int, result: Result) -> None:
