@@ -10,10 +10,15 @@ chooses every acceleration; the shield only narrows the available ones.
 
 Rule, every step:
 
-1. Conflicts come from the layout (:func:`movements_conflict`): two movements from different arms
-   conflict unless both go straight on from opposite arms (they use separate halves of the
-   junction); movements of the same arm use separate lanes and never cross. Conservative on
-   purpose: every crossing and every merge into the same exit counts, and opposite left turns too.
+1. Two movements conflict when the conflict table says so (``conflicts``): ``conflicts[i]`` is the
+   set of slots whose movements can meet slot ``i``'s inside the junction. The environment reads
+   it from the generated network (:func:`sim_bridge.conflicts.junction_conflicts`: SUMO's foe
+   matrix, united with a footprint-clearance check of the lanes' centre lines through the
+   junction). The default, :data:`CONFLICTS`, is the layout-only reference and fallback
+   (:func:`movements_conflict`): every pair from different arms conflicts unless both go straight
+   on from opposite arms; conservative on purpose, it also holds apart pairs that never touch
+   (opposite left turns, and a through with the left turn that exits beside it). Movements of the
+   same arm use separate lanes and never conflict in either table.
 2. The junction is held for a movement while a conflicting vehicle occupies it: one that is past
    its stop line and still holds its slot, or one released at its exit edge whose rear has not yet
    left the junction (``clearing``).
@@ -28,6 +33,12 @@ lowers it). So once a granted vehicle can no longer stop (slack below the margin
 of every held conflicting vehicle in the order and keeps its grant until it has crossed; and a
 granted vehicle that loses its grant to a more urgent one still has the margin to stop. The first
 vehicle in the order is always granted, so the rule cannot deadlock.
+
+The argument uses the table only through "two conflicting movements are never both granted or
+occupying" (symmetry makes the check of rule 3 the same whichever of two vehicles comes first),
+so it holds for any symmetric, irreflexive table; that the vehicles it lets into the junction
+together never touch is the table's promise (for the geometric one, its centre-line
+clearance check and the libsumo tests of :mod:`tests.test_conflicts`).
 """
 
 from __future__ import annotations
@@ -40,7 +51,8 @@ from cav_core.masks import MAX_BRAKE_MPS2, stopping_slack_m
 
 
 def movements_conflict(slot_a: int, slot_b: int) -> bool:
-    """Whether vehicles of the two slots can meet inside the junction (rule 1)."""
+    """Whether the two slots conflict under the layout-only rule (rule 1's fallback): different
+    arms, unless both are opposite throughs."""
     a, b = SLOTS[slot_a], SLOTS[slot_b]
     if a.arm == b.arm:
         return False
@@ -51,7 +63,9 @@ def movements_conflict(slot_a: int, slot_b: int) -> bool:
 CONFLICTS: tuple[frozenset[int], ...] = tuple(
     frozenset(j for j in range(len(SLOTS)) if movements_conflict(i, j)) for i in range(len(SLOTS))
 )
-"""``CONFLICTS[i]``: the slots whose movements conflict with slot ``i``'s."""
+"""``CONFLICTS[i]``: the slots whose movements conflict with slot ``i``'s under the layout-only
+rule of :func:`movements_conflict`: the conservative reference table, and the default of
+:func:`stop_line_obstacles`."""
 
 
 def stop_line_obstacles(
@@ -60,6 +74,8 @@ def stop_line_obstacles(
     speeds_mps: Sequence[float],
     clearing_slots: Collection[int] = (),
     brake_mps2: float = MAX_BRAKE_MPS2,
+    *,
+    conflicts: Sequence[Collection[int]] = CONFLICTS,
 ) -> list[float]:
     """The virtual obstacle of every slot: ``inf`` if granted (or empty), else its stop line.
 
@@ -70,13 +86,18 @@ def stop_line_obstacles(
         speeds_mps: length ``n``, current speeds.
         clearing_slots: origin slots of released vehicles still inside the junction (repeats
             allowed).
+        brake_mps2: the braking the stopping slack assumes.
+        conflicts: length ``n``, the conflict table (rule 1); must be symmetric and irreflexive.
+            Default: the conservative :data:`CONFLICTS`.
 
     Returns:
         length ``n``: distance to the obstacle the mask must stop the vehicle short of.
     """
     n = len(occupied)
-    if not len(stop_line_m) == len(speeds_mps) == n:
-        raise ValueError("occupied, stop_line_m and speeds_mps must have one entry per slot")
+    if not len(stop_line_m) == len(speeds_mps) == len(conflicts) == n:
+        raise ValueError(
+            "occupied, stop_line_m, speeds_mps and conflicts must have one entry per slot"
+        )
     occupying = set(clearing_slots)
     approaching = []
     for slot in range(n):
@@ -90,7 +111,7 @@ def stop_line_obstacles(
     obstacles = [math.inf] * n
     granted = set(occupying)
     for _, slot in sorted(approaching):
-        if CONFLICTS[slot].isdisjoint(granted):
+        if granted.isdisjoint(conflicts[slot]):
             granted.add(slot)
         else:
             obstacles[slot] = stop_line_m[slot]

@@ -13,6 +13,11 @@ Policies:
 - ``sumo``: the slot vehicles are driven by SUMO's own junction logic and IDM car-following, as if
   they were human vehicles (the environment runs with ``cav_driver="sumo"``, where the no-op is the
   only action; this policy always takes it);
+- ``signal``: the same, at a traffic light running SUMO's actuated programme (what such a junction
+  would otherwise have): the scenario's ``junction_type`` is ``traffic_light``;
+- ``overpass``: the same, at a junction where crossing vehicles do not interact, as if the
+  movements were grade-separated (``junction_type`` ``overpass``): the limit no junction control
+  can beat;
 - ``random``: uniform over the available actions;
 - ``keep``: the no-op (keep the speed) where the mask allows it, otherwise the mildest available
   deceleration (the mask forbids the no-op only near an obstacle: too close to the leader, or
@@ -23,13 +28,18 @@ Policies:
 - ``untrained``: the QMIX agent network with seeded, untrained weights, greedy (or epsilon-greedy)
   over available actions;
 - a checkpoint folder (:mod:`cav_nodes.checkpoint`): the trained agent network, the same way.
+
+Every policy class says what it needs of the environment: ``cav_driver`` and
+``scenario_overrides`` (config fields it fixes, e.g. ``{"junction_type": "traffic_light"}``);
+:func:`sim_bridge.config.configure_env` applies both to a config (and refuses a config that
+contradicts them), :func:`policy_class` finds the class of a policy name without building it.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Protocol
+from typing import ClassVar, Protocol
 
 import numpy as np
 import torch
@@ -40,7 +50,9 @@ from cav_nodes.agent_net import AgentNetwork, build_inputs, masked_greedy, untra
 from msgs_schema.actions import ACCELERATIONS_MPS2, NOOP_ACTION
 from msgs_schema.topics import N_SLOTS
 
-BASELINE_POLICIES = ("sumo", "random", "keep", "accelerate")
+REFERENCE_POLICIES = ("sumo", "signal", "overpass")
+"""SUMO drives the slot vehicles, at the priority junction, a traffic light or an overpass."""
+BASELINE_POLICIES = (*REFERENCE_POLICIES, "random", "keep", "accelerate")
 POLICIES = (*BASELINE_POLICIES, "untrained", "default")
 DEFAULT_POLICY_DIR = Path(__file__).resolve().parents[1] / "policies" / "qmix-150"
 """The shipped policy (``--policy default`` everywhere): QMIX trained at 150 veh/h/lane."""
@@ -61,12 +73,19 @@ class AgentPolicy(Protocol):
     name: str
     cav_driver: str
     """``policy`` if the actions drive the vehicles, ``sumo`` if SUMO drives them."""
+    scenario_overrides: ClassVar[dict[str, object]]
+    """Config fields the policy fixes (applied by :func:`sim_bridge.config.configure_env`);
+    empty for most."""
 
     def reset(self, episode_seed: int) -> None:
         """Called at the start of every episode."""
 
     def act(self, obs: np.ndarray, mask: np.ndarray, vehicle_id: str | None) -> int:
         """One action index, available in ``mask``."""
+
+    def preferred(self, mask: np.ndarray) -> int | None:
+        """The action the last decision would have taken under another ``mask`` (``None``: the
+        policy has no preference)."""
 
 
 class KeepPolicy:
@@ -75,6 +94,7 @@ class KeepPolicy:
 
     name = "keep"
     cav_driver = "policy"
+    scenario_overrides: ClassVar[dict[str, object]] = {}
 
     def __init__(self, slot: int = 0) -> None:
         self.slot = slot
@@ -84,6 +104,11 @@ class KeepPolicy:
 
     def act(self, obs: np.ndarray, mask: np.ndarray, vehicle_id: str | None) -> int:
         return fallback_action(mask)
+
+    def preferred(self, mask: np.ndarray) -> int | None:
+        """What the rule would have chosen under ``mask`` (the paper's mask, without the shield):
+        the rule is a function of the mask alone."""
+        return self.act(np.zeros(0), mask, None)
 
 
 class AcceleratePolicy(KeepPolicy):
@@ -102,11 +127,26 @@ class SumoPolicy(KeepPolicy):
     cav_driver = "sumo"
 
 
+class SignalPolicy(SumoPolicy):
+    """SUMO drives the slot vehicles through a traffic light running its actuated programme."""
+
+    name = "signal"
+    scenario_overrides: ClassVar[dict[str, object]] = {"junction_type": "traffic_light"}
+
+
+class OverpassPolicy(SumoPolicy):
+    """SUMO drives the slot vehicles through a junction where crossing ones do not interact."""
+
+    name = "overpass"
+    scenario_overrides: ClassVar[dict[str, object]] = {"junction_type": "overpass"}
+
+
 class RandomPolicy:
     """Uniform over available actions."""
 
     name = "random"
     cav_driver = "policy"
+    scenario_overrides: ClassVar[dict[str, object]] = {}
 
     def __init__(self, slot: int = 0) -> None:
         self.slot = slot
@@ -120,6 +160,11 @@ class RandomPolicy:
             return NOOP_ACTION
         return int(self._rng.choice(np.flatnonzero(mask)))
 
+    def preferred(self, mask: np.ndarray) -> int | None:
+        """A uniform draw has no preferred action: ``None`` (not counted as an intervention)."""
+        del mask
+        return None
+
 
 class NetworkPolicy:
     """The shared agent network for one slot: greedy, or epsilon-greedy for exploration data.
@@ -129,6 +174,7 @@ class NetworkPolicy:
     """
 
     cav_driver = "policy"
+    scenario_overrides: ClassVar[dict[str, object]] = {}
 
     def __init__(
         self, network: AgentNetwork, slot: int, epsilon: float = 0.0, name: str = "network"
@@ -152,6 +198,7 @@ class NetworkPolicy:
     def _forget(self) -> None:
         self._hidden = self.network.initial_hidden()
         self._last_action = -1
+        self._last_q: np.ndarray | None = None
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, mask: np.ndarray, vehicle_id: str | None) -> int:
@@ -167,11 +214,20 @@ class NetworkPolicy:
             self.network.config,
         )
         q_values, self._hidden = self.network(inputs, self._hidden)
+        self._last_q = q_values[0].numpy()
         greedy = int(masked_greedy(q_values, torch.as_tensor(mask).unsqueeze(0))[0])
         explore = self.epsilon > 0.0 and self._rng.random() < self.epsilon
         action = int(self._rng.choice(np.flatnonzero(mask))) if explore else greedy
         self._last_action = action
         return action
+
+    def preferred(self, mask: np.ndarray) -> int | None:
+        """The greedy action of the last decision's Q-values under ``mask`` (the paper's mask,
+        without the shield): what the network wanted before the road side narrowed its choice.
+        ``None`` when the last decision had no vehicle."""
+        if self._vehicle is None or self._last_q is None:
+            return None
+        return int(np.where(np.asarray(mask) != 0, self._last_q, -np.inf).argmax())
 
 
 def load_checkpoint_network(folder: Path, spec: CavSpec | None) -> AgentNetwork:
@@ -179,6 +235,32 @@ def load_checkpoint_network(folder: Path, spec: CavSpec | None) -> AgentNetwork:
     from cav_nodes.checkpoint import load_checkpoint
 
     return load_checkpoint(folder, spec=spec).agent
+
+
+_NAMED_POLICIES: dict[str, type[KeepPolicy] | type[RandomPolicy]] = {
+    "sumo": SumoPolicy,
+    "signal": SignalPolicy,
+    "overpass": OverpassPolicy,
+    "random": RandomPolicy,
+    "keep": KeepPolicy,
+    "accelerate": AcceleratePolicy,
+}
+
+
+def policy_class(
+    name: str,
+) -> type[KeepPolicy] | type[RandomPolicy] | type[NetworkPolicy]:
+    """The class :func:`make_agent_policy` builds for ``name``, without building it (nothing is
+    loaded): its ``cav_driver`` and ``scenario_overrides`` are what the environment needs.
+    ``ValueError`` for an unknown name."""
+    name = resolve_policy(name)
+    if name in _NAMED_POLICIES:
+        return _NAMED_POLICIES[name]
+    if name == "untrained" or Path(name).is_dir():
+        return NetworkPolicy
+    raise ValueError(
+        f"unknown policy {name!r}: expected one of {POLICIES} or a checkpoint folder"
+    )
 
 
 def make_agent_policy(
@@ -193,14 +275,8 @@ def make_agent_policy(
     scenario's) and refused, naming the fields, if it was trained for another. ``loaded``: the
     checkpoint's network, already loaded (a team shares one)."""
     name = resolve_policy(name)
-    if name == "sumo":
-        return SumoPolicy(slot)
-    if name == "random":
-        return RandomPolicy(slot)
-    if name == "keep":
-        return KeepPolicy(slot)
-    if name == "accelerate":
-        return AcceleratePolicy(slot)
+    if name in _NAMED_POLICIES:
+        return _NAMED_POLICIES[name](slot)
     if name == "untrained":
         return NetworkPolicy(
             untrained_network(network_seed), slot, epsilon, name=f"untrained-seed{network_seed}"
@@ -220,6 +296,17 @@ class TeamPolicy:
         self.agents = list(agents)
         self.name = self.agents[0].name
         self.cav_driver = self.agents[0].cav_driver
+        self.scenario_overrides: dict[str, object] = dict(self.agents[0].scenario_overrides)
+        """Config fields the team's policy fixes (see :func:`sim_bridge.config.configure_env`)."""
+        for agent in self.agents[1:]:
+            if (agent.cav_driver, agent.scenario_overrides) != (
+                self.cav_driver, self.scenario_overrides
+            ):
+                raise ValueError(
+                    f"a team drives one way: {agent.name} needs cav_driver={agent.cav_driver} "
+                    f"and {agent.scenario_overrides}, {self.name} {self.cav_driver} and "
+                    f"{self.scenario_overrides}"
+                )
 
     @classmethod
     def build(
@@ -252,6 +339,12 @@ class TeamPolicy:
             for agent, o, m, v in zip(self.agents, observations, masks, vehicle_ids, strict=True)
         ]
 
+    def preferred(self, masks: np.ndarray) -> list[int | None]:
+        """Each agent's preferred action of its last decision under ``masks`` (``None``: no
+        preference, e.g. ``random``); compared with what it took, it counts the shield's
+        interventions."""
+        return [agent.preferred(m) for agent, m in zip(self.agents, masks, strict=True)]
+
 
 class NetworkTeam:
     """All slots' network policies in one batched NumPy forward per step (training collection).
@@ -267,6 +360,7 @@ class NetworkTeam:
     """
 
     cav_driver = "policy"
+    scenario_overrides: ClassVar[dict[str, object]] = {}
 
     def __init__(
         self, network: AgentNetwork, n_agents: int = N_SLOTS, epsilon: float = 0.0
@@ -304,6 +398,7 @@ class NetworkTeam:
         self._vehicles: list[str | None] = [None] * self.n
         self._hidden = np.zeros((self.n, self._hidden_dim), dtype=np.float32)  # (n, H)
         self._last = np.full(self.n, -1, dtype=np.int64)
+        self._last_q = np.zeros((self.n, self.network.config.n_actions), dtype=np.float32)
 
     def q_values(self, observations: np.ndarray, changed: np.ndarray) -> np.ndarray:
         """One forward of the ``n`` agents: ``observations`` ``(n, obs_dim)``, ``changed`` ``(n,)``
@@ -337,7 +432,7 @@ class NetworkTeam:
                                                           strict=True)), dtype=bool,
                               count=self.n)
         self._vehicles = list(vehicle_ids)
-        q = self.q_values(np.asarray(observations, dtype=np.float32), changed)
+        q = self._last_q = self.q_values(np.asarray(observations, dtype=np.float32), changed)
         mask = np.asarray(masks)
         greedy = np.where(mask != 0, q, -np.inf).argmax(axis=1).tolist()
         actions = []
@@ -353,3 +448,10 @@ class NetworkTeam:
                                for a, v in zip(actions, vehicle_ids, strict=True)],
                               dtype=np.int64)
         return actions
+
+    def preferred(self, masks: np.ndarray) -> list[int | None]:
+        """Greedy actions of the last decision's Q-values under ``masks`` (``None`` for empty
+        slots), as :meth:`TeamPolicy.preferred`."""
+        greedy = np.where(np.asarray(masks) != 0, self._last_q, -np.inf).argmax(axis=1)
+        return [int(a) if v is not None else None for a, v in zip(greedy, self._vehicles,
+                                                                   strict=True)]

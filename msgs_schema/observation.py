@@ -71,3 +71,47 @@ class ObservationNormalisation:
     def as_dict(self) -> dict[str, float]:
         """Plain-dict form, for checkpoint metadata and documentation."""
         return {"position_scale_m": self.position_scale_m, "speed_scale_mps": self.speed_scale_mps}
+
+
+# ---------------------------------------------------------------------------------------- V2X
+V2X_PEER_FIELDS: tuple[str, ...] = ("present", "to_line", "speed", "granted", "inside")
+"""What a CAV learns of each other slot (``k = 1..7`` slots on, counter-clockwise: slot
+``(i + k) mod 8`` for agent ``i``, so ``k`` fixes the relation of the two movements whatever
+``i`` is):
+
+- V2V, from that slot's odometry (already on the wire): ``present`` (1: a vehicle holds it),
+  ``to_line`` (its front bumper's distance to its stop line / arm length, negative inside the
+  junction, clipped to [-1, 1]), ``speed`` (/ speed limit);
+- V2I, from the road side's junction state (``/intersection/junction``): ``granted`` (1: the road
+  side lets it enter now) and ``inside`` (1: it holds the junction: past its stop line, or left
+  to SUMO because it was taken over committed; see :mod:`cav_core.takeover`)."""
+V2X_OWN_FIELDS: tuple[str, ...] = ("v2i_granted", "v2i_rank", "v2i_clearing")
+"""What the road side tells a CAV about itself: ``v2i_granted`` (1: it may enter now),
+``v2i_rank`` (its place in the road side's order of the approaching vehicles / 8: 0 first, 1 when
+it is not approaching) and ``v2i_clearing`` (released vehicles of movements that conflict with its
+own still inside the junction / 8: those no odometry topic reports any more)."""
+V2X_OBS_FIELDS: tuple[str, ...] = (
+    *OBS_FIELDS,
+    *(f"v2v_{k}_{name}" for k in range(1, 8) for name in V2X_PEER_FIELDS),
+    *V2X_OWN_FIELDS,
+)
+"""The ``v2x`` layout: the paper's 10 entries first (so the paper layout is its prefix), then 7
+peers of :data:`V2X_PEER_FIELDS`, then :data:`V2X_OWN_FIELDS`: 48 entries."""
+V2X_OBS_VERSION: int = 1
+"""Version of the ``v2x`` layout's meaning (the paper layout keeps :data:`OBS_VERSION`)."""
+OBS_LAYOUTS: dict[str, tuple[tuple[str, ...], int]] = {
+    "paper": (OBS_FIELDS, OBS_VERSION),
+    "v2x": (V2X_OBS_FIELDS, V2X_OBS_VERSION),
+}
+"""Observation modes (``--set obs=paper|v2x``) -> ``(fields, version)``: what a spec carries."""
+
+
+def obs_mode_of(fields: tuple[str, ...], version: int) -> str:
+    """The mode whose layout is ``(fields, version)``; ``ValueError`` for an unknown layout."""
+    for mode, layout in OBS_LAYOUTS.items():
+        if layout == (tuple(fields), version):
+            return mode
+    raise ValueError(
+        f"unknown observation layout (version {version}, {len(fields)} fields): expected one of "
+        + ", ".join(f"{m} (version {v}, {len(f)} fields)" for m, (f, v) in OBS_LAYOUTS.items())
+    )

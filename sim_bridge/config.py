@@ -11,13 +11,20 @@ import dataclasses
 import hashlib
 import json
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 from msgs_schema.topics import N_SLOTS
 
-JUNCTION_TYPES = ("priority", "right_before_left", "allway_stop")
+JUNCTION_TYPES = ("priority", "right_before_left", "allway_stop", "traffic_light", "overpass")
+SUMO_NODE_TYPES = {"overpass": "unregulated"}
+SHIELDED_JUNCTION_TYPES = ("priority", "right_before_left", "allway_stop")
+"""Junction types a policy may drive at: they have SUMO's foe matrix (the shield's conflicts) and
+no signal; a CAV under speed mode 0 would run a red light or cross an overpass at grade."""
+"""SUMO node type of a junction type where the names differ (the others are SUMO's own names)."""
 CAV_DRIVERS = ("policy", "sumo")
+CONFLICT_MODELS = ("geometry", "conservative")
 
 
 def _require(condition: bool, name: str, value: Any, rule: str) -> None:
@@ -59,8 +66,11 @@ class ScenarioConfig:
     speed_limit_mps: float = 15.0
     """Speed limit of every lane, also the CAVs' maximum speed."""
     junction_type: str = "priority"
-    """SUMO junction type: ``priority`` (east-west is the major road), ``right_before_left`` or
-    ``allway_stop``. None of them has a signal."""
+    """Junction type: SUMO's ``priority`` (east-west is the major road), ``right_before_left`` or
+    ``allway_stop`` (none of them has a signal); ``traffic_light``: a signal running SUMO's
+    actuated programme (the ``signal`` reference); ``overpass``: an unregulated SUMO junction
+    without junction collision checks, where crossing vehicles do not interact, as if the
+    movements were grade-separated (the ``overpass`` reference, the limit)."""
     vehicle_length_m: float = 5.0
     """Length of every vehicle, CAV or human."""
     idm_desired_speed_mps: float = 15.0
@@ -158,9 +168,15 @@ class EnvConfig:
     """alpha_3, weight of the collision penalty."""
     terminate_on_collision: bool = False
     """End the episode (termination) at the first collision instead of going on."""
+    conflict_model: str = "geometry"
+    """Which movements the shield keeps apart: ``geometry``, those whose paths through the
+    junction meet in the generated network (SUMO's foe matrix checked against the lanes' shapes,
+    :mod:`sim_bridge.conflicts`); ``conservative``, every pair from different arms except
+    opposite throughs (:data:`cav_core.shield.CONFLICTS`, the rule before; an ablation)."""
     cav_driver: str = "policy"
     """``policy``: slot vehicles follow the actions given to ``step``; ``sumo``: SUMO drives them
-    like human vehicles and only the no-op is available (the ``sumo`` baseline)."""
+    like human vehicles and only the no-op is available (the ``sumo``, ``signal`` and ``overpass``
+    references)."""
 
     def __post_init__(self) -> None:
         _require(
@@ -193,10 +209,24 @@ class EnvConfig:
             f"must be {N_SLOTS} (one per incoming lane)",
         )
         _require(
+            self.conflict_model in CONFLICT_MODELS,
+            "conflict_model",
+            self.conflict_model,
+            f"must be one of {CONFLICT_MODELS}",
+        )
+        _require(
             self.cav_driver in CAV_DRIVERS,
             "cav_driver",
             self.cav_driver,
             f"must be one of {CAV_DRIVERS}",
+        )
+        _require(
+            self.cav_driver == "sumo" or self.scenario.junction_type in SHIELDED_JUNCTION_TYPES,
+            "junction_type",
+            self.scenario.junction_type,
+            f"a policy drives the CAVs only at an unsignalised junction "
+            f"({', '.join(SHIELDED_JUNCTION_TYPES)}); {self.scenario.junction_type!r} is a "
+            f"reference that SUMO drives (cav_driver=sumo)",
         )
 
     @classmethod
@@ -224,6 +254,62 @@ class EnvConfig:
     def as_dict(self) -> dict[str, Any]:
         """Nested plain-dict form, for logs and JSON."""
         return dataclasses.asdict(self)
+
+
+class DrivesEnv(Protocol):
+    """What :func:`configure_env` reads of a policy: a policy instance, a
+    ``cav_nodes.policies.TeamPolicy`` or a policy class (``cav_nodes.policies.policy_class``)."""
+
+    @property
+    def cav_driver(self) -> str: ...
+
+    @property
+    def scenario_overrides(self) -> Mapping[str, object]: ...
+
+
+def configure_env(
+    config: EnvConfig, policy: DrivesEnv, requested: Mapping[str, object] | None = None
+) -> EnvConfig:
+    """``config`` with what ``policy`` needs of the environment: its ``cav_driver`` and its
+    ``scenario_overrides`` (the ``signal`` and ``overpass`` references fix ``junction_type``).
+
+    A value that contradicts the policy's own raises ``ValueError`` naming the field and the
+    policy: a field of ``requested`` (the values the user set, e.g. ``parse_overrides(--set)``,
+    whether or not they equal the defaults) or a field of ``config`` that differs from its
+    default. ``cav_driver`` is only checked in ``requested``; otherwise it is replaced (the
+    evaluation always drove with the policy's own). Pure: nothing is generated or started.
+    """
+    requested = dict(requested or {})
+    if "density" in requested:
+        requested["density_veh_h_lane"] = requested.pop("density")
+    wanted: dict[str, Any] = {"cav_driver": policy.cav_driver, **policy.scenario_overrides}
+    scenario_names = {f.name for f in dataclasses.fields(ScenarioConfig)}
+    env_names = {f.name for f in dataclasses.fields(EnvConfig)} - {"scenario"}
+    unknown = sorted(set(wanted) - scenario_names - env_names)
+    if unknown:
+        raise ValueError(f"policy asks for unknown config value(s): {', '.join(unknown)}")
+    name = getattr(policy, "name", type(policy).__name__)
+    defaults = EnvConfig()
+    for key, value in wanted.items():
+        in_scenario = key in scenario_names
+        current = getattr(config.scenario if in_scenario else config, key)
+        default = getattr(defaults.scenario if in_scenario else defaults, key)
+        if key in requested and requested[key] != value:
+            given = requested[key]
+        elif key != "cav_driver" and current != default and current != value:
+            given = current
+        else:
+            continue
+        raise ValueError(
+            f"config value {key}={given!r} contradicts policy {name!r}, which runs with "
+            f"{key}={value!r}: drop the setting or choose another policy"
+        )
+    scenario = dataclasses.replace(
+        config.scenario, **{k: v for k, v in wanted.items() if k in scenario_names}
+    )
+    return dataclasses.replace(
+        config, scenario=scenario, **{k: v for k, v in wanted.items() if k in env_names}
+    )
 
 
 def parse_overrides(pairs: list[str]) -> dict[str, Any]:

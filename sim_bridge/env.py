@@ -25,15 +25,18 @@ import numpy as np
 from cav_core.fallback import fallback_action
 from cav_core.kinematics import next_speed
 from cav_core.layout import OUT_EDGES, SLOT_BY_LANE
-from cav_core.masks import NOOP_ONLY_MASK
+from cav_core.masks import NOOP_ONLY_MASK, mask_row
 from cav_core.observe import EMPTY_OBSERVATION, SlotObserver, sumo_angle_quaternion
 from cav_core.rewards import RewardWeights, team_reward
-from cav_core.shield import stop_line_obstacles
+from cav_core.shield import CONFLICTS, stop_line_obstacles
 from cav_core.spec import CavSpec
+from cav_core.takeover import take_over
 from msgs_schema.actions import ACCELERATIONS_MPS2, N_ACTIONS, NOOP_ACTION
 from msgs_schema.observation import OBS_DIM, ObservationNormalisation
 from msgs_schema.records import LOOKAHEAD_M, OdomReading
+from msgs_schema.topics import sensed_gap
 from sim_bridge.config import EnvConfig
+from sim_bridge.conflicts import junction_conflicts
 from sim_bridge.metrics import EpisodeMetrics
 from sim_bridge.scenario import ScenarioFiles, generate
 from sim_bridge.sumo_sim import (
@@ -124,6 +127,16 @@ class IntersectionEnv:
         """The fallback takes an action of the mask (shield on) instead of SUMO's driving."""
         self._shielded = self._policy_driven and self.config.safety_shield
         """The junction shield holds slot vehicles at their stop lines."""
+        self._conflicts: tuple[frozenset[int], ...] = (
+            junction_conflicts(
+                self.files.net, vehicle_length_m=self.config.scenario.vehicle_length_m
+            )
+            if self._shielded and self.config.conflict_model == "geometry"
+            else CONFLICTS
+        )
+        """The shield's conflict table (``conflict_model``): read from the junction's geometry in
+        the generated network (:mod:`sim_bridge.conflicts`), or the conservative layout rule.
+        Without the shield it is unused (and the network need not have a foe matrix)."""
         self.seed: int | None = None
         self.steps = 0
         self.done = True
@@ -141,6 +154,14 @@ class IntersectionEnv:
         """Slot vehicles that have not yet reached their exit edge, in the order they took their
         slots (a dict, not a set: a set's order follows the per-process string hash, and the
         order vehicles leave in one step is the order their delays are summed)."""
+        self._driven: dict[str, None] = {}
+        """Slot vehicles the policy drives (speed mode 0): all of them without the shield; under
+        it, those taken over (:mod:`cav_core.takeover`), the others SUMO drives for now."""
+        self._deferred_slots: list[int] = []
+        """Occupied slots whose vehicle SUMO still drives (shield on), after the last step."""
+        self._ever_deferred: set[str] = set()
+        """Vehicles of this episode that SUMO drove in their slot for a while (the record's
+        ``deferred_vehicles``)."""
         self._obs = np.zeros((self.n_agents, OBS_DIM), dtype=np.float32)
         self._avail = np.zeros((self.n_agents, N_ACTIONS), dtype=np.int8)
         self._mask_rows: list[list[int]] = [[0] * N_ACTIONS for _ in range(self.n_agents)]
@@ -149,7 +170,9 @@ class IntersectionEnv:
         """The rows ``_obs`` was built from."""
         self._noop_avail = np.zeros((self.n_agents, N_ACTIONS), dtype=np.int8)
         self._noop_avail[:, NOOP_ACTION] = 1
-        self.metrics = EpisodeMetrics(self.config.step_length_s)
+        self._demand = self.config.scenario.density_veh_h_lane * self.n_agents
+        """Demand of all incoming lanes together, veh/h (one incoming lane per slot)."""
+        self.metrics = EpisodeMetrics(self.config.step_length_s, demand_veh_h=self._demand)
 
     # ------------------------------------------------------------------ pymarl interface
     def reset(self, seed: int | None = None) -> tuple[list[np.ndarray], np.ndarray]:
@@ -167,8 +190,11 @@ class IntersectionEnv:
         self.done = False
         self.holders = [None] * self.n_agents
         self._controlled = {}
+        self._driven = {}
+        self._ever_deferred = set()
+        self._deferred_slots = []
         self._clearing = {}
-        self.metrics = EpisodeMetrics(self.config.step_length_s)
+        self.metrics = EpisodeMetrics(self.config.step_length_s, demand_veh_h=self._demand)
         # Time 0 -> first step: vehicles with depart=0 are inserted by SUMO's first step.
         for _ in range(1 + self.config.warmup_steps):
             self._sim.step()
@@ -206,11 +232,14 @@ class IntersectionEnv:
         commanded = [0.0] * self.n_agents
         raw = self._sim.raw
         dt, v_max = self.config.step_length_s, self.config.scenario.speed_limit_mps
+        driven = self._driven
         for slot, vid in enumerate(acting):
             if vid is None:
                 continue
             speed = raw[vid][SPEED]
-            if slot in fallback and not self._masked_fallback:
+            if self._policy_driven and vid not in driven:
+                commanded[slot] = speed  # SUMO drives it until it is taken over
+            elif slot in fallback and not self._masked_fallback:
                 commanded[slot] = speed
                 if self._policy_driven:
                     self._sim.release_speed(vid)
@@ -270,9 +299,15 @@ class IntersectionEnv:
             "fallback_slots": fallback,
         }
         if self.done:
+            queue = 0
             for vid, road_id, _ in self._sim.road_and_position():
-                if road_id not in OUT_EDGES and vid not in self.metrics.time_loss_s:
-                    self.metrics.time_loss_s[vid] = self._sim.time_loss(vid)
+                if road_id not in OUT_EDGES:
+                    queue += 1
+                    if vid not in self.metrics.time_loss_s:
+                        self.metrics.time_loss_s[vid] = self._sim.time_loss(vid)
+            self.metrics.queue_end_veh = queue
+            self.metrics.deferred_vehicles = len(self._ever_deferred)
+            self.metrics.backlog_end_veh = self._sim.pending_count()
             info["episode"] = self.metrics.summary()
         return reward, terminated, info
 
@@ -299,6 +334,29 @@ class IntersectionEnv:
 
     def get_avail_agent_actions(self, agent_id: int) -> np.ndarray:
         return self._avail[agent_id].copy()
+
+    def policy_slots(self) -> list[int]:
+        """Occupied slots whose vehicle the policy drives now (under the shield: taken over;
+        the others SUMO drives until :mod:`cav_core.takeover` lets the road side take them)."""
+        if not self._policy_driven:
+            return []
+        deferred = self._deferred_slots
+        return [s for s, vid in enumerate(self.holders) if vid is not None and s not in deferred]
+
+    def paper_masks(self) -> np.ndarray:
+        """The paper's masks of the slots now, ``(n_agents, N_ACTIONS)`` int8: rules 1-4 of
+        :mod:`cav_core.masks` on the leader's gap alone, without the shield's stop lines and
+        stopping rule. What a policy would choose under it, against what it chose under
+        :meth:`get_avail_actions`, counts the shield's interventions."""
+        masks = np.zeros((self.n_agents, N_ACTIONS), dtype=np.int8)
+        spec = self.spec
+        for slot, sensed in enumerate(self._sensed):
+            masks[slot] = (
+                mask_row(True, sensed[5], sensed_gap(self.front_gaps_m[slot]), spec.step_length_s,
+                         spec.v_max_mps, spec.mask_min_gap_m, None)
+                if sensed is not None else NOOP_ONLY_MASK
+            )
+        return masks
 
     def get_total_actions(self) -> int:
         return N_ACTIONS
@@ -375,6 +433,7 @@ class IntersectionEnv:
         crossed = 0
         for vid in done:
             self._controlled.pop(vid, None)
+            self._driven.pop(vid, None)
             if vid in raw:  # reached its exit edge (the others collided and were removed)
                 crossed += 1
                 self._clearing[vid] = SLOT_BY_LANE[self._sim.departed_lane[vid]]
@@ -402,8 +461,13 @@ class IntersectionEnv:
                 holders[slot] = vid
         for vid in holders:
             if vid is not None and vid not in self._controlled:
-                self._sim.take_control(vid, self._policy_driven)
+                # Under the shield the policy drives a vehicle only once it is taken over
+                # (:mod:`cav_core.takeover`, in :meth:`_observe`); until then SUMO does.
+                immediate = self._policy_driven and not self._shielded
+                self._sim.take_control(vid, immediate)
                 self._controlled[vid] = None
+                if immediate:
+                    self._driven[vid] = None
         self.holders = holders
         leader_of = self._sim.leader
         self._leaders = [leader_of(vid) if vid is not None else _NO_LEADER for vid in holders]
@@ -425,6 +489,7 @@ class IntersectionEnv:
                     self._sim.remove(gone)
                     already.add(gone)
                     self._controlled.pop(gone, None)
+                    self._driven.pop(gone, None)
         return pairs
 
     def _observe(self) -> None:
@@ -447,19 +512,36 @@ class IntersectionEnv:
         self._sensed = sensed
         self._readings = None
         gaps = self.obstacle_gaps_m = list(self.front_gaps_m)
+        deferred: list[int] = []
         if self._shielded:
             stop_lines = [
                 observer.stop_line_distance_m(slot, v[1], v[2]) if v is not None else math.inf
                 for slot, v in enumerate(sensed)
             ]
+            occupied = [v is not None for v in sensed]
+            speeds = [v[5] if v is not None else 0.0 for v in sensed]
+            clearing = self._clearing_slots()
+            driven = self._driven
+            if any(v is not None and v[0] not in driven for v in sensed):
+                admitted = take_over(
+                    occupied, [v is not None and v[0] in driven for v in sensed], stop_lines,
+                    speeds, clearing, self._conflicts,
+                )
+                for slot, v in enumerate(sensed):
+                    if v is None or v[0] in driven:
+                        continue
+                    if admitted[slot]:
+                        self._sim.command_control(v[0])
+                        driven[v[0]] = None
+                    else:
+                        deferred.append(slot)
+                        self._ever_deferred.add(v[0])
             walls = stop_line_obstacles(
-                [v is not None for v in sensed],
-                stop_lines,
-                [v[5] if v is not None else 0.0 for v in sensed],
-                self._clearing_slots(),
+                occupied, stop_lines, speeds, clearing + deferred, conflicts=self._conflicts
             )
             pairs = zip(gaps, walls, strict=True)
             gaps = self.obstacle_gaps_m = [min(leader, line) for leader, line in pairs]
+        self._deferred_slots = deferred
         obs_rows: list[tuple[float, ...]] = []
         mask_rows: list[list[int]] = []
         for slot, v in enumerate(sensed):
@@ -469,7 +551,7 @@ class IntersectionEnv:
                 continue
             obs, mask = observer.observe(slot, v[1], v[2], v[3], v[4], v[5], gaps[slot])
             obs_rows.append(obs)
-            mask_rows.append(mask)
+            mask_rows.append(NOOP_ONLY_MASK if slot in deferred else mask)
         # Rows the observer handed back unchanged (the same objects) leave the arrays as they are.
         if not _same_items(obs_rows, self._obs_rows):
             self._obs = np.array(obs_rows, dtype=np.float32)

@@ -12,6 +12,12 @@
 - ``mean_delay_s``: delay at the intersection: SUMO's ``timeLoss`` (time lost against driving at
   the desired speed) of each vehicle when it left the junction, or at the episode's end for the
   vehicles still approaching or crossing it; collided vehicles are left out.
+- ``demand_veh_h``: the traffic demanded, all incoming lanes together (flows only, not the
+  vehicles placed at time 0); ``served_share``: ``throughput_veh_h / demand_veh_h``, the
+  continuous protocol's test that the queue does not grow (1 when demand is 0).
+- ``queue_end_veh``: vehicles on the approaches or in the junction at the episode's end (not yet
+  crossed); ``backlog_end_veh``: vehicles due to enter but held back by SUMO because their
+  lane's entry was still occupied (a queue that has grown past the arm's end).
 """
 
 from __future__ import annotations
@@ -57,6 +63,15 @@ class EpisodeMetrics:
     reward_sum: float = 0.0
     time_loss_s: dict[str, float] = field(default_factory=dict)
     """Delay of each vehicle (filled by the environment; see the module docstring)."""
+    demand_veh_h: float = 0.0
+    """Demand of all incoming lanes together (set by the environment)."""
+    queue_end_veh: int = 0
+    """Vehicles not yet crossed at the episode's end (set by the environment)."""
+    backlog_end_veh: int = 0
+    """Vehicles waiting to be inserted at the episode's end (set by the environment)."""
+    deferred_vehicles: int = 0
+    """Slot vehicles SUMO kept driving for a while because the road side could not yet keep them
+    safe (:mod:`cav_core.takeover`; set by the environment)."""
 
     def add_step(
         self,
@@ -87,15 +102,21 @@ class EpisodeMetrics:
         """The episode's record: headline metrics plus a few diagnostics."""
         duration_s = len(self.speed_series) * self.step_length_s
         delays = list(self.time_loss_s.values())
+        throughput = self.crossed * 3600.0 / duration_s if duration_s else 0.0
         return {
             "avg_speed_mps": self._mean_non_empty(self.speed_series),
             "avg_fuel_ml_s": self._mean_non_empty(self.fuel_series),
             "collisions": self.collisions,
-            "throughput_veh_h": self.crossed * 3600.0 / duration_s if duration_s else 0.0,
+            "throughput_veh_h": throughput,
             "mean_delay_s": float(np.mean(delays)) if delays else 0.0,
             "avg_cav_speed_mps": self._mean_non_empty(self.cav_speed_series),
             "collided_vehicles": len(self.collided_vehicles),
             "crossed_vehicles": self.crossed,
             "episode_reward": self.reward_sum,
             "steps": len(self.speed_series),
+            "demand_veh_h": self.demand_veh_h,
+            "served_share": throughput / self.demand_veh_h if self.demand_veh_h else 1.0,
+            "queue_end_veh": self.queue_end_veh,
+            "backlog_end_veh": self.backlog_end_veh,
+            "deferred_vehicles": self.deferred_vehicles,
         }

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from sim_bridge.metrics import METRIC_KEYS
+from sim_bridge.stats import ci95
 
 _HEADERS = {
     "avg_speed_mps": "avg speed m/s",
@@ -25,22 +26,32 @@ def mean_record(records: Sequence[dict[str, Any]], keys: Sequence[str]) -> dict[
     return {key: float(np.mean([r[key] for r in records])) for key in keys}
 
 
+def ci95_record(records: Sequence[dict[str, Any]], keys: Sequence[str]) -> dict[str, float]:
+    """Half-width of the 95 % confidence interval of each key's mean over the records."""
+    return {key: ci95([float(r[key]) for r in records]) for key in keys}
+
+
 def format_table(
     records: Sequence[dict[str, Any]], extra_keys: Sequence[str] = (), title: str = ""
 ) -> str:
-    """Plain-text table: one row per episode (by seed) and a final ``mean`` row."""
+    """Plain-text table: one row per episode (by seed), then ``mean`` and ``ci95`` (half-width
+    of the 95 % confidence interval of the mean) rows."""
     keys = list(METRIC_KEYS) + list(extra_keys)
     headers = ["seed"] + [_HEADERS.get(k, k) for k in keys]
     rows = [[str(r["seed"])] + [_fmt(r[k]) for k in keys] for r in records]
+    summary_rows = 0
     if records:
         mean = mean_record(records, keys)
+        half = ci95_record(records, keys)
         rows.append(["mean"] + [_fmt(mean[k]) for k in keys])
+        rows.append(["ci95"] + [f"{half[k]:.2f}" for k in keys])
+        summary_rows = 2
     widths = [max(len(h), *(len(row[i]) for row in rows)) for i, h in enumerate(headers)]
     lines = [title] if title else []
     lines.append("  ".join(h.rjust(w) for h, w in zip(headers, widths, strict=True)))
     lines.append("  ".join("-" * w for w in widths))
     for index, row in enumerate(rows):
-        if records and index == len(rows) - 1:
+        if summary_rows and index == len(rows) - summary_rows:
             lines.append("  ".join("-" * w for w in widths))
         lines.append("  ".join(c.rjust(w) for c, w in zip(row, widths, strict=True)))
     return "\n".join(lines)

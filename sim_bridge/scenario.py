@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any, cast
 
 from cav_core.layout import ARM_DIRECTIONS, ARMS, LANES_PER_ARM, SLOTS
-from sim_bridge.config import ScenarioConfig
+from sim_bridge.config import JUNCTION_TYPES, SUMO_NODE_TYPES, ScenarioConfig
 
 SUMOCFG_NAME = "intersection.sumocfg"
 NET_NAME = "intersection.net.xml"
@@ -101,7 +101,13 @@ def _write_xml(root: ET.Element, path: Path) -> None:
 
 def _plain_network(cfg: ScenarioConfig, folder: Path, arm_node_distance: float) -> None:
     nodes = ET.Element("nodes")
-    ET.SubElement(nodes, "node", id="C", x="0", y="0", type=cfg.junction_type)
+    node_type = SUMO_NODE_TYPES.get(cfg.junction_type, cfg.junction_type)
+    centre = ET.SubElement(nodes, "node", id="C", x="0", y="0", type=node_type)
+    if cfg.junction_type == "traffic_light":
+        # SUMO's actuated programme: netconvert's default phases, each green lasting between
+        # minDur and maxDur while the induction loops SUMO places itself see vehicles coming
+        # (without tlType, the programme would be fixed-time).
+        centre.set("tlType", "actuated")
     for arm in ARMS:
         dx, dy = ARM_DIRECTIONS[arm]
         ET.SubElement(
@@ -272,19 +278,22 @@ def _demand(cfg: ScenarioConfig, folder: Path) -> None:
     (folder / "intersection.rou.alt.xml").unlink(missing_ok=True)
 
 
-def sumo_options(step_length_s: float) -> dict[str, str]:
-    """Simulation options the environment's correctness rests on (written into the .sumocfg).
+def sumo_options(step_length_s: float, junction_type: str = "priority") -> dict[str, str]:
+    """Simulation options the environment's correctness rests on (written into the .sumocfg,
+    which is all :class:`sim_bridge.sumo_sim.SumoSimulation` starts SUMO from).
 
     - ballistic update: position advances by ``v*dt + a*dt^2/2``, the paper's kinematics;
     - junction collision checks on, detection at physical contact only (``mingap-factor 0``), and
-      collided vehicles removed from the road (``action remove``), counted once;
+      collided vehicles removed from the road (``action remove``), counted once; off for the
+      ``overpass`` junction, whose crossing movements are on separate levels (every exit lane
+      is fed by exactly one incoming lane, so its vehicles meet nobody else on the junction);
     - no teleporting, so a vehicle never jumps out of its slot;
     - volumetric fuel, so ``getFuelConsumption`` is in ml/s.
     """
     return {
         "step-length": f"{step_length_s}",
         "step-method.ballistic": "true",
-        "collision.check-junctions": "true",
+        "collision.check-junctions": "false" if junction_type == "overpass" else "true",
         "collision.action": "remove",
         "collision.mingap-factor": "0",
         "time-to-teleport": "-1",
@@ -294,7 +303,7 @@ def sumo_options(step_length_s: float) -> dict[str, str]:
     }
 
 
-def _sumocfg(folder: Path, step_length_s: float) -> None:
+def _sumocfg(folder: Path, step_length_s: float, junction_type: str) -> None:
     root = ET.Element("configuration")
     inputs = ET.SubElement(root, "input")
     ET.SubElement(inputs, "net-file", value=NET_NAME)
@@ -312,7 +321,7 @@ def _sumocfg(folder: Path, step_length_s: float) -> None:
         "emissions": ("emissions.volumetric-fuel",),
         "report": ("no-step-log", "no-warnings"),
     }
-    options = sumo_options(step_length_s)
+    options = sumo_options(step_length_s, junction_type)
     for section, names in sections.items():
         element = ET.SubElement(root, section)
         for name in names:
@@ -340,7 +349,7 @@ def generate(
             _plain_network(cfg, tmp, guess + shortfall)
             _netconvert(tmp)
             _demand(cfg, tmp)
-            _sumocfg(tmp, step_length_s)
+            _sumocfg(tmp, step_length_s, cfg.junction_type)
             meta = {
                 "scenario": asdict(cfg),
                 "step_length_s": step_length_s,
@@ -372,7 +381,7 @@ def main(argv: list[str] | None = None) -> int:
     """``cav-scenario``: write a scenario's files into a folder and print how to open it."""
     parser = argparse.ArgumentParser(description=main.__doc__)
     parser.add_argument("--density", type=float, default=150.0, help="veh/h/lane")
-    parser.add_argument("--junction-type", default="priority")
+    parser.add_argument("--junction-type", default="priority", choices=JUNCTION_TYPES)
     parser.add_argument("--out", type=Path, default=Path("scenario"), help="output folder")
     args = parser.parse_args(argv)
     cfg = ScenarioConfig(density_veh_h_lane=args.density, junction_type=args.junction_type)

@@ -227,6 +227,11 @@ class SumoSimulation:
         """Fuel rate of every vehicle on the road, ml/s (volumetric fuel is on)."""
         return (r[FUEL] for r in self.raw.values())
 
+    def pending_count(self) -> int:
+        """Vehicles whose departure time has come but whom SUMO could not insert yet (their
+        lane's entry is occupied)."""
+        return len(libsumo.simulation.getPendingVehicles())
+
     def time_loss(self, vid: str) -> float:
         """SUMO's time loss of ``vid`` so far (s): time lost against its desired speed."""
         return libsumo.vehicle.getTimeLoss(vid)
@@ -254,6 +259,11 @@ class SumoSimulation:
             POSITION: vehicle.getPosition(vid),
             ANGLE: vehicle.getAngle(vid),
         }
+
+    def command_control(self, vid: str) -> None:
+        """Hand ``vid``'s longitudinal motion to us (speed mode 0): a slot vehicle taken over
+        after :meth:`take_control` without ``policy_driven``."""
+        libsumo.vehicle.setSpeedMode(vid, 0)
 
     def release_control(self, vid: str, policy_driven: bool, track_position: bool = False) -> None:
         """Give ``vid`` back to SUMO's car-following with every safety check on.

@@ -44,9 +44,9 @@ from pathlib import Path
 from typing import IO, Any
 
 from cav_core.spec import CavSpec
-from cav_nodes.policies import POLICIES, resolve_policy
+from cav_nodes.policies import POLICIES, policy_class, resolve_policy
 from msgs_schema.topics import N_SLOTS
-from sim_bridge.config import EnvConfig, parse_overrides
+from sim_bridge.config import EnvConfig, configure_env, parse_overrides
 from sim_bridge.env import spec_for
 from sim_bridge.metrics import METRIC_KEYS
 from sim_bridge.report import format_table, mean_record, plot_run
@@ -184,7 +184,7 @@ def build_children(
                 seed=args.seed,
                 density=float(args.density),
                 mode=args.mode,
-                cav_driver="sumo" if args.policy == "sumo" else "policy",
+                cav_driver=policy_class(args.policy).cav_driver,
                 expect_recorder=bool(args.record),
                 results_path=str(run_dir / "bridge_results.json"),
                 sumo_output_dir=str(args.sumo_output or ""),
@@ -500,7 +500,17 @@ def validate(args: argparse.Namespace) -> CavSpec:
                                ("--sumo-output", args.sumo_output, True)):
         if path is not None:
             check_writable(path, flag, folder)
-    config = EnvConfig.from_kwargs(density=args.density, **args.overrides)
+    # The policy's own needs (cav_driver; the junction of signal and overpass) go to the bridge
+    # and into the spec the CAV nodes check; a --set that contradicts them is refused.
+    config = configure_env(
+        EnvConfig.from_kwargs(density=args.density, **args.overrides),
+        policy_class(args.policy),
+        args.overrides,
+    )
+    args.overrides = {
+        k: v for k, v in {**args.overrides, **policy_class(args.policy).scenario_overrides}.items()
+        if k != "cav_driver"
+    }
     args.files = generate(config.scenario, step_length_s=config.step_length_s)
     spec = spec_for(config, args.files)
     if Path(args.policy).is_dir():

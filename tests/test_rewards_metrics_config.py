@@ -78,7 +78,7 @@ def test_unknown_config_name_raises_naming_it() -> None:
     ("name", "value"),
     [
         ("density", -1.0),
-        ("junction_type", "traffic_light"),
+        ("junction_type", "roundabout"),
         ("episode_steps", 0),
         ("step_length_s", math.nan),
         ("n_agents", 4),

@@ -2,7 +2,10 @@
 
 Besides the rule's cases, a closed-loop check: vehicles on all 8 approaches, driven by random
 masked actions through the paper's kinematics, never occupy the junction together on conflicting
-movements, and every one of them eventually crosses (no deadlock).
+movements, and every one of them eventually crosses (no deadlock). The property checks run with
+both the conservative table and the geometric one the environment reads from the generated
+network (:data:`GEOMETRIC_CONFLICTS`, written out here so these tests need no SUMO;
+``tests/test_conflicts.py`` checks that the network gives exactly this table).
 """
 
 from __future__ import annotations
@@ -10,17 +13,41 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cav_core.kinematics import apply_action
-from cav_core.layout import SLOTS
+from cav_core.layout import ARMS, SLOTS
 from cav_core.masks import MAX_BRAKE_MPS2, action_masks, stopping_slack_m
 from cav_core.shield import CONFLICTS, movements_conflict, stop_line_obstacles
 from msgs_schema.actions import ACCELERATIONS_MPS2, N_ACTIONS
 
 DT, VMAX, MIN_GAP, MARGIN = 0.1, 15.0, 5.0, 1.0
 STRONGEST = ACCELERATIONS_MPS2.index(-MAX_BRAKE_MPS2)
+
+
+def _geometrically_compatible(a: int, b: int) -> bool:
+    """Compatible in the generated junction: what the conservative rule allows, plus opposite
+    left turns (they pass in front of each other) and a through with the left turn that exits
+    beside it onto the other lane of the same exit edge."""
+    sa, sb = SLOTS[a], SLOTS[b]
+    if not movements_conflict(a, b):
+        return True
+    opposite = (ARMS.index(sa.arm) - ARMS.index(sb.arm)) % 4 == 2
+    if opposite and sa.movement == sb.movement == "left":
+        return True
+    return sa.movement != sb.movement and sa.out_edge == sb.out_edge
+
+
+GEOMETRIC_CONFLICTS: tuple[frozenset[int], ...] = tuple(
+    frozenset(b for b in range(8) if b != a and not _geometrically_compatible(a, b))
+    for a in range(8)
+)
+"""The table :func:`sim_bridge.conflicts.junction_conflicts` reads from the default network."""
+TABLES = pytest.mark.parametrize(
+    "table", [CONFLICTS, GEOMETRIC_CONFLICTS], ids=["conservative", "geometric"]
+)
 
 
 def test_conflicts_are_symmetric_and_follow_the_layout() -> None:
@@ -33,8 +60,41 @@ def test_conflicts_are_symmetric_and_follow_the_layout() -> None:
     assert not movements_conflict(0, 4) and not movements_conflict(2, 6)  # opposite throughs
     assert movements_conflict(0, 2)  # north through crosses west through
     assert movements_conflict(1, 4)  # north left crosses south through
-    assert movements_conflict(0, 7)  # north through merges with east left into s_out
+    # North through and east left exit side by side onto s_out: conservatively held apart.
+    assert movements_conflict(0, 7)
     assert SLOTS[7].out_edge == SLOTS[0].out_edge == "s_out"
+
+
+def test_the_geometric_table_frees_six_pairs() -> None:
+    for a in range(8):
+        assert a not in GEOMETRIC_CONFLICTS[a] and GEOMETRIC_CONFLICTS[a] <= CONFLICTS[a]
+        for b in GEOMETRIC_CONFLICTS[a]:
+            assert a in GEOMETRIC_CONFLICTS[b]
+    freed = {
+        (a, b) for a in range(8) for b in CONFLICTS[a] - GEOMETRIC_CONFLICTS[a] if a < b
+    }
+    assert freed == {(0, 7), (1, 2), (3, 4), (5, 6), (1, 5), (3, 7)}
+
+
+def test_a_custom_table_grants_what_the_conservative_one_holds_apart() -> None:
+    """North left (slot 1) and south left (5) pass in front of each other: with a table that says
+    so both are granted at once; the conservative table holds the less urgent one."""
+    occupied = [False, True, False, False, False, True, False, False]
+    stop = [math.inf, 10.0, math.inf, math.inf, math.inf, 12.0, math.inf, math.inf]
+    speeds = [0.0, 8.0, 0.0, 0.0, 0.0, 8.0, 0.0, 0.0]
+    conservative = stop_line_obstacles(occupied, stop, speeds)
+    assert conservative[1] == math.inf and conservative[5] == 12.0
+    freed = stop_line_obstacles(occupied, stop, speeds, conflicts=GEOMETRIC_CONFLICTS)
+    assert freed[1] == freed[5] == math.inf
+    # A vehicle already inside the junction counts the same way (rule 2).
+    stop[1] = -2.0
+    assert stop_line_obstacles(occupied, stop, speeds)[5] == 12.0
+    assert stop_line_obstacles(occupied, stop, speeds, conflicts=GEOMETRIC_CONFLICTS)[5] == math.inf
+
+
+def test_the_table_must_cover_every_slot() -> None:
+    with pytest.raises(ValueError, match="one entry per slot"):
+        stop_line_obstacles([True] * 8, [1.0] * 8, [0.0] * 8, conflicts=CONFLICTS[:4])
 
 
 def test_the_more_urgent_of_two_conflicting_vehicles_is_granted() -> None:
@@ -70,18 +130,19 @@ def test_an_occupied_junction_holds_every_conflicting_approach() -> None:
     assert obstacles[2] == math.inf and obstacles[4] == 2.0
 
 
+@TABLES
 @given(
     st.lists(st.booleans(), min_size=8, max_size=8),
     st.lists(st.floats(-20.0, 100.0), min_size=8, max_size=8),
     st.lists(st.floats(0.0, 15.0), min_size=8, max_size=8),
     st.lists(st.integers(0, 7), max_size=3),
 )
-def test_granted_vehicles_never_conflict(occupied, stop, speeds, clearing) -> None:
-    obstacles = stop_line_obstacles(occupied, stop, speeds, clearing)
+def test_granted_vehicles_never_conflict(table, occupied, stop, speeds, clearing) -> None:
+    obstacles = stop_line_obstacles(occupied, stop, speeds, clearing, conflicts=table)
     occupying = set(clearing) | {s for s in range(8) if occupied[s] and stop[s] < 0}
     granted = {s for s in range(8) if occupied[s] and stop[s] >= 0 and obstacles[s] == math.inf}
     for s in granted:
-        assert CONFLICTS[s].isdisjoint(granted | occupying)
+        assert table[s].isdisjoint(granted | occupying)
     held = {s for s in range(8) if occupied[s] and stop[s] >= 0} - granted
     for s in held:
         assert obstacles[s] == stop[s]
@@ -89,7 +150,7 @@ def test_granted_vehicles_never_conflict(occupied, stop, speeds, clearing) -> No
     approaching = sorted(
         (stopping_slack_m(stop[s], speeds[s]), s) for s in range(8) if occupied[s] and stop[s] >= 0
     )
-    if approaching and CONFLICTS[approaching[0][1]].isdisjoint(occupying):
+    if approaching and table[approaching[0][1]].isdisjoint(occupying):
         assert approaching[0][1] in granted
 
 
@@ -131,9 +192,12 @@ JUNCTION_PATH_M = {"through": 20.8, "left": 16.0}
 matter to the argument, only that a vehicle occupies the junction until its rear is out)."""
 
 
+@TABLES
 @settings(max_examples=25, deadline=None)
 @given(st.integers(0, 2**31 - 1))
-def test_closed_loop_random_driving_is_conflict_free_and_deadlock_free(seed: int) -> None:
+def test_closed_loop_random_driving_is_conflict_free_and_deadlock_free(
+    table: tuple[frozenset[int], ...], seed: int
+) -> None:
     rng = np.random.default_rng(seed)
     stop = list(rng.uniform(0.0, 100.0, 8))  # at rest at random positions, as at time 0
     speeds = [0.0] * 8
@@ -143,9 +207,9 @@ def test_closed_loop_random_driving_is_conflict_free_and_deadlock_free(seed: int
     for _ in range(3000):
         occupying = [present[s] and stop[s] < 0 for s in range(8)]
         for a in range(8):
-            for b in CONFLICTS[a]:
+            for b in table[a]:
                 assert not (occupying[a] and occupying[b]), "conflicting vehicles met"
-        obstacles = stop_line_obstacles(present, stop, speeds)
+        obstacles = stop_line_obstacles(present, stop, speeds, conflicts=table)
         masks = action_masks(present, speeds, obstacles, DT, VMAX, MIN_GAP, MARGIN)
         for s in range(8):
             if not present[s]:

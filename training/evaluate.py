@@ -1,7 +1,20 @@
 """``cav-eval``: run a policy for N seeded episodes, print the metrics table, write JSON and PNG.
 
 Episode ``k`` uses seed ``S + k``, so two policies evaluated with the same ``--seed`` see the same
-traffic (the same SUMO random streams) and their figures compare episode by episode.
+traffic (the same SUMO random streams) and their figures compare episode by episode. The JSON
+holds every episode's record, the ``mean`` of each metric and ``ci95`` beside it (the half-width of
+its 95 % confidence interval over the episodes).
+
+Evaluation protocols (:data:`PROTOCOLS`):
+
+- episodic, cold start (the default): the paper's 200 steps from time 0, one vehicle at rest per
+  lane (``--set warmup_steps=0``);
+- episodic, warm start: the same 200 steps after 30 s of SUMO-driven traffic
+  (``--set warmup_steps=300``); the protocol the comparison tables report;
+- continuous: ``--duration SECONDS`` of traffic after a warm-up (60 s unless ``--set
+  warmup_steps=K`` says otherwise), with the demand running to the end; the record's
+  ``served_share`` (throughput against demand), ``mean_delay_s`` and ``queue_end_veh`` /
+  ``backlog_end_veh`` (the queue left at the end) tell whether the junction keeps up.
 ``--ray [ADDRESS]`` fans the episodes out over ``--workers`` Ray tasks (a local Ray instance, or
 an existing cluster) with the same records as one serial run.
 """
@@ -9,20 +22,25 @@ an existing cluster) with the same records as one serial run.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from cav_core.spec import CavSpec
-from cav_nodes.policies import POLICIES, NetworkTeam, TeamPolicy
-from sim_bridge.config import EnvConfig, parse_overrides
+from cav_nodes.policies import POLICIES, NetworkTeam, TeamPolicy, policy_class
+from sim_bridge.config import EnvConfig, configure_env, parse_overrides
 from sim_bridge.env import IntersectionEnv, spec_for
 from sim_bridge.metrics import METRIC_KEYS
-from sim_bridge.report import format_table, mean_record, plot_series
+from sim_bridge.report import ci95_record, format_table, mean_record, plot_series
 from sim_bridge.scenario import generate
+
+REPORTED_KEYS: tuple[str, ...] = (
+    *METRIC_KEYS, "avg_cav_speed_mps", "episode_reward", "crossed_vehicles", "served_share",
+    "queue_end_veh", "backlog_end_veh", "interventions_per_vehicle", "intervention_share",
+)
+"""Keys of the JSON's ``mean`` and ``ci95`` (those present in every record)."""
 
 
 def run_episodes(
@@ -36,11 +54,17 @@ def run_episodes(
     """Run ``episodes`` episodes of ``policy`` and return one record per episode.
 
     Each record holds ``seed``, the metrics of :mod:`sim_bridge.metrics` and the per-step
-    ``speed_series`` and ``fuel_series`` (``None`` where the road was empty).
+    ``speed_series`` and ``fuel_series`` (``None`` where the road was empty). With the shield on
+    and a policy that has preferences (a network, a rule; not ``random``), also the shield's
+    interventions: ``interventions_per_vehicle`` (decisions where the action the policy would
+    have taken under the paper's mask alone, :meth:`IntersectionEnv.paper_masks`, was not the
+    one it took under the shield's, per vehicle it drove) and ``intervention_share`` (the same
+    per decision).
     """
     if episodes < 1:
         raise ValueError(f"episodes={episodes} must be >= 1")
     env = IntersectionEnv(config, sumo_output_dir=sumo_output_dir)
+    count_interventions = config.safety_shield and config.cav_driver == "policy"
     records = []
     try:
         for k in range(episodes):
@@ -48,11 +72,23 @@ def run_episodes(
             env.reset(seed=episode_seed)
             policy.reset(episode_seed)
             done = False
+            overridden = decided = 0
+            driven: set[str] = set()
             while not done:
                 actions = policy.act(env.get_obs(), env.get_avail_actions(), env.holders)
+                if count_interventions:
+                    preferred = policy.preferred(env.paper_masks())
+                    for slot in env.policy_slots():
+                        if preferred[slot] is not None:
+                            decided += 1
+                            overridden += preferred[slot] != actions[slot]
+                            driven.add(cast(str, env.holders[slot]))
                 _, terminated, info = env.step(actions)
                 done = terminated or info["truncated"]
             record: dict[str, Any] = {"seed": episode_seed, **info["episode"]}
+            if count_interventions and decided:
+                record["interventions_per_vehicle"] = overridden / len(driven)
+                record["intervention_share"] = overridden / decided
             record["speed_series"] = _nan_to_none(env.metrics.speed_series)
             record["fuel_series"] = _nan_to_none(env.metrics.fuel_series)
             records.append(record)
@@ -119,13 +155,45 @@ def build_report(
     policy_name: str, config: EnvConfig, records: list[dict[str, Any]]
 ) -> dict[str, Any]:
     """The JSON document: config, per-episode records and the mean of the metrics."""
-    numeric = [*METRIC_KEYS, "avg_cav_speed_mps", "episode_reward", "crossed_vehicles"]
+    numeric = [key for key in REPORTED_KEYS if all(key in r for r in records)]
     return {
         "policy": policy_name,
         "config": config.as_dict(),
         "episodes": records,
         "mean": mean_record(records, numeric),
+        "ci95": ci95_record(records, numeric),
     }
+
+
+PROTOCOLS: dict[str, dict[str, int]] = {
+    "cold": {"warmup_steps": 0},
+    "warm": {"warmup_steps": 300},
+}
+"""Episodic protocols: the overrides each one sets (the paper's 200 steps after them)."""
+CONTINUOUS_WARMUP_STEPS = 600
+"""Warm-up of the continuous protocol unless ``--set warmup_steps`` says otherwise (60 s)."""
+
+
+def protocol_overrides(
+    overrides: dict[str, Any], duration_s: float | None, step_length_s: float = 0.1
+) -> dict[str, Any]:
+    """The config overrides of a run: ``overrides`` as given, plus for the continuous protocol
+    (``duration_s`` set) its step count, its warm-up (unless given) and a demand that lasts to
+    the end (unless given)."""
+    if duration_s is None:
+        return dict(overrides)
+    if not (math.isfinite(duration_s) and duration_s > 0):
+        raise ValueError(f"--duration {duration_s} must be a number of seconds > 0")
+    if "episode_steps" in overrides:
+        raise ValueError("--duration sets episode_steps: give one or the other")
+    out = dict(overrides)
+    out["episode_steps"] = max(1, round(duration_s / out.get("step_length_s", step_length_s)))
+    out.setdefault("warmup_steps", CONTINUOUS_WARMUP_STEPS)
+    dt = out.get("step_length_s", step_length_s)
+    out.setdefault(
+        "demand_duration_s", max(3600.0, (out["warmup_steps"] + out["episode_steps"] + 1) * dt)
+    )
+    return out
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -138,6 +206,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--density", type=float, default=150.0, help="veh/h/lane (default 150)")
     parser.add_argument("--episodes", type=int, default=5)
     parser.add_argument("--seed", type=int, default=0, help="seed of the first episode")
+    parser.add_argument("--duration", type=float, default=None, metavar="SECONDS",
+                        help="continuous protocol: SECONDS of traffic per episode after a "
+                             f"{CONTINUOUS_WARMUP_STEPS // 10} s warm-up (see the module doc)")
     parser.add_argument("--sumo-output", type=Path, help="folder for SUMO's XML outputs")
     parser.add_argument("--json", type=Path, help="write the per-episode records and mean here")
     parser.add_argument("--plot", type=Path, help="write a PNG of speed and fuel over time here")
@@ -170,13 +241,17 @@ def main(argv: list[str] | None = None) -> int:
         for flag, path in (("--json", args.json), ("--plot", args.plot)):
             if path is not None:
                 check_writable(path, flag)
-        overrides = parse_overrides(args.set)
-        config = EnvConfig.from_kwargs(density=args.density, **overrides)
+        requested = parse_overrides(args.set)
+        overrides = protocol_overrides(requested, args.duration)
+        config = EnvConfig.from_kwargs(
+            density=args.density, cav_driver=policy_class(args.policy).cav_driver,
+            **{k: v for k, v in overrides.items() if k != "cav_driver"},
+        )
+        config = configure_env(config, policy_class(args.policy), requested)
         spec = spec_for(config, generate(config.scenario, step_length_s=config.step_length_s))
         policy = TeamPolicy.build(
             args.policy, epsilon=args.epsilon, network_seed=args.network_seed, spec=spec
         )
-        config = dataclasses.replace(config, cav_driver=policy.cav_driver)
     except ValueError as exc:  # CheckpointError and SpecError included: the file and the field
         print(f"cav-eval: {exc}", file=sys.stderr)
         return 2

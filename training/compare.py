@@ -1,0 +1,256 @@
+"""``cav-compare``: every policy beside the references, on the same seeds, in one table.
+
+For each density and protocol (:data:`training.evaluate.PROTOCOLS`: ``cold``, ``warm``, or
+``continuous:SECONDS``) every policy runs the same episodes (seeds ``S .. S+N-1``). The table gives
+each metric's mean and 95 % confidence interval over the episodes, the paired difference of
+average speed against the best rule (``sumo``, ``signal``, ``accelerate``: episode by episode, so
+the traffic's own variance cancels) and the share of the ``sumo``-to-``overpass`` gap each policy
+closes (0: no better than the priority junction; 1: as fast as crossing traffic that never
+interacts). Writes ``results.json`` (per cell: config, mean, ci95, per-episode records without the
+time series), ``table.md`` and ``speed.png`` (average speed with its interval, per cell).
+
+Cells run in ``--workers`` spawned processes (libsumo holds one simulation per process); every
+episode depends on its seed only, so the records are those of serial runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing as mp
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+from typing import Any
+
+from sim_bridge.config import EnvConfig, configure_env, parse_overrides
+from sim_bridge.stats import gap_share, mean_ci95, paired_difference
+
+RULES = ("sumo", "signal", "accelerate")
+"""The rule-based references a learned policy must beat."""
+FLOOR, CEILING = "sumo", "overpass"
+"""The gap a policy closes runs from the priority junction to the overpass."""
+TABLE_KEYS = (
+    ("avg_speed_mps", "speed m/s"),
+    ("mean_delay_s", "delay s"),
+    ("avg_fuel_ml_s", "fuel ml/s"),
+    ("collisions", "collisions"),
+    ("served_share", "served"),
+    ("interventions_per_vehicle", "interventions/veh"),
+)
+
+
+def protocol_settings(protocol: str) -> tuple[dict[str, Any], float | None]:
+    """``(overrides, duration_s)`` of a protocol: ``cold``, ``warm``, ``continuous:SECONDS``."""
+    from training.evaluate import PROTOCOLS
+
+    if protocol in PROTOCOLS:
+        return dict(PROTOCOLS[protocol]), None
+    name, _, seconds = protocol.partition(":")
+    if name == "continuous":
+        try:
+            duration = float(seconds)
+        except ValueError:
+            duration = math.nan
+        if math.isfinite(duration) and duration > 0:
+            return {}, duration
+    raise ValueError(
+        f"unknown protocol {protocol!r}: expected one of {sorted(PROTOCOLS)} or continuous:SECONDS"
+    )
+
+
+def run_cell(
+    policy: str, density: float, protocol: str, overrides: dict[str, Any], first_seed: int,
+    count: int,
+) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """Run ``count`` episodes of one policy in one density and protocol (in this process);
+    return the config used and the records without their time series."""
+    import torch
+
+    from cav_nodes.policies import TeamPolicy, policy_class
+    from sim_bridge.env import spec_for
+    from sim_bridge.scenario import generate
+    from training.evaluate import protocol_overrides, run_episodes
+
+    torch.set_num_threads(1)
+    protocol_set, duration = protocol_settings(protocol)
+    merged = protocol_overrides({**protocol_set, **overrides}, duration)
+    kind = policy_class(policy)
+    config = EnvConfig.from_kwargs(density=density, cav_driver=kind.cav_driver,
+                                   **{k: v for k, v in merged.items() if k != "cav_driver"})
+    config = configure_env(config, kind, overrides)
+    team = TeamPolicy.build(policy, spec=spec_for(config, generate(config.scenario)))
+    records = run_episodes(team, count, first_seed, config)
+    for record in records:
+        record.pop("speed_series", None)
+        record.pop("fuel_series", None)
+    return config.as_dict(), records
+
+
+def summarise(records: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
+    """Mean and ci95 of every table key the records have."""
+    keys = [k for k, _ in TABLE_KEYS if records and all(k in r for r in records)]
+    keys += ["throughput_veh_h", "queue_end_veh", "backlog_end_veh", "demand_veh_h"]
+    mean, half = {}, {}
+    for key in keys:
+        if all(key in r for r in records):
+            mean[key], half[key] = mean_ci95([float(r[key]) for r in records])
+    return {"mean": mean, "ci95": half}
+
+
+def compare_cells(cells: dict[str, dict[str, Any]]) -> None:
+    """Add to every cell of one density and protocol its paired speed difference against the
+    best rule of that density and protocol, and its share of the sumo-to-overpass gap."""
+    def speeds(policy: str) -> list[float]:
+        return [r["avg_speed_mps"] for r in cells[policy]["episodes"]]
+
+    rules = [p for p in RULES if p in cells]
+    best = max(rules, key=lambda p: cells[p]["mean"]["avg_speed_mps"]) if rules else None
+    for policy, cell in cells.items():
+        if best is not None and policy != best:
+            diff, half = paired_difference(speeds(policy), speeds(best))
+            base = cells[best]["mean"]["avg_speed_mps"]
+            cell["vs_best_rule"] = {"rule": best, "speed_diff_mps": diff, "ci95": half,
+                                    "speed_ratio": cell["mean"]["avg_speed_mps"] / base}
+        if FLOOR in cells and CEILING in cells:
+            cell["gap_share"] = gap_share(
+                cell["mean"]["avg_speed_mps"], cells[FLOOR]["mean"]["avg_speed_mps"],
+                cells[CEILING]["mean"]["avg_speed_mps"],
+            )
+
+
+def markdown_table(results: dict[str, Any]) -> str:
+    """One Markdown table per density and protocol: ``mean ± ci95`` per metric."""
+    lines = [f"Seeds {results['seeds'][0]}..{results['seeds'][1]} "
+             f"({results['episodes']} episodes per cell, the same for every policy); "
+             "mean ± 95 % confidence interval.", ""]
+    for group in results["groups"]:
+        lines.append(f"### {group['density']:g} veh/h/lane, {group['protocol']}")
+        lines.append("")
+        header = ["policy", *[h for _, h in TABLE_KEYS], "vs best rule (m/s)", "gap closed"]
+        lines.append("| " + " | ".join(header) + " |")
+        lines.append("|" + " --- |" * len(header))
+        for policy, cell in group["cells"].items():
+            row = [policy]
+            for key, _ in TABLE_KEYS:
+                if key in cell["mean"]:
+                    row.append(f"{cell['mean'][key]:.2f} ± {cell['ci95'][key]:.2f}")
+                else:
+                    row.append("–")
+            versus = cell.get("vs_best_rule")
+            row.append(f"{versus['speed_diff_mps']:+.2f} ± {versus['ci95']:.2f} "
+                       f"({versus['rule']})" if versus else "best rule")
+            share = cell.get("gap_share")
+            row.append(f"{share:.0%}" if share is not None and math.isfinite(share) else "–")
+            lines.append("| " + " | ".join(row) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def plot_speeds(results: dict[str, Any], path: Path) -> Path:
+    """Bar chart of average speed (with its 95 % interval) per policy, one panel per cell."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = results["groups"]
+    fig, axes = plt.subplots(1, len(groups), figsize=(4.2 * len(groups), 4), squeeze=False)
+    for ax, group in zip(axes[0], groups, strict=True):
+        names = list(group["cells"])
+        means = [group["cells"][n]["mean"]["avg_speed_mps"] for n in names]
+        errors = [group["cells"][n]["ci95"]["avg_speed_mps"] for n in names]
+        ax.bar(names, means, yerr=errors, capsize=4,
+               color=["tab:red" if n not in (*RULES, CEILING) else "tab:gray" for n in names])
+        ax.set_title(f"{group['density']:g} veh/h/lane, {group['protocol']}")
+        ax.set_ylabel("average speed (m/s)")
+        ax.tick_params(axis="x", rotation=45)
+        ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="cav-compare", description=__doc__.splitlines()[0])
+    parser.add_argument("--policies", default="default,accelerate,signal,sumo,overpass",
+                        help="comma-separated policy names or checkpoint folders")
+    parser.add_argument("--densities", default="150,300", help="comma-separated veh/h/lane")
+    parser.add_argument("--protocols", default="warm",
+                        help="comma-separated: cold, warm, continuous:SECONDS (default warm)")
+    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument("--seed", type=int, default=5000, help="first seed (held-out: 5000)")
+    parser.add_argument("--workers", type=int, default=2, help="parallel processes")
+    parser.add_argument("--out", type=Path, default=Path("runs/compare"))
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                        help="environment config overrides for every cell (repeatable)")
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    try:
+        policies = [p for p in args.policies.split(",") if p]
+        densities = [float(d) for d in args.densities.split(",") if d]
+        protocols = [p for p in args.protocols.split(",") if p]
+        for protocol in protocols:
+            protocol_settings(protocol)
+        overrides = parse_overrides(args.set)
+        if args.episodes < 1 or args.workers < 1 or args.seed < 0 or not policies:
+            raise ValueError("--episodes and --workers must be >= 1, --seed >= 0, and at least "
+                             "one policy given")
+    except ValueError as exc:
+        print(f"cav-compare: {exc}", file=sys.stderr)
+        return 2
+    from training.collect import seed_blocks
+
+    blocks = seed_blocks(args.seed, args.episodes, args.workers)
+    tasks = [(p, d, pr, first, count) for d in densities for pr in protocols for p in policies
+             for first, count in blocks]
+    parts: dict[tuple[str, float, str], list[tuple[int, list[dict[str, Any]]]]] = {}
+    configs: dict[tuple[str, float, str], dict[str, Any]] = {}
+    started = time.monotonic()
+    with ProcessPoolExecutor(args.workers, mp_context=mp.get_context("spawn")) as pool:
+        futures = {pool.submit(run_cell, p, d, pr, overrides, first, count): (p, d, pr, first)
+                   for p, d, pr, first, count in tasks}
+        for done, future in enumerate(as_completed(futures), 1):
+            p, d, pr, first = futures[future]
+            try:
+                config, records = future.result()
+            except ValueError as exc:
+                print(f"cav-compare: {p} at {d:g} ({pr}): {exc}", file=sys.stderr)
+                return 2
+            configs[(p, d, pr)] = config
+            parts.setdefault((p, d, pr), []).append((first, records))
+            print(f"[{done}/{len(tasks)}] {p} {d:g} {pr} seeds {first}..: "
+                  f"{time.monotonic() - started:.0f} s", file=sys.stderr, flush=True)
+    groups = []
+    for d in densities:
+        for pr in protocols:
+            cells: dict[str, dict[str, Any]] = {}
+            for p in policies:
+                records = [r for _, part in sorted(parts[(p, d, pr)], key=lambda x: x[0])
+                           for r in part]
+                cells[p] = {"config": configs[(p, d, pr)], **summarise(records),
+                            "episodes": records}
+            compare_cells(cells)
+            groups.append({"density": d, "protocol": pr, "cells": cells})
+    results = {"seeds": [args.seed, args.seed + args.episodes - 1], "episodes": args.episodes,
+               "overrides": overrides, "groups": groups}
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "results.json").write_text(json.dumps(results, indent=1, allow_nan=True))
+    table = markdown_table(results)
+    (args.out / "table.md").write_text(table + "\n")
+    plot_speeds(results, args.out / "speed.png")
+    print(table)
+    print(f"wrote {args.out}/results.json, table.md, speed.png", file=sys.stderr)
+    return 0
+
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
