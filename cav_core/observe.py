@@ -21,15 +21,23 @@ from __future__ import annotations
 
 import math
 import struct
+from collections.abc import Sequence
 from typing import Protocol
 
 from cav_core.layout import ARM_DIRECTIONS, SLOTS
 from cav_core.masks import NOOP_ONLY_MASK, MaskTable, mask_row
 from cav_core.spec import CavSpec
-from msgs_schema.observation import OBS_DIM, ObservationNormalisation
+from msgs_schema.observation import (
+    OBS_DIM,
+    V2X_OBS_FIELDS,
+    V2X_PEER_FIELDS,
+    ObservationNormalisation,
+)
 from msgs_schema.topics import sensed_gap
 
 EMPTY_OBSERVATION: tuple[float, ...] = (0.0,) * OBS_DIM
+V2X_EXTRA_DIM = len(V2X_OBS_FIELDS) - OBS_DIM
+"""Entries the ``v2x`` layout adds after the paper's (peers, then the road side's own)."""
 
 
 def heading_from_sumo_angle(angle_deg: float) -> float:
@@ -215,3 +223,61 @@ class SlotObserver:
         result = obs, self.masks.row(speed_mps, gap)
         self._last[slot] = (key, result)
         return result
+
+
+# ---------------------------------------------------------------------------------------- V2X
+class JunctionView(Protocol):
+    """What the road side's junction state says, slot by slot (:class:`cav_core.shield.
+    JunctionState`, or its message ``/intersection/junction`` as a CAV node reads it)."""
+
+    @property
+    def granted(self) -> Sequence[bool]: ...
+    @property
+    def inside(self) -> Sequence[bool]: ...
+    @property
+    def rank(self) -> Sequence[int]: ...
+    @property
+    def clearing_conflicts(self) -> Sequence[int]: ...
+
+
+def v2x_entries(
+    spec: CavSpec,
+    slot: int,
+    peers: Sequence[tuple[float, float, float] | None],
+    junction: JunctionView,
+) -> tuple[float, ...]:
+    """The entries the ``v2x`` layout appends to an occupied slot's paper observation
+    (:data:`msgs_schema.observation.V2X_OBS_FIELDS`).
+
+    Args:
+        spec: the scenario as the CAV knows it.
+        slot: the agent's slot ``i``; peer ``k`` (1..7) is slot ``(i + k) mod n``.
+        peers: length ``n``, each slot's ``(x, y, speed)`` from its odometry (``None``: empty);
+            the agent's own entry is not read.
+        junction: the road side's junction state of the same step.
+    """
+    n = spec.n_slots
+    scale_m = spec.normalisation.position_scale_m
+    scale_mps = spec.normalisation.speed_scale_mps
+    out: list[float] = []
+    for k in range(1, n):
+        other = (slot + k) % n
+        peer = peers[other]
+        if peer is None:
+            out.extend((0.0,) * len(V2X_PEER_FIELDS))
+            continue
+        to_line = stop_line_distance_m(other, peer[0], peer[1], spec.junction_entry_m) / scale_m
+        out.extend((
+            1.0,
+            max(-1.0, min(1.0, to_line)),
+            peer[2] / scale_mps,
+            1.0 if junction.granted[other] else 0.0,
+            1.0 if junction.inside[other] else 0.0,
+        ))
+    rank = junction.rank[slot]
+    out.extend((
+        1.0 if junction.granted[slot] else 0.0,
+        rank / n if rank >= 0 else 1.0,
+        junction.clearing_conflicts[slot] / n,
+    ))
+    return tuple(out)

@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Collection, Sequence
+from dataclasses import dataclass
 
 from cav_core.layout import ARMS, SLOTS
 from cav_core.masks import MAX_BRAKE_MPS2, stopping_slack_m
@@ -66,6 +67,72 @@ CONFLICTS: tuple[frozenset[int], ...] = tuple(
 """``CONFLICTS[i]``: the slots whose movements conflict with slot ``i``'s under the layout-only
 rule of :func:`movements_conflict`: the conservative reference table, and the default of
 :func:`stop_line_obstacles`."""
+
+
+@dataclass(frozen=True)
+class JunctionState:
+    """What the road side decided this step, slot by slot (each field has one entry per slot):
+    the shield's obstacles, and what the V2I topic tells the CAVs (:mod:`msgs_schema.topics`,
+    ``/intersection/junction``)."""
+
+    obstacles: list[float]
+    """Distance to the obstacle the mask must stop the vehicle short of (``inf``: none)."""
+    granted: list[bool]
+    """An approaching vehicle the road side lets enter now."""
+    inside: list[bool]
+    """A vehicle that holds the junction: past its stop line, or left to SUMO
+    (:mod:`cav_core.takeover`)."""
+    rank: list[int]
+    """Place in the order of urgency among the approaching vehicles (0 first); -1 for the others."""
+    clearing_conflicts: list[int]
+    """Released vehicles of movements that conflict with the slot's, still inside the junction."""
+
+
+def junction_state(
+    occupied: Sequence[bool],
+    stop_line_m: Sequence[float],
+    speeds_mps: Sequence[float],
+    clearing_slots: Collection[int] = (),
+    brake_mps2: float = MAX_BRAKE_MPS2,
+    *,
+    conflicts: Sequence[Collection[int]] = CONFLICTS,
+    sumo_driven: Collection[int] = (),
+) -> JunctionState:
+    """The rule of the module, with every decision it makes (see :func:`stop_line_obstacles`
+    for the arguments). ``sumo_driven``: occupied slots whose vehicle SUMO still drives because
+    it could not be taken over safely; each holds the junction like a vehicle inside it."""
+    n = len(occupied)
+    if not len(stop_line_m) == len(speeds_mps) == len(conflicts) == n:
+        raise ValueError(
+            "occupied, stop_line_m, speeds_mps and conflicts must have one entry per slot"
+        )
+    deferred = set(sumo_driven)
+    occupying = set(clearing_slots) | deferred
+    inside = [False] * n
+    approaching = []
+    for slot in range(n):
+        if not occupied[slot]:
+            continue
+        if stop_line_m[slot] < 0.0 or slot in deferred:
+            occupying.add(slot)
+            inside[slot] = True
+        else:
+            slack = stopping_slack_m(stop_line_m[slot], speeds_mps[slot], brake_mps2)
+            approaching.append((slack, slot))
+    obstacles = [math.inf] * n
+    granted_flags = [False] * n
+    rank = [-1] * n
+    granted = set(occupying)
+    for place, (_, slot) in enumerate(sorted(approaching)):
+        rank[slot] = place
+        if granted.isdisjoint(conflicts[slot]):
+            granted.add(slot)
+            granted_flags[slot] = True
+        else:
+            obstacles[slot] = stop_line_m[slot]
+    clearing = list(clearing_slots)
+    clearing_conflicts = [sum(1 for c in clearing if c in conflicts[slot]) for slot in range(n)]
+    return JunctionState(obstacles, granted_flags, inside, rank, clearing_conflicts)
 
 
 def stop_line_obstacles(
@@ -93,26 +160,6 @@ def stop_line_obstacles(
     Returns:
         length ``n``: distance to the obstacle the mask must stop the vehicle short of.
     """
-    n = len(occupied)
-    if not len(stop_line_m) == len(speeds_mps) == len(conflicts) == n:
-        raise ValueError(
-            "occupied, stop_line_m, speeds_mps and conflicts must have one entry per slot"
-        )
-    occupying = set(clearing_slots)
-    approaching = []
-    for slot in range(n):
-        if not occupied[slot]:
-            continue
-        if stop_line_m[slot] < 0.0:
-            occupying.add(slot)
-        else:
-            slack = stopping_slack_m(stop_line_m[slot], speeds_mps[slot], brake_mps2)
-            approaching.append((slack, slot))
-    obstacles = [math.inf] * n
-    granted = set(occupying)
-    for _, slot in sorted(approaching):
-        if granted.isdisjoint(conflicts[slot]):
-            granted.add(slot)
-        else:
-            obstacles[slot] = stop_line_m[slot]
-    return obstacles
+    return junction_state(
+        occupied, stop_line_m, speeds_mps, clearing_slots, brake_mps2, conflicts=conflicts
+    ).obstacles

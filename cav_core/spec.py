@@ -23,7 +23,13 @@ from dataclasses import dataclass
 from typing import Any
 
 from msgs_schema.actions import ACCELERATIONS_MPS2
-from msgs_schema.observation import OBS_FIELDS, OBS_VERSION, ObservationNormalisation
+from msgs_schema.observation import (
+    OBS_FIELDS,
+    OBS_LAYOUTS,
+    OBS_VERSION,
+    ObservationNormalisation,
+    obs_mode_of,
+)
 from msgs_schema.topics import N_SLOTS
 
 
@@ -86,6 +92,26 @@ class CavSpec:
             )
         if isinstance(self.n_slots, bool) or not isinstance(self.n_slots, int) or self.n_slots < 1:
             raise SpecError(f"spec field n_slots={self.n_slots!r} must be an int >= 1")
+        try:
+            obs_mode_of(self.obs_fields, self.obs_version)
+        except ValueError as exc:
+            raise SpecError(f"spec fields obs_fields/obs_version: {exc}") from None
+
+    @classmethod
+    def layout_fields(cls, obs_mode: str) -> dict[str, Any]:
+        """``obs_fields`` and ``obs_version`` of an observation mode (``paper`` or ``v2x``), as
+        keyword arguments of the constructor."""
+        if obs_mode not in OBS_LAYOUTS:
+            raise SpecError(f"unknown observation mode {obs_mode!r}: expected one of "
+                            f"{sorted(OBS_LAYOUTS)}")
+        fields, version = OBS_LAYOUTS[obs_mode]
+        return {"obs_fields": fields, "obs_version": version}
+
+    @property
+    def obs_mode(self) -> str:
+        """``paper`` (the 10 entries of the paper's observation) or ``v2x`` (plus what connected
+        vehicles and the road side would tell the CAV; :mod:`msgs_schema.observation`)."""
+        return obs_mode_of(self.obs_fields, self.obs_version)
 
     @property
     def shielded(self) -> bool:

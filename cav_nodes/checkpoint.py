@@ -27,7 +27,7 @@ from safetensors.torch import load_file, save_file
 from cav_core.spec import CavSpec, SpecError
 from cav_nodes.agent_net import AgentNetConfig, AgentNetwork
 from msgs_schema.actions import ACCELERATIONS_MPS2, N_ACTIONS
-from msgs_schema.observation import OBS_DIM, OBS_FIELDS, OBS_VERSION, ObservationNormalisation
+from msgs_schema.observation import OBS_DIM, OBS_FIELDS, OBS_LAYOUTS, ObservationNormalisation
 from msgs_schema.topics import N_SLOTS
 
 WEIGHTS = "model.safetensors"
@@ -106,7 +106,7 @@ def save_checkpoint(
         "format": FORMAT,
         "agent": agent.config.as_dict(),
         "accelerations_mps2": list(ACCELERATIONS_MPS2),
-        "obs_fields": list(OBS_FIELDS),
+        "obs_fields": list(spec.obs_fields if spec is not None else OBS_FIELDS),
         "obs_normalisation": normalisation.as_dict(),
     }
     if spec is not None:
@@ -159,9 +159,11 @@ def _agent_config(meta: dict[str, Any], meta_path: Path) -> tuple[AgentNetConfig
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise CheckpointError(f"{meta_path}: field agent.{name}={value!r} must be an int >= 1")
     problems = []
-    if config.obs_dim != OBS_DIM:
+    layout = meta.get("obs_fields")
+    entries = len(layout) if isinstance(layout, list) else OBS_DIM
+    if config.obs_dim != entries:
         problems.append(
-            f"agent.obs_dim={config.obs_dim}, the observation has OBS_DIM={OBS_DIM} entries"
+            f"agent.obs_dim={config.obs_dim}, the observation layout has {entries} entries"
         )
     if config.n_actions != N_ACTIONS:
         problems.append(
@@ -229,8 +231,10 @@ def load_checkpoint(
         problems.append(
             f"action table {meta.get('accelerations_mps2')} != {list(ACCELERATIONS_MPS2)}"
         )
-    if meta.get("obs_fields") != list(OBS_FIELDS):
-        problems.append(f"observation layout {meta.get('obs_fields')} != {list(OBS_FIELDS)}")
+    known = [list(fields) for fields, _ in OBS_LAYOUTS.values()]
+    if meta.get("obs_fields") not in known:
+        problems.append(f"observation layout {meta.get('obs_fields')} is none of this code's "
+                        f"({', '.join(OBS_LAYOUTS)})")
     config, dimension_problems = _agent_config(meta, meta_path)
     problems += dimension_problems
     if config.n_agents != n_agents:
@@ -238,14 +242,12 @@ def load_checkpoint(
 
     stored = checkpoint_spec(meta, str(meta_path))
     if stored is not None:
-        contract = {
-            "obs_fields": OBS_FIELDS,
-            "obs_version": OBS_VERSION,
-            "accelerations_mps2": ACCELERATIONS_MPS2,
-        }
-        for name, ours in contract.items():
-            if getattr(stored, name) != ours:
-                problems.append(f"spec.{name}={getattr(stored, name)!r}, this code has {ours!r}")
+        # The stored spec's layout is one this code knows (CavSpec checks it on reading).
+        if list(stored.obs_fields) != meta.get("obs_fields"):
+            problems.append("spec.obs_fields disagrees with the metadata's obs_fields")
+        if stored.accelerations_mps2 != ACCELERATIONS_MPS2:
+            problems.append(f"spec.accelerations_mps2={stored.accelerations_mps2!r}, this code "
+                            f"has {ACCELERATIONS_MPS2!r}")
         if meta.get("obs_normalisation") != stored.normalisation.as_dict():
             problems.append(
                 f"obs_normalisation {meta.get('obs_normalisation')} disagrees with the stored "
@@ -289,6 +291,12 @@ def load_checkpoint(
 
     if spec is not None and stored is not None:
         differing = [d.split(":")[0] for d in stored.differences(spec)]
+        if {"obs_fields", "obs_version"} & set(differing):
+            raise CheckpointError(
+                f"{folder} was trained with the observation obs={stored.obs_mode}, the scenario "
+                f"has obs={spec.obs_mode}: run it with --set obs={stored.obs_mode} "
+                f"({meta_path}: field spec.obs_fields)"
+            )
         if differing:
             raise CheckpointError(
                 f"{folder} was trained for {_fields(stored, differing)}, the scenario has "

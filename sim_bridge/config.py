@@ -15,6 +15,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+from msgs_schema.observation import OBS_LAYOUTS
 from msgs_schema.topics import N_SLOTS
 
 JUNCTION_TYPES = ("priority", "right_before_left", "allway_stop", "traffic_light", "overpass")
@@ -25,6 +26,7 @@ no signal; a CAV under speed mode 0 would run a red light or cross an overpass a
 """SUMO node type of a junction type where the names differ (the others are SUMO's own names)."""
 CAV_DRIVERS = ("policy", "sumo")
 CONFLICT_MODELS = ("geometry", "conservative")
+OBS_MODES = tuple(OBS_LAYOUTS)
 
 
 def _require(condition: bool, name: str, value: Any, rule: str) -> None:
@@ -168,6 +170,10 @@ class EnvConfig:
     """alpha_3, weight of the collision penalty."""
     terminate_on_collision: bool = False
     """End the episode (termination) at the first collision instead of going on."""
+    obs: str = "paper"
+    """Observation mode: ``paper``, the CAV's own 10 values; ``v2x``, plus the other slots' states
+    (V2V, from their odometry) and the road side's junction state (V2I), 48 values
+    (:mod:`msgs_schema.observation`)."""
     conflict_model: str = "geometry"
     """Which movements the shield keeps apart: ``geometry``, those whose paths through the
     junction meet in the generated network (SUMO's foe matrix checked against the lanes' shapes,
@@ -208,6 +214,7 @@ class EnvConfig:
             self.n_agents == N_SLOTS, "n_agents", self.n_agents,
             f"must be {N_SLOTS} (one per incoming lane)",
         )
+        _require(self.obs in OBS_MODES, "obs", self.obs, f"must be one of {OBS_MODES}")
         _require(
             self.conflict_model in CONFLICT_MODELS,
             "conflict_model",

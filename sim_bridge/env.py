@@ -26,13 +26,13 @@ from cav_core.fallback import fallback_action
 from cav_core.kinematics import next_speed
 from cav_core.layout import OUT_EDGES, SLOT_BY_LANE
 from cav_core.masks import NOOP_ONLY_MASK, mask_row
-from cav_core.observe import EMPTY_OBSERVATION, SlotObserver, sumo_angle_quaternion
+from cav_core.observe import SlotObserver, sumo_angle_quaternion, v2x_entries
 from cav_core.rewards import RewardWeights, team_reward
-from cav_core.shield import CONFLICTS, stop_line_obstacles
+from cav_core.shield import CONFLICTS, JunctionState, junction_state
 from cav_core.spec import CavSpec
 from cav_core.takeover import take_over
 from msgs_schema.actions import ACCELERATIONS_MPS2, N_ACTIONS, NOOP_ACTION
-from msgs_schema.observation import OBS_DIM, ObservationNormalisation
+from msgs_schema.observation import ObservationNormalisation
 from msgs_schema.records import LOOKAHEAD_M, OdomReading
 from msgs_schema.topics import sensed_gap
 from sim_bridge.config import EnvConfig
@@ -68,6 +68,7 @@ def spec_for(config: EnvConfig, files: ScenarioFiles) -> CavSpec:
         speed_scale_mps=config.scenario.speed_limit_mps,
         lookahead_m=LEADER_LOOKAHEAD_M,
         n_slots=config.n_agents,
+        **CavSpec.layout_fields(config.obs),
     )
 
 
@@ -127,11 +128,12 @@ class IntersectionEnv:
         """The fallback takes an action of the mask (shield on) instead of SUMO's driving."""
         self._shielded = self._policy_driven and self.config.safety_shield
         """The junction shield holds slot vehicles at their stop lines."""
+        self._v2x_policy = self._policy_driven and self.config.obs == "v2x"
         self._conflicts: tuple[frozenset[int], ...] = (
             junction_conflicts(
                 self.files.net, vehicle_length_m=self.config.scenario.vehicle_length_m
             )
-            if self._shielded and self.config.conflict_model == "geometry"
+            if (self._shielded or self._v2x_policy) and self.config.conflict_model == "geometry"
             else CONFLICTS
         )
         """The shield's conflict table (``conflict_model``): read from the junction's geometry in
@@ -162,7 +164,15 @@ class IntersectionEnv:
         self._ever_deferred: set[str] = set()
         """Vehicles of this episode that SUMO drove in their slot for a while (the record's
         ``deferred_vehicles``)."""
-        self._obs = np.zeros((self.n_agents, OBS_DIM), dtype=np.float32)
+        self._v2x = self.config.obs == "v2x"
+        """Observations carry the V2X entries (:data:`msgs_schema.observation.V2X_OBS_FIELDS`)."""
+        self.obs_dim = self.spec.obs_dim
+        """Entries of one agent's observation (10 paper, 48 v2x)."""
+        self._empty_observation = (0.0,) * self.obs_dim
+        self.junction: JunctionState | None = None
+        """The road side's decisions after the last step (``None`` when neither the shield nor
+        the V2X observation needs them): what ``/intersection/junction`` publishes."""
+        self._obs = np.zeros((self.n_agents, self.obs_dim), dtype=np.float32)
         self._avail = np.zeros((self.n_agents, N_ACTIONS), dtype=np.int8)
         self._mask_rows: list[list[int]] = [[0] * N_ACTIONS for _ in range(self.n_agents)]
         """The rows of ``_avail`` as plain lists (validation and the fallback read them)."""
@@ -312,21 +322,21 @@ class IntersectionEnv:
         return reward, terminated, info
 
     def get_obs(self) -> list[np.ndarray]:
-        """Per-agent observations, each shape ``(OBS_DIM,)`` float32 (layout: msgs_schema)."""
+        """Per-agent observations, each shape ``(obs_dim,)`` float32 (layout: msgs_schema)."""
         return [row.copy() for row in self._obs]
 
     def get_obs_agent(self, agent_id: int) -> np.ndarray:
         return self._obs[agent_id].copy()
 
     def get_obs_size(self) -> int:
-        return OBS_DIM
+        return self.obs_dim
 
     def get_state(self) -> np.ndarray:
-        """Global state for the mixer: all observations concatenated, ``(n_agents * OBS_DIM,)``."""
+        """Global state for the mixer: all observations concatenated, ``(n_agents * obs_dim,)``."""
         return self._obs.reshape(-1).copy()
 
     def get_state_size(self) -> int:
-        return self.n_agents * OBS_DIM
+        return self.n_agents * self.obs_dim
 
     def get_avail_actions(self) -> list[np.ndarray]:
         """Per-agent action masks, each shape ``(N_ACTIONS,)`` int8 (rule: cav_core.masks)."""
@@ -365,7 +375,7 @@ class IntersectionEnv:
         """Dimensions in pymarl's keys, plus the action table and observation normalisation."""
         return {
             "state_shape": self.get_state_size(),
-            "obs_shape": OBS_DIM,
+            "obs_shape": self.obs_dim,
             "n_actions": N_ACTIONS,
             "n_agents": self.n_agents,
             "episode_limit": self.episode_limit,
@@ -513,7 +523,8 @@ class IntersectionEnv:
         self._readings = None
         gaps = self.obstacle_gaps_m = list(self.front_gaps_m)
         deferred: list[int] = []
-        if self._shielded:
+        junction: JunctionState | None = None
+        if self._shielded or self._v2x:
             stop_lines = [
                 observer.stop_line_distance_m(slot, v[1], v[2]) if v is not None else math.inf
                 for slot, v in enumerate(sensed)
@@ -522,7 +533,7 @@ class IntersectionEnv:
             speeds = [v[5] if v is not None else 0.0 for v in sensed]
             clearing = self._clearing_slots()
             driven = self._driven
-            if any(v is not None and v[0] not in driven for v in sensed):
+            if self._shielded and any(v is not None and v[0] not in driven for v in sensed):
                 admitted = take_over(
                     occupied, [v is not None and v[0] in driven for v in sensed], stop_lines,
                     speeds, clearing, self._conflicts,
@@ -536,20 +547,27 @@ class IntersectionEnv:
                     else:
                         deferred.append(slot)
                         self._ever_deferred.add(v[0])
-            walls = stop_line_obstacles(
-                occupied, stop_lines, speeds, clearing + deferred, conflicts=self._conflicts
+            junction = junction_state(
+                occupied, stop_lines, speeds, clearing, conflicts=self._conflicts,
+                sumo_driven=deferred,
             )
-            pairs = zip(gaps, walls, strict=True)
-            gaps = self.obstacle_gaps_m = [min(leader, line) for leader, line in pairs]
+            if self._shielded:
+                pairs = zip(gaps, junction.obstacles, strict=True)
+                gaps = self.obstacle_gaps_m = [min(leader, line) for leader, line in pairs]
         self._deferred_slots = deferred
+        self.junction = junction
         obs_rows: list[tuple[float, ...]] = []
         mask_rows: list[list[int]] = []
+        empty = self._empty_observation
+        peers = [(v[1], v[2], v[5]) if v is not None else None for v in sensed]
         for slot, v in enumerate(sensed):
             if v is None:
-                obs_rows.append(EMPTY_OBSERVATION)
+                obs_rows.append(empty)
                 mask_rows.append(NOOP_ONLY_MASK)
                 continue
             obs, mask = observer.observe(slot, v[1], v[2], v[3], v[4], v[5], gaps[slot])
+            if junction is not None and self._v2x:
+                obs = obs + v2x_entries(self.spec, slot, peers, junction)
             obs_rows.append(obs)
             mask_rows.append(NOOP_ONLY_MASK if slot in deferred else mask)
         # Rows the observer handed back unchanged (the same objects) leave the arrays as they are.

@@ -111,7 +111,8 @@ def test_missing_files_are_named(tmp_path) -> None:
 def test_agent_dimensions_off_the_contract_are_refused_at_load(tmp_path) -> None:
     folder = _save(tmp_path / "ck", spec=SPEC)
     _edit_meta(folder, lambda meta: meta["agent"].update(obs_dim=11))
-    with pytest.raises(CheckpointError, match=r"agent\.obs_dim=11, the observation has OBS_DIM=10"):
+    with pytest.raises(CheckpointError,
+                       match=r"agent\.obs_dim=11, the observation layout has 10 entries"):
         load_checkpoint(folder)
     _edit_meta(folder, lambda meta: meta["agent"].update(obs_dim=10, n_actions=5))
     with pytest.raises(CheckpointError,

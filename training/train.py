@@ -214,7 +214,9 @@ class Run:
             "lr_decay_period", max(1, episodes_budget // LR_DECAYS_OVER_BUDGET)
         )
         self.learner_config = LearnerConfig.for_variant(config.variant, **learner_overrides)
-        self.learner = Learner(self.learner_config, AgentNetConfig(), seed=config.seed)
+        self.learner = Learner(
+            self.learner_config, AgentNetConfig(obs_dim=spec.obs_dim), seed=config.seed
+        )
         if resume is not None:
             self.learner.agent.load_state_dict(resume.agent.state_dict())
             if resume.mixer_state and self.learner.mixer is not None:
