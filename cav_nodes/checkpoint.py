@@ -172,6 +172,12 @@ def _agent_config(meta: dict[str, Any], meta_path: Path) -> tuple[AgentNetConfig
     return config, problems
 
 
+def read_checkpoint_spec(folder: Path) -> CavSpec | None:
+    """The spec a checkpoint folder was trained with, from its metadata alone (``None``: an older
+    checkpoint without one); :class:`CheckpointError` if the metadata cannot be read."""
+    return checkpoint_spec(_read_meta(Path(folder)), str(Path(folder) / META))
+
+
 def _read_meta(folder: Path) -> dict[str, Any]:
     meta_path = folder / META
     try:

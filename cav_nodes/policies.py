@@ -38,6 +38,7 @@ contradicts them), :func:`policy_class` finds the class of a policy name without
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar, Protocol
 
@@ -245,6 +246,32 @@ _NAMED_POLICIES: dict[str, type[KeepPolicy] | type[RandomPolicy]] = {
     "keep": KeepPolicy,
     "accelerate": AcceleratePolicy,
 }
+
+
+@dataclass(frozen=True)
+class PolicyNeeds:
+    """What a policy needs of the environment, known without building it: what
+    :func:`sim_bridge.config.configure_env` applies."""
+
+    name: str
+    cav_driver: str
+    scenario_overrides: dict[str, object]
+
+
+def policy_needs(name: str) -> PolicyNeeds:
+    """The driver and config values policy ``name`` runs with: a named policy's class values; a
+    checkpoint's observation mode (``obs``) from the spec it was trained with (``paper`` for one
+    without a spec), so ``--policy <checkpoint>`` needs no ``--set obs=...``. Reads metadata
+    only; ``ValueError`` (a ``CheckpointError``) for an unknown name or unreadable metadata."""
+    kind = policy_class(name)
+    folder = Path(resolve_policy(name))
+    overrides = dict(kind.scenario_overrides)
+    if folder.is_dir():
+        from cav_nodes.checkpoint import read_checkpoint_spec
+
+        spec = read_checkpoint_spec(folder)
+        overrides["obs"] = spec.obs_mode if spec is not None else "paper"
+    return PolicyNeeds(name, kind.cav_driver, overrides)
 
 
 def policy_class(

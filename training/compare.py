@@ -69,7 +69,7 @@ def run_cell(
     return the config used and the records without their time series."""
     import torch
 
-    from cav_nodes.policies import TeamPolicy, policy_class
+    from cav_nodes.policies import TeamPolicy, policy_needs
     from sim_bridge.env import spec_for
     from sim_bridge.scenario import generate
     from training.evaluate import protocol_overrides, run_episodes
@@ -77,7 +77,7 @@ def run_cell(
     torch.set_num_threads(1)
     protocol_set, duration = protocol_settings(protocol)
     merged = protocol_overrides({**protocol_set, **overrides}, duration)
-    kind = policy_class(policy)
+    kind = policy_needs(policy)
     config = EnvConfig.from_kwargs(density=density, cav_driver=kind.cav_driver,
                                    **{k: v for k, v in merged.items() if k != "cav_driver"})
     config = configure_env(config, kind, overrides)

@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any, cast
 
 from cav_core.spec import CavSpec
-from cav_nodes.policies import POLICIES, NetworkTeam, TeamPolicy, policy_class
+from cav_nodes.policies import POLICIES, NetworkTeam, TeamPolicy, policy_needs
 from sim_bridge.config import EnvConfig, configure_env, parse_overrides
 from sim_bridge.env import IntersectionEnv, spec_for
 from sim_bridge.metrics import METRIC_KEYS
@@ -244,10 +244,10 @@ def main(argv: list[str] | None = None) -> int:
         requested = parse_overrides(args.set)
         overrides = protocol_overrides(requested, args.duration)
         config = EnvConfig.from_kwargs(
-            density=args.density, cav_driver=policy_class(args.policy).cav_driver,
+            density=args.density, cav_driver=policy_needs(args.policy).cav_driver,
             **{k: v for k, v in overrides.items() if k != "cav_driver"},
         )
-        config = configure_env(config, policy_class(args.policy), requested)
+        config = configure_env(config, policy_needs(args.policy), requested)
         spec = spec_for(config, generate(config.scenario, step_length_s=config.step_length_s))
         policy = TeamPolicy.build(
             args.policy, epsilon=args.epsilon, network_seed=args.network_seed, spec=spec
