@@ -97,3 +97,16 @@ def test_compare_command_table(tmp_path: Path) -> None:
     assert "| overpass |" in table and "±" in table
     assert (out / "speed.png").stat().st_size > 1000
     assert compare.main(["--protocols", "lukewarm", "--out", str(out)]) == 2
+
+
+@pytest.mark.sumo
+def test_a_shielded_network_runs_without_the_shield_on_request(tmp_path: Path) -> None:
+    """``--set safety_shield=false`` shows what the network alone has learnt: the checkpoint
+    trained under the shield loads (its only difference is the mask's margin) and drives."""
+    out = tmp_path / "unshielded.json"
+    assert eval_main(["--policy", "default", "--episodes", "1", "--seed", "900", "--set",
+                      "safety_shield=false", "--set", "episode_steps=60",
+                      "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert report["config"]["safety_shield"] is False
+    assert "interventions_per_vehicle" not in report["episodes"][0]

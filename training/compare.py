@@ -72,7 +72,7 @@ def run_cell(
     from cav_nodes.policies import TeamPolicy, policy_needs
     from sim_bridge.env import spec_for
     from sim_bridge.scenario import generate
-    from training.evaluate import protocol_overrides, run_episodes
+    from training.evaluate import protocol_overrides, run_episodes, unshielded_load_spec
 
     torch.set_num_threads(1)
     protocol_set, duration = protocol_settings(protocol)
@@ -81,7 +81,8 @@ def run_cell(
     config = EnvConfig.from_kwargs(density=density, cav_driver=kind.cav_driver,
                                    **{k: v for k, v in merged.items() if k != "cav_driver"})
     config = configure_env(config, kind, overrides)
-    team = TeamPolicy.build(policy, spec=spec_for(config, generate(config.scenario)))
+    spec = spec_for(config, generate(config.scenario))
+    team = TeamPolicy.build(policy, spec=unshielded_load_spec(policy, spec))
     records = run_episodes(team, count, first_seed, config)
     for record in records:
         record.pop("speed_series", None)

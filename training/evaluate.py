@@ -22,6 +22,7 @@ an existing cluster) with the same records as one serial run.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -196,6 +197,24 @@ def protocol_overrides(
     return out
 
 
+def unshielded_load_spec(policy_name: str, spec: CavSpec) -> CavSpec:
+    """The spec to load a checkpoint with: ``spec``, except that a network trained under the
+    shield may be run without it (``--set safety_shield=false``: what the network alone has
+    learnt, the shield's own contribution taken away). Its only difference is then the mask's
+    stopping margin, which the network never reads; every other field must still match."""
+    from cav_nodes.checkpoint import read_checkpoint_spec
+    from cav_nodes.policies import resolve_policy
+
+    folder = Path(resolve_policy(policy_name))
+    if spec.shielded or not folder.is_dir():
+        return spec
+    trained = read_checkpoint_spec(folder)
+    if trained is None or not trained.shielded:
+        return spec
+    print(f"cav-eval: running {folder} (trained under the shield) without it", file=sys.stderr)
+    return dataclasses.replace(spec, stop_margin_m=trained.stop_margin_m)
+
+
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="cav-eval", description=__doc__.splitlines()[0])
     parser.add_argument(
@@ -250,7 +269,8 @@ def main(argv: list[str] | None = None) -> int:
         config = configure_env(config, policy_needs(args.policy), requested)
         spec = spec_for(config, generate(config.scenario, step_length_s=config.step_length_s))
         policy = TeamPolicy.build(
-            args.policy, epsilon=args.epsilon, network_seed=args.network_seed, spec=spec
+            args.policy, epsilon=args.epsilon, network_seed=args.network_seed,
+            spec=unshielded_load_spec(args.policy, spec),
         )
     except ValueError as exc:  # CheckpointError and SpecError included: the file and the field
         print(f"cav-eval: {exc}", file=sys.stderr)
