@@ -76,14 +76,20 @@ def test_interventions_are_counted_where_the_shield_changes_the_choice() -> None
 @pytest.mark.sumo
 def test_compare_command_table(tmp_path: Path) -> None:
     out = tmp_path / "cmp"
+    stored = tmp_path / "keep.json"  # a run made elsewhere, put beside the cells
+    assert eval_main(["--policy", "keep", "--episodes", "2", "--seed", "900", "--set",
+                      "warmup_steps=300", "--json", str(stored)]) == 0
     assert compare.main(["--policies", "accelerate,sumo,overpass", "--densities", "150",
                          "--protocols", "warm", "--episodes", "2", "--seed", "900",
-                         "--workers", "1", "--set", "episode_steps=60",
+                         "--workers", "1", "--add", f"stored-keep={stored}",
                          "--out", str(out)]) == 0
     results = json.loads((out / "results.json").read_text())
     cells = results["groups"][0]["cells"]
     assert cells["overpass"]["config"]["scenario"]["junction_type"] == "overpass"
     assert cells["accelerate"]["config"]["warmup_steps"] == 300
+    keep = json.loads(stored.read_text())
+    assert cells["stored-keep"]["mean"]["avg_speed_mps"] == pytest.approx(
+        keep["mean"]["avg_speed_mps"])
     speeds = {p: c["mean"]["avg_speed_mps"] for p, c in cells.items()}
     assert cells["overpass"]["gap_share"] == pytest.approx(1.0)
     assert cells["sumo"]["gap_share"] == pytest.approx(0.0)
@@ -97,6 +103,11 @@ def test_compare_command_table(tmp_path: Path) -> None:
     assert "| overpass |" in table and "±" in table
     assert (out / "speed.png").stat().st_size > 1000
     assert compare.main(["--protocols", "lukewarm", "--out", str(out)]) == 2
+    assert compare.main(["--add", "nothing", "--out", str(out)]) == 2
+    # A stored run of other seeds cannot be paired with the cell's.
+    assert compare.main(["--policies", "sumo", "--densities", "150", "--episodes", "2",
+                         "--seed", "950", "--workers", "1", "--add", f"k={stored}",
+                         "--out", str(out)]) == 2
 
 
 @pytest.mark.sumo

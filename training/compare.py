@@ -9,6 +9,10 @@ closes (0: no better than the priority junction; 1: as fast as crossing traffic 
 interacts). Writes ``results.json`` (per cell: config, mean, ci95, per-episode records without the
 time series), ``table.md`` and ``speed.png`` (average speed with its interval, per cell).
 
+``--add LABEL=FILE`` puts a run made elsewhere beside them (the JSON of ``cav-launch`` or
+``cav-eval``: the ROS stack, say), as the row ``LABEL`` of the cell whose density and protocol its
+configuration has; its episodes must be the cell's seeds.
+
 Cells run in ``--workers`` spawned processes (libsumo holds one simulation per process); every
 episode depends on its seed only, so the records are those of serial runs.
 """
@@ -176,6 +180,42 @@ def plot_speeds(results: dict[str, Any], path: Path) -> Path:
     return path
 
 
+def protocol_of(config: dict[str, Any]) -> str:
+    """The protocol name a run's nested config corresponds to (``cold``, ``warm`` or
+    ``continuous:SECONDS``)."""
+    from training.evaluate import PROTOCOLS
+
+    steps, warmup = config["episode_steps"], config["warmup_steps"]
+    if steps == 200:
+        for name, overrides in PROTOCOLS.items():
+            if overrides["warmup_steps"] == warmup:
+                return name
+    return f"continuous:{steps * config['step_length_s']:g}"
+
+
+def load_added_run(label_and_path: str) -> tuple[str, float, str, list[dict[str, Any]],
+                                                    dict[str, Any]]:
+    """``LABEL=FILE`` -> ``(label, density, protocol, records, config)`` of a stored run."""
+    label, sep, path = label_and_path.partition("=")
+    if not sep or not label or not path:
+        raise ValueError(f"--add {label_and_path!r} is not LABEL=FILE")
+    try:
+        report = json.loads(Path(path).read_text())
+        config = report["config"]
+        records = [r for r in report["episodes"] if "avg_speed_mps" in r]
+        density = float(config["scenario"]["density_veh_h_lane"])
+    except (OSError, json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise ValueError(
+            f"--add {label}: {path} is not a cav-eval/cav-launch JSON ({exc})"
+        ) from None
+    if not records:
+        raise ValueError(f"--add {label}: {path} holds no finished episode")
+    for record in records:
+        record.pop("speed_series", None)
+        record.pop("fuel_series", None)
+    return label, density, protocol_of(config), records, config
+
+
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="cav-compare", description=__doc__.splitlines()[0])
     parser.add_argument("--policies", default="default,accelerate,signal,sumo,overpass",
@@ -189,6 +229,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--out", type=Path, default=Path("runs/compare"))
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                         help="environment config overrides for every cell (repeatable)")
+    parser.add_argument("--add", action="append", default=[], metavar="LABEL=FILE",
+                        help="a stored cav-launch/cav-eval JSON as row LABEL (repeatable)")
     return parser.parse_args(argv)
 
 
@@ -201,6 +243,7 @@ def main(argv: list[str] | None = None) -> int:
         for protocol in protocols:
             protocol_settings(protocol)
         overrides = parse_overrides(args.set)
+        added = [load_added_run(item) for item in args.add]
         if args.episodes < 1 or args.workers < 1 or args.seed < 0 or not policies:
             raise ValueError("--episodes and --workers must be >= 1, --seed >= 0, and at least "
                              "one policy given")
@@ -238,6 +281,16 @@ def main(argv: list[str] | None = None) -> int:
                            for r in part]
                 cells[p] = {"config": configs[(p, d, pr)], **summarise(records),
                             "episodes": records}
+            for label, density, protocol, records, config in added:
+                if density != d or protocol != pr:
+                    continue
+                seeds = [r["seed"] for r in records]
+                expected = [r["seed"] for r in next(iter(cells.values()))["episodes"]]
+                if seeds != expected:
+                    print(f"cav-compare: --add {label}: its seeds {seeds} are not the cell's "
+                          f"{expected}", file=sys.stderr)
+                    return 2
+                cells[label] = {"config": config, **summarise(records), "episodes": records}
             compare_cells(cells)
             groups.append({"density": d, "protocol": pr, "cells": cells})
     results = {"seeds": [args.seed, args.seed + args.episodes - 1], "episodes": args.episodes,
