@@ -2,20 +2,28 @@
 
 A managed (lifecycle) node, like the nodes ``launch_ros`` and nav2's lifecycle manager drive:
 
-- *unconfigured*: subscribed to its slot's ``odom`` and ``front_gap`` and to the latched
-  ``/intersection/spec``; it does nothing with them yet;
+- *unconfigured*: subscribed to the latched ``/intersection/spec`` and to what its observation
+  mode needs (below); it does nothing with them yet;
 - ``configure``: takes the scenario's :class:`~cav_core.spec.CavSpec` (the ``spec_json``
   parameter, or the bridge's spec topic if none is given), builds the policy and checks a
   checkpoint's spec against it. It fails, logging ``configure failed: <reason>`` (the launcher
   reports that line), on a bad checkpoint or a spec that does not match;
 - ``activate``: starts publishing commands.
 
-While active it acts on a state once it has both messages of that stamp: one call of
-:func:`cav_core.observe.observe` turns the reading into the observation and the mask (the same
-function the environment and the bag reader call), the policy picks an action (keeping the GRU
-hidden state of the vehicle it drives, reset when the vehicle changes) and the node publishes the
-stamped command. A new episode shows in the vehicle id (``<SUMO id>/<episode>``): the policy is
-then reset with the episode's seed ``seed + episode``.
+What it subscribes to follows the spec's observation mode (``spec.obs_mode``): ``paper``, its
+slot's ``odom`` and ``front_gap``, and under the shield the road side's ``/intersection/junction``
+for one flag (whether SUMO still drives its vehicle: then only the no-op is available, as in the
+environment); ``v2x``, also the other 7 slots' ``odom`` and the whole junction state. (With no
+``spec_json`` the mode is known once the bridge's spec has arrived: the subscriptions are made
+then, before ``configure`` can succeed.) Messages are kept by stamp; while active it acts on a
+state once every message of that stamp it needs has arrived (stamps older than the last one it
+acted on are dropped, and at most 16 are kept): one call of :func:`cav_nodes.v2x.observe_agent`
+turns them into the observation and the mask (the function the bag reader calls; the same
+arithmetic as the environment's; in both modes a slot the junction state reports ``deferred``,
+still driven by SUMO, gets the no-op alone), the policy picks an action (keeping the GRU hidden
+state of the vehicle it drives, reset when the vehicle changes) and the node publishes the stamped
+command. A new episode shows in the vehicle id (``<SUMO id>/<episode>``): the policy is then reset
+with the episode's seed ``seed + episode``.
 
 The spec the bridge publishes is checked against the node's: a different spec makes the node stop
 acting and exit with code 3; a description with another ``run_id`` than the node's (a second stack
@@ -35,10 +43,13 @@ from __future__ import annotations
 import os
 import sys
 import time
+from collections.abc import Callable
+from typing import cast
 
 import numpy as np
 import rclpy
 import torch
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import AccelStamped
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import ParameterDescriptor
@@ -47,16 +58,19 @@ from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackRet
 from sensor_msgs.msg import Range
 from std_msgs.msg import String
 
-from cav_core.observe import observe
 from cav_core.spec import CavSpec, RunDescription, SpecError
 from cav_nodes.policies import AgentPolicy, make_agent_policy
+from cav_nodes.v2x import observe_agent
 from msgs_schema import topics
 from msgs_schema.codec import decode_front_gap, decode_odometry, encode_command
+from msgs_schema.junction import JunctionReport, decode_junction
 from msgs_schema.records import OdomReading
 from msgs_schema.ros_types import LATCHED_QOS, QOS
 
 _KEEP_STATES = 16
-"""Unmatched messages kept per topic (older stamps are dropped)."""
+"""States (stamps) kept while some of their messages are missing (older ones are dropped)."""
+_GAP = "gap"
+_JUNCTION = "junction"
 EXIT_BAD_PARAMETERS = 2
 EXIT_SPEC_MISMATCH = 3
 EXIT_FOREIGN_RUN = 4
@@ -90,19 +104,44 @@ class CavNode(LifecycleNode):
         self.policy: AgentPolicy | None = None
         self.cmd_pub = None
         self.active = False
-        self.odom: dict[int, OdomReading] = {}
-        self.gaps: dict[int, float] = {}
+        self.pending: dict[int, dict[object, object]] = {}
+        """Per stamp, the messages of that state received so far: ``slot -> OdomReading``,
+        ``"gap" -> float``, ``"junction" -> JunctionReport``."""
+        self.needed = 0
+        """How many messages a state needs (0: not known until the spec is)."""
         self.last_acted = -1
         self.episode = -1
         self.decisions = 0
         self.last_message: float | None = None
-        self.create_subscription(Odometry, topics.odom_topic(self.slot), self._on_odom, QOS)
-        self.create_subscription(Range, topics.front_gap_topic(self.slot), self._on_gap, QOS)
         self.create_subscription(String, topics.SPEC_TOPIC, self._on_spec, LATCHED_QOS)
+        if self.spec is not None:
+            self._subscribe_inputs(self.spec)
         self.get_logger().info(
             f"slot {self.slot}: policy {self.policy_name}, unconfigured "
             f"(ROS_DOMAIN_ID={os.environ.get('ROS_DOMAIN_ID', '0')})"
         )
+
+    def _subscribe_inputs(self, spec: CavSpec) -> None:
+        """Subscribe to the topics the spec's observation mode needs (once)."""
+        if self.needed:
+            return
+        v2x = spec.obs_mode == "v2x"
+        # The junction state: V2I for v2x; under the shield also for the paper mode, which reads
+        # only whether SUMO still drives this slot's vehicle (then its mask is the no-op alone).
+        reads_junction = v2x or spec.shielded
+        odom_slots = range(topics.N_SLOTS) if v2x else (self.slot,)
+        for j in odom_slots:
+            self.create_subscription(
+                Odometry, topics.odom_topic(j),
+                # cast: mypy cannot infer a lambda with a default argument (python/mypy#15459)
+                cast("Callable[[Odometry], None]", lambda msg, j=j: self._on_odom(j, msg)), QOS,
+            )
+        self.create_subscription(Range, topics.front_gap_topic(self.slot), self._on_gap, QOS)
+        if reads_junction:
+            self.create_subscription(
+                DiagnosticArray, topics.JUNCTION_TOPIC, self._on_junction, QOS
+            )
+        self.needed = len(odom_slots) + 1 + (1 if reads_junction else 0)
 
     # ------------------------------------------------------------------ lifecycle
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -163,42 +202,62 @@ class CavNode(LifecycleNode):
                 f"{'; '.join(self.spec.differences(run.spec))} (this node's != the bridge's); "
                 "refusing to act",
             )
+            return
+        self._subscribe_inputs(run.spec)
 
-    def _on_odom(self, msg: Odometry) -> None:
+    def _on_odom(self, slot: int, msg: Odometry) -> None:
         reading = decode_odometry(msg)
-        self._store(self.odom, reading.stamp_ns, reading)
+        self._store(reading.stamp_ns, slot, reading)
 
     def _on_gap(self, msg: Range) -> None:
         stamp, gap = decode_front_gap(msg)
-        self._store(self.gaps, stamp, gap)
+        self._store(stamp, _GAP, gap)
 
-    def _store(self, cache: dict, stamp: int, value: object) -> None:
+    def _on_junction(self, msg: DiagnosticArray) -> None:
+        report = decode_junction(msg)
+        self._store(report.stamp_ns, _JUNCTION, report)
+
+    def _store(self, stamp: int, key: object, value: object) -> None:
         self.last_message = time.monotonic()
         if not self.active or self.fatal is not None or stamp <= self.last_acted:
             return
-        cache[stamp] = value
-        if len(cache) > _KEEP_STATES:
-            del cache[min(cache)]
-        if stamp in self.odom and stamp in self.gaps:
+        state = self.pending.get(stamp)
+        if state is None:
+            state = self.pending[stamp] = {}
+            if len(self.pending) > _KEEP_STATES:
+                del self.pending[min(self.pending)]
+                if stamp not in self.pending:
+                    return
+        state[key] = value
+        if len(state) == self.needed:
             self._act(stamp)
 
     def _act(self, stamp: int) -> None:
         if self.spec is None or self.policy is None or self.cmd_pub is None:
             return
-        reading = self.odom.pop(stamp)
-        gap = self.gaps.pop(stamp)
+        state = self.pending.pop(stamp)
         self.last_acted = stamp
-        for old in [s for s in self.odom if s <= stamp]:
-            del self.odom[old]
-        for old in [s for s in self.gaps if s <= stamp]:
-            del self.gaps[old]
+        for old in [s for s in self.pending if s <= stamp]:
+            del self.pending[old]
+        reading = cast(OdomReading, state[self.slot])
+        gap = cast(float, state[_GAP])
         vehicle = reading.vehicle_id
         if vehicle is not None:
             _, episode = topics.parse_run_vehicle_id(vehicle)
             if episode != self.episode:  # first vehicle of a new episode in this slot
                 self.episode = episode
                 self.policy.reset(self.run_seed + episode)
-        obs, mask = observe(self.spec, self.slot, reading if vehicle is not None else None, gap)
+        readings: list[OdomReading | None] | None = None
+        junction: JunctionReport | None = None
+        if _JUNCTION in state:
+            junction = cast(JunctionReport, state[_JUNCTION])
+        if self.spec.obs_mode == "v2x":  # every slot's odometry
+            odometry = [cast(OdomReading, state[j]) for j in range(topics.N_SLOTS)]
+            readings = [r if r.vehicle_id is not None else None for r in odometry]
+        obs, mask = observe_agent(
+            self.spec, self.slot, reading if vehicle is not None else None, gap, readings,
+            junction,
+        )
         action = self.policy.act(
             np.asarray(obs, dtype=np.float32), np.asarray(mask, dtype=np.int8), vehicle
         )

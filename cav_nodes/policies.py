@@ -47,7 +47,13 @@ import torch
 
 from cav_core.fallback import fallback_action
 from cav_core.spec import CavSpec
-from cav_nodes.agent_net import AgentNetwork, build_inputs, masked_greedy, untrained_network
+from cav_nodes.agent_net import (
+    AgentNetConfig,
+    AgentNetwork,
+    build_inputs,
+    masked_greedy,
+    untrained_network,
+)
 from msgs_schema.actions import ACCELERATIONS_MPS2, NOOP_ACTION
 from msgs_schema.topics import N_SLOTS
 
@@ -304,9 +310,11 @@ def make_agent_policy(
     name = resolve_policy(name)
     if name in _NAMED_POLICIES:
         return _NAMED_POLICIES[name](slot)
-    if name == "untrained":
+    if name == "untrained":  # sized for the spec's observation layout (paper: the default)
+        config = AgentNetConfig(obs_dim=spec.obs_dim) if spec is not None else None
         return NetworkPolicy(
-            untrained_network(network_seed), slot, epsilon, name=f"untrained-seed{network_seed}"
+            untrained_network(network_seed, config), slot, epsilon,
+            name=f"untrained-seed{network_seed}",
         )
     if Path(name).is_dir():
         network = loaded if loaded is not None else load_checkpoint_network(Path(name), spec)

@@ -45,7 +45,8 @@ at the junction centre.
     readings into an observation and a mask) and ``config`` (the environment's configuration).
 
 ``/intersection/step`` — ``diagnostic_msgs/DiagnosticArray``, one status named ``intersection``,
-for the recorder and monitoring (CAV nodes do not need it: their inputs are their own topics)
+for the recorder and monitoring (CAV nodes do not need it: their inputs are their own topics,
+plus, in the ``v2x`` observation mode, the other slots' ``odom`` and ``/intersection/junction``)
     ``header.stamp``: the state's ROS time (the same as that state's odometry).
     ``status[0].values`` (``KeyValue``, numbers written with ``repr`` so they parse back exactly):
     ``episode`` (0-based index in the run), ``seed``, ``step`` (0 after a reset),
@@ -56,6 +57,24 @@ for the recorder and monitoring (CAV nodes do not need it: their inputs are thei
     drove the slot), ``fallback_<i>`` (1 if the safe fallback drove slot ``i`` in the transition);
     vehicle ids here are SUMO's own;
     plus the run's cumulative ``late_commands``, ``invalid_commands`` and ``fallback_steps``.
+
+``/intersection/junction`` — ``diagnostic_msgs/DiagnosticArray``, one status named ``junction``:
+the road side's junction state (V2I), published with every state whenever the road side decides
+(the shield on vehicles the policy drives, or the ``v2x`` observation); CAV nodes of the ``v2x``
+observation mode read it (with every slot's ``odom``:
+:data:`msgs_schema.observation.V2X_OBS_FIELDS`), the recorder records it (encoder and decoder:
+:mod:`msgs_schema.junction`)
+    ``header.stamp``: the state's ROS time (the same as that state's odometry).
+    ``header.frame_id``: ``junction``; ``status[0].hardware_id``: ``road_side``.
+    ``status[0].values``, per slot ``i``: ``state_<i>``, one of ``empty`` (no vehicle),
+    ``held`` (approaching, not let in: its stop line is its obstacle under the shield),
+    ``granted`` (approaching, let in now), ``inside`` (holds the junction: past its stop line)
+    and ``deferred`` (holds the junction too, but SUMO still drives it until the road side can
+    take it over safely, :mod:`cav_core.takeover`: its CAV's only action is the no-op);
+    ``rank_<i>`` (place in the road side's order of urgency among the approaching vehicles, 0
+    first; ``-1`` for the others); ``clearing_conflicts_<i>`` (released vehicles of movements
+    that conflict with slot ``i``'s still inside the junction, which no odometry reports any
+    more). Integers as decimal text.
 """
 
 from __future__ import annotations
@@ -69,6 +88,8 @@ N_SLOTS = 8
 number is defined (:mod:`cav_core.layout` checks its slot table against it)."""
 CLOCK_TOPIC = "/clock"
 STEP_TOPIC = "/intersection/step"
+JUNCTION_TOPIC = "/intersection/junction"
+"""``diagnostic_msgs/DiagnosticArray``: the road side's junction state (V2I) of every state."""
 RECORDER_READY_TOPIC = "/recorder/ready"
 """``std_msgs/Bool``, transient local: the recorder has matched every contract topic."""
 SPEC_TOPIC = "/intersection/spec"
@@ -81,6 +102,7 @@ active: the run id whose bridge may take its first step (a bridge started with
 ``wait_for_start`` waits for it)."""
 JUNCTION_FRAME = "junction"
 STEP_STATUS_NAME = "intersection"
+JUNCTION_STATUS_NAME = "junction"
 QOS_DEPTH = 100
 
 
@@ -109,6 +131,7 @@ def contract_topics(n_slots: int = N_SLOTS) -> tuple[TopicSpec, ...]:
     topics = [
         TopicSpec(CLOCK_TOPIC, "rosgraph_msgs/msg/Clock"),
         TopicSpec(STEP_TOPIC, "diagnostic_msgs/msg/DiagnosticArray"),
+        TopicSpec(JUNCTION_TOPIC, "diagnostic_msgs/msg/DiagnosticArray"),
         TopicSpec(SPEC_TOPIC, "std_msgs/msg/String"),
     ]
     for slot in range(n_slots):

@@ -1,9 +1,11 @@
 """The SUMO bridge node: the environment as a ROS 2 node (a thin adapter, no scenario logic).
 
-Per state it publishes ``/clock``, every slot's ``odom`` and ``front_gap`` and the step status,
-then collects the slots' commands (:mod:`sim_bridge.commands`) and steps the environment with
-them; a slot whose command is late or invalid runs on the safe fallback for that step (with the
-shield on, an action of its own mask: :mod:`cav_core.fallback`). Two modes:
+Per state it publishes ``/clock``, every slot's ``odom`` and ``front_gap``, the road side's
+junction state (``/intersection/junction``, whenever the environment has one: shield on or the
+``v2x`` observation) and the step status, then collects the slots' commands
+(:mod:`sim_bridge.commands`) and steps the environment with them; a slot whose command is late
+or invalid runs on the safe fallback for that step (with the shield on, an action of its own
+mask: :mod:`cav_core.fallback`). Two modes:
 
 - ``lockstep`` (default): steps as soon as every occupied slot has answered, or when
   ``command_deadline_s`` of wall time has passed;
@@ -14,12 +16,13 @@ At start-up it publishes the run's description on the latched ``/intersection/sp
 the :class:`~cav_core.spec.CavSpec` every CAV must share, the configuration) and listens on the
 same topic: a description with another run id means a second stack on this ROS domain, and the
 bridge stops with an error instead of mixing the two runs' messages. Before the first step it
-waits until every CAV node (and the recorder, if expected) has matched its topics, so no message
-of the run is lost, and, with ``wait_for_start``, until the launcher has published this run's id
-on ``/stack/start`` (every managed node is active). Progress and episode records go to stdout as
-JSON lines (read by ``cav-launch``); the run's records are written to ``results_path`` after
-every episode (``complete`` false until the last one, ``interrupted`` true after Ctrl-C), so a run
-that stops early keeps the results of its finished episodes.
+waits until every CAV node (and the recorder, if expected) has matched its topics (in the
+``v2x`` observation mode every node reads every slot's odometry and the junction state), so no
+message of the run is lost, and, with ``wait_for_start``, until the launcher has published this
+run's id on ``/stack/start`` (every managed node is active). Progress and episode records go to
+stdout as JSON lines (read by ``cav-launch``); the run's records are written to ``results_path``
+after every episode (``complete`` false until the last one, ``interrupted`` true after Ctrl-C),
+so a run that stops early keeps the results of its finished episodes.
 
 Run on its own: ``cav-bridge --ros-args -p episodes:=2 -p seed:=0 -p density:=150.0``.
 """
@@ -37,7 +40,7 @@ from pathlib import Path
 from typing import Any, cast
 
 import rclpy
-from diagnostic_msgs.msg import DiagnosticArray
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import AccelStamped
 from nav_msgs.msg import Odometry
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -56,6 +59,7 @@ from msgs_schema.codec import (
     encode_odometry,
     encode_step_status,
 )
+from msgs_schema.junction import ROAD_SIDE_ID, junction_values
 from msgs_schema.ros_types import LATCHED_QOS, QOS
 from sim_bridge.commands import CommandCollector
 from sim_bridge.config import EnvConfig
@@ -123,6 +127,13 @@ class BridgeNode(Node):
         self.collector = CommandCollector(self.n)
         self.clock_pub = self.create_publisher(Clock, topics.CLOCK_TOPIC, QOS)
         self.step_pub = self.create_publisher(DiagnosticArray, topics.STEP_TOPIC, QOS)
+        self.junction_pub = self.create_publisher(DiagnosticArray, topics.JUNCTION_TOPIC, QOS)
+        self.v2x = self.env.spec.obs_mode == "v2x"
+        """The CAV nodes observe V2X: each subscribes to every slot's odometry and the junction."""
+        self.junction_readers = self.v2x or self.env.spec.shielded
+        """Every CAV node reads the junction state: V2I in v2x, the ``deferred`` flag of its slot
+        under the shield in paper mode."""
+        self._junction_msg = DiagnosticArray()
         self.odom_pubs = [
             self.create_publisher(Odometry, topics.odom_topic(i), QOS)
             for i in range(self.n)
@@ -204,11 +215,14 @@ class BridgeNode(Node):
             if i < n and self.cmd_subs[i].get_publisher_count() < 1:
                 return False
             want = (1 if i < n else 0) + extra
-            if self.odom_pubs[i].get_subscription_count() < want:
+            # A V2X node reads every slot's odometry, its own slot's front gap only.
+            if self.odom_pubs[i].get_subscription_count() < (n + extra if self.v2x else want):
                 return False
             if self.gap_pubs[i].get_subscription_count() < want:
                 return False
         if self.step_pub.get_subscription_count() < extra:
+            return False
+        if self.junction_pub.get_subscription_count() < (n if self.junction_readers else 0) + extra:
             return False
         return self.clock_pub.get_subscription_count() >= extra
 
@@ -264,6 +278,17 @@ class BridgeNode(Node):
                 gap = env.obstacle_gaps_m[slot]
             self.gap_pubs[slot].publish(encode_front_gap(stamp, vid, gap, self._gap_msgs[slot]))
             self.odom_pubs[slot].publish(encode_odometry(reading, self._odom_msgs[slot]))
+        if env.junction is not None and (
+            self.junction_readers or self.junction_pub.get_subscription_count()
+        ):
+            occupied = [vid is not None for vid in run_ids]
+            driven = set(env.policy_slots())
+            deferred = (
+                [s for s in range(self.n) if occupied[s] and s not in driven]
+                if env.config.cav_driver == "policy" else []
+            )
+            values = junction_values(occupied, env.junction, deferred)
+            self.junction_pub.publish(encode_junction(stamp, values, self._junction_msg))
         # The slots' inputs go first: the CAV nodes wait for them, only the recorder (or a
         # monitor) for these, which are not even built when nobody listens.
         if self.step_pub.get_subscription_count():
@@ -392,6 +417,27 @@ class BridgeNode(Node):
             {"id": vid, "cav": vid in holders, **self.env.sumo.pose(vid)}
             for vid in self.env.vehicle_ids
         ]
+
+
+def encode_junction(
+    stamp_ns: int, values: list[tuple[str, str]], msg: DiagnosticArray | None = None
+) -> DiagnosticArray:
+    """The ``/intersection/junction`` message of one state from the pairs of
+    :func:`msgs_schema.junction.junction_values`; fills ``msg`` (one per bridge, reused) if
+    given."""
+    msg = DiagnosticArray() if msg is None else msg
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+    msg.header.frame_id = topics.JUNCTION_FRAME
+    if len(msg.status) != 1 or len(msg.status[0].values) != len(values):
+        msg.status = [DiagnosticStatus(level=DiagnosticStatus.OK,
+                                       name=topics.JUNCTION_STATUS_NAME,
+                                       hardware_id=ROAD_SIDE_ID)]
+        msg.status[0].values = [KeyValue(key=k, value=v) for k, v in values]
+        return msg
+    for entry, (key, value) in zip(msg.status[0].values, values, strict=True):
+        entry.key = key
+        entry.value = value
+    return msg
 
 
 def _finite(value: float) -> float | None:

@@ -44,12 +44,12 @@ from pathlib import Path
 from typing import IO, Any
 
 from cav_core.spec import CavSpec
-from cav_nodes.policies import POLICIES, policy_class, resolve_policy
+from cav_nodes.policies import POLICIES, policy_class, policy_needs, resolve_policy
 from msgs_schema.topics import N_SLOTS
 from sim_bridge.config import EnvConfig, configure_env, parse_overrides
 from sim_bridge.env import spec_for
 from sim_bridge.metrics import METRIC_KEYS
-from sim_bridge.report import format_table, mean_record, plot_run
+from sim_bridge.report import ci95_record, format_table, mean_record, plot_run
 from sim_bridge.scenario import generate
 
 ROS_EXTRA_KEYS = ("fallback_steps", "late_commands", "invalid_commands")
@@ -502,13 +502,13 @@ def validate(args: argparse.Namespace) -> CavSpec:
             check_writable(path, flag, folder)
     # The policy's own needs (cav_driver; the junction of signal and overpass) go to the bridge
     # and into the spec the CAV nodes check; a --set that contradicts them is refused.
+    # A checkpoint's own observation mode (obs) comes with it the same way.
+    needs = policy_needs(args.policy)
     config = configure_env(
-        EnvConfig.from_kwargs(density=args.density, **args.overrides),
-        policy_class(args.policy),
-        args.overrides,
+        EnvConfig.from_kwargs(density=args.density, **args.overrides), needs, args.overrides
     )
     args.overrides = {
-        k: v for k, v in {**args.overrides, **policy_class(args.policy).scenario_overrides}.items()
+        k: v for k, v in {**args.overrides, **needs.scenario_overrides}.items()
         if k != "cav_driver"
     }
     args.files = generate(config.scenario, step_length_s=config.step_length_s)
@@ -534,6 +534,7 @@ def write_report(args: argparse.Namespace, result: LaunchResult) -> None:
         "spec": results.get("spec"),
         "episodes": records,
         "mean": mean_record(records, [*METRIC_KEYS, *ROS_EXTRA_KEYS]) if records else None,
+        "ci95": ci95_record(records, [*METRIC_KEYS, *ROS_EXTRA_KEYS]) if records else None,
         "fallback_steps": results.get("fallback_steps"),
         "deadline_misses": results.get("deadline_misses"),
         "restarts": result.restarts,

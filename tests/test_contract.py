@@ -74,7 +74,7 @@ def test_step_status_round_trip() -> None:
 
 def test_every_contract_topic_is_listed() -> None:
     names = {spec.name for spec in topics.contract_topics()}
-    assert len(names) == 3 + 3 * 8
+    assert len(names) == 4 + 3 * 8
     assert {"/clock", "/intersection/step", "/intersection/spec", "/cav_0/odom",
             "/cav_7/cmd_accel"} <= names
 

@@ -516,10 +516,12 @@ def test_eval_refuses_a_bad_flag(evaluate, args, named) -> None:
 
 
 @pytest.mark.sumo
-def test_eval_refuses_the_shipped_policy_without_the_shield(evaluate) -> None:
-    code, err = evaluate("--policy", "default", "--set", "safety_shield=false", "--episodes", "1")
+def test_eval_refuses_the_shipped_policy_on_a_scenario_it_was_not_trained_for(evaluate) -> None:
+    # Without the shield it runs, on request (tests/test_protocols.py); another arm length
+    # changes what its observations mean, and it is refused naming the fields.
+    code, err = evaluate("--policy", "default", "--set", "arm_length_m=150", "--episodes", "1")
     assert code != 0
-    assert "stop_margin_m" in err
+    assert "position_scale_m" in err
 
 
 @pytest.mark.sumo

@@ -9,6 +9,14 @@ the spec **the bag carries** (the bridge's latched ``/intersection/spec``, which
 writes into every bag). Rewards, applied actions, fallback flags and episode boundaries come from
 the step status.
 
+- The road side's junction state (``/intersection/junction``, recorded whenever the bridge
+  publishes it) goes in too, through :func:`cav_nodes.v2x.observe_agent`, the function the CAV
+  nodes call: a bag of the ``v2x`` observation mode decodes into the V2X observations (every
+  slot's odometry and the junction state of each stamp), bit for bit as the environment and the
+  nodes compute them, and needs that topic in every state (a bag without it is refused, naming
+  it); in either mode a slot the junction state reports ``deferred`` (SUMO drives it) has the
+  no-op as its only action, as in the environment.
+
 - A bag without a spec (recorded before specs travelled with the data) is decoded with the spec
   the caller gives (``default_spec``, built from the command line's configuration), with a
   warning; with none given, with the default scenario's.
@@ -31,10 +39,11 @@ from typing import Any
 import numpy as np
 from rosbags.rosbag2 import Reader
 
-from cav_core.observe import observe
 from cav_core.spec import CavSpec, RunDescription, SpecError
+from cav_nodes.v2x import observe_agent
 from msgs_schema import topics
 from msgs_schema.episode import Episode
+from msgs_schema.junction import decode_junction
 from msgs_schema.records import StepStatus, decode_front_gap, decode_odometry, decode_step_status
 from sim_bridge.bags import TYPESTORE
 
@@ -112,6 +121,9 @@ def read_bag(
             elif topic in gap_slot:
                 stamp, gap = decode_front_gap(msg)
                 states[stamp][f"gap{gap_slot[topic]}"] = gap
+            elif topic == topics.JUNCTION_TOPIC:
+                report = decode_junction(msg)
+                states[report.stamp_ns]["junction"] = report
             elif topic == topics.SPEC_TOPIC:
                 runs.append(RunDescription.from_json(msg.data, f"bag {bag} {topic}"))
     except SpecError as exc:
@@ -146,6 +158,13 @@ def read_bag_episodes(
 def _episodes(bag: Path, states: dict[int, dict[str, Any]], spec: CavSpec) -> list[Episode]:
     n_slots = spec.n_slots
     needed = {"status"} | {f"{k}{i}" for i in range(n_slots) for k in ("odom", "gap")}
+    if spec.obs_mode != "paper":
+        if states and not any("junction" in entry for entry in states.values()):
+            raise BagError(
+                f"bag {bag}: its spec observes {spec.obs_mode!r}, which needs the road side's "
+                f"junction state ({topics.JUNCTION_TOPIC}), and the bag has none"
+            )
+        needed.add("junction")
     stamps = sorted(states)
     complete = [needed <= states[s].keys() for s in stamps]
     # A recording cut short (recorder killed) ends with partial states: drop that tail only.
@@ -163,10 +182,13 @@ def _episodes(bag: Path, states: dict[int, dict[str, Any]], spec: CavSpec) -> li
         entry = states[stamp]
         status = entry["status"]
         obs_rows, mask_rows = [], []
+        readings = [entry[f"odom{slot}"] for slot in range(n_slots)]
+        present = [r if r.vehicle_id is not None else None for r in readings]
+        junction = entry.get("junction")
         for slot in range(n_slots):
-            reading = entry[f"odom{slot}"]
-            present = reading if reading.vehicle_id is not None else None
-            obs, mask = observe(spec, slot, present, entry[f"gap{slot}"])
+            obs, mask = observe_agent(
+                spec, slot, present[slot], entry[f"gap{slot}"], present, junction
+            )
             obs_rows.append(obs)
             mask_rows.append(mask)
         if status.step == 0:
