@@ -102,6 +102,18 @@ def test_compare_command_table(tmp_path: Path) -> None:
     table = (out / "table.md").read_text()
     assert "| overpass |" in table and "±" in table
     assert (out / "speed.png").stat().st_size > 1000
+    # An earlier run's cells are reused: only the new policy runs, the table is the same.
+    again = tmp_path / "again"
+    assert compare.main(["--policies", "accelerate,sumo,overpass,keep", "--densities", "150",
+                         "--protocols", "warm", "--episodes", "2", "--seed", "900",
+                         "--workers", "1", "--reuse", str(out / "results.json"),
+                         "--out", str(again)]) == 0
+    reran = json.loads((again / "results.json").read_text())["groups"][0]["cells"]
+    assert reran["sumo"]["episodes"] == cells["sumo"]["episodes"]
+    assert reran["keep"]["mean"]["avg_speed_mps"] == pytest.approx(
+        keep["mean"]["avg_speed_mps"])
+    assert compare.main(["--policies", "sumo", "--episodes", "3", "--seed", "900",
+                         "--reuse", str(out / "results.json"), "--out", str(again)]) == 2
     assert compare.main(["--protocols", "lukewarm", "--out", str(out)]) == 2
     assert compare.main(["--add", "nothing", "--out", str(out)]) == 2
     # A stored run of other seeds cannot be paired with the cell's.

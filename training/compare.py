@@ -216,6 +216,26 @@ def load_added_run(label_and_path: str) -> tuple[str, float, str, list[dict[str,
     return label, density, protocol_of(config), records, config
 
 
+def reusable_cells(
+    path: Path, seed: int, episodes: int, overrides: dict[str, Any]
+) -> dict[tuple[str, float, str], tuple[dict[str, Any], list[dict[str, Any]]]]:
+    """The cells of an earlier ``results.json`` run on the same seeds with the same ``--set``:
+    ``(policy, density, protocol) -> (config, records)``. (They were measured by the code of
+    that run: reuse them only while the environment is unchanged.)"""
+    try:
+        earlier = json.loads(Path(path).read_text())
+        same = (earlier["seeds"] == [seed, seed + episodes - 1]
+                and earlier["overrides"] == overrides)
+        groups = earlier["groups"]
+    except (OSError, json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise ValueError(f"--reuse {path}: not a cav-compare results.json ({exc})") from None
+    if not same:
+        raise ValueError(f"--reuse {path}: other seeds or --set values than this run's")
+    return {(policy, float(group["density"]), group["protocol"]): (cell["config"],
+                                                                   cell["episodes"])
+            for group in groups for policy, cell in group["cells"].items()}
+
+
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="cav-compare", description=__doc__.splitlines()[0])
     parser.add_argument("--policies", default="default,accelerate,signal,sumo,overpass",
@@ -229,6 +249,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--out", type=Path, default=Path("runs/compare"))
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                         help="environment config overrides for every cell (repeatable)")
+    parser.add_argument("--reuse", type=Path, default=None, metavar="RESULTS_JSON",
+                        help="take the cells an earlier run of the same seeds and --set already "
+                             "measured from its results.json; run only the others")
     parser.add_argument("--add", action="append", default=[], metavar="LABEL=FILE",
                         help="a stored cav-launch/cav-eval JSON as row LABEL (repeatable)")
     return parser.parse_args(argv)
@@ -253,12 +276,24 @@ def main(argv: list[str] | None = None) -> int:
     from training.collect import seed_blocks
 
     blocks = seed_blocks(args.seed, args.episodes, args.workers)
-    tasks = [(p, d, pr, first, count) for d in densities for pr in protocols for p in policies
-             for first, count in blocks]
     parts: dict[tuple[str, float, str], list[tuple[int, list[dict[str, Any]]]]] = {}
     configs: dict[tuple[str, float, str], dict[str, Any]] = {}
+    if args.reuse is not None:
+        try:
+            reused = reusable_cells(args.reuse, args.seed, args.episodes, overrides)
+        except ValueError as exc:
+            print(f"cav-compare: {exc}", file=sys.stderr)
+            return 2
+        for key, (config, records) in reused.items():
+            if key[0] in policies and key[1] in densities and key[2] in protocols:
+                configs[key] = config
+                parts[key] = [(args.seed, records)]
+                print(f"reusing {key[0]} {key[1]:g} {key[2]} from {args.reuse}", file=sys.stderr)
+    tasks = [(p, d, pr, first, count) for d in densities for pr in protocols for p in policies
+             if (p, d, pr) not in parts for first, count in blocks]
     started = time.monotonic()
-    with ProcessPoolExecutor(args.workers, mp_context=mp.get_context("spawn")) as pool:
+    with ProcessPoolExecutor(max(1, min(args.workers, len(tasks))),
+                             mp_context=mp.get_context("spawn")) as pool:
         futures = {pool.submit(run_cell, p, d, pr, overrides, first, count): (p, d, pr, first)
                    for p, d, pr, first, count in tasks}
         for done, future in enumerate(as_completed(futures), 1):
