@@ -123,3 +123,15 @@ def test_a_deferred_slot_offers_only_the_no_op_and_is_driven_by_sumo() -> None:
             assert steps < 200, "the deferred vehicles were never taken over or released"
     finally:
         env.close()
+
+
+@pytest.mark.sumo
+def test_congested_continuous_traffic_stays_collision_free() -> None:
+    """Ten minutes of continuous traffic at 300 veh/h/lane after a warm start, driven by
+    ``random`` (the queue grows, vehicles take their slots at every speed): no collision, and
+    the road side did leave vehicles to SUMO on the way (the rule was exercised)."""
+    config = EnvConfig.from_kwargs(density=300, warmup_steps=300, episode_steps=6000)
+    record = run_episodes(TeamPolicy.build("random"), 1, 907, config)[0]
+    assert record["collisions"] == 0
+    assert record["deferred_vehicles"] >= 1
+    assert record["queue_end_veh"] > 0
