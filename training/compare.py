@@ -126,6 +126,11 @@ def compare_cells(cells: dict[str, dict[str, Any]]) -> None:
             )
 
 
+def display_name(policy: str) -> str:
+    """A policy's name in tables and plots: a checkpoint folder by its last component."""
+    return Path(policy).name if "/" in policy else policy
+
+
 def markdown_table(results: dict[str, Any]) -> str:
     """One Markdown table per density and protocol: ``mean ± ci95`` per metric."""
     lines = [f"Seeds {results['seeds'][0]}..{results['seeds'][1]} "
@@ -138,7 +143,7 @@ def markdown_table(results: dict[str, Any]) -> str:
         lines.append("| " + " | ".join(header) + " |")
         lines.append("|" + " --- |" * len(header))
         for policy, cell in group["cells"].items():
-            row = [policy]
+            row = [display_name(policy)]
             for key, _ in TABLE_KEYS:
                 if key in cell["mean"]:
                     row.append(f"{cell['mean'][key]:.2f} ± {cell['ci95'][key]:.2f}")
@@ -167,7 +172,7 @@ def plot_speeds(results: dict[str, Any], path: Path) -> Path:
         names = list(group["cells"])
         means = [group["cells"][n]["mean"]["avg_speed_mps"] for n in names]
         errors = [group["cells"][n]["ci95"]["avg_speed_mps"] for n in names]
-        ax.bar(names, means, yerr=errors, capsize=4,
+        ax.bar([display_name(n) for n in names], means, yerr=errors, capsize=4,
                color=["tab:red" if n not in (*RULES, CEILING) else "tab:gray" for n in names])
         ax.set_title(f"{group['density']:g} veh/h/lane, {group['protocol']}")
         ax.set_ylabel("average speed (m/s)")
