@@ -448,7 +448,9 @@ class IntersectionEnv:
                 crossed += 1
                 self._clearing[vid] = SLOT_BY_LANE[self._sim.departed_lane[vid]]
                 self.metrics.time_loss_s[vid] = self._sim.time_loss(vid)
-                self._sim.release_control(vid, self._policy_driven, track_position=self._shielded)
+                self._sim.release_control(
+                    vid, self._policy_driven, track_position=self._shielded or self._v2x_policy
+                )
         return crossed
 
     def _assign_slots(self) -> None:

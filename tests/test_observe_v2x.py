@@ -143,3 +143,30 @@ def test_a_v2x_checkpoint_brings_its_observation_mode(tmp_path) -> None:
     records = run_episodes(TeamPolicy.build(str(folder), spec=spec), 1, 3,
                            EnvConfig.from_kwargs(obs="v2x", episode_steps=30))
     assert records[0]["steps"] == 30
+
+
+@pytest.mark.sumo
+def test_v2x_without_the_shield_keeps_the_junction_state_as_advice() -> None:
+    """``obs=v2x, safety_shield=false``: the road side still reports its decisions (the V2I
+    entries), but nothing holds a vehicle: every obstacle is the leader alone."""
+    config = EnvConfig.from_kwargs(obs="v2x", safety_shield=False, warmup_steps=300,
+                                   density=300, episode_steps=120)
+    env = IntersectionEnv(config)
+    try:
+        env.reset(seed=907)
+        team = TeamPolicy.build("accelerate")
+        granted = held = 0
+        done = False
+        while not done:
+            assert env.junction is not None
+            assert env.obstacle_gaps_m == env.front_gaps_m
+            for slot, vid in enumerate(env.holders):
+                if vid is not None and env.junction.rank[slot] >= 0:
+                    granted += env.junction.granted[slot]
+                    held += not env.junction.granted[slot]
+            _, terminated, info = env.step(
+                team.act(env.get_obs(), env.get_avail_actions(), env.holders))
+            done = terminated or info["truncated"]
+        assert granted and held
+    finally:
+        env.close()
