@@ -55,6 +55,8 @@ def main() -> None:
     for i in range(4):
         node.create_subscription(Odometry, topics.odom_topic(i), lambda m, s=i: on_odom(m, s), QOS)
         node.create_subscription(Range, topics.front_gap_topic(i), lambda m: None, QOS)
+        # As every CAV node under the shield: the junction state (its deferred flag).
+        node.create_subscription(DiagnosticArray, topics.JUNCTION_TOPIC, lambda m: None, QOS)
     node.create_subscription(DiagnosticArray, topics.STEP_TOPIC, on_status, QOS)
     while rclpy.ok() and not done["run"]:
         rclpy.spin_once(node, timeout_sec=0.2)

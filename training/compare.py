@@ -113,6 +113,8 @@ def compare_cells(cells: dict[str, dict[str, Any]]) -> None:
 
     rules = [p for p in RULES if p in cells]
     best = max(rules, key=lambda p: cells[p]["mean"]["avg_speed_mps"]) if rules else None
+    if best is not None:
+        cells[best]["best_rule"] = True
     for policy, cell in cells.items():
         if best is not None and policy != best:
             diff, half = paired_difference(speeds(policy), speeds(best))
@@ -150,8 +152,11 @@ def markdown_table(results: dict[str, Any]) -> str:
                 else:
                     row.append("–")
             versus = cell.get("vs_best_rule")
-            row.append(f"{versus['speed_diff_mps']:+.2f} ± {versus['ci95']:.2f} "
-                       f"({versus['rule']})" if versus else "best rule")
+            if versus:
+                row.append(f"{versus['speed_diff_mps']:+.2f} ± {versus['ci95']:.2f} "
+                           f"({versus['rule']})")
+            else:
+                row.append("best rule" if cell.get("best_rule") else "–")
             share = cell.get("gap_share")
             row.append(f"{share:.0%}" if share is not None and math.isfinite(share) else "–")
             lines.append("| " + " | ".join(row) + " |")
