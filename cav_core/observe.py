@@ -27,6 +27,7 @@ from typing import Protocol
 from cav_core.layout import ARM_DIRECTIONS, SLOTS
 from cav_core.masks import NOOP_ONLY_MASK, MaskTable, mask_row
 from cav_core.spec import CavSpec
+from msgs_schema.junction import JunctionView
 from msgs_schema.observation import (
     OBS_DIM,
     V2X_OBS_FIELDS,
@@ -226,20 +227,6 @@ class SlotObserver:
 
 
 # ---------------------------------------------------------------------------------------- V2X
-class JunctionView(Protocol):
-    """What the road side's junction state says, slot by slot (:class:`cav_core.shield.
-    JunctionState`, or its message ``/intersection/junction`` as a CAV node reads it)."""
-
-    @property
-    def granted(self) -> Sequence[bool]: ...
-    @property
-    def inside(self) -> Sequence[bool]: ...
-    @property
-    def rank(self) -> Sequence[int]: ...
-    @property
-    def clearing_conflicts(self) -> Sequence[int]: ...
-
-
 def v2x_entries(
     spec: CavSpec,
     slot: int,

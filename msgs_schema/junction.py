@@ -28,9 +28,10 @@ ROAD_SIDE_ID = "road_side"
 """``hardware_id`` of the junction status."""
 
 
-class JunctionDecisions(Protocol):
-    """What the encoder reads of the road side's decisions (:class:`cav_core.shield.
-    JunctionState`): one entry per slot in each."""
+class JunctionView(Protocol):
+    """The road side's decisions, slot by slot (one entry per slot in each): what the encoder
+    reads of :class:`cav_core.shield.JunctionState` and what the V2X observation reads of it or
+    of a decoded :class:`JunctionReport` (:func:`cav_core.observe.v2x_entries`)."""
 
     @property
     def granted(self) -> Sequence[bool]: ...
@@ -44,7 +45,7 @@ class JunctionDecisions(Protocol):
 
 @dataclass(frozen=True)
 class JunctionReport:
-    """One ``/intersection/junction`` message, decoded: a :class:`cav_core.observe.JunctionView`
+    """One ``/intersection/junction`` message, decoded: a :class:`JunctionView`
     (``granted``, ``inside``, ``rank``, ``clearing_conflicts``), plus ``deferred`` (slots SUMO
     still drives: their CAV may only take the no-op) and each slot's ``state``."""
 
@@ -72,7 +73,7 @@ class JunctionReport:
 
 
 def slot_states(
-    occupied: Sequence[bool], junction: JunctionDecisions, deferred: Iterable[int] = ()
+    occupied: Sequence[bool], junction: JunctionView, deferred: Iterable[int] = ()
 ) -> tuple[str, ...]:
     """Each slot's ``state`` from the road side's decisions; ``ValueError`` if they contradict
     themselves (an empty slot granted or inside, a vehicle both granted and inside, a deferred
@@ -97,7 +98,7 @@ def slot_states(
 
 
 def junction_values(
-    occupied: Sequence[bool], junction: JunctionDecisions, deferred: Iterable[int] = ()
+    occupied: Sequence[bool], junction: JunctionView, deferred: Iterable[int] = ()
 ) -> list[tuple[str, str]]:
     """The ``(key, value)`` pairs of the junction status: per slot ``state_<i>``, ``rank_<i>``
     and ``clearing_conflicts_<i>`` (see :func:`slot_states` for the errors)."""

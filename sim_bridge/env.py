@@ -561,15 +561,17 @@ class IntersectionEnv:
         obs_rows: list[tuple[float, ...]] = []
         mask_rows: list[list[int]] = []
         empty = self._empty_observation
-        peers = [(v[1], v[2], v[5]) if v is not None else None for v in sensed]
+        v2x_junction = junction if self._v2x else None
+        if v2x_junction is not None:
+            peers = [(v[1], v[2], v[5]) if v is not None else None for v in sensed]
         for slot, v in enumerate(sensed):
             if v is None:
                 obs_rows.append(empty)
                 mask_rows.append(NOOP_ONLY_MASK)
                 continue
             obs, mask = observer.observe(slot, v[1], v[2], v[3], v[4], v[5], gaps[slot])
-            if junction is not None and self._v2x:
-                obs = obs + v2x_entries(self.spec, slot, peers, junction)
+            if v2x_junction is not None:
+                obs = obs + v2x_entries(self.spec, slot, peers, v2x_junction)
             obs_rows.append(obs)
             mask_rows.append(NOOP_ONLY_MASK if slot in deferred else mask)
         # Rows the observer handed back unchanged (the same objects) leave the arrays as they are.

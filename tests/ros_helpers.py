@@ -90,3 +90,22 @@ def pid_alive(pid: int) -> bool:
             return f.read().split()[2] != "Z"
     except FileNotFoundError:
         return False
+
+
+def replay_in_process(report: dict, env, team) -> list:
+    """Run the episodes of a stack's JSON ``report`` (same seeds) in process with ``team`` on
+    ``env``, assert every episode's metrics and speed series equal the stack's, and return the
+    in-process episodes (to compare with the bag's)."""
+    from sim_bridge.metrics import METRIC_KEYS
+    from training.rollout import collect_episode
+
+    reference = []
+    for episode in report["episodes"]:
+        reference.append(collect_episode(env, team, episode["seed"]))
+        expected = env.metrics.summary()
+        for key in METRIC_KEYS:
+            assert episode[key] == expected[key], key
+        assert episode["speed_series"] == [
+            None if v != v else v for v in env.metrics.speed_series
+        ]
+    return reference

@@ -23,7 +23,6 @@ from msgs_schema import topics
 from sim_bridge.bags import recover_bag
 from sim_bridge.config import EnvConfig
 from sim_bridge.env import IntersectionEnv, spec_for
-from sim_bridge.metrics import METRIC_KEYS
 from sim_bridge.scenario import generate
 from stack.launch import build_children
 from tests.ros_helpers import (
@@ -31,6 +30,7 @@ from tests.ros_helpers import (
     launch_argv,
     pid_alive,
     process_group,
+    replay_in_process,
     ros_env,
     wait_for_line,
 )
@@ -60,16 +60,7 @@ def test_lockstep_stack_equals_the_environment_and_records_a_bag(tmp_path: Path,
 
     env = IntersectionEnv(EnvConfig())
     try:
-        team = TeamPolicy.build("untrained")
-        reference = []
-        for episode in report["episodes"]:
-            reference.append(collect_episode(env, team, episode["seed"]))
-            expected = env.metrics.summary()
-            for key in METRIC_KEYS:
-                assert episode[key] == expected[key], key
-            assert episode["speed_series"] == [
-                None if v != v else v for v in env.metrics.speed_series
-            ]
+        reference = replay_in_process(report, env, TeamPolicy.build("untrained"))
     finally:
         env.close()
 

@@ -265,10 +265,14 @@ def test_lockstep_stack_equals_the_environment_and_its_bag_decodes(
     the same (untrained, layout-sized) network bit for bit."""
     from sim_bridge.config import EnvConfig
     from sim_bridge.env import IntersectionEnv
-    from sim_bridge.metrics import METRIC_KEYS
-    from tests.ros_helpers import fresh_domain_id, launch_argv, process_group, ros_env
+    from tests.ros_helpers import (
+        fresh_domain_id,
+        launch_argv,
+        process_group,
+        replay_in_process,
+        ros_env,
+    )
     from training.bags import read_bag
-    from training.rollout import collect_episode
 
     bag, out, run_dir = tmp_path / "bag", tmp_path / "out.json", tmp_path / "run"
     domain = fresh_domain_id()
@@ -286,16 +290,8 @@ def test_lockstep_stack_equals_the_environment_and_its_bag_decodes(
 
     env = IntersectionEnv(EnvConfig.from_kwargs(**overrides))
     try:
-        team = TeamPolicy.build("untrained", spec=env.spec)
-        reference = []
-        for episode in report["episodes"]:
-            reference.append(collect_episode(env, team, episode["seed"]))
-            expected = env.metrics.summary()
-            for key in METRIC_KEYS:
-                assert episode[key] == expected[key], key
-            assert episode["speed_series"] == [
-                None if v != v else v for v in env.metrics.speed_series
-            ]
+        reference = replay_in_process(
+            report, env, TeamPolicy.build("untrained", spec=env.spec))
     finally:
         env.close()
     width = 48 if obs_mode == "v2x" else 10

@@ -96,11 +96,11 @@ def run_cell(
 
 def summarise(records: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
     """Mean and ci95 of every table key the records have."""
-    keys = [k for k, _ in TABLE_KEYS if records and all(k in r for r in records)]
+    keys = [k for k, _ in TABLE_KEYS]
     keys += ["throughput_veh_h", "queue_end_veh", "backlog_end_veh", "demand_veh_h"]
     mean, half = {}, {}
     for key in keys:
-        if all(key in r for r in records):
+        if records and all(key in r for r in records):
             mean[key], half[key] = mean_ci95([float(r[key]) for r in records])
     return {"mean": mean, "ci95": half}
 

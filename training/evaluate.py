@@ -188,9 +188,9 @@ def protocol_overrides(
     if "episode_steps" in overrides:
         raise ValueError("--duration sets episode_steps: give one or the other")
     out = dict(overrides)
-    out["episode_steps"] = max(1, round(duration_s / out.get("step_length_s", step_length_s)))
-    out.setdefault("warmup_steps", CONTINUOUS_WARMUP_STEPS)
     dt = out.get("step_length_s", step_length_s)
+    out["episode_steps"] = max(1, round(duration_s / dt))
+    out.setdefault("warmup_steps", CONTINUOUS_WARMUP_STEPS)
     out.setdefault(
         "demand_duration_s", max(3600.0, (out["warmup_steps"] + out["episode_steps"] + 1) * dt)
     )
@@ -262,11 +262,12 @@ def main(argv: list[str] | None = None) -> int:
                 check_writable(path, flag)
         requested = parse_overrides(args.set)
         overrides = protocol_overrides(requested, args.duration)
+        needs = policy_needs(args.policy)
         config = EnvConfig.from_kwargs(
-            density=args.density, cav_driver=policy_needs(args.policy).cav_driver,
+            density=args.density, cav_driver=needs.cav_driver,
             **{k: v for k, v in overrides.items() if k != "cav_driver"},
         )
-        config = configure_env(config, policy_needs(args.policy), requested)
+        config = configure_env(config, needs, requested)
         spec = spec_for(config, generate(config.scenario, step_length_s=config.step_length_s))
         policy = TeamPolicy.build(
             args.policy, epsilon=args.epsilon, network_seed=args.network_seed,
