@@ -11,13 +11,16 @@ next ``n_agents``     one-hot of the agent's slot index (its id)
 ====================  ======================================================================
 
 Architecture: FC(input, 64) -> ReLU -> GRUCell(64, 64) -> FC(64, n_actions) giving Q-values;
-unavailable actions are masked to ``-inf`` before any argmax.
+unavailable actions are masked to ``-inf`` before any argmax. The same network is the actor of
+the policy-gradient variants (:mod:`training.ppo`), whose outputs are then action logits: greedy
+is the same argmax, and :func:`sample_masked` draws from their masked softmax.
 """
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -100,6 +103,22 @@ def masked_greedy(q_values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     ties go to the lowest index. Returns ``(batch,)`` long."""
     masked = q_values.masked_fill(mask == 0, float("-inf"))
     return masked.argmax(dim=-1)
+
+
+def sample_masked(logits: np.ndarray, mask: np.ndarray, rng: np.random.Generator) -> int:
+    """One draw from the softmax of ``logits`` ``(n_actions,)`` over the available actions
+    (``mask`` 1): the policy-gradient actor's stochastic choice. Exactly one uniform number is
+    drawn from ``rng`` (inverse CDF in float64), so a slot's random stream advances alike in a
+    node and in the trainer's collectors."""
+    available = np.flatnonzero(np.asarray(mask) != 0)
+    if available.size == 0:
+        raise ValueError("sample_masked needs at least one available action")
+    chosen = np.asarray(logits, dtype=np.float64)[available]
+    weights = np.exp(chosen - chosen.max())
+    cumulative = np.cumsum(weights / weights.sum())
+    draw = rng.random()
+    return int(available[min(int(np.searchsorted(cumulative, draw, side="right")),
+                             available.size - 1)])
 
 
 def untrained_network(seed: int, config: AgentNetConfig | None = None) -> AgentNetwork:

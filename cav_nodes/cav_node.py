@@ -32,7 +32,9 @@ exits 0 when the bridge has gone (left the graph, or silent for ``bridge_timeout
 
 Parameters (``--ros-args -p name:=value``): ``slot`` (0..7), ``policy`` (sumo, random, keep,
 accelerate, untrained, default or a checkpoint folder), ``epsilon`` (exploration, network
-policies), ``network_seed``, ``seed`` (the run's first episode seed), ``spec_json`` (empty: take
+policies), ``sample`` (network policies draw from the masked softmax of their outputs, a PPO
+actor's stochastic policy, instead of the argmax), ``network_seed``, ``seed`` (the run's first
+episode seed), ``spec_json`` (empty: take
 the bridge's), ``run_id`` (empty: accept the first run seen), ``bridge_timeout_s`` and
 ``autostart`` (configure and activate on its own once it has a spec: the default when run alone;
 ``cav-launch`` passes ``false`` and drives the transitions itself).
@@ -91,6 +93,7 @@ class CavNode(LifecycleNode):
         self.epsilon = float(p("epsilon", 0.0, ParameterDescriptor(dynamic_typing=True)).value)
         if not 0.0 <= self.epsilon <= 1.0:
             raise ValueError(f"epsilon={self.epsilon} must be in [0, 1]")
+        self.sample = bool(p("sample", False).value)
         self.network_seed = int(p("network_seed", 0).value)
         self.run_seed = int(p("seed", 0).value)
         spec_json = str(p("spec_json", "").value)
@@ -155,7 +158,8 @@ class CavNode(LifecycleNode):
             return TransitionCallbackReturn.FAILURE
         try:
             self.policy = make_agent_policy(
-                self.policy_name, self.slot, self.epsilon, self.network_seed, spec=spec
+                self.policy_name, self.slot, self.epsilon, self.network_seed, spec=spec,
+                sample=self.sample,
             )
         except (ValueError, OSError) as exc:  # CheckpointError and SpecError are ValueErrors
             self.get_logger().error(f"configure failed: {exc}")

@@ -52,6 +52,7 @@ from cav_nodes.agent_net import (
     AgentNetwork,
     build_inputs,
     masked_greedy,
+    sample_masked,
     untrained_network,
 )
 from msgs_schema.actions import ACCELERATIONS_MPS2, NOOP_ACTION
@@ -173,8 +174,17 @@ class RandomPolicy:
         return None
 
 
+def _check_exploration(epsilon: float, sample: bool) -> None:
+    if not 0.0 <= epsilon <= 1.0:
+        raise ValueError(f"epsilon={epsilon} must be in [0, 1]")
+    if sample and epsilon > 0.0:
+        raise ValueError(f"sample and epsilon={epsilon} are two ways to explore: use one")
+
+
 class NetworkPolicy:
-    """The shared agent network for one slot: greedy, or epsilon-greedy for exploration data.
+    """The shared agent network for one slot: greedy, epsilon-greedy for exploration data, or
+    (``sample``) a draw from the masked softmax of its outputs, a policy-gradient actor's own
+    stochastic policy (:func:`~cav_nodes.agent_net.sample_masked`).
 
     Keeps the GRU hidden state and the previous action of the vehicle it drives and resets both
     when the vehicle in the slot changes (or the slot empties).
@@ -184,13 +194,14 @@ class NetworkPolicy:
     scenario_overrides: ClassVar[dict[str, object]] = {}
 
     def __init__(
-        self, network: AgentNetwork, slot: int, epsilon: float = 0.0, name: str = "network"
+        self, network: AgentNetwork, slot: int, epsilon: float = 0.0, name: str = "network",
+        sample: bool = False,
     ) -> None:
-        if not 0.0 <= epsilon <= 1.0:
-            raise ValueError(f"epsilon={epsilon} must be in [0, 1]")
+        _check_exploration(epsilon, sample)
         self.network = network.eval()
         self.slot = slot
         self.epsilon = epsilon
+        self.sample = sample
         self.name = name
         self._rng = np.random.default_rng([0, slot])
         self._vehicle: str | None = None
@@ -222,6 +233,9 @@ class NetworkPolicy:
         )
         q_values, self._hidden = self.network(inputs, self._hidden)
         self._last_q = q_values[0].numpy()
+        if self.sample:
+            self._last_action = sample_masked(self._last_q, mask, self._rng)
+            return self._last_action
         greedy = int(masked_greedy(q_values, torch.as_tensor(mask).unsqueeze(0))[0])
         explore = self.epsilon > 0.0 and self._rng.random() < self.epsilon
         action = int(self._rng.choice(np.flatnonzero(mask))) if explore else greedy
@@ -303,22 +317,27 @@ def make_agent_policy(
     network_seed: int = 0,
     spec: CavSpec | None = None,
     loaded: AgentNetwork | None = None,
+    sample: bool = False,
 ) -> AgentPolicy:
     """Build the policy ``name`` for slot ``slot``; a checkpoint is checked against ``spec`` (the
     scenario's) and refused, naming the fields, if it was trained for another. ``loaded``: the
-    checkpoint's network, already loaded (a team shares one)."""
+    checkpoint's network, already loaded (a team shares one). ``sample``: a network policy draws
+    from the masked softmax of its outputs instead of taking the argmax (a PPO actor's
+    stochastic policy); refused for the named rules."""
     name = resolve_policy(name)
+    if sample and name in _NAMED_POLICIES:
+        raise ValueError(f"sample applies to network policies, not to {name!r}")
     if name in _NAMED_POLICIES:
         return _NAMED_POLICIES[name](slot)
     if name == "untrained":  # sized for the spec's observation layout (paper: the default)
         config = AgentNetConfig(obs_dim=spec.obs_dim) if spec is not None else None
         return NetworkPolicy(
             untrained_network(network_seed, config), slot, epsilon,
-            name=f"untrained-seed{network_seed}",
+            name=f"untrained-seed{network_seed}", sample=sample,
         )
     if Path(name).is_dir():
         network = loaded if loaded is not None else load_checkpoint_network(Path(name), spec)
-        return NetworkPolicy(network, slot, epsilon, name=f"checkpoint:{name}")
+        return NetworkPolicy(network, slot, epsilon, name=f"checkpoint:{name}", sample=sample)
     raise ValueError(
         f"unknown policy {name!r}: expected one of {POLICIES} or a checkpoint folder"
     )
@@ -351,12 +370,13 @@ class TeamPolicy:
         epsilon: float = 0.0,
         network_seed: int = 0,
         spec: CavSpec | None = None,
+        sample: bool = False,
     ) -> TeamPolicy:
         """One policy ``name`` per slot; a checkpoint is loaded once and checked against
         ``spec``."""
         folder = Path(resolve_policy(name))
         loaded = load_checkpoint_network(folder, spec) if folder.is_dir() else None
-        return cls([make_agent_policy(name, s, epsilon, network_seed, spec, loaded)
+        return cls([make_agent_policy(name, s, epsilon, network_seed, spec, loaded, sample)
                     for s in range(n_agents)])
 
     def reset(self, episode_seed: int) -> None:
@@ -398,13 +418,14 @@ class NetworkTeam:
     scenario_overrides: ClassVar[dict[str, object]] = {}
 
     def __init__(
-        self, network: AgentNetwork, n_agents: int = N_SLOTS, epsilon: float = 0.0
+        self, network: AgentNetwork, n_agents: int = N_SLOTS, epsilon: float = 0.0,
+        sample: bool = False,
     ) -> None:
-        if not 0.0 <= epsilon <= 1.0:
-            raise ValueError(f"epsilon={epsilon} must be in [0, 1]")
+        _check_exploration(epsilon, sample)
         self.network = network.eval()
         self.n = n_agents
         self.epsilon = epsilon
+        self.sample = sample
         self.name = "network-team"
         self.reset(0)
 
@@ -476,6 +497,9 @@ class NetworkTeam:
                 actions.append(NOOP_ACTION)
                 continue
             rng = self._rngs[slot]
+            if self.sample:
+                actions.append(sample_masked(q[slot], mask[slot], rng))
+                continue
             explore = self.epsilon > 0.0 and rng.random() < self.epsilon
             actions.append(int(rng.choice(np.flatnonzero(mask[slot]))) if explore
                            else greedy[slot])

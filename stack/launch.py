@@ -44,7 +44,13 @@ from pathlib import Path
 from typing import IO, Any
 
 from cav_core.spec import CavSpec
-from cav_nodes.policies import POLICIES, policy_class, policy_needs, resolve_policy
+from cav_nodes.policies import (
+    BASELINE_POLICIES,
+    POLICIES,
+    policy_class,
+    policy_needs,
+    resolve_policy,
+)
 from msgs_schema.topics import N_SLOTS
 from sim_bridge.config import EnvConfig, configure_env, parse_overrides
 from sim_bridge.env import spec_for
@@ -168,6 +174,7 @@ def build_children(
                     seed=args.seed,
                     policy=args.policy,
                     epsilon=float(args.epsilon),
+                    sample=bool(args.sample),
                     network_seed=args.network_seed,
                     spec_json=spec_json,
                     run_id=run_id,
@@ -437,6 +444,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--density", type=float, default=150.0)
     parser.add_argument("--policy", default="keep", help=f"one of {', '.join(POLICIES)}")
     parser.add_argument("--epsilon", type=float, default=0.0)
+    parser.add_argument("--sample", action="store_true",
+                        help="network policies draw from the masked softmax of their outputs "
+                             "(a PPO actor's stochastic policy) instead of the argmax")
     parser.add_argument("--network-seed", type=int, default=0)
     parser.add_argument("--record", type=Path, help="record a rosbag2 bag into this new folder")
     parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
@@ -481,6 +491,10 @@ def validate(args: argparse.Namespace) -> CavSpec:
         raise ValueError(f"--deadline {args.deadline} must be > 0 seconds")
     if not 0.0 <= args.epsilon <= 1.0:
         raise ValueError(f"--epsilon {args.epsilon} must be in [0, 1]")
+    if args.sample and args.epsilon > 0.0:
+        raise ValueError(f"--sample and --epsilon {args.epsilon} are two ways to explore: use one")
+    if args.sample and args.policy in BASELINE_POLICIES:
+        raise ValueError(f"--sample applies to network policies, not to --policy {args.policy}")
     if args.network_seed < 0:
         raise ValueError(f"--network-seed {args.network_seed} must be >= 0")
     if args.domain_id is not None and not 0 <= args.domain_id <= MAX_DOMAIN_ID:

@@ -11,7 +11,7 @@ import torch
 import training.recurrence as recurrence
 from cav_nodes.agent_net import AgentNetConfig, AgentNetwork
 from msgs_schema.episode import Episode
-from training.learner import VARIANTS, Learner, LearnerConfig, _UnrollInputs, time_updates
+from training.learner import VARIANTS, Learner, LearnerConfig, UnrollInputs, time_updates
 from training.recurrence import Workspace, unroll_agent
 from training.replay import Batch, collate
 
@@ -170,7 +170,7 @@ def test_hand_written_backward_matches_autograd_in_float64() -> None:
 def test_a_stale_graph_refuses_its_backward_instead_of_using_overwritten_buffers() -> None:
     batch = random_batch(3)
     learner = Learner(LearnerConfig(), SMALL, seed=0)
-    inputs = _UnrollInputs.of(batch, SMALL)
+    inputs = UnrollInputs.of(batch, SMALL)
     first = unroll_agent(learner.agent, inputs.features, inputs.keep, learner._workspace)
     unroll_agent(learner.agent, inputs.features, inputs.keep, learner._workspace)
     with pytest.raises(RuntimeError, match="modified by an inplace operation"):

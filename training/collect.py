@@ -4,7 +4,8 @@ A :class:`Collector` owns one environment (libsumo runs one simulation per proce
 collector per process) and a copy of the agent network. It runs :class:`Job` s:
 
 - ``train``: one epsilon-greedy episode of the batched network (:class:`NetworkTeam`) on the
-  training scenario, returned as an :class:`~msgs_schema.episode.Episode` with its metrics;
+  training scenario (for a PPO actor: each action drawn from its masked softmax), returned as an
+  :class:`~msgs_schema.episode.Episode` with its metrics;
 - ``eval``: ``count`` greedy episodes of the same batched network on the evaluation scenario,
   from seed ``seed`` on, returned as the records of :func:`training.evaluate.run_episodes`
   (greedy, the batched forward picks the actions of the nodes' per-slot :class:`NetworkPolicy`
@@ -84,6 +85,9 @@ class CollectorSpec:
     density: float
     env_overrides: dict[str, Any]
     agent_config: dict[str, int]
+    sample_actions: bool = False
+    """Train jobs draw each action from the masked softmax of the network's outputs (a PPO
+    actor) instead of epsilon-greedy over its Q-values."""
 
 
 class Collector:
@@ -101,6 +105,7 @@ class Collector:
             density=spec.density, **{**spec.env_overrides, "terminate_on_collision": False}
         )
         self.network = AgentNetwork(AgentNetConfig(**spec.agent_config))
+        self.sample_actions = spec.sample_actions
         self.version = -1
         self._env: Any = None
 
@@ -129,7 +134,8 @@ class Collector:
 
         if self._env is None:
             self._env = IntersectionEnv(self.train_config)
-        team = NetworkTeam(self.network, self._env.n_agents, job.epsilon)
+        team = NetworkTeam(self.network, self._env.n_agents, job.epsilon,
+                           sample=self.sample_actions)
         episode = collect_episode(self._env, team, job.seed)
         return Result(job, episode=episode, summary=self._env.metrics.summary())
 

@@ -84,7 +84,7 @@ def init_weights(module: nn.Module) -> None:
 
 
 @dataclass(frozen=True)
-class _UnrollInputs:
+class UnrollInputs:
     """A batch's network inputs in time-major order, built once per update and shared by the
     online and the target unroll."""
 
@@ -95,7 +95,7 @@ class _UnrollInputs:
     batch: int
 
     @classmethod
-    def of(cls, batch: Batch, config: AgentNetConfig) -> _UnrollInputs:
+    def of(cls, batch: Batch, config: AgentNetConfig) -> UnrollInputs:
         b, steps, n, _ = batch.obs.shape
         obs = batch.obs.transpose(0, 1).reshape(steps * b * n, -1)  # time-major rows
         last = batch.last_actions.transpose(0, 1).reshape(-1)  # (T+1 * B * n,)
@@ -159,9 +159,9 @@ class Learner:
         """
         if not self.fused:
             return self.agent_qs_cell_loop(network, batch)
-        return self._fused_qs(network, _UnrollInputs.of(batch, network.config))
+        return self._fused_qs(network, UnrollInputs.of(batch, network.config))
 
-    def _fused_qs(self, network: AgentNetwork, inputs: _UnrollInputs) -> torch.Tensor:
+    def _fused_qs(self, network: AgentNetwork, inputs: UnrollInputs) -> torch.Tensor:
         """The fused unroll on prepared inputs, ``(B, T+1, n, A)`` (a time-major view)."""
         steps, rows = inputs.keep.shape[:2]
         qs = unroll_agent(network, inputs.features, inputs.keep, self._workspace)  # (T+1, B*n, A)
@@ -206,7 +206,7 @@ class Learner:
         (``(B*n, T)`` for IQL)."""
         cfg = self.config
         if self.fused:
-            inputs = _UnrollInputs.of(batch, self.agent.config)
+            inputs = UnrollInputs.of(batch, self.agent.config)
             qs = self._fused_qs(self.agent, inputs)  # (B, T+1, n, A)
         else:
             qs = self.agent_qs_cell_loop(self.agent, batch)

@@ -23,11 +23,12 @@ import argparse
 import copy
 import csv
 import json
+import math
 import random
 import shutil
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -47,8 +48,14 @@ from training.collect import (
     make_pool,
     seed_blocks,
 )
-from training.learner import VARIANTS, Learner, LearnerConfig
+from training.learner import VARIANTS as VALUE_VARIANTS
+from training.learner import Learner, LearnerConfig
+from training.ppo import PPO_VARIANTS, PPOConfig, PPOLearner
 from training.replay import EpisodeReplay
+
+VARIANTS = (*VALUE_VARIANTS, *PPO_VARIANTS)
+"""Every ``--variant``: the value-decomposition ones (:mod:`training.learner`) and PPO's
+(:mod:`training.ppo`, on policy: :mod:`training.on_policy`)."""
 
 Snapshot = tuple[AgentNetwork, Any]
 """A frozen copy of the agent network and the mixer (``None`` for IQL)."""
@@ -63,7 +70,7 @@ class TrainConfig:
     """Everything a run depends on (written to ``config.json``)."""
 
     variant: str = "qmix"
-    """qmix (the paper's), qmix-original, vdn or iql."""
+    """qmix (the paper's), qmix-original, vdn, iql, mappo or ippo."""
     source: str = "sim"
     """sim (in-process scenario workers) or bags (recorded by the stack)."""
     bags: str = ""
@@ -111,6 +118,9 @@ class TrainConfig:
             raise ValueError(f"--source {self.source!r} must be sim or bags")
         if self.source == "bags" and not self.bags:
             raise ValueError("--source bags needs --bags DIR")
+        if self.source == "bags" and self.variant in PPO_VARIANTS:
+            raise ValueError(f"--variant {self.variant} learns on policy, from its own rollouts: "
+                             "--source bags is for the value-based variants")
         if self.steps < 1 or self.workers < 1 or self.batch_size < 1 or self.weights_every < 1:
             raise ValueError("--steps, --workers, --batch-size and --weights-every must be >= 1")
         if self.seed < 0:
@@ -126,6 +136,19 @@ class TrainConfig:
         if self.epsilon is not None and not 0.0 <= self.epsilon <= 1.0:
             raise ValueError(f"--epsilon {self.epsilon} must be in [0, 1]")
         EnvConfig.from_kwargs(density=self.density, **self.env)  # unknown or bad --set values
+        self.check_learner_overrides()
+
+    def check_learner_overrides(self) -> None:
+        """Refuse ``learner`` overrides the variant's config does not have, naming them."""
+        if self.variant in PPO_VARIANTS:
+            PPOConfig.for_variant(self.variant, **self.learner)
+            return
+        known = {f.name for f in fields(LearnerConfig)}
+        unknown = sorted(set(self.learner) - known)
+        if unknown:
+            raise ValueError(f"unknown {self.variant} setting(s) {unknown}; known: "
+                             f"{sorted(known - {'variant'})}")
+        LearnerConfig.for_variant(self.variant, **self.learner)
 
     @property
     def env_config(self) -> EnvConfig:
@@ -208,15 +231,24 @@ class Run:
         seed_everything(config.seed)
         self.env_config = config.env_config
         self.episode_steps = self.env_config.episode_steps
-        episodes_budget = max(1, config.steps // self.episode_steps // config.episodes_per_update)
         learner_overrides = dict(config.learner)
-        learner_overrides.setdefault(
-            "lr_decay_period", max(1, episodes_budget // LR_DECAYS_OVER_BUDGET)
-        )
-        self.learner_config = LearnerConfig.for_variant(config.variant, **learner_overrides)
-        self.learner = Learner(
-            self.learner_config, AgentNetConfig(obs_dim=spec.obs_dim), seed=config.seed
-        )
+        agent_config = AgentNetConfig(obs_dim=spec.obs_dim)
+        self.learner_config: LearnerConfig | PPOConfig
+        self.learner: Learner | PPOLearner
+        if config.variant in PPO_VARIANTS:
+            rollout = int(learner_overrides.get("rollout_episodes", PPOConfig.rollout_episodes))
+            learner_overrides.setdefault(
+                "total_rollouts", max(1, math.ceil(config.steps / self.episode_steps / rollout)))
+            self.learner_config = PPOConfig.for_variant(config.variant, **learner_overrides)
+            self.learner = PPOLearner(self.learner_config, agent_config, seed=config.seed)
+        else:
+            episodes_budget = max(
+                1, config.steps // self.episode_steps // config.episodes_per_update)
+            learner_overrides.setdefault(
+                "lr_decay_period", max(1, episodes_budget // LR_DECAYS_OVER_BUDGET)
+            )
+            self.learner_config = LearnerConfig.for_variant(config.variant, **learner_overrides)
+            self.learner = Learner(self.learner_config, agent_config, seed=config.seed)
         if resume is not None:
             self.learner.agent.load_state_dict(resume.agent.state_dict())
             if resume.mixer_state and self.learner.mixer is not None:
@@ -470,9 +502,11 @@ class OverlappedLoop:
     def _learn(self) -> None:
         """One update if the recipe's count is ahead of the learner's."""
         run, cfg = self.run, self.cfg
-        if run.learner.updates < _target_updates(cfg, self.episodes):
+        learner = run.learner
+        assert isinstance(learner, Learner)  # the value-based variants' loop
+        if learner.updates < _target_updates(cfg, self.episodes):
             start = time.perf_counter()
-            self.stats = run.learner.update(run.replay.sample(cfg.batch_size))
+            self.stats = learner.update(run.replay.sample(cfg.batch_size))
             self.learn_s += time.perf_counter() - start
             if run.learner.updates % cfg.weights_every == 0:
                 self._publish()
@@ -512,6 +546,11 @@ def train_sim(run: Run) -> None:
     networks; the best checkpoint is that snapshot.
     """
     cfg = run.config
+    if cfg.variant in PPO_VARIANTS:
+        from training.on_policy import train_on_policy
+
+        train_on_policy(run)
+        return
     pool = make_pool(cfg.workers, CollectorSpec(cfg.density, dict(cfg.env),
                                                 run.learner.agent.config.as_dict()), cfg.ray)
     loop = OverlappedLoop(run, pool)
@@ -556,13 +595,32 @@ def train_bags(run: Run, episodes: list[Episode]) -> None:
           f"{int(sum(ep.fallback.sum() for ep in episodes))} fallback slot-steps) from {cfg.bags}",
           file=sys.stderr)
     updates = max(1, cfg.steps // run.episode_steps)
+    learner = run.learner
+    assert isinstance(learner, Learner)  # PPO variants are refused for bags by TrainConfig
     for k in range(updates):
-        stats = run.learner.update(run.replay.sample(cfg.batch_size))
+        stats = learner.update(run.replay.sample(cfg.batch_size))
         run.log({"episode": k + 1, "env_steps": (k + 1) * run.episode_steps,
                  "updates": run.learner.updates, "loss": stats["loss"],
                  "learning_rate": stats["lr"], "mean_q": stats["q_taken_mean"]})
     run.save("last", data_steps)
     run.save("best", data_steps)
+
+
+def parse_learner_overrides(items: list[str]) -> dict[str, Any]:
+    """``NAME=VALUE`` pairs of ``--learner-set``, each value read as JSON (a list becomes a
+    tuple; text that is not JSON stays a string). Names are checked against the variant's
+    config when the run is built."""
+    overrides: dict[str, Any] = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        if not sep or not name:
+            raise ValueError(f"--learner-set {item!r} must be NAME=VALUE")
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            value = text
+        overrides[name] = tuple(value) if isinstance(value, list) else value
+    return overrides
 
 
 def parse_args(argv: list[str] | None) -> TrainConfig:
@@ -594,7 +652,13 @@ def parse_args(argv: list[str] | None) -> TrainConfig:
                         help="initial learning rate (default: the variant's)")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                         help="training environment override, e.g. terminate_on_collision=true")
+    parser.add_argument("--learner-set", action="append", default=[], metavar="NAME=VALUE",
+                        help="learner recipe override (a field of the variant's config, e.g. "
+                             "rollout_episodes=32 or td_lambda=0.8); VALUE is read as JSON")
     a = parser.parse_args(argv)
+    learner = parse_learner_overrides(a.learner_set)
+    if a.lr is not None:
+        learner["lr"] = a.lr
     return TrainConfig(variant=a.variant, source=a.source, bags=a.bags, steps=a.steps,
                        seed=a.seed, out=a.out, density=a.density, workers=a.workers,
                        ray=a.ray, weights_every=a.weights_every,
@@ -602,8 +666,7 @@ def parse_args(argv: list[str] | None) -> TrainConfig:
                        eval_every_episodes=a.eval_every,
                        eval_episodes=a.eval_episodes, strict=a.strict, resume=a.resume,
                        overwrite=a.overwrite,
-                       epsilon=a.epsilon, env=parse_overrides(a.set),
-                       learner={} if a.lr is None else {"lr": a.lr})
+                       epsilon=a.epsilon, env=parse_overrides(a.set), learner=learner)
 
 
 def main(argv: list[str] | None = None) -> int:
