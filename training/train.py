@@ -135,6 +135,8 @@ class TrainConfig:
             raise ValueError(f"--lr {lr} must be > 0")
         if self.epsilon is not None and not 0.0 <= self.epsilon <= 1.0:
             raise ValueError(f"--epsilon {self.epsilon} must be in [0, 1]")
+        if self.epsilon_anneal_steps < 1:
+            raise ValueError(f"--epsilon-anneal-steps {self.epsilon_anneal_steps} must be >= 1")
         EnvConfig.from_kwargs(density=self.density, **self.env)  # unknown or bad --set values
         self.check_learner_overrides()
 
@@ -648,6 +650,9 @@ def parse_args(argv: list[str] | None) -> TrainConfig:
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an existing --out run folder")
     parser.add_argument("--epsilon", type=float, default=None, help="fixed exploration")
+    parser.add_argument("--epsilon-anneal-steps", type=int, default=100_000, metavar="STEPS",
+                        help="steps over which epsilon falls from 1.0 to 0.05 (value-based "
+                             "variants; default the paper's 100,000)")
     parser.add_argument("--lr", type=float, default=None,
                         help="initial learning rate (default: the variant's)")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
@@ -665,7 +670,7 @@ def parse_args(argv: list[str] | None) -> TrainConfig:
                        batch_size=a.batch_size, episodes_per_update=a.episodes_per_update,
                        eval_every_episodes=a.eval_every,
                        eval_episodes=a.eval_episodes, strict=a.strict, resume=a.resume,
-                       overwrite=a.overwrite,
+                       overwrite=a.overwrite, epsilon_anneal_steps=a.epsilon_anneal_steps,
                        epsilon=a.epsilon, env=parse_overrides(a.set), learner=learner)
 
 
