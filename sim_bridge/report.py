@@ -75,8 +75,8 @@ def plot_series(
 
     fig, (ax_speed, ax_fuel) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
     for label, records in runs.items():
-        speed = _nanmean_rows([r["speed_series"] for r in records])
-        fuel = _nanmean_rows([r["fuel_series"] for r in records])
+        speed = nanmean_rows([r["speed_series"] for r in records])
+        fuel = nanmean_rows([r["fuel_series"] for r in records])
         t = np.arange(1, len(speed) + 1) * step_length_s
         ax_speed.plot(t, speed, label=label)
         ax_fuel.plot(t, fuel, label=label)
@@ -94,7 +94,7 @@ def plot_series(
     return path
 
 
-def _nanmean_rows(rows: Sequence[Sequence[float | None]]) -> np.ndarray:
+def nanmean_rows(rows: Sequence[Sequence[float | None]]) -> np.ndarray:
     array = np.array(
         [[math.nan if v is None else v for v in row] for row in rows], dtype=float
     )
@@ -128,8 +128,8 @@ def plot_run(
     ax_speed = fig.add_subplot(grid[0, 0])
     ax_fuel = fig.add_subplot(grid[1, 0], sharex=ax_speed)
     ax_map = fig.add_subplot(grid[:, 1])
-    speed = _nanmean_rows([r["speed_series"] for r in records])
-    fuel = _nanmean_rows([r["fuel_series"] for r in records])
+    speed = nanmean_rows([r["speed_series"] for r in records])
+    fuel = nanmean_rows([r["fuel_series"] for r in records])
     t = np.arange(1, len(speed) + 1) * step_length_s
     ax_speed.plot(t, speed)
     ax_fuel.plot(t, fuel, color="tab:orange")

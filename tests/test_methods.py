@@ -1,0 +1,73 @@
+"""``cav-report methods``: a tiny grid trained and evaluated by the one command, the table's
+figures against the runs' own evaluation records, and the caches reused on a second run."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sim_bridge.stats import ci95
+from training.methods import METRICS, main, run_name
+
+pytestmark = pytest.mark.sumo
+SETS = ["--set", "episode_steps=40", "--set", "warmup_steps=50"]
+
+
+def test_the_method_table_of_a_tiny_grid(tmp_path: Path, capsys) -> None:
+    runs, out = tmp_path / "runs", tmp_path / "report"
+    argv = ["methods", "--runs", str(runs), "--out", str(out), "--episodes", "2",
+            "--seed", "7000", "--train", "--variants", "qmix,mappo", "--densities", "150",
+            "--obs", "paper", "--seeds", "0,1", "--steps", "400", *SETS]
+    assert main(argv) == 0
+    names = sorted(p.name for p in runs.iterdir() if p.is_dir())
+    assert names == sorted(run_name(v, "paper", 150.0, s) for v in ("qmix", "mappo")
+                           for s in (0, 1))
+    config = json.loads((runs / run_name("mappo", "paper", 150.0, 1) / "config.json").read_text())
+    assert config["env"]["episode_steps"] == 40 and config["env"]["warmup_steps"] == 50
+
+    document = json.loads((out / "methods.json").read_text())
+    cells = {(c["variant"], c["shield"]): c for c in document["cells"]}
+    assert set(cells) == {(v, s) for v in ("qmix", "mappo") for s in (True, False)}
+    for (variant, shield), cell in cells.items():
+        assert cell["seeds"] == [0, 1] and cell["budget_steps"] == [400, 400]
+        tag = "shield" if shield else "noshield"
+        for key, _ in METRICS:
+            per_run = []
+            for seed in (0, 1):
+                folder = runs / run_name(variant, "paper", 150.0, seed) / "eval"
+                [cache] = folder.glob(f"warm-s7000x2-set*-{tag}.json")
+                records = json.loads(cache.read_text())["episodes"]
+                assert [r["seed"] for r in records] == [7000, 7001]
+                per_run.append(np.mean([r[key] for r in records]))
+            assert cell["figures"][key]["mean"] == pytest.approx(np.mean(per_run))
+            assert cell["figures"][key]["ci95"] == pytest.approx(ci95(per_run))
+    references = {(r["policy"], r["shield"]) for r in document["references"]}
+    assert references == {(p, s) for p in ("overpass", "sumo", "signal", "accelerate")
+                          for s in (True, False)}
+    table = (out / "methods.md").read_text()
+    assert "| `mappo` | paper | 2 | 0.4k (paper 1.5M) |" in table
+    assert "paper: PPO (quoted)" in table and "without the safety shield" in table
+    for png in ("episode_150.png", "learning_150.png", "snapshot.png"):
+        assert (out / png).stat().st_size > 10_000
+
+    # again: every evaluation comes from its cache, and the table is the same
+    capsys.readouterr()
+    assert main([a for a in argv if a != "--train"]) == 0
+    assert "evaluations of" not in capsys.readouterr().err
+    assert (out / "methods.md").read_text() == table
+
+
+def test_the_report_refuses_bad_input(tmp_path: Path, capsys) -> None:
+    assert main(["methods", "--runs", str(tmp_path / "none"), "--out", str(tmp_path)]) == 2
+    assert "--runs" in capsys.readouterr().err
+    assert main(["methods", "--runs", str(tmp_path), "--out", str(tmp_path),
+                 "--variants", "qmix,dqn"]) == 2
+    assert "dqn" in capsys.readouterr().err
+    assert main(["methods", "--runs", str(tmp_path), "--out", str(tmp_path),
+                 "--set", "safety_shield=false"]) == 2
+    assert "axes" in capsys.readouterr().err
+    assert main(["methods", "--runs", str(tmp_path), "--out", str(tmp_path)]) == 1
+    assert "no finished training run" in capsys.readouterr().err

@@ -1,0 +1,581 @@
+"""``cav-report methods``: the paper's comparison over methods, densities, observation modes and
+training seeds, with the references beside it and the paper's own numbers quoted.
+
+Every training run under ``--runs`` (a folder with ``config.json`` and ``checkpoints/best``, as
+``cav-train`` writes) is one seed of one cell ``(variant, density, observation mode)``. Its best
+checkpoint is evaluated on the same held-out episodes (``--episodes`` from ``--seed``, protocol
+``--protocol``) twice: with the junction safety shield, and without it (``safety_shield=false``:
+the paper had no shield, so its collision column only compares with that one). The references
+(``overpass``, ``sumo``, ``signal``, ``accelerate``) run the same episodes once per density
+(``accelerate`` also without the shield; SUMO drives the other three, which have none).
+
+A cell's figure is the mean over its seeds of each run's mean over the episodes, with the 95 %
+confidence interval across seeds (Student's t; none with one seed); a reference's interval is
+over the episodes. Each row names its seeds and its training budget (environment steps; the
+paper's is 1.5 M), so a cell trained for less says so. Evaluations are cached beside each run
+(``<run>/eval/*.json``) and under ``--out/refs``, so the command can be re-run as runs are added.
+
+``--train`` first launches the runs of the grid ``--variants x --densities x --obs x --seeds`` that
+``--runs`` does not hold yet (``--steps`` each, named ``<variant>-<obs>-d<density>-s<seed>``,
+warm-started like the evaluation), one after another with ``--workers`` collectors.
+
+Writes ``methods.md`` (the tables), ``methods.json`` (every cell and run, with per-episode
+records), ``episode_<density>.png`` (speed and fuel over an episode per method: the paper's
+figures 5-8), ``learning_<density>.png`` (greedy evaluation reward over training, mean and min-max
+band over seeds, as the paper's figure 4) and ``snapshot.png`` (a top-down view of the junction
+under the best learned run).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import multiprocessing as mp
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sim_bridge.config import EnvConfig, parse_overrides
+from sim_bridge.stats import mean_ci95
+
+METHODS = ("qmix", "qmix-original", "vdn", "iql", "mappo", "ippo")
+"""Every training variant, in table order."""
+REFERENCES = ("overpass", "sumo", "signal", "accelerate")
+SHIELDED_REFERENCES = ("accelerate",)
+"""References the shield applies to (SUMO drives the others, which are the same either way)."""
+METRICS = (
+    ("avg_speed_mps", "speed m/s"),
+    ("avg_fuel_ml_s", "fuel ml/s"),
+    ("collisions", "collisions/ep"),
+    ("mean_delay_s", "delay s"),
+    ("throughput_veh_h", "throughput veh/h"),
+)
+DECIMALS = {"mean_delay_s": 1, "throughput_veh_h": 0}
+"""Decimals of a table entry (2 unless given)."""
+PAPER_ROWS: tuple[dict[str, Any], ...] = (
+    {"label": "paper: modified QMIX", "density": 150.0, "avg_speed_mps": 13.52,
+     "avg_fuel_ml_s": 2.06, "collisions": 0},
+    {"label": "paper: original QMIX", "density": 150.0, "avg_speed_mps": 11.32,
+     "avg_fuel_ml_s": 2.20, "collisions": 0},
+    {"label": "paper: PPO", "density": 150.0, "avg_speed_mps": 10.48, "avg_fuel_ml_s": 2.27,
+     "collisions": 4},
+    {"label": "paper: modified QMIX", "density": 300.0, "avg_speed_mps": 12.61,
+     "avg_fuel_ml_s": 1.82, "collisions": 4},
+)
+"""The paper's tables II and III, quoted (no shield; speed with the zero-speed stretches wiped
+out; collisions as the paper counts them, per evaluation, unit not stated)."""
+PAPER_BUDGET = 1_500_000
+
+
+@dataclass(frozen=True)
+class RunInfo:
+    """One training run found under ``--runs``."""
+
+    path: Path
+    variant: str
+    density: float
+    obs: str
+    seed: int
+    budget: int
+    """``--steps`` of the run."""
+    trained: int
+    """Environment steps of its last checkpoint."""
+
+    @property
+    def cell(self) -> tuple[str, float, str]:
+        return self.variant, self.density, self.obs
+
+
+def read_run(path: Path) -> RunInfo | None:
+    """The run in ``path``, or ``None`` if it is not a finished ``cav-train`` run folder."""
+    config_path, last = path / "config.json", path / "checkpoints" / "last" / "meta.json"
+    if not (config_path.is_file() and last.is_file() and (path / "checkpoints" / "best").is_dir()):
+        return None
+    config = json.loads(config_path.read_text())
+    train, env = config["train"], config["env"]
+    return RunInfo(path=path, variant=train["variant"], density=float(train["density"]),
+                   obs=str(env.get("obs", "paper")), seed=int(train["seed"]),
+                   budget=int(train["steps"]),
+                   trained=int(json.loads(last.read_text())["steps"]))
+
+
+def discover_runs(runs_dir: Path) -> list[RunInfo]:
+    """Every finished run folder directly under ``runs_dir``, in name order."""
+    found = [read_run(p) for p in sorted(runs_dir.iterdir()) if p.is_dir()]
+    return [r for r in found if r is not None]
+
+
+# ---------------------------------------------------------------------- evaluation
+def evaluate_policy(policy: str, density: float, overrides: dict[str, Any], first_seed: int,
+                    episodes: int) -> dict[str, Any]:
+    """``episodes`` greedy episodes of ``policy`` (a name or a checkpoint folder): per-episode
+    records without their series, and the mean speed and fuel series over the episodes."""
+    import torch
+
+    from cav_nodes.policies import TeamPolicy, policy_needs
+    from sim_bridge.config import configure_env
+    from sim_bridge.env import spec_for
+    from sim_bridge.report import nanmean_rows
+    from sim_bridge.scenario import generate
+    from training.evaluate import run_episodes, unshielded_load_spec
+
+    torch.set_num_threads(1)
+    needs = policy_needs(policy)
+    config = EnvConfig.from_kwargs(density=density, cav_driver=needs.cav_driver,
+                                   **{k: v for k, v in overrides.items() if k != "cav_driver"})
+    config = configure_env(config, needs, overrides)
+    spec = spec_for(config, generate(config.scenario))
+    team = TeamPolicy.build(policy, spec=unshielded_load_spec(policy, spec))
+    records = run_episodes(team, episodes, first_seed, config)
+    series = {key: [None if math.isnan(v) else float(v) for v in
+                    nanmean_rows([r.pop(key) for r in records])]
+              for key in ("speed_series", "fuel_series")}
+    return {"policy": policy, "config": config.as_dict(), "episodes": records, **series}
+
+
+@dataclass(frozen=True)
+class EvalJob:
+    """One evaluation: a policy, a density, with or without the shield, cached at ``cache``."""
+
+    policy: str
+    density: float
+    shield: bool
+    overrides: tuple[tuple[str, Any], ...]
+    cache: Path
+
+
+def _run_job(job: EvalJob, first_seed: int, episodes: int) -> dict[str, Any]:
+    result = evaluate_policy(job.policy, job.density, dict(job.overrides), first_seed, episodes)
+    job.cache.parent.mkdir(parents=True, exist_ok=True)
+    job.cache.write_text(json.dumps(result, allow_nan=False))
+    return result
+
+
+def run_jobs(jobs: list[EvalJob], first_seed: int, episodes: int, workers: int
+             ) -> dict[Path, dict[str, Any]]:
+    """Every job's result, from its cache when present, else run in ``workers`` spawned
+    processes (libsumo holds one simulation per process)."""
+    results: dict[Path, dict[str, Any]] = {}
+    todo = []
+    for job in jobs:
+        if job.cache.is_file():
+            results[job.cache] = json.loads(job.cache.read_text())
+        else:
+            todo.append(job)
+    if not todo:
+        return results
+    started = time.monotonic()
+    print(f"[methods] {len(todo)} evaluations of {episodes} episodes to run "
+          f"({len(results)} cached)", file=sys.stderr, flush=True)
+    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+        futures = {pool.submit(_run_job, job, first_seed, episodes): job for job in todo}
+        for done, future in enumerate(as_completed(futures), start=1):
+            job = futures[future]
+            results[job.cache] = future.result()
+            print(f"[methods] {done}/{len(todo)} {job.policy} d{job.density:g} "
+                  f"{'shield' if job.shield else 'no shield'} "
+                  f"({time.monotonic() - started:.0f} s)", file=sys.stderr, flush=True)
+    return results
+
+
+def protocol_overrides_of(protocol: str) -> dict[str, Any]:
+    """The config overrides of an episodic protocol (``cold``, ``warm``)."""
+    from training.evaluate import PROTOCOLS
+
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"--protocol {protocol!r} must be one of {sorted(PROTOCOLS)}")
+    return dict(PROTOCOLS[protocol])
+
+
+def eval_jobs(runs: list[RunInfo], densities: list[float], protocol: str, out: Path,
+              first_seed: int, episodes: int, extra: dict[str, Any] | None = None
+              ) -> tuple[list[EvalJob], dict[str, EvalJob]]:
+    """The evaluations of every run (shield on and off) and of the references per density,
+    under the protocol's overrides and ``extra`` (``--set``); the second value maps
+    ``run path|shield`` and ``reference|density|shield`` to its job. A cache file's name says
+    the protocol, the seeds and (a digest of) the extra overrides."""
+    base = {**protocol_overrides_of(protocol), **(extra or {})}
+    tag = f"{protocol}-s{first_seed}x{episodes}"
+    if extra:
+        digest = hashlib.sha1(json.dumps(sorted(extra.items())).encode()).hexdigest()[:8]
+        tag += f"-set{digest}"
+    jobs: list[EvalJob] = []
+    index: dict[str, EvalJob] = {}
+    for run in runs:
+        for shield in (True, False):
+            overrides = {**base, "obs": run.obs, "safety_shield": shield}
+            name = f"{tag}-{'shield' if shield else 'noshield'}.json"
+            job = EvalJob(str(run.path / "checkpoints" / "best"), run.density, shield,
+                          tuple(sorted(overrides.items())), run.path / "eval" / name)
+            jobs.append(job)
+            index[f"{run.path}|{shield}"] = job
+    for density in densities:
+        for policy in REFERENCES:
+            for shield in (True, False) if policy in SHIELDED_REFERENCES else (True,):
+                overrides = {**base} if shield else {**base, "safety_shield": False}
+                name = f"{policy}-d{density:g}-{tag}-{'shield' if shield else 'noshield'}.json"
+                job = EvalJob(policy, density, shield, tuple(sorted(overrides.items())),
+                              out / "refs" / name)
+                jobs.append(job)
+                index[f"{policy}|{density:g}|{shield}"] = job
+    return jobs, index
+
+
+# ---------------------------------------------------------------------- aggregation
+def episode_means(result: dict[str, Any]) -> dict[str, float]:
+    """Each metric's mean over an evaluation's episodes."""
+    records = result["episodes"]
+    return {key: float(np.mean([r[key] for r in records])) for key, _ in METRICS}
+
+
+def aggregate(runs: list[RunInfo], results: dict[Path, dict[str, Any]],
+              index: dict[str, EvalJob], densities: list[float]) -> dict[str, Any]:
+    """Cells (across seeds) and references (across episodes), shield on and off."""
+    cells: list[dict[str, Any]] = []
+    keys = sorted({r.cell for r in runs}, key=lambda c: (c[1], c[2], METHODS.index(c[0])
+                                                         if c[0] in METHODS else 99))
+    for variant, density, obs in keys:
+        members = sorted((r for r in runs if r.cell == (variant, density, obs)),
+                         key=lambda r: r.seed)
+        for shield in (True, False):
+            per_run = [episode_means(results[index[f"{r.path}|{shield}"].cache])
+                       for r in members]
+            figures = {}
+            for key, _ in METRICS:
+                values = [m[key] for m in per_run]
+                mean, half = mean_ci95(values)
+                figures[key] = {"mean": mean, "ci95": half if len(values) > 1 else None}
+            cells.append({
+                "variant": variant, "density": density, "obs": obs, "shield": shield,
+                "seeds": [r.seed for r in members], "budget_steps": [r.trained for r in members],
+                "figures": figures,
+                "runs": [{"path": str(r.path), "seed": r.seed, "steps": r.trained, **m}
+                         for r, m in zip(members, per_run, strict=True)],
+            })
+    references: list[dict[str, Any]] = []
+    for density in densities:
+        for policy in REFERENCES:
+            for shield in (True, False):
+                job = index.get(f"{policy}|{density:g}|{shield}") or index[
+                    f"{policy}|{density:g}|True"]
+                records = results[job.cache]["episodes"]
+                figures = {}
+                for key, _ in METRICS:
+                    mean, half = mean_ci95([float(r[key]) for r in records])
+                    figures[key] = {"mean": mean, "ci95": half}
+                references.append({"policy": policy, "density": density, "shield": shield,
+                                   "episodes": len(records), "figures": figures})
+    return {"cells": cells, "references": references}
+
+
+def _budget(steps: list[int]) -> str:
+    low, high = min(steps), max(steps)
+    text = f"{low / 1000:g}k" if low == high else f"{low / 1000:g}k-{high / 1000:g}k"
+    return text + ("" if low >= PAPER_BUDGET else " (paper 1.5M)")
+
+
+def _cell_text(figure: dict[str, Any], key: str) -> str:
+    mean, half, places = figure["mean"], figure["ci95"], DECIMALS.get(key, 2)
+    if half is None or not math.isfinite(half):
+        return f"{mean:.{places}f}"
+    return f"{mean:.{places}f} ± {half:.{places}f}"
+
+
+def markdown(summary: dict[str, Any], densities: list[float], protocol: str, first_seed: int,
+             episodes: int) -> str:
+    """``methods.md``: per density, one table with the shield and one without."""
+    lines = [
+        "# Methods compared: the paper's table, reproduced over seeds",
+        "",
+        f"Every row runs the same {episodes} held-out episodes (seeds {first_seed}-"
+        f"{first_seed + episodes - 1}, protocol `{protocol}`). A learned row: mean over its "
+        "training seeds of each run's mean over the episodes, ± the 95 % CI across seeds (no "
+        "interval with one seed). A reference row: mean ± 95 % CI over the episodes. The "
+        "budget column gives each run's environment steps. Quoted rows are the paper's own "
+        "numbers (no shield; its speed leaves out zero-speed stretches).",
+        "",
+    ]
+    header = "| policy | obs | seeds | budget | " + " | ".join(h for _, h in METRICS) + " |"
+    rule = "|" + " --- |" * (4 + len(METRICS))
+    for density in densities:
+        for shield in (True, False):
+            lines += [f"## {density:g} veh/h/lane, {'with' if shield else 'without'} the "
+                      "safety shield", "", header, rule]
+            for ref in summary["references"]:
+                if ref["density"] == density and ref["shield"] == shield:
+                    values = " | ".join(_cell_text(ref["figures"][k], k) for k, _ in METRICS)
+                    lines.append(f"| `{ref['policy']}` (reference) | - | - | - | {values} |")
+            for cell in summary["cells"]:
+                if cell["density"] == density and cell["shield"] == shield:
+                    values = " | ".join(_cell_text(cell["figures"][k], k) for k, _ in METRICS)
+                    lines.append(f"| `{cell['variant']}` | {cell['obs']} | "
+                                 f"{len(cell['seeds'])} | {_budget(cell['budget_steps'])} | "
+                                 f"{values} |")
+            if not shield:
+                for row in PAPER_ROWS:
+                    if row["density"] == density:
+                        values = " | ".join(
+                            f"{row[k]:g}" if k in row else "-" for k, _ in METRICS)
+                        lines.append(f"| {row['label']} (quoted) | paper | 3 | 1.5M | {values} |")
+            lines.append("")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------- figures
+def _label(cell: dict[str, Any]) -> str:
+    return f"{cell['variant']} ({cell['obs']})"
+
+
+def plot_episodes(summary: dict[str, Any], results: dict[Path, dict[str, Any]],
+                  index: dict[str, EvalJob], density: float, path: Path,
+                  step_length_s: float = 0.1) -> Path:
+    """Speed and fuel of all vehicles over an episode (mean over episodes, then over seeds),
+    one line per method (shield on) and per reference: the paper's figures 5-8."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from sim_bridge.report import nanmean_rows
+
+    fig, (ax_speed, ax_fuel) = plt.subplots(2, 1, figsize=(9, 7), sharex=True)
+    lines: list[tuple[str, list[Any], list[Any], str]] = []
+    for policy in REFERENCES:
+        result = results[index[f"{policy}|{density:g}|True"].cache]
+        lines.append((policy, result["speed_series"], result["fuel_series"], "--"))
+    for cell in summary["cells"]:
+        if cell["density"] != density or not cell["shield"]:
+            continue
+        per_run = [results[index[f"{r['path']}|True"].cache] for r in cell["runs"]]
+        speed = nanmean_rows([r["speed_series"] for r in per_run]).tolist()
+        fuel = nanmean_rows([r["fuel_series"] for r in per_run]).tolist()
+        lines.append((_label(cell), speed, fuel, "-"))
+    for label, speed, fuel, style in lines:
+        t = np.arange(1, len(speed) + 1) * step_length_s
+        ax_speed.plot(t, [math.nan if v is None else v for v in speed], style, label=label)
+        ax_fuel.plot(t, [math.nan if v is None else v for v in fuel], style, label=label)
+    ax_speed.set_ylabel("mean speed (m/s)")
+    ax_fuel.set_ylabel("mean fuel (ml/s)")
+    ax_fuel.set_xlabel("time in episode (s)")
+    for ax in (ax_speed, ax_fuel):
+        ax.grid(alpha=0.3)
+    ax_speed.legend(fontsize=7, ncol=2)
+    fig.suptitle(f"All vehicles, {density:g} veh/h/lane, with the shield "
+                 "(mean over episodes and seeds)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def learning_curve(run: RunInfo) -> tuple[np.ndarray, np.ndarray]:
+    """``(env_steps, eval_reward)`` of a run's greedy evaluations during training."""
+    import csv
+
+    with (run.path / "metrics.csv").open(newline="") as handle:
+        rows = [r for r in csv.DictReader(handle) if r.get("eval_reward", "") != ""]
+    return (np.array([float(r["env_steps"]) for r in rows]),
+            np.array([float(r["eval_reward"]) for r in rows]))
+
+
+def plot_learning(summary: dict[str, Any], runs: list[RunInfo], density: float,
+                  path: Path) -> Path:
+    """Evaluation reward over training, per method: mean over seeds and the min-max band (the
+    paper's shading), on the steps every seed evaluated at."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(9, 5))
+    for cell in summary["cells"]:
+        if cell["density"] != density or not cell["shield"]:
+            continue
+        curves = [learning_curve(r) for r in runs if r.cell == (cell["variant"], density,
+                                                                 cell["obs"])]
+        length = min(len(steps) for steps, _ in curves)
+        if length == 0:
+            continue
+        steps = curves[0][0][:length]
+        values = np.stack([v[:length] for _, v in curves])
+        line, = ax.plot(steps, values.mean(axis=0), label=_label(cell))
+        ax.fill_between(steps, values.min(axis=0), values.max(axis=0), alpha=0.2,
+                        color=line.get_color())
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("greedy evaluation reward per episode")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    ax.set_title(f"Learning curves, {density:g} veh/h/lane (mean and min-max over seeds)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_snapshot(checkpoint: Path, density: float, obs: str, protocol: str, seed: int,
+                  path: Path, extra: dict[str, Any] | None = None, at_step: int = 120) -> Path:
+    """A top-down view of the junction ``at_step`` steps into held-out episode ``seed`` under
+    ``checkpoint`` (with the shield; the last step if the episode is shorter), beside that
+    episode's speed and fuel."""
+    from cav_nodes.policies import TeamPolicy
+    from sim_bridge.env import IntersectionEnv
+    from sim_bridge.report import plot_run
+
+    config = EnvConfig.from_kwargs(density=density, obs=obs,
+                                   **{**protocol_overrides_of(protocol), **(extra or {})})
+    env = IntersectionEnv(config)
+    try:
+        team = TeamPolicy.build(str(checkpoint), spec=env.spec)
+        env.reset(seed=seed)
+        team.reset(seed)
+        snapshot: list[dict[str, Any]] = []
+        done, step, shown_at = False, 0, 0
+        while not done:
+            _, terminated, info = env.step(team.act(env.get_obs(), env.get_avail_actions(),
+                                                    env.holders))
+            step += 1
+            done = terminated or info["truncated"]
+            if step == at_step or (done and not snapshot):
+                holders = set(env.holders)
+                snapshot = [{"id": v, "cav": v in holders, **env.sumo.pose(v)}
+                            for v in env.vehicle_ids]
+                shown_at = step
+        record = {"speed_series": env.metrics.speed_series,
+                  "fuel_series": env.metrics.fuel_series}
+        net = env.files.net
+    finally:
+        env.close()
+    return plot_run([record], snapshot, net, path,
+                    title=f"{checkpoint.parent.parent.name}, seed {seed}",
+                    snapshot_time_s=shown_at * config.step_length_s)
+
+
+# ---------------------------------------------------------------------- training the grid
+def run_name(variant: str, obs: str, density: float, seed: int) -> str:
+    return f"{variant}-{obs}-d{density:g}-s{seed}"
+
+
+def train_grid(runs_dir: Path, variants: list[str], densities: list[float], obs_modes: list[str],
+               seeds: list[int], steps: int, workers: int, protocol: str,
+               extra: dict[str, Any] | None = None) -> None:
+    """Train every run of the grid that ``runs_dir`` does not hold finished (one at a time),
+    in the evaluation's scenario (the protocol's warm-up, ``extra``). Exploration of the
+    value-based variants anneals over a third of a short budget (the paper's 100,000 steps
+    otherwise)."""
+    from training.train import main as train_main
+
+    runs_dir.mkdir(parents=True, exist_ok=True)
+    settings = {**protocol_overrides_of(protocol), **(extra or {})}
+    for density in densities:
+        for seed in seeds:
+            for obs in obs_modes:
+                for variant in variants:
+                    out = runs_dir / run_name(variant, obs, density, seed)
+                    if read_run(out) is not None:
+                        continue
+                    print(f"[methods] training {out.name} ({steps:,} steps)", file=sys.stderr,
+                          flush=True)
+                    argv = ["--variant", variant, "--density", f"{density:g}", "--seed",
+                            str(seed), "--steps", str(steps), "--workers", str(workers),
+                            "--eval-every", "50", "--eval-episodes", "5",
+                            "--epsilon-anneal-steps", str(min(100_000, max(1, steps // 3))),
+                            "--out", str(out), "--overwrite"]
+                    for name, value in {**settings, "obs": obs}.items():
+                        argv += ["--set", f"{name}={value}"]
+                    if train_main(argv) != 0:
+                        raise RuntimeError(f"training {out} failed")
+
+
+# ---------------------------------------------------------------------- entry point
+def _floats(text: str) -> list[float]:
+    return [float(v) for v in text.split(",") if v]
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="cav-report", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="report", required=True)
+    methods = sub.add_parser("methods", help="the method table over seeds (see the module doc)")
+    methods.add_argument("--runs", type=Path, required=True, help="folder of training runs")
+    methods.add_argument("--out", type=Path, required=True)
+    methods.add_argument("--episodes", type=int, default=100)
+    methods.add_argument("--seed", type=int, default=5000, help="first held-out episode seed")
+    methods.add_argument("--protocol", default="warm", help="cold or warm")
+    methods.add_argument("--workers", type=int, default=2)
+    methods.add_argument("--train", action="store_true", help="train the missing grid runs first")
+    methods.add_argument("--variants", default=",".join(METHODS))
+    methods.add_argument("--densities", default="150,300")
+    methods.add_argument("--obs", default="paper,v2x")
+    methods.add_argument("--seeds", default="0,1,2")
+    methods.add_argument("--steps", type=int, default=PAPER_BUDGET, help="budget of a new run")
+    methods.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                         help="environment override of every evaluation (and new run)")
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    try:
+        if args.episodes < 1 or args.seed < 0 or args.workers < 1 or args.steps < 1:
+            raise ValueError("--episodes, --workers and --steps must be >= 1, --seed >= 0")
+        protocol_overrides_of(args.protocol)
+        variants = [v for v in args.variants.split(",") if v]
+        unknown = sorted(set(variants) - set(METHODS))
+        if unknown:
+            raise ValueError(f"--variants {unknown} are not among {METHODS}")
+        obs_modes = [o for o in args.obs.split(",") if o]
+        bad_obs = sorted(set(obs_modes) - {"paper", "v2x"})
+        if bad_obs:
+            raise ValueError(f"--obs {bad_obs} must be paper or v2x")
+        densities = _floats(args.densities)
+        seeds = [int(s) for s in args.seeds.split(",") if s]
+        if not args.train and not args.runs.is_dir():
+            raise ValueError(f"--runs {args.runs} is not a folder")
+        extra = parse_overrides(args.set)
+        if {"obs", "safety_shield", "density"} & set(extra):
+            raise ValueError("--set obs, safety_shield and density are the table's own axes")
+        EnvConfig.from_kwargs(**extra)  # unknown or bad values, named
+    except ValueError as exc:
+        print(f"cav-report: {exc}", file=sys.stderr)
+        return 2
+    if args.train:
+        train_grid(args.runs, variants, densities, obs_modes, seeds, args.steps, args.workers,
+                   args.protocol, extra)
+    runs = discover_runs(args.runs)
+    if not runs:
+        print(f"cav-report: no finished training run under {args.runs}", file=sys.stderr)
+        return 1
+    densities = sorted({r.density for r in runs})
+    args.out.mkdir(parents=True, exist_ok=True)
+    jobs, index = eval_jobs(runs, densities, args.protocol, args.out, args.seed, args.episodes,
+                            extra)
+    results = run_jobs(jobs, args.seed, args.episodes, args.workers)
+    summary = aggregate(runs, results, index, densities)
+    document = {"protocol": args.protocol, "first_seed": args.seed, "episodes": args.episodes,
+                "paper": list(PAPER_ROWS), **summary}
+    (args.out / "methods.json").write_text(json.dumps(document, indent=1, allow_nan=False))
+    table = markdown(summary, densities, args.protocol, args.seed, args.episodes)
+    (args.out / "methods.md").write_text(table + "\n")
+    for density in densities:
+        plot_episodes(summary, results, index, density, args.out / f"episode_{density:g}.png")
+        plot_learning(summary, runs, density, args.out / f"learning_{density:g}.png")
+    learned = [c for c in summary["cells"] if c["shield"]]
+    if learned:
+        best = max(learned, key=lambda c: c["figures"]["avg_speed_mps"]["mean"])
+        top = max(best["runs"], key=lambda r: r["avg_speed_mps"])
+        plot_snapshot(Path(top["path"]) / "checkpoints" / "best", best["density"], best["obs"],
+                      args.protocol, args.seed, args.out / "snapshot.png", extra)
+    print(table)
+    print(f"[methods] wrote {args.out / 'methods.md'}, methods.json and the PNGs",
+          file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
