@@ -19,11 +19,11 @@ paper's is 1.5 M), so a cell trained for less says so. Evaluations are cached be
 ``--runs`` does not hold yet (``--steps`` each, named ``<variant>-<obs>-d<density>-s<seed>``,
 warm-started like the evaluation), one after another with ``--workers`` collectors.
 
-Writes ``methods.md`` (the tables), ``methods.json`` (every cell and run, with per-episode
-records), ``episode_<density>.png`` (speed and fuel over an episode per method: the paper's
-figures 5-8), ``learning_<density>.png`` (greedy evaluation reward over training, mean and min-max
-band over seeds, as the paper's figure 4) and ``snapshot.png`` (a top-down view of the junction
-under the best learned run).
+Writes ``methods.md`` (the tables), ``methods.json`` (every cell and run), ``configs/`` (each
+run's ``config.json``), ``episode_<density>.png`` (speed and fuel over an episode per method:
+the paper's figures 5-8), ``learning_<density>.png`` (greedy evaluation reward over training,
+mean and min-max band over seeds, as the paper's figure 4) and ``snapshot.png`` (a top-down view
+of the junction under the best learned run).
 """
 
 from __future__ import annotations
@@ -33,6 +33,7 @@ import hashlib
 import json
 import math
 import multiprocessing as mp
+import shutil
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -560,6 +561,10 @@ def main(argv: list[str] | None = None) -> int:
     document = {"protocol": args.protocol, "first_seed": args.seed, "episodes": args.episodes,
                 "paper": list(PAPER_ROWS), **summary}
     (args.out / "methods.json").write_text(json.dumps(document, indent=1, allow_nan=False))
+    configs = args.out / "configs"
+    configs.mkdir(exist_ok=True)
+    for run in runs:  # each run's whole configuration beside the table (small files)
+        shutil.copyfile(run.path / "config.json", configs / f"{run.path.name}.json")
     table = markdown(summary, densities, args.protocol, args.seed, args.episodes)
     (args.out / "methods.md").write_text(table + "\n")
     for density in densities:
