@@ -86,6 +86,8 @@ def launch(monkeypatch, capsys, tmp_path):
         (["--set", "nosuch=1"], "nosuch"),
         (["--set", "novalue"], "--set"),
         (["--policy", "nosuch"], "nosuch"),
+        (["--sample", "--epsilon", "0.1", "--policy", "untrained"], "--sample"),
+        (["--sample", "--policy", "accelerate"], "--sample"),
     ],
 )
 def test_launch_refuses_a_bad_flag(launch, args, named) -> None:

@@ -270,3 +270,24 @@ def test_a_mappo_checkpoint_drives_the_cav_nodes_greedily(tmp_path: Path) -> Non
     occupied = taken >= 0
     assert occupied.sum() > 100
     assert np.array_equal(greedy[occupied], taken[occupied])
+
+    # --sample: the nodes draw from the actor's masked softmax, as the in-process team does
+    from cav_nodes.policies import TeamPolicy
+    from sim_bridge.config import EnvConfig
+    from sim_bridge.env import IntersectionEnv
+    from tests.ros_helpers import replay_in_process
+
+    sampled = tmp_path / "sampled.json"
+    argv = launch_argv("--episodes", "1", "--seed", "17", "--policy", str(checkpoint), "--sample",
+                       "--set", "episode_steps=40", "--set", "warmup_steps=100",
+                       "--json", str(sampled), "--run-dir", str(tmp_path / "stack-sampled"),
+                       "--domain-id", str(domain))
+    with process_group(argv, ros_env(domain)) as proc:
+        assert proc.wait(timeout=300) == 0
+    env = IntersectionEnv(EnvConfig.from_kwargs(episode_steps=40, warmup_steps=100))
+    try:
+        team = TeamPolicy.build(str(checkpoint), spec=env.spec, sample=True)
+        [replayed] = replay_in_process(json.loads(sampled.read_text()), env, team)
+    finally:
+        env.close()
+    assert not np.array_equal(replayed.actions, taken)  # not the greedy episode
