@@ -4,6 +4,7 @@ figures against the runs' own evaluation records, and the caches reused on a sec
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -56,9 +57,25 @@ def test_the_method_table_of_a_tiny_grid(tmp_path: Path, capsys) -> None:
 
     # again: every evaluation comes from its cache, and the table is the same
     capsys.readouterr()
-    assert main([a for a in argv if a != "--train"]) == 0
+    again = [a for a in argv if a != "--train"]
+    assert main(again) == 0
     assert "evaluations of" not in capsys.readouterr().err
     assert (out / "methods.md").read_text() == table
+
+    # a run still training (fewer steps than its budget) is left out; a checkpoint rewritten
+    # since its evaluation is evaluated again (with and without the shield)
+    unfinished = runs / "qmix-paper-d150-s9"
+    shutil.copytree(runs / run_name("qmix", "paper", 150.0, 0), unfinished)
+    config = json.loads((unfinished / "config.json").read_text())
+    config["train"]["steps"] = 800
+    (unfinished / "config.json").write_text(json.dumps(config))
+    rewritten = runs / run_name("mappo", "paper", 150.0, 0) / "checkpoints"
+    shutil.rmtree(rewritten / "best")
+    shutil.copytree(rewritten / "last", rewritten / "best")
+    assert main(again) == 0
+    err = capsys.readouterr().err
+    assert "2 evaluations of 2 episodes to run" in err
+    assert "s9" not in (out / "methods.md").read_text()
 
 
 def test_the_report_refuses_bad_input(tmp_path: Path, capsys) -> None:

@@ -13,7 +13,8 @@ A cell's figure is the mean over its seeds of each run's mean over the episodes,
 confidence interval across seeds (Student's t; none with one seed); a reference's interval is
 over the episodes. Each row names its seeds and its training budget (environment steps; the
 paper's is 1.5 M), so a cell trained for less says so. Evaluations are cached beside each run
-(``<run>/eval/*.json``) and under ``--out/refs``, so the command can be re-run as runs are added.
+(``<run>/eval/*.json``, with the digest of the checkpoint they judged) and under ``--out/refs``,
+so the command can be re-run as runs are added.
 
 ``--train`` first launches the runs of the grid ``--variants x --densities x --obs x --seeds`` that
 ``--runs`` does not hold yet (``--steps`` each, named ``<variant>-<obs>-d<density>-s<seed>``,
@@ -95,16 +96,20 @@ class RunInfo:
 
 
 def read_run(path: Path) -> RunInfo | None:
-    """The run in ``path``, or ``None`` if it is not a finished ``cav-train`` run folder."""
+    """The run in ``path``, or ``None`` if it is not a finished ``cav-train`` run folder (one
+    still training has checkpoints too, written at its evaluations, but fewer steps than its
+    budget)."""
     config_path, last = path / "config.json", path / "checkpoints" / "last" / "meta.json"
     if not (config_path.is_file() and last.is_file() and (path / "checkpoints" / "best").is_dir()):
         return None
     config = json.loads(config_path.read_text())
     train, env = config["train"], config["env"]
+    trained = int(json.loads(last.read_text())["steps"])
+    if trained < int(train["steps"]):
+        return None
     return RunInfo(path=path, variant=train["variant"], density=float(train["density"]),
                    obs=str(env.get("obs", "paper")), seed=int(train["seed"]),
-                   budget=int(train["steps"]),
-                   trained=int(json.loads(last.read_text())["steps"]))
+                   budget=int(train["steps"]), trained=trained)
 
 
 def discover_runs(runs_dir: Path) -> list[RunInfo]:
@@ -152,8 +157,25 @@ class EvalJob:
     cache: Path
 
 
+def policy_digest(policy: str) -> str | None:
+    """SHA-1 of a checkpoint's weights file (``None`` for a named policy): what a cached
+    evaluation was made with, so that a checkpoint rewritten since is evaluated again."""
+    weights = Path(policy) / "model.safetensors"
+    return hashlib.sha1(weights.read_bytes()).hexdigest() if weights.is_file() else None
+
+
+def _cached(job: EvalJob) -> dict[str, Any] | None:
+    """The cached result of ``job`` if it was made with the policy as it is now."""
+    if not job.cache.is_file():
+        return None
+    result: dict[str, Any] = json.loads(job.cache.read_text())
+    return result if result.get("policy_sha1") == policy_digest(job.policy) else None
+
+
 def _run_job(job: EvalJob, first_seed: int, episodes: int) -> dict[str, Any]:
+    digest = policy_digest(job.policy)
     result = evaluate_policy(job.policy, job.density, dict(job.overrides), first_seed, episodes)
+    result["policy_sha1"] = digest
     job.cache.parent.mkdir(parents=True, exist_ok=True)
     job.cache.write_text(json.dumps(result, allow_nan=False))
     return result
@@ -166,8 +188,9 @@ def run_jobs(jobs: list[EvalJob], first_seed: int, episodes: int, workers: int
     results: dict[Path, dict[str, Any]] = {}
     todo = []
     for job in jobs:
-        if job.cache.is_file():
-            results[job.cache] = json.loads(job.cache.read_text())
+        cached = _cached(job)
+        if cached is not None:
+            results[job.cache] = cached
         else:
             todo.append(job)
     if not todo:
