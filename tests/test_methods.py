@@ -69,9 +69,9 @@ def test_the_method_table_of_a_tiny_grid(tmp_path: Path, capsys) -> None:
     config = json.loads((unfinished / "config.json").read_text())
     config["train"]["steps"] = 800
     (unfinished / "config.json").write_text(json.dumps(config))
-    rewritten = runs / run_name("mappo", "paper", 150.0, 0) / "checkpoints"
-    shutil.rmtree(rewritten / "best")
-    shutil.copytree(rewritten / "last", rewritten / "best")
+    rewritten = runs / run_name("mappo", "paper", 150.0, 0) / "checkpoints" / "best"
+    shutil.copyfile(runs / run_name("qmix", "paper", 150.0, 1) / "checkpoints" / "best" /
+                    "model.safetensors", rewritten / "model.safetensors")
     assert main(again) == 0
     err = capsys.readouterr().err
     assert "2 evaluations of 2 episodes to run" in err
