@@ -22,9 +22,9 @@ warm-started like the evaluation), one after another with ``--workers`` collecto
 
 Writes ``methods.md`` (the tables), ``methods.json`` (every cell and run), ``configs/`` (each
 run's ``config.json``), ``episode_<density>.png`` (speed and fuel over an episode per method:
-the paper's figures 5-8), ``learning_<density>.png`` (greedy evaluation reward over training,
-mean and min-max band over seeds, as the paper's figure 4) and ``snapshot.png`` (a top-down view
-of the junction under the best learned run).
+the paper's figures 5-8), ``learning_<density>.png`` (training reward and collisions per
+episode, mean and min-max band over seeds, as the paper's figure 4) and ``snapshot.png`` (a
+top-down view of the junction under the best learned run).
 """
 
 from __future__ import annotations
@@ -399,44 +399,58 @@ def plot_episodes(summary: dict[str, Any], results: dict[Path, dict[str, Any]],
     return path
 
 
-def learning_curve(run: RunInfo) -> tuple[np.ndarray, np.ndarray]:
-    """``(env_steps, eval_reward)`` of a run's greedy evaluations during training."""
+def learning_curve(run: RunInfo, window: int = 10) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(env_steps, episode_reward, collisions)`` of a run's training episodes, each a rolling
+    mean over ``window`` episodes (the exploration episodes the paper's figure 4 plots)."""
     import csv
 
     with (run.path / "metrics.csv").open(newline="") as handle:
-        rows = [r for r in csv.DictReader(handle) if r.get("eval_reward", "") != ""]
-    return (np.array([float(r["env_steps"]) for r in rows]),
-            np.array([float(r["eval_reward"]) for r in rows]))
+        rows = [r for r in csv.DictReader(handle) if r.get("episode_reward", "") != ""]
+    steps = np.array([float(r["env_steps"]) for r in rows])
+    kernel = np.ones(window) / window
+
+    def rolling(key: str) -> np.ndarray:
+        values = np.array([float(r[key]) for r in rows])
+        if len(values) < window:
+            return values
+        return np.concatenate([np.cumsum(values[:window - 1]) / np.arange(1, window),
+                               np.convolve(values, kernel, mode="valid")])
+
+    return steps, rolling("episode_reward"), rolling("collisions")
 
 
 def plot_learning(summary: dict[str, Any], runs: list[RunInfo], density: float,
                   path: Path) -> Path:
-    """Evaluation reward over training, per method: mean over seeds and the min-max band (the
-    paper's shading), on the steps every seed evaluated at."""
+    """Training episode reward and collisions per episode over training, per method: the mean
+    over seeds and the min-max band (the paper's figure 4 and its shading)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(9, 5))
+    fig, (ax_reward, ax_collisions) = plt.subplots(2, 1, figsize=(9, 7), sharex=True)
     for cell in summary["cells"]:
         if cell["density"] != density or not cell["shield"]:
             continue
         curves = [learning_curve(r) for r in runs if r.cell == (cell["variant"], density,
                                                                  cell["obs"])]
-        length = min(len(steps) for steps, _ in curves)
+        length = min(len(steps) for steps, _, _ in curves)
         if length == 0:
             continue
         steps = curves[0][0][:length]
-        values = np.stack([v[:length] for _, v in curves])
-        line, = ax.plot(steps, values.mean(axis=0), label=_label(cell))
-        ax.fill_between(steps, values.min(axis=0), values.max(axis=0), alpha=0.2,
-                        color=line.get_color())
-    ax.set_xlabel("environment steps")
-    ax.set_ylabel("greedy evaluation reward per episode")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, ncol=2)
-    ax.set_title(f"Learning curves, {density:g} veh/h/lane (mean and min-max over seeds)")
+        for ax, part in ((ax_reward, 1), (ax_collisions, 2)):
+            values = np.stack([curve[part][:length] for curve in curves])
+            line, = ax.plot(steps, values.mean(axis=0), label=_label(cell))
+            ax.fill_between(steps, values.min(axis=0), values.max(axis=0), alpha=0.15,
+                            color=line.get_color())
+    ax_reward.set_ylabel("episode reward (training)")
+    ax_collisions.set_ylabel("collisions per episode")
+    ax_collisions.set_xlabel("environment steps")
+    for ax in (ax_reward, ax_collisions):
+        ax.grid(alpha=0.3)
+    ax_reward.legend(fontsize=7, ncol=2)
+    fig.suptitle(f"Training, {density:g} veh/h/lane, with the shield: rolling mean over 10 "
+                 "episodes, mean and min-max over seeds")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
