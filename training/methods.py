@@ -502,11 +502,11 @@ def run_name(variant: str, obs: str, density: float, seed: int) -> str:
 
 def train_grid(runs_dir: Path, variants: list[str], densities: list[float], obs_modes: list[str],
                seeds: list[int], steps: int, workers: int, protocol: str,
-               extra: dict[str, Any] | None = None) -> None:
+               extra: dict[str, Any] | None = None, ray: str | None = None) -> None:
     """Train every run of the grid that ``runs_dir`` does not hold finished (one at a time),
     in the evaluation's scenario (the protocol's warm-up, ``extra``). Exploration of the
     value-based variants anneals over a third of a short budget (the paper's 100,000 steps
-    otherwise)."""
+    otherwise). ``ray``: each run's collectors are Ray actors (``cav-train --ray``)."""
     from training.train import main as train_main
 
     runs_dir.mkdir(parents=True, exist_ok=True)
@@ -527,6 +527,8 @@ def train_grid(runs_dir: Path, variants: list[str], densities: list[float], obs_
                             "--out", str(out), "--overwrite"]
                     for name, value in {**settings, "obs": obs}.items():
                         argv += ["--set", f"{name}={value}"]
+                    if ray is not None:
+                        argv += ["--ray", ray] if ray else ["--ray"]
                     if train_main(argv) != 0:
                         raise RuntimeError(f"training {out} failed")
 
@@ -552,6 +554,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     methods.add_argument("--obs", default="paper,v2x")
     methods.add_argument("--seeds", default="0,1,2")
     methods.add_argument("--steps", type=int, default=PAPER_BUDGET, help="budget of a new run")
+    methods.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                         help="with --train: the runs' collectors as Ray actors (a local Ray "
+                              "instance, or the cluster at ADDRESS)")
     methods.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                          help="environment override of every evaluation (and new run)")
     return parser.parse_args(argv)
@@ -584,7 +589,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.train:
         train_grid(args.runs, variants, densities, obs_modes, seeds, args.steps, args.workers,
-                   args.protocol, extra)
+                   args.protocol, extra, args.ray)
     runs = discover_runs(args.runs)
     if not runs:
         print(f"cav-report: no finished training run under {args.runs}", file=sys.stderr)
