@@ -51,6 +51,9 @@ def test_the_method_table_of_a_tiny_grid(tmp_path: Path, capsys) -> None:
     table = (out / "methods.md").read_text()
     assert "| `mappo` | paper | 2 | 0.4k (paper 1.5M) |" in table
     assert "paper: PPO (quoted)" in table and "without the safety shield" in table
+    summary_rows = table.split("## Summary")[1].split("\n## ")[0]
+    assert "| `mappo` (paper) | 2 |" in summary_rows
+    assert "| paper: PPO (quoted) | 3 |" in summary_rows
     assert sorted(p.stem for p in (out / "configs").iterdir()) == names
     for png in ("episode_150.png", "learning_150.png", "snapshot.png"):
         assert (out / png).stat().st_size > 10_000

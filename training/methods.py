@@ -312,6 +312,53 @@ def _cell_text(figure: dict[str, Any], key: str) -> str:
     return f"{mean:.{places}f} ± {half:.{places}f}"
 
 
+def summary_table(summary: dict[str, Any], densities: list[float]) -> list[str]:
+    """One compact table of the headline figures: per density, speed with and without the
+    shield, and collisions and fuel without it (the paper's columns), each learned row over its
+    seeds."""
+    columns = [(d, shield, key) for d in densities
+               for shield, key in ((True, "avg_speed_mps"), (False, "avg_speed_mps"),
+                                   (False, "collisions"), (False, "avg_fuel_ml_s"))]
+    names = {"avg_speed_mps": "speed", "collisions": "collisions/ep", "avg_fuel_ml_s": "fuel"}
+    header = "| policy | seeds | " + " | ".join(
+        f"{d:g}: {names[k]}{'' if shield else ' (no shield)'}" for d, shield, k in columns) + " |"
+    lines = ["## Summary", "", header, "|" + " --- |" * (2 + len(columns))]
+
+    def find(rows: list[dict[str, Any]], density: float, shield: bool, **match: Any
+             ) -> dict[str, Any] | None:
+        for row in rows:
+            if row["density"] == density and row["shield"] == shield and all(
+                    row[k] == v for k, v in match.items()):
+                return row
+        return None
+
+    for policy in REFERENCES:
+        values = []
+        for density, shield, key in columns:
+            row = find(summary["references"], density, shield, policy=policy)
+            values.append(_cell_text(row["figures"][key], key) if row else "-")
+        lines.append(f"| `{policy}` (reference) | - | " + " | ".join(values) + " |")
+    learned = sorted({(c["variant"], c["obs"]) for c in summary["cells"]},
+                     key=lambda k: (k[1], METHODS.index(k[0]) if k[0] in METHODS else 99))
+    for variant, obs in learned:
+        values, seeds = [], set()
+        for density, shield, key in columns:
+            row = find(summary["cells"], density, shield, variant=variant, obs=obs)
+            values.append(_cell_text(row["figures"][key], key) if row else "-")
+            if row:
+                seeds.add(len(row["seeds"]))
+        count = "/".join(str(n) for n in sorted(seeds))
+        lines.append(f"| `{variant}` ({obs}) | {count} | " + " | ".join(values) + " |")
+    for label in dict.fromkeys(row["label"] for row in PAPER_ROWS):
+        values = []
+        for density, shield, key in columns:
+            quoted = [r for r in PAPER_ROWS if r["label"] == label and r["density"] == density]
+            values.append(f"{quoted[0][key]:g}" if quoted and not shield and key in quoted[0]
+                          else "-")
+        lines.append(f"| {label} (quoted) | 3 | " + " | ".join(values) + " |")
+    return lines
+
+
 def markdown(summary: dict[str, Any], densities: list[float], protocol: str, first_seed: int,
              episodes: int) -> str:
     """``methods.md``: per density, one table with the shield and one without."""
@@ -326,6 +373,7 @@ def markdown(summary: dict[str, Any], densities: list[float], protocol: str, fir
         "numbers (no shield; its speed leaves out zero-speed stretches).",
         "",
     ]
+    lines += [*summary_table(summary, densities), ""]
     header = "| policy | obs | seeds | budget | " + " | ".join(h for _, h in METRICS) + " |"
     rule = "|" + " --- |" * (4 + len(METRICS))
     for density in densities:
