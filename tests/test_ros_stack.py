@@ -171,7 +171,8 @@ def test_bridge_death_leaves_nodes_exiting_cleanly_and_a_killed_recorder_a_reada
     env = ros_env(domain)
     bag = tmp_path / "bag"
     args = Namespace(
-        record=bag, policy="keep", epsilon=0.0, network_seed=0, overrides={}, episodes=2,
+        record=bag, policy="keep", epsilon=0.0, sample=False, network_seed=0, overrides={},
+        episodes=2,
         seed=8, density=150.0, mode="lockstep", sumo_output=None, deadline=1.0,
     )
     config = EnvConfig()
