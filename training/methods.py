@@ -428,11 +428,15 @@ def plot_episodes(summary: dict[str, Any], results: dict[Path, dict[str, Any]],
         per_run = [results[index[f"{r['path']}|True"].cache] for r in cell["runs"]]
         speed = nanmean_rows([r["speed_series"] for r in per_run]).tolist()
         fuel = nanmean_rows([r["fuel_series"] for r in per_run]).tolist()
-        lines.append((_label(cell), speed, fuel, "-"))
-    for label, speed, fuel, style in lines:
+        lines.append((_label(cell), speed, fuel, "-" if cell["obs"] == "paper" else ":"))
+    colours = [plt.get_cmap("tab20")(i) for i in range(20)]
+    for k, (label, speed, fuel, style) in enumerate(lines):
         t = np.arange(1, len(speed) + 1) * step_length_s
-        ax_speed.plot(t, [math.nan if v is None else v for v in speed], style, label=label)
-        ax_fuel.plot(t, [math.nan if v is None else v for v in fuel], style, label=label)
+        colour = colours[k % len(colours)]
+        ax_speed.plot(t, [math.nan if v is None else v for v in speed], style, label=label,
+                      color=colour)
+        ax_fuel.plot(t, [math.nan if v is None else v for v in fuel], style, label=label,
+                     color=colour)
     ax_speed.set_ylabel("mean speed (m/s)")
     ax_fuel.set_ylabel("mean fuel (ml/s)")
     ax_fuel.set_xlabel("time in episode (s)")
@@ -488,7 +492,8 @@ def plot_learning(summary: dict[str, Any], runs: list[RunInfo], density: float,
         steps = curves[0][0][:length]
         for ax, part in ((ax_reward, 1), (ax_collisions, 2)):
             values = np.stack([curve[part][:length] for curve in curves])
-            line, = ax.plot(steps, values.mean(axis=0), label=_label(cell))
+            line, = ax.plot(steps, values.mean(axis=0), label=_label(cell),
+                            linestyle="-" if cell["obs"] == "paper" else ":")
             ax.fill_between(steps, values.min(axis=0), values.max(axis=0), alpha=0.15,
                             color=line.get_color())
     ax_reward.set_ylabel("episode reward (training)")
