@@ -319,13 +319,14 @@ def configure_env(
     )
 
 
-def parse_overrides(pairs: list[str]) -> dict[str, Any]:
-    """``NAME=VALUE`` strings to a dict, values read as JSON where possible (``5``, ``true``)."""
+def parse_overrides(pairs: list[str], flag: str = "--set") -> dict[str, Any]:
+    """``NAME=VALUE`` strings to a dict, values read as JSON where possible (``5``, ``true``);
+    a malformed pair is refused naming ``flag``."""
     overrides: dict[str, Any] = {}
     for pair in pairs:
         name, sep, value = pair.partition("=")
         if not sep or not name:
-            raise ValueError(f"--set {pair!r} is not NAME=VALUE")
+            raise ValueError(f"{flag} {pair!r} is not NAME=VALUE")
         try:
             overrides[name] = json.loads(value)
         except json.JSONDecodeError:

@@ -70,6 +70,14 @@ class LearnerConfig:
         return asdict(self)
 
 
+def init_gru(cell: nn.GRUCell) -> None:
+    """Orthogonal input and recurrent weights, zero biases (the paper's GRU initialisation)."""
+    nn.init.orthogonal_(cell.weight_ih)
+    nn.init.orthogonal_(cell.weight_hh)
+    nn.init.zeros_(cell.bias_ih)
+    nn.init.zeros_(cell.bias_hh)
+
+
 def init_weights(module: nn.Module) -> None:
     """The paper's initialisation: Xavier-normal linear layers, orthogonal GRU, zero biases."""
     for sub in module.modules():
@@ -77,10 +85,7 @@ def init_weights(module: nn.Module) -> None:
             nn.init.xavier_normal_(sub.weight)
             nn.init.zeros_(sub.bias)
         elif isinstance(sub, nn.GRUCell):
-            nn.init.orthogonal_(sub.weight_ih)
-            nn.init.orthogonal_(sub.weight_hh)
-            nn.init.zeros_(sub.bias_ih)
-            nn.init.zeros_(sub.bias_hh)
+            init_gru(sub)
 
 
 @dataclass(frozen=True)

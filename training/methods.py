@@ -401,6 +401,16 @@ def markdown(summary: dict[str, Any], densities: list[float], protocol: str, fir
 
 
 # ---------------------------------------------------------------------- figures
+def _save(fig: Any, path: Path) -> Path:
+    """Lay out, write and close a figure."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def _label(cell: dict[str, Any]) -> str:
     return f"{cell['variant']} ({cell['obs']})"
 
@@ -445,10 +455,7 @@ def plot_episodes(summary: dict[str, Any], results: dict[Path, dict[str, Any]],
     ax_speed.legend(fontsize=7, ncol=2)
     fig.suptitle(f"All vehicles, {density:g} veh/h/lane, with the shield "
                  "(mean over episodes and seeds)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def learning_curve(run: RunInfo, window: int = 10) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -504,10 +511,7 @@ def plot_learning(summary: dict[str, Any], runs: list[RunInfo], density: float,
     ax_reward.legend(fontsize=7, ncol=2)
     fig.suptitle(f"Training, {density:g} veh/h/lane, with the shield: rolling mean over 10 "
                  "episodes, mean and min-max over seeds")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def plot_snapshot(checkpoint: Path, density: float, obs: str, protocol: str, seed: int,

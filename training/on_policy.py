@@ -29,7 +29,6 @@ import numpy as np
 from training.collect import CollectorPool, CollectorSpec, Job, Result, make_pool, seed_blocks
 
 if TYPE_CHECKING:
-    from training.ppo import PPOLearner
     from training.train import Run
 
 class _Collectors:
@@ -50,10 +49,6 @@ class _Collectors:
         while len(results) < len(jobs):
             results += [result for _, result in self.pool.poll(0.05)]
         return results
-
-
-def _weights(learner: PPOLearner) -> dict[str, np.ndarray]:
-    return {k: v.detach().cpu().numpy().copy() for k, v in learner.agent.state_dict().items()}
 
 
 def _evaluate(run: Run, collectors: _Collectors, version: int, weights: dict[str, np.ndarray],
@@ -77,6 +72,7 @@ def _evaluate(run: Run, collectors: _Collectors, version: int, weights: dict[str
 def train_on_policy(run: Run) -> None:
     """Train a PPO variant from the in-process scenario (see the module docstring)."""
     from training.ppo import PPOLearner
+    from training.train import _weights
 
     cfg = run.config
     learner = run.learner
@@ -90,7 +86,7 @@ def train_on_policy(run: Run) -> None:
     try:
         while env_steps < cfg.steps:
             version += 1
-            weights = _weights(learner)
+            weights = _weights(learner.agent)
             left = math.ceil((cfg.steps - env_steps) / run.episode_steps)
             jobs = [Job("train", cfg.seed * 100_000 + episodes + k, version)
                     for k in range(min(pcfg.rollout_episodes, left))]
@@ -118,11 +114,11 @@ def train_on_policy(run: Run) -> None:
                          f"kl {stats['approx_kl']:.4f}, {learner.updates} updates")
             if due:
                 version += 1
-                _evaluate(run, collectors, version, _weights(learner), episodes, env_steps)
+                _evaluate(run, collectors, version, _weights(learner.agent), episodes, env_steps)
                 last_evaluated = episodes
         if last_evaluated != episodes:
             version += 1
-            _evaluate(run, collectors, version, _weights(learner), episodes, env_steps)
+            _evaluate(run, collectors, version, _weights(learner.agent), episodes, env_steps)
     finally:
         collectors.pool.close()
     run.save("last", env_steps)

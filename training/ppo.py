@@ -58,7 +58,7 @@ from torch import nn
 
 from cav_nodes.agent_net import AgentNetConfig, AgentNetwork
 from msgs_schema.episode import Episode
-from training.learner import UnrollInputs
+from training.learner import UnrollInputs, init_gru
 from training.recurrence import Workspace, unroll_agent
 from training.replay import Batch, collate
 
@@ -303,10 +303,7 @@ def init_ppo(agent: AgentNetwork, critic: Critic) -> None:
                 nn.init.orthogonal_(sub.weight, gain=gain)
                 nn.init.zeros_(sub.bias)
             elif isinstance(sub, nn.GRUCell):
-                nn.init.orthogonal_(sub.weight_ih)
-                nn.init.orthogonal_(sub.weight_hh)
-                nn.init.zeros_(sub.bias_ih)
-                nn.init.zeros_(sub.bias_hh)
+                init_gru(sub)
 
 
 # ---------------------------------------------------------------------- the learner

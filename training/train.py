@@ -609,20 +609,10 @@ def train_bags(run: Run, episodes: list[Episode]) -> None:
 
 
 def parse_learner_overrides(items: list[str]) -> dict[str, Any]:
-    """``NAME=VALUE`` pairs of ``--learner-set``, each value read as JSON (a list becomes a
-    tuple; text that is not JSON stays a string). Names are checked against the variant's
-    config when the run is built."""
-    overrides: dict[str, Any] = {}
-    for item in items:
-        name, sep, text = item.partition("=")
-        if not sep or not name:
-            raise ValueError(f"--learner-set {item!r} must be NAME=VALUE")
-        try:
-            value = json.loads(text)
-        except json.JSONDecodeError:
-            value = text
-        overrides[name] = tuple(value) if isinstance(value, list) else value
-    return overrides
+    """``NAME=VALUE`` pairs of ``--learner-set``, read as ``--set`` reads them, a list becoming a
+    tuple. Names are checked against the variant's config when the run is built."""
+    return {name: tuple(value) if isinstance(value, list) else value
+            for name, value in parse_overrides(items, "--learner-set").items()}
 
 
 def parse_args(argv: list[str] | None) -> TrainConfig:
