@@ -7,12 +7,13 @@ wheels.
 from __future__ import annotations
 
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import AccelStamped
+from geometry_msgs.msg import AccelStamped, PoseStamped, Vector3Stamped
 from nav_msgs.msg import Odometry
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Range
 from std_msgs.msg import String
+from visualization_msgs.msg import MarkerArray
 
 from msgs_schema.topics import QOS_DEPTH
 
@@ -30,5 +31,8 @@ MESSAGE_CLASSES: dict[str, type] = {
     "sensor_msgs/msg/Range": Range,
     "geometry_msgs/msg/AccelStamped": AccelStamped,
     "std_msgs/msg/String": String,
+    "visualization_msgs/msg/MarkerArray": MarkerArray,
+    "geometry_msgs/msg/PoseStamped": PoseStamped,
+    "geometry_msgs/msg/Vector3Stamped": Vector3Stamped,
 }
-"""The message class of every contract type (the recorder subscribes by type name)."""
+"""The message class of every contract and viewer type (the recorder subscribes by type name)."""

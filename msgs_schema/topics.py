@@ -75,6 +75,35 @@ observation mode read it (with every slot's ``odom``:
     first; ``-1`` for the others); ``clearing_conflicts_<i>`` (released vehicles of movements
     that conflict with slot ``i``'s still inside the junction, which no odometry reports any
     more). Integers as decimal text.
+
+What a viewer draws (Foxglove, RViz; :mod:`msgs_schema.scene` holds the encoding's pure half):
+the bridge builds them only while somebody subscribes (the recorder by default, a Foxglove
+server), and CAV nodes never read them.
+
+``/intersection/road`` — ``visualization_msgs/MarkerArray``, latched, once per run
+    The static road, in frame ``junction``: namespace ``lanes`` (a ``LINE_STRIP`` per lane along
+    its centre line, ``scale.x`` its width), ``stop_lines`` (one ``LINE_LIST`` with a segment
+    across the end of every incoming lane), ``junction`` (the junction box: a ``TRIANGLE_LIST``
+    fill and a closed ``LINE_STRIP`` outline).
+
+``/intersection/markers`` — ``visualization_msgs/MarkerArray``, one per state
+    First a ``DELETEALL`` (the previous state's vehicles go), then every vehicle on the road as
+    a ``CUBE`` of its SUMO length and width (1.5 m high) centred on the vehicle, yawed along its
+    heading, in namespace ``vehicles/<role>``: ``human`` (no agent slot) or, for a slot vehicle,
+    the road side's state of its slot (``held``, ``granted``, ``inside``, ``deferred``), ``cav``
+    without a road side, or ``fallback`` when the safe fallback drove it in the transition; the
+    cube's ``text`` is its run-unique vehicle id. Each slot vehicle also gets a
+    ``TEXT_VIEW_FACING`` label (namespace ``labels``, same marker id as its cube): slot and
+    speed. Every marker's header is the state's (frame ``junction``, sim time).
+
+``/cav_<i>/pose`` — ``geometry_msgs/PoseStamped``, per state for every occupied slot
+    The slot vehicle's pose as its odometry gives it (front bumper, yaw of the driving
+    direction), for a viewer's pose display; an empty slot publishes nothing.
+
+``/intersection/metrics`` — ``geometry_msgs/Vector3Stamped``, one per state (for plots)
+    ``vector.x``: mean speed of every vehicle on the road (m/s), ``vector.y``: their mean fuel
+    rate (ml/s; both NaN on an empty road: :mod:`sim_bridge.metrics`), ``vector.z``: vehicles on
+    the road. Header: the state's.
 """
 
 from __future__ import annotations
@@ -100,6 +129,12 @@ START_TOPIC = "/stack/start"
 """``std_msgs/String``, transient local, published by ``cav-launch`` once every managed node is
 active: the run id whose bridge may take its first step (a bridge started with
 ``wait_for_start`` waits for it)."""
+ROAD_TOPIC = "/intersection/road"
+"""``visualization_msgs/MarkerArray``, latched: the static road (lanes, stop lines, junction)."""
+MARKERS_TOPIC = "/intersection/markers"
+"""``visualization_msgs/MarkerArray`` of every state: each vehicle as a box, slot labels."""
+METRICS_TOPIC = "/intersection/metrics"
+"""``geometry_msgs/Vector3Stamped`` of every state: mean speed, mean fuel rate, vehicles."""
 JUNCTION_FRAME = "junction"
 STEP_STATUS_NAME = "intersection"
 JUNCTION_STATUS_NAME = "junction"
@@ -116,6 +151,10 @@ def front_gap_topic(slot: int) -> str:
 
 def cmd_topic(slot: int) -> str:
     return f"/cav_{slot}/cmd_accel"
+
+
+def pose_topic(slot: int) -> str:
+    return f"/cav_{slot}/pose"
 
 
 @dataclass(frozen=True)
@@ -141,6 +180,20 @@ def contract_topics(n_slots: int = N_SLOTS) -> tuple[TopicSpec, ...]:
             TopicSpec(cmd_topic(slot), "geometry_msgs/msg/AccelStamped"),
         ]
     return tuple(topics)
+
+
+def viz_topics(n_slots: int = N_SLOTS) -> tuple[TopicSpec, ...]:
+    """The topics a viewer draws (recorded unless the recorder's ``markers`` is off)."""
+    return (
+        TopicSpec(ROAD_TOPIC, "visualization_msgs/msg/MarkerArray"),
+        TopicSpec(MARKERS_TOPIC, "visualization_msgs/msg/MarkerArray"),
+        TopicSpec(METRICS_TOPIC, "geometry_msgs/msg/Vector3Stamped"),
+        *(TopicSpec(pose_topic(slot), "geometry_msgs/msg/PoseStamped") for slot in range(n_slots)),
+    )
+
+
+LATCHED_TOPICS = frozenset({SPEC_TOPIC, ROAD_TOPIC})
+"""Recorded topics published once per run with transient-local durability."""
 
 
 def run_vehicle_id(sumo_id: str, episode: int) -> str:

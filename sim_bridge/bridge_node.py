@@ -30,6 +30,7 @@ Run on its own: ``cav-bridge --ros-args -p episodes:=2 -p seed:=0 -p density:=15
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
 import time
@@ -41,22 +42,27 @@ from typing import Any, cast
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import AccelStamped
+from geometry_msgs.msg import AccelStamped, PoseStamped, Vector3Stamped
 from nav_msgs.msg import Odometry
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Range
 from std_msgs.msg import Bool, String
+from visualization_msgs.msg import MarkerArray
 
 from cav_core.spec import CavSpec, RunDescription, SpecError
 from msgs_schema import topics
 from msgs_schema.codec import (
     OdomReading,
     StepStatus,
+    VehicleMarkers,
     encode_clock,
     encode_front_gap,
+    encode_metrics,
     encode_odometry,
+    encode_pose,
+    encode_road_markers,
     encode_step_status,
 )
 from msgs_schema.junction import ROAD_SIDE_ID, junction_values
@@ -64,6 +70,7 @@ from msgs_schema.ros_types import LATCHED_QOS, QOS
 from sim_bridge.commands import CommandCollector
 from sim_bridge.config import EnvConfig
 from sim_bridge.env import IntersectionEnv
+from sim_bridge.scene import road_geometry, vehicle_boxes
 
 SNAPSHOT_STEP = 60
 """Step of the first episode whose vehicle positions are kept for the top-down picture."""
@@ -155,6 +162,17 @@ class BridgeNode(Node):
             )
             for i in range(self.n)
         ]
+        # What a viewer draws (built only while somebody listens; the road once, latched).
+        self.road_pub = self.create_publisher(MarkerArray, topics.ROAD_TOPIC, LATCHED_QOS)
+        self.markers_pub = self.create_publisher(MarkerArray, topics.MARKERS_TOPIC, QOS)
+        self.metrics_pub = self.create_publisher(Vector3Stamped, topics.METRICS_TOPIC, QOS)
+        self.pose_pubs = [
+            self.create_publisher(PoseStamped, topics.pose_topic(i), QOS) for i in range(self.n)
+        ]
+        self._vehicle_markers = VehicleMarkers()
+        self._pose_msgs = [PoseStamped() for _ in range(self.n)]
+        self._metrics_msg = Vector3Stamped()
+        self.road_pub.publish(encode_road_markers(road_geometry(self.env.files.net), 0))
         self._odom_msgs = [Odometry() for _ in range(self.n)]
         self._gap_msgs = [Range() for _ in range(self.n)]
         self.recorder_ready = False
@@ -268,6 +286,7 @@ class BridgeNode(Node):
             invalid_commands=self.collector.invalid_commands,
             fallback_steps=self.collector.fallback_steps,
         )
+        readings = []
         for slot, vid in enumerate(run_ids):
             own = env.readings[slot]
             if vid is None or own is None:
@@ -276,6 +295,7 @@ class BridgeNode(Node):
             else:  # the environment's own reading of the slot, with the run's stamp and id
                 reading = OdomReading(stamp, vid, own.x_m, own.y_m, own.qz, own.qw, own.speed_mps)
                 gap = env.obstacle_gaps_m[slot]
+            readings.append(reading)
             self.gap_pubs[slot].publish(encode_front_gap(stamp, vid, gap, self._gap_msgs[slot]))
             self.odom_pubs[slot].publish(encode_odometry(reading, self._odom_msgs[slot]))
         if env.junction is not None and (
@@ -290,7 +310,19 @@ class BridgeNode(Node):
             values = junction_values(occupied, env.junction, deferred)
             self.junction_pub.publish(encode_junction(stamp, values, self._junction_msg))
         # The slots' inputs go first: the CAV nodes wait for them, only the recorder (or a
-        # monitor) for these, which are not even built when nobody listens.
+        # monitor, a viewer) for these, which are not even built when nobody listens.
+        for slot, reading in enumerate(readings):
+            if reading.vehicle_id is not None and self.pose_pubs[slot].get_subscription_count():
+                self.pose_pubs[slot].publish(encode_pose(reading, self._pose_msgs[slot]))
+        if self.markers_pub.get_subscription_count():
+            boxes = vehicle_boxes(env, self.episode, fallback)
+            self.markers_pub.publish(self._vehicle_markers.encode(stamp, boxes))
+        if self.metrics_pub.get_subscription_count():
+            metrics = env.metrics
+            speed = metrics.speed_series[-1] if metrics.speed_series else math.nan
+            fuel = metrics.fuel_series[-1] if metrics.fuel_series else math.nan
+            self.metrics_pub.publish(encode_metrics(
+                stamp, speed, fuel, len(env.vehicle_ids), self._metrics_msg))
         if self.step_pub.get_subscription_count():
             self.step_pub.publish(encode_step_status(status))
         if self.clock_pub.get_subscription_count():

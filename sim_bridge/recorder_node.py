@@ -1,5 +1,10 @@
 """The recorder node: every contract topic into a rosbag2 bag (MCAP, zstd, metadata.yaml).
 
+With ``markers`` (the default) it also records what a viewer draws (``/intersection/road``,
+``/intersection/markers``, ``/intersection/metrics``, ``/cav_<i>/pose``), so a bag opens in
+Foxglove with its 3D view and ``cav-bag render`` can animate it; ``markers:=false`` keeps
+training bags lean.
+
 Subscribes to each topic with raw (serialized) messages and writes the CDR bytes unchanged,
 stamped with the receive time, the latched ``/intersection/spec`` included, so every bag carries
 the spec and configuration of the run that made it. A managed (lifecycle) node: ``configure``
@@ -10,7 +15,7 @@ drives them. Once active and every subscription has matched a publisher it publi
 stops at the end of the run (the step status says ``run_done``), on SIGINT/SIGTERM, or when the
 bridge has gone; a ``SIGKILL`` leaves a bag that :func:`sim_bridge.bags.recover_bag` reads back.
 
-Run on its own: ``cav-record --ros-args -p output:=bags/run1``.
+Run on its own: ``cav-record --ros-args -p output:=bags/run1 [-p markers:=false]``.
 """
 
 from __future__ import annotations
@@ -42,7 +47,10 @@ class RecorderNode(LifecycleNode):
         self.output = Path(str(self.declare_parameter("output", "bags/run").value))
         self.bridge_timeout_s = float(self.declare_parameter("bridge_timeout_s", 5.0).value)
         self.autostart = bool(self.declare_parameter("autostart", True).value)
-        self.specs = topics.contract_topics()
+        self.markers = bool(self.declare_parameter("markers", True).value)
+        """Record what a viewer draws too (road, vehicle markers, poses, metrics); off for lean
+        training bags (training reads the contract topics only)."""
+        self.specs = topics.contract_topics() + (topics.viz_topics() if self.markers else ())
         self.bag: BagWriter | None = None
         self.run_done = False
         self.subs: list[Any] = []
@@ -71,7 +79,7 @@ class RecorderNode(LifecycleNode):
                     "Callable[[bytes], None]",
                     lambda data, name=spec.name: self._on_message(name, data),
                 ),
-                LATCHED_QOS if spec.name == topics.SPEC_TOPIC else QOS,
+                LATCHED_QOS if spec.name in topics.LATCHED_TOPICS else QOS,
                 raw=True,
             )
             for spec in self.specs
@@ -84,7 +92,7 @@ class RecorderNode(LifecycleNode):
         return super().on_activate(state)
 
     def _on_message(self, topic: str, data: bytes) -> None:
-        if topic != topics.SPEC_TOPIC:  # latched, sent before the first step: not a sign of life
+        if topic not in topics.LATCHED_TOPICS:  # sent before the first step: not a sign of life
             self.last_message = time.monotonic()
         if self.bag is None:
             return

@@ -106,6 +106,7 @@ class SumoSimulation:
         self.route_offset_m: dict[str, float] = {}
         """Lane position at departure minus odometer: adding the odometer gives the distance from
         the start of the incoming lane, comparable between vehicles of one lane."""
+        self._footprints: dict[str, tuple[float, float]] = {}
         self._open = False
 
     def start(self, seed: int, output_dir: Path | None = None, tag: str = "") -> None:
@@ -145,6 +146,7 @@ class SumoSimulation:
         self._commanded = {}
         self.departed_lane = {}
         self.route_offset_m = {}
+        self._footprints = {}
 
     def close(self) -> None:
         """End the run (flushing SUMO's output files) and free the process's libsumo slot."""
@@ -212,6 +214,16 @@ class SumoSimulation:
 
     def speed(self, vid: str) -> float:
         return self.raw[vid][SPEED]
+
+    def footprint(self, vid: str) -> tuple[float, float]:
+        """``(length, width)`` of a vehicle on the road, m (its type's, read once per vehicle and
+        episode: types do not change while a vehicle drives)."""
+        size = self._footprints.get(vid)
+        if size is None:
+            size = self._footprints[vid] = (
+                libsumo.vehicle.getLength(vid), libsumo.vehicle.getWidth(vid)
+            )
+        return size
 
     def road_and_position(self) -> Iterator[tuple[str, str, float]]:
         """``(vehicle id, road id, distance from the start of its incoming lane)`` for every

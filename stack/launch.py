@@ -34,6 +34,7 @@ import json
 import os
 import re
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -57,6 +58,7 @@ from sim_bridge.env import spec_for
 from sim_bridge.metrics import METRIC_KEYS
 from sim_bridge.report import ci95_record, format_table, mean_record, plot_run
 from sim_bridge.scenario import generate
+from viz import FOXGLOVE_PORT
 
 ROS_EXTRA_KEYS = ("fallback_steps", "late_commands", "invalid_commands")
 MAX_DOMAIN_ID = 232
@@ -79,6 +81,8 @@ class Child:
     restarts: int = 0
     log: IO[bytes] | None = None
     given_up: bool = False
+    managed: bool = True
+    """A lifecycle node the launcher configures and activates (the Foxglove server is not)."""
 
     def start(self, env: dict[str, str]) -> None:
         if self.log_path is not None:
@@ -153,16 +157,24 @@ def _params(**values: Any) -> list[str]:
 def build_children(
     args: argparse.Namespace, run_dir: Path, spec: CavSpec, run_id: str
 ) -> list[Child]:
-    """The processes of one run: recorder, CAV nodes, bridge (in start order)."""
+    """The processes of one run: Foxglove server, recorder, CAV nodes, bridge (in start
+    order)."""
     logs = run_dir / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     py = sys.executable
     spec_json = spec.to_json()
     children = []
+    if args.foxglove is not None:
+        children.append(
+            Child("foxglove", [py, "-m", "viz.foxglove_server",
+                               *_params(port=args.foxglove, host=args.foxglove_host)],
+                  logs / "foxglove.log", managed=False)
+        )
     if args.record:
         children.append(
             Child("recorder", [py, "-m", "sim_bridge.recorder_node",
-                               *_params(output=str(args.record), autostart=False)],
+                               *_params(output=str(args.record), autostart=False,
+                                        markers=not args.no_markers)],
                   logs / "recorder.log")
         )
     for slot in range(N_SLOTS):
@@ -230,7 +242,7 @@ class Supervisor:
         self.env = ros_environment(args.domain_id)
         self.children = build_children(args, run_dir, spec, self.run_id)
         self.bridge = self.children[-1]
-        self.managed = {c.name: c for c in self.children[:-1]}
+        self.managed = {c.name: c for c in self.children[:-1] if c.managed}
         self.events: list[dict[str, Any]] = []
         self.result = LaunchResult(code=0, results=None)
         self.interrupted = False
@@ -355,6 +367,10 @@ class Supervisor:
                     continue  # nodes exit 0 only when the run is over (or the bridge has gone)
                 code = child.returncode
                 reason = child.last_error()
+                if not child.managed:  # the live view: the run goes on without it
+                    child.given_up = True
+                    _say(f"{child.name} exited with {code}; the run goes on without it")
+                    continue
                 if code in FATAL_NODE_CODES or child.name == "recorder" or self.args.no_restart:
                     what = FATAL_NODE_CODES.get(code or 0, "died")
                     self._fail(f"{child.name} exited with {code} ({what})"
@@ -462,6 +478,15 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--sumo-output", type=Path)
     parser.add_argument("--run-dir", type=Path, default=None, help="logs and bridge results")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE")
+    parser.add_argument("--foxglove", type=int, nargs="?", const=FOXGLOVE_PORT,
+                        metavar="PORT",
+                        help="stream the run to Foxglove over WebSocket (port "
+                             f"{FOXGLOVE_PORT} if none given)")
+    parser.add_argument("--foxglove-host", default="127.0.0.1",
+                        help="address the Foxglove server binds to (default: localhost only)")
+    parser.add_argument("--no-markers", action="store_true",
+                        help="record the contract topics only (lean training bags: no road, "
+                             "vehicle markers, poses or metrics)")
     return parser.parse_args(argv)
 
 
@@ -478,6 +503,19 @@ def check_writable(path: Path, flag: str, folder: bool = False) -> None:
         raise ValueError(f"{flag} {path} is not writable: {ancestor} is not a writable folder")
     if path.exists() and not os.access(path, os.W_OK):
         raise ValueError(f"{flag} {path} is not writable")
+
+
+def check_port_free(host: str, port: int, flag: str) -> None:
+    """``ValueError`` naming ``flag`` unless a TCP server can listen on ``host:port`` now."""
+    if not 1 <= port <= 65535:
+        raise ValueError(f"{flag} {port} must be a TCP port (1-65535)")
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            probe.bind((host, port))
+        except OSError as exc:
+            raise ValueError(f"{flag} {port}: cannot listen on {host}:{port} ({exc.strerror})")\
+                from None
 
 
 def validate(args: argparse.Namespace) -> CavSpec:
@@ -501,6 +539,10 @@ def validate(args: argparse.Namespace) -> CavSpec:
         raise ValueError(f"--domain-id {args.domain_id} must be in [0, {MAX_DOMAIN_ID}]")
     if args.restart and args.no_restart:
         raise ValueError("--restart and --no-restart contradict each other")
+    if args.no_markers and args.record is None:
+        raise ValueError("--no-markers only changes what --record writes: give --record too")
+    if args.foxglove is not None:
+        check_port_free(args.foxglove_host, args.foxglove, "--foxglove")
     args.overrides = parse_overrides(args.set)
     args.policy = resolve_policy(args.policy)
     if args.policy not in POLICIES and not Path(args.policy).is_dir():

@@ -32,10 +32,11 @@ ROS = (
     "rosgraph_msgs",
     "sensor_msgs",
     "std_msgs",
+    "visualization_msgs",
 )
 SUMO = ("libsumo", "traci", "sumolib")
 TORCH = ("torch",)
-UPPER_LAYERS = ("sim_bridge", "cav_nodes", "training")
+UPPER_LAYERS = ("sim_bridge", "cav_nodes", "training", "viz")
 """The project's packages above the pure core and the contract."""
 
 MSGS_SCHEMA_ROS_MODULES = frozenset({"codec", "ros_types"})

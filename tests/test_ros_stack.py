@@ -82,7 +82,9 @@ def test_lockstep_stack_equals_the_environment_and_records_a_bag(tmp_path: Path,
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
             if channel.topic == "/cav_0/odom":
                 assert msg.header.frame_id == "junction"
-    assert set(counts) == {spec.name for spec in topics.contract_topics()}
+    # The contract's topics, and what a viewer draws (the recorder's markers are on by default).
+    assert set(counts) == {spec.name for spec in topics.contract_topics() + topics.viz_topics()}
+    assert counts["/intersection/road"] == 1 and counts["/intersection/markers"] == 2 * 201
     assert counts["/intersection/step"] == 2 * 201 and counts["/cav_5/front_gap"] == 2 * 201
     assert chunk_compressions == {"zstd"}
     metadata = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
@@ -172,6 +174,7 @@ def test_bridge_death_leaves_nodes_exiting_cleanly_and_a_killed_recorder_a_reada
     bag = tmp_path / "bag"
     args = Namespace(
         record=bag, policy="keep", epsilon=0.0, sample=False, network_seed=0, overrides={},
+        foxglove=None, foxglove_host="127.0.0.1", no_markers=False,
         episodes=2,
         seed=8, density=150.0, mode="lockstep", sumo_output=None, deadline=1.0,
     )

@@ -5,6 +5,9 @@
   collisions, fallback slot-steps, how it ended). ``--set`` gives the configuration of a bag
   recorded before bags carried their spec; on a bag that carries one, a contradicting value is an
   error naming both;
+- ``cav-bag render BAG [--episode K] --out FILE.gif|FILE.mp4 [--still FILE.png]``: the top-down
+  animation of the bag's ``K``-th episode (0: its first), one frame per state, from the bag's
+  messages only (:mod:`viz.render`); ``--still`` also writes its middle frame as a PNG;
 - ``cav-bag recover BAG [--out DIR]``: rebuild a complete bag from one whose recorder was killed
   (no ``metadata.yaml``), keeping every message that reached the disk. It fails (exit 1) when
   nothing is recoverable, and running it again finds the recovered bag and leaves it as it is.
@@ -29,11 +32,28 @@ def main(argv: list[str] | None = None) -> int:
     info.add_argument("bag", type=Path)
     info.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                       help="configuration of a bag without a spec (older bags)")
+    render = sub.add_parser("render", help="animate an episode of a bag (GIF or MP4)")
+    render.add_argument("bag", type=Path)
+    render.add_argument("--episode", type=int, default=0,
+                        help="which of the bag's episodes (0: the first it holds)")
+    render.add_argument("--out", type=Path, required=True, help="FILE.gif or FILE.mp4")
+    render.add_argument("--still", type=Path, help="also write the middle frame to this PNG")
     recover = sub.add_parser("recover", help="rebuild a bag whose recorder was killed")
     recover.add_argument("bag", type=Path)
     recover.add_argument("--out", type=Path)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="cav-bag: %(message)s")
+    if args.command == "render":
+        from viz.render import RenderError, render_episode
+
+        try:
+            frames = render_episode(args.bag, args.out, args.episode, args.still)
+        except RenderError as exc:
+            print(f"cav-bag: {exc}", file=sys.stderr)
+            return 1
+        print(f"wrote {args.out}: episode {args.episode} of {args.bag}, {frames} frames"
+              + (f"; middle frame in {args.still}" if args.still else ""))
+        return 0
     if args.command == "recover":
         try:
             report = recover_bag(args.bag, args.out)

@@ -48,6 +48,8 @@ from msgs_schema.records import StepStatus, decode_front_gap, decode_odometry, d
 from sim_bridge.bags import TYPESTORE
 
 log = logging.getLogger(__name__)
+CONTRACT_TOPICS = frozenset(spec.name for spec in topics.contract_topics())
+"""What an episode decodes from (a bag's viewer topics are skipped)."""
 
 
 class BagError(RuntimeError):
@@ -65,9 +67,12 @@ class BagContents:
     """The run description the bag carries (``None``: an older bag without one)."""
 
 
-def _messages(bag: Path) -> Iterator[tuple[str, Any]]:
+def _messages(bag: Path, wanted: frozenset[str] | None = None) -> Iterator[tuple[str, Any]]:
+    """``(topic, message)`` of every message in the bag, or of the topics in ``wanted`` only
+    (the others, such as a viewer's markers, are not even decoded)."""
     with Reader(bag) as reader:
-        for connection, _, raw in reader.messages():
+        connections = [c for c in reader.connections if wanted is None or c.topic in wanted]
+        for connection, _, raw in reader.messages(connections=connections):
             yield connection.topic, TYPESTORE.deserialize_cdr(raw, connection.msgtype)
 
 
@@ -111,7 +116,7 @@ def read_bag(
     states: dict[int, dict[str, Any]] = defaultdict(dict)
     runs: list[RunDescription] = []
     try:
-        for topic, msg in _messages(bag):
+        for topic, msg in _messages(bag, CONTRACT_TOPICS):
             if topic == topics.STEP_TOPIC:
                 status = decode_step_status(msg)
                 states[status.stamp_ns]["status"] = status

@@ -1,0 +1,166 @@
+"""The live view: a Foxglove WebSocket server that streams the run's topics as they are published.
+
+An rclpy node subscribes (raw, serialized) to every contract topic and every viewer topic
+(:func:`msgs_schema.topics.contract_topics`, :func:`msgs_schema.topics.viz_topics`) and hands
+the CDR bytes, unchanged, to a ``foxglove-sdk`` channel per topic whose schema is the type's
+``ros2msg`` definition (the one ``rosbags`` writes into bags): Foxglove decodes them as it
+decodes a bag's. The server binds to ``127.0.0.1`` unless told otherwise (``host``), and speaks
+the Foxglove WebSocket protocol (subprotocol ``foxglove.sdk.v1``). A client that subscribes to a
+latched topic (the spec, the road) gets its last message again, as a late ROS subscriber would.
+
+It is a viewer: the bridge does not wait for it, and it exits with the run (the step status says
+``run_done``), when the bridge has gone, or on SIGINT/SIGTERM. ``cav-launch --foxglove [PORT]``
+starts it; alone: ``cav-foxglove --ros-args -p port:=8765``.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable
+from typing import cast
+
+import foxglove
+import rclpy
+from foxglove import Channel, Schema
+from foxglove.websocket import ChannelView, Client, ServerListener
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.serialization import deserialize_message
+
+from msgs_schema import topics
+from msgs_schema.records import decode_step_status
+from msgs_schema.ros_types import LATCHED_QOS, MESSAGE_CLASSES, QOS
+from sim_bridge.bags import TYPESTORE
+from viz import FOXGLOVE_PORT
+
+SUBPROTOCOL = "foxglove.sdk.v1"
+"""The WebSocket subprotocol the server speaks (the Foxglove WebSocket protocol)."""
+
+
+def ros2msg_schema(msgtype: str) -> bytes:
+    """The ``ros2msg`` schema text of a ROS type: its definition, then every nested type's."""
+    text, _ = TYPESTORE.generate_msgdef(msgtype, ros_version=2)
+    return text.encode()
+
+
+class FoxgloveServerNode(Node):
+    """Relays every topic of the run to a Foxglove WebSocket server."""
+
+    def __init__(self) -> None:
+        super().__init__("foxglove_server")
+        self.port = int(self.declare_parameter("port", FOXGLOVE_PORT).value)
+        self.host = str(self.declare_parameter("host", "127.0.0.1").value)
+        self.bridge_timeout_s = float(self.declare_parameter("bridge_timeout_s", 5.0).value)
+        self.specs = topics.contract_topics() + topics.viz_topics()
+        self.channels = {
+            spec.name: Channel(
+                spec.name,
+                schema=Schema(name=spec.msgtype, encoding="ros2msg",
+                              data=ros2msg_schema(spec.msgtype)),
+                message_encoding="cdr",
+            )
+            for spec in self.specs
+        }
+        self.latched: dict[str, bytes] = {}
+        self._lock = threading.Lock()
+        self.server = foxglove.start_server(
+            name="cav-intersection", host=self.host, port=self.port,
+            server_listener=_Relatch(self),
+        )
+        self.subs = [
+            self.create_subscription(
+                MESSAGE_CLASSES[spec.msgtype],
+                spec.name,
+                # cast: mypy cannot infer a lambda with a default argument (python/mypy#15459)
+                cast("Callable[[bytes], None]",
+                     lambda data, name=spec.name: self._on_message(name, data)),
+                LATCHED_QOS if spec.name in topics.LATCHED_TOPICS else QOS,
+                raw=True,
+            )
+            for spec in self.specs
+        ]
+        self.run_done = False
+        self.last_message: float | None = None
+        self.get_logger().info(
+            f"Foxglove WebSocket server on ws://{self.host}:{self.server.port} "
+            f"({len(self.specs)} topics)"
+        )
+
+    def _on_message(self, topic: str, data: bytes) -> None:
+        if topic in topics.LATCHED_TOPICS:
+            with self._lock:
+                self.latched[topic] = data
+        else:
+            self.last_message = time.monotonic()
+        self.channels[topic].log(data, log_time=time.time_ns())
+        if topic == topics.STEP_TOPIC:
+            status_class = MESSAGE_CLASSES["diagnostic_msgs/msg/DiagnosticArray"]
+            if decode_step_status(deserialize_message(data, status_class)).run_done:
+                self.run_done = True
+
+    def relatch(self, topic: str) -> None:
+        """Log a latched topic's last message again (a client has just subscribed to it)."""
+        with self._lock:
+            data = self.latched.get(topic)
+        if data is not None:
+            self.channels[topic].log(data, log_time=time.time_ns())
+
+    def bridge_alive(self) -> bool:
+        """As the recorder's: gone from the graph, or silent for ``bridge_timeout_s``."""
+        if self.last_message is None:
+            return True
+        if self.count_publishers(topics.STEP_TOPIC) == 0:
+            return False
+        return time.monotonic() - self.last_message < self.bridge_timeout_s
+
+
+class _Relatch(ServerListener):
+    """Server listener: a subscription to a latched topic gets its last message."""
+
+    def __init__(self, node: FoxgloveServerNode) -> None:
+        self.node = node
+
+    def on_subscribe(self, client: Client, channel: ChannelView) -> None:
+        if channel.topic in topics.LATCHED_TOPICS:
+            self.node.relatch(channel.topic)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``cav-foxglove``."""
+    rclpy.init(args=argv if argv is not None else sys.argv)
+    signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+    node = None
+    code = 0
+    try:
+        node = FoxgloveServerNode()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        next_check = 0.0
+        while rclpy.ok() and not node.run_done:
+            executor.spin_once(timeout_sec=0.1)
+            now = time.monotonic()
+            if now >= next_check:
+                if not node.bridge_alive():
+                    break
+                next_check = now + 0.5
+        end = time.monotonic() + 0.5  # the run's last messages
+        while rclpy.ok() and time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.05)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except RuntimeError as exc:  # the server could not start (the port is taken, ...)
+        print(f"cav-foxglove: {exc}", file=sys.stderr, flush=True)
+        code = 1
+    finally:
+        if node is not None:
+            node.server.stop()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
