@@ -30,7 +30,6 @@ Run on its own: ``cav-bridge --ros-args -p episodes:=2 -p seed:=0 -p density:=15
 from __future__ import annotations
 
 import json
-import math
 import os
 import sys
 import time
@@ -70,6 +69,7 @@ from msgs_schema.ros_types import LATCHED_QOS, QOS
 from sim_bridge.commands import CommandCollector
 from sim_bridge.config import EnvConfig
 from sim_bridge.env import IntersectionEnv
+from sim_bridge.metrics import mean_or_nan
 from sim_bridge.scene import road_geometry, vehicle_boxes
 
 SNAPSHOT_STEP = 60
@@ -317,12 +317,10 @@ class BridgeNode(Node):
         if self.markers_pub.get_subscription_count():
             boxes = vehicle_boxes(env, self.episode, fallback)
             self.markers_pub.publish(self._vehicle_markers.encode(stamp, boxes))
-        if self.metrics_pub.get_subscription_count():
-            metrics = env.metrics
-            speed = metrics.speed_series[-1] if metrics.speed_series else math.nan
-            fuel = metrics.fuel_series[-1] if metrics.fuel_series else math.nan
+        if self.metrics_pub.get_subscription_count():  # the state's own, the reset's too
+            speeds, fuel = list(env.sumo.speeds()), list(env.sumo.fuel_rates())
             self.metrics_pub.publish(encode_metrics(
-                stamp, speed, fuel, len(env.vehicle_ids), self._metrics_msg))
+                stamp, mean_or_nan(speeds), mean_or_nan(fuel), len(speeds), self._metrics_msg))
         if self.step_pub.get_subscription_count():
             self.step_pub.publish(encode_step_status(status))
         if self.clock_pub.get_subscription_count():

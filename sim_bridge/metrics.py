@@ -38,7 +38,7 @@ METRIC_KEYS: tuple[str, ...] = (
 """Headline metrics, in table order (the keys outside checks rely on)."""
 
 
-def _mean(values: Iterable[float]) -> float:
+def mean_or_nan(values: Iterable[float]) -> float:
     """Mean of ``values``, NaN when there are none (plain Python: called every step)."""
     total, count = 0.0, 0
     for value in values:
@@ -83,9 +83,9 @@ class EpisodeMetrics:
         reward: float,
     ) -> None:
         """Record one step: values of the vehicles on the road after the step."""
-        self.speed_series.append(_mean(speeds_mps))
-        self.fuel_series.append(_mean(fuel_ml_s))
-        self.cav_speed_series.append(_mean(cav_speeds_mps))
+        self.speed_series.append(mean_or_nan(speeds_mps))
+        self.fuel_series.append(mean_or_nan(fuel_ml_s))
+        self.cav_speed_series.append(mean_or_nan(cav_speeds_mps))
         for pair in collision_pairs:
             self.collisions += 1
             self.collided_vehicles.update(pair)

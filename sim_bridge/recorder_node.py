@@ -28,7 +28,8 @@ from pathlib import Path
 from typing import Any, cast
 
 import rclpy
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException
+from rclpy.experimental import EventsExecutor
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.serialization import deserialize_message
 from std_msgs.msg import Bool
@@ -134,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
     node = None
     try:
         node = RecorderNode()
-        executor = SingleThreadedExecutor()
+        executor = EventsExecutor()
         executor.add_node(node)
         next_check = 0.0
         while rclpy.ok() and not node.run_done:

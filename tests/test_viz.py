@@ -403,6 +403,18 @@ def test_the_bag_s_markers_match_its_odometry_step_by_step(live_run: LiveRun) ->
                                          messages[topics.MARKERS_TOPIC])}
     counts = {_stamp(m): int(m.vector.z) for m in messages[topics.METRICS_TOPIC]}
     assert {stamp: len(f.boxes) for stamp, f in frames.items()} == counts
+    # The metrics are the episode's own series (the reset state's included, which the series
+    # leaves out): the same means the run's report holds.
+    metrics = {_stamp(m): m.vector for m in messages[topics.METRICS_TOPIC]}
+    for status in messages[topics.STEP_TOPIC]:
+        values = {kv.key: kv.value for kv in status.status[0].values}
+        step, episode = int(values["step"]), int(values["episode"])
+        vector = metrics[_stamp(status)]
+        assert not math.isnan(vector.x)  # a warm start: the road is never empty here
+        if step > 0:
+            record = live_run.report["episodes"][episode]
+            assert vector.x == record["speed_series"][step - 1]
+            assert vector.y == record["fuel_series"][step - 1]
     checked = 0
     for slot in range(topics.N_SLOTS):
         poses = {_stamp(m): m for m in messages[topics.pose_topic(slot)]}

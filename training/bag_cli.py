@@ -7,7 +7,8 @@
   error naming both;
 - ``cav-bag render BAG [--episode K] --out FILE.gif|FILE.mp4 [--still FILE.png]``: the top-down
   animation of the bag's ``K``-th episode (0: its first), one frame per state, from the bag's
-  messages only (:mod:`viz.render`); ``--still`` also writes its middle frame as a PNG;
+  messages only (:mod:`viz.render`); ``--still`` also writes its busiest frame (most vehicles)
+  as a PNG;
 - ``cav-bag recover BAG [--out DIR]``: rebuild a complete bag from one whose recorder was killed
   (no ``metadata.yaml``), keeping every message that reached the disk. It fails (exit 1) when
   nothing is recoverable, and running it again finds the recovered bag and leaves it as it is.
@@ -37,7 +38,8 @@ def main(argv: list[str] | None = None) -> int:
     render.add_argument("--episode", type=int, default=0,
                         help="which of the bag's episodes (0: the first it holds)")
     render.add_argument("--out", type=Path, required=True, help="FILE.gif or FILE.mp4")
-    render.add_argument("--still", type=Path, help="also write the middle frame to this PNG")
+    render.add_argument("--still", type=Path,
+                        help="also write the busiest frame (most vehicles) to this PNG")
     recover = sub.add_parser("recover", help="rebuild a bag whose recorder was killed")
     recover.add_argument("bag", type=Path)
     recover.add_argument("--out", type=Path)
@@ -52,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"cav-bag: {exc}", file=sys.stderr)
             return 1
         print(f"wrote {args.out}: episode {args.episode} of {args.bag}, {frames} frames"
-              + (f"; middle frame in {args.still}" if args.still else ""))
+              + (f"; busiest frame in {args.still}" if args.still else ""))
         return 0
     if args.command == "recover":
         try:

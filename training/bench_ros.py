@@ -7,12 +7,16 @@
   vehicles start at rest, which ``keep`` would leave standing) and 8 CAV processes (no recorder);
   its bridge times every step (commands in, SUMO step, publishing) and every decision round trip
   (state published -> all commands in);
+- the recorder: the same stack recording a bag, with the viewer topics (the recorder's default:
+  the bridge then builds the road, every vehicle's marker, the slots' poses and the metrics
+  each step) and with ``--no-markers`` (contract topics only), each against the same baseline,
+  and markers on against off;
 - real time: ``cav-launch --mode realtime`` for ``--realtime-steps`` steps at 10 Hz, counting
   deadline misses (a step whose work overran its 100 ms period) and fallback steps.
 
-The baseline and the stack alternate ``--repeats`` times so machine noise hits both alike; the
+The baseline and the stacks alternate ``--repeats`` times so machine noise hits them alike; the
 figures are medians over repeats. The last line reads ``ratio=<float>`` (stack steps/s over
-baseline rounds/s).
+baseline rounds/s, no recorder).
 """
 
 from __future__ import annotations
@@ -94,16 +98,22 @@ def main_ros(repeats: int = 3, episodes: int = 2, realtime_steps: int = 2000) ->
     base_domain = 150 + os.getpid() % 40
     with tempfile.TemporaryDirectory(prefix="cav-bench-ros-") as tmp:
         workdir = Path(tmp)
-        echo, stack = [], []
+        echo, stack, lean, markers = [], [], [], []
         for k in range(repeats):
-            echo.append(run_echo(episodes * 200, base_domain + 2 * k, workdir))
-            stack.append(run_stack(episodes, base_domain + 2 * k + 1, workdir))
+            domain = base_domain + 4 * k
+            echo.append(run_echo(episodes * 200, domain, workdir))
+            stack.append(run_stack(episodes, domain + 1, workdir))
+            lean.append(run_stack(episodes, domain + 2, workdir, extra=(
+                "--record", str(workdir / f"bag_lean_{k}"), "--no-markers")))
+            markers.append(run_stack(episodes, domain + 3, workdir, extra=(
+                "--record", str(workdir / f"bag_markers_{k}"))))
             print(f"repeat {k + 1}/{repeats}: baseline {echo[-1]['per_s']:.1f} rounds/s, "
-                  f"stack {stack[-1]['per_s']:.1f} steps/s", flush=True)
+                  f"stack {stack[-1]['per_s']:.1f} steps/s, recording without markers "
+                  f"{lean[-1]['per_s']:.1f}, with markers {markers[-1]['per_s']:.1f}", flush=True)
         realtime = None
         if realtime_steps > 0:
             steps = max(1, realtime_steps)
-            realtime = run_stack(1, base_domain + 2 * repeats, workdir, "realtime",
+            realtime = run_stack(1, base_domain + 4 * repeats, workdir, "realtime",
                                  ("--set", f"episode_steps={steps}"))
 
     def median(runs: list[dict[str, float]], key: str) -> float:
@@ -116,6 +126,14 @@ def main_ros(repeats: int = 3, episodes: int = 2, realtime_steps: int = 2000) ->
           f"decision round trip p50 {median(stack, 'p50_ms'):.2f} ms, "
           f"p99 {median(stack, 'p99_ms'):.2f} ms, "
           f"fallback steps {median(stack, 'fallback_steps'):.0f}")
+    base = median(echo, "per_s")
+    for name, runs in (("recording, markers off (--no-markers)", lean),
+                       ("recording, markers on (the default)", markers)):
+        print(f"{name}: {median(runs, 'per_s'):.1f} steps/s, ratio against the baseline "
+              f"{median(runs, 'per_s') / base:.3f}, decision round trip p50 "
+              f"{median(runs, 'p50_ms'):.2f} ms, p99 {median(runs, 'p99_ms'):.2f} ms")
+    print(f"recorder throughput, markers on / off: "
+          f"{median(markers, 'per_s') / median(lean, 'per_s'):.3f}")
     if realtime is not None:
         print(f"real time at 10 Hz: {realtime['deadline_misses']} deadline misses and "
               f"{realtime['fallback_steps']} fallback slot-steps over {realtime['steps']} steps, "

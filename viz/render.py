@@ -262,8 +262,9 @@ def _palette_image() -> Image.Image:
 def render_episode(
     bag: Path, out: Path, episode: int = 0, still: Path | None = None
 ) -> int:
-    """Write the animation of the bag's ``episode`` to ``out`` (``.gif`` or ``.mp4``), and the
-    middle frame to ``still`` (a PNG) if given. Returns the number of frames written."""
+    """Write the animation of the bag's ``episode`` to ``out`` (``.gif`` or ``.mp4``), and its
+    busiest frame (the first with the most vehicles) to ``still`` (a PNG) if given. Returns the
+    number of frames written."""
     out = Path(out)
     suffix = out.suffix.lower()
     if suffix not in (".gif", ".mp4"):
@@ -281,13 +282,13 @@ def render_episode(
     )
     out.parent.mkdir(parents=True, exist_ok=True)
     frame_ms = round(recorded.step_length_s * 1000)
-    middle = total // 2
+    busiest = max(range(total), key=lambda k: (len(recorded.states[k].boxes), -k))
     kept_still = None
     if suffix == ".gif":
         palette = _palette_image()
         indexed = []
         for k, image in enumerate(frames):
-            if k == middle:
+            if k == busiest:
                 kept_still = image
             indexed.append(image.quantize(palette=palette, dither=Image.Dither.NONE))
         indexed[0].save(out, save_all=True, append_images=indexed[1:], duration=frame_ms,
@@ -302,7 +303,7 @@ def render_episode(
         writer.send(None)
         try:
             for k, image in enumerate(frames):
-                if k == middle:
+                if k == busiest:
                     kept_still = image
                 writer.send(image.tobytes())
         finally:
