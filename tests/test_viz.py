@@ -484,6 +484,15 @@ def test_render_writes_one_frame_per_state_drawn_where_the_bag_puts_them(
     assert compared > 50
     colours = Image.open(gif).convert("RGB").getcolors(maxcolors=1 << 16)
     assert colours is not None and {rgb for _, rgb in colours} <= set(PALETTE)
+    # The same episode as H.264: one video frame per state, at 10 frames/s.
+    import imageio_ffmpeg
+
+    mp4 = tmp_path / "episode1.mp4"
+    assert bag_cli.main(["render", str(live_run.bag), "--episode", "1", "--out", str(mp4)]) == 0
+    reader = imageio_ffmpeg.read_frames(str(mp4))
+    meta = next(reader)
+    assert meta["size"] == (720, 816) and meta["fps"] == 10.0
+    assert sum(1 for _ in reader) == 41
 
 
 @pytest.mark.ros
