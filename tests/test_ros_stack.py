@@ -222,7 +222,7 @@ def test_bridge_death_leaves_nodes_exiting_cleanly_and_a_killed_recorder_a_reada
         for _, channel, _message in make_reader(f).iter_messages():
             topics_seen.add(channel.topic)
             steps += channel.topic == topics.STEP_TOPIC
-    assert topics_seen == {spec.name for spec in topics.contract_topics()}
+    assert topics_seen == {spec.name for spec in topics.contract_topics() + topics.viz_topics()}
     # Killed just after step 100 (101 states) with a 0.25 s flush period, at ~100 states/s: all
     # but the last moments are there.
     assert 101 - 60 <= steps <= 102
