@@ -72,6 +72,8 @@ from sim_bridge.env import IntersectionEnv
 from sim_bridge.metrics import mean_or_nan
 from sim_bridge.scene import road_geometry, vehicle_boxes
 
+LISTENER_REFRESH_S = 0.5
+"""How often the bridge asks the graph who listens to its optional topics."""
 SNAPSHOT_STEP = 60
 """Step of the first episode whose vehicle positions are kept for the top-down picture."""
 
@@ -170,6 +172,8 @@ class BridgeNode(Node):
             self.create_publisher(PoseStamped, topics.pose_topic(i), QOS) for i in range(self.n)
         ]
         self._vehicle_markers = VehicleMarkers()
+        self._listeners: dict[int, int] = {}
+        self._listeners_until = 0.0
         self._pose_msgs = [PoseStamped() for _ in range(self.n)]
         self._metrics_msg = Vector3Stamped()
         self.road_pub.publish(encode_road_markers(road_geometry(self.env.files.net), 0))
@@ -254,8 +258,23 @@ class BridgeNode(Node):
                 )
             self.spin_once(0.05)
         emit("matched", after_s=round(time.monotonic() - start, 3))
+        self._listeners_until = 0.0  # count the subscribers anew for the first state
 
     # ------------------------------------------------------------------ publishing
+    def _listened(self, publisher: Any) -> bool:
+        """Whether ``publisher`` has a subscriber, from counts refreshed at most every
+        :data:`LISTENER_REFRESH_S` (a graph query per optional topic and state would cost the
+        lockstep loop more than publishing them; subscribers matched before the first step, as
+        the recorder's are, are counted from the first state on)."""
+        now = time.monotonic()
+        if now >= self._listeners_until:
+            self._listeners.clear()
+            self._listeners_until = now + LISTENER_REFRESH_S
+        count = self._listeners.get(id(publisher))
+        if count is None:
+            count = self._listeners[id(publisher)] = publisher.get_subscription_count()
+        return count > 0
+
     def _publish_state(
         self, step: int, reward: float, info: dict[str, Any], run_done: bool, applied: list[int]
     ) -> None:
@@ -299,7 +318,7 @@ class BridgeNode(Node):
             self.gap_pubs[slot].publish(encode_front_gap(stamp, vid, gap, self._gap_msgs[slot]))
             self.odom_pubs[slot].publish(encode_odometry(reading, self._odom_msgs[slot]))
         if env.junction is not None and (
-            self.junction_readers or self.junction_pub.get_subscription_count()
+            self.junction_readers or self._listened(self.junction_pub)
         ):
             occupied = [vid is not None for vid in run_ids]
             driven = set(env.policy_slots())
@@ -312,18 +331,18 @@ class BridgeNode(Node):
         # The slots' inputs go first: the CAV nodes wait for them, only the recorder (or a
         # monitor, a viewer) for these, which are not even built when nobody listens.
         for slot, reading in enumerate(readings):
-            if reading.vehicle_id is not None and self.pose_pubs[slot].get_subscription_count():
+            if reading.vehicle_id is not None and self._listened(self.pose_pubs[slot]):
                 self.pose_pubs[slot].publish(encode_pose(reading, self._pose_msgs[slot]))
-        if self.markers_pub.get_subscription_count():
+        if self._listened(self.markers_pub):
             boxes = vehicle_boxes(env, self.episode, fallback)
             self.markers_pub.publish(self._vehicle_markers.encode(stamp, boxes))
-        if self.metrics_pub.get_subscription_count():  # the state's own, the reset's too
+        if self._listened(self.metrics_pub):  # the state's own, the reset's too
             speeds, fuel = list(env.sumo.speeds()), list(env.sumo.fuel_rates())
             self.metrics_pub.publish(encode_metrics(
                 stamp, mean_or_nan(speeds), mean_or_nan(fuel), len(speeds), self._metrics_msg))
-        if self.step_pub.get_subscription_count():
+        if self._listened(self.step_pub):
             self.step_pub.publish(encode_step_status(status))
-        if self.clock_pub.get_subscription_count():
+        if self._listened(self.clock_pub):
             self.clock_pub.publish(encode_clock(stamp))
 
     # ------------------------------------------------------------------ the run
