@@ -31,13 +31,12 @@ import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.experimental import EventsExecutor
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
-from rclpy.serialization import deserialize_message
 from std_msgs.msg import Bool
 
 from msgs_schema import topics
-from msgs_schema.records import decode_step_status
 from msgs_schema.ros_types import LATCHED_QOS, MESSAGE_CLASSES, QOS
 from sim_bridge.bags import BagWriter
+from sim_bridge.follow import RunWatch, follow_run
 
 
 class RecorderNode(LifecycleNode):
@@ -53,12 +52,11 @@ class RecorderNode(LifecycleNode):
         training bags (training reads the contract topics only)."""
         self.specs = topics.contract_topics() + (topics.viz_topics() if self.markers else ())
         self.bag: BagWriter | None = None
-        self.run_done = False
+        self.watch = RunWatch(self, self.bridge_timeout_s)
         self.subs: list[Any] = []
         self.ready_pub = self.create_publisher(Bool, topics.RECORDER_READY_TOPIC, LATCHED_QOS)
         self.active = False
         self.ready = False
-        self.last_message: float | None = None
 
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         if self.output.exists():
@@ -93,15 +91,9 @@ class RecorderNode(LifecycleNode):
         return super().on_activate(state)
 
     def _on_message(self, topic: str, data: bytes) -> None:
-        if topic not in topics.LATCHED_TOPICS:  # sent before the first step: not a sign of life
-            self.last_message = time.monotonic()
-        if self.bag is None:
-            return
-        self.bag.write(topic, time.time_ns(), data)
-        if topic == topics.STEP_TOPIC:
-            status_class = MESSAGE_CLASSES["diagnostic_msgs/msg/DiagnosticArray"]
-            if decode_step_status(deserialize_message(data, status_class)).run_done:
-                self.run_done = True
+        if self.bag is not None:
+            self.bag.write(topic, time.time_ns(), data)
+        self.watch.saw(topic, data)
 
     def check_matched(self) -> None:
         if self.autostart and not self.active:
@@ -119,14 +111,6 @@ class RecorderNode(LifecycleNode):
             self.ready_pub.publish(Bool(data=True))
             self.get_logger().info("all contract topics matched")
 
-    def bridge_alive(self) -> bool:
-        """As :meth:`cav_nodes.cav_node.CavNode.bridge_alive`: gone from the graph, or silent."""
-        if self.last_message is None:
-            return True
-        if self.count_publishers(topics.STEP_TOPIC) == 0:
-            return False
-        return time.monotonic() - self.last_message < self.bridge_timeout_s
-
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``cav-record``."""
@@ -137,19 +121,13 @@ def main(argv: list[str] | None = None) -> int:
         node = RecorderNode()
         executor = EventsExecutor()
         executor.add_node(node)
-        next_check = 0.0
-        while rclpy.ok() and not node.run_done:
-            executor.spin_once(timeout_sec=0.1)
-            now = time.monotonic()
-            if now >= next_check:  # graph queries are costly: twice a second is enough
-                node.check_matched()
-                if not node.bridge_alive():
-                    break
-                next_check = now + (0.5 if node.ready else 0.05)
-        # Drain what is still queued (the run's last commands).
-        end = time.monotonic() + 0.5
-        while rclpy.ok() and time.monotonic() < end:
-            executor.spin_once(timeout_sec=0.05)
+        recorder = node
+
+        def check() -> float:  # until every topic has matched, often; then twice a second
+            recorder.check_matched()
+            return 0.5 if recorder.ready else 0.05
+
+        follow_run(executor, node.watch, check)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:

@@ -26,14 +26,14 @@ import foxglove
 import rclpy
 from foxglove import Channel, Schema
 from foxglove.websocket import ChannelView, Client, ServerListener
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException
+from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
-from rclpy.serialization import deserialize_message
 
 from msgs_schema import topics
-from msgs_schema.records import decode_step_status
 from msgs_schema.ros_types import LATCHED_QOS, MESSAGE_CLASSES, QOS
 from sim_bridge.bags import TYPESTORE
+from sim_bridge.follow import RunWatch, follow_run
 from viz import FOXGLOVE_PORT
 
 SUBPROTOCOL = "foxglove.sdk.v1"
@@ -82,8 +82,7 @@ class FoxgloveServerNode(Node):
             )
             for spec in self.specs
         ]
-        self.run_done = False
-        self.last_message: float | None = None
+        self.watch = RunWatch(self, self.bridge_timeout_s)
         self.get_logger().info(
             f"Foxglove WebSocket server on ws://{self.host}:{self.server.port} "
             f"({len(self.specs)} topics)"
@@ -93,13 +92,8 @@ class FoxgloveServerNode(Node):
         if topic in topics.LATCHED_TOPICS:
             with self._lock:
                 self.latched[topic] = data
-        else:
-            self.last_message = time.monotonic()
         self.channels[topic].log(data, log_time=time.time_ns())
-        if topic == topics.STEP_TOPIC:
-            status_class = MESSAGE_CLASSES["diagnostic_msgs/msg/DiagnosticArray"]
-            if decode_step_status(deserialize_message(data, status_class)).run_done:
-                self.run_done = True
+        self.watch.saw(topic, data)
 
     def relatch(self, topic: str) -> None:
         """Log a latched topic's last message again (a client has just subscribed to it)."""
@@ -107,14 +101,6 @@ class FoxgloveServerNode(Node):
             data = self.latched.get(topic)
         if data is not None:
             self.channels[topic].log(data, log_time=time.time_ns())
-
-    def bridge_alive(self) -> bool:
-        """As the recorder's: gone from the graph, or silent for ``bridge_timeout_s``."""
-        if self.last_message is None:
-            return True
-        if self.count_publishers(topics.STEP_TOPIC) == 0:
-            return False
-        return time.monotonic() - self.last_message < self.bridge_timeout_s
 
 
 class _Relatch(ServerListener):
@@ -136,19 +122,9 @@ def main(argv: list[str] | None = None) -> int:
     code = 0
     try:
         node = FoxgloveServerNode()
-        executor = SingleThreadedExecutor()
+        executor = EventsExecutor()
         executor.add_node(node)
-        next_check = 0.0
-        while rclpy.ok() and not node.run_done:
-            executor.spin_once(timeout_sec=0.1)
-            now = time.monotonic()
-            if now >= next_check:
-                if not node.bridge_alive():
-                    break
-                next_check = now + 0.5
-        end = time.monotonic() + 0.5  # the run's last messages
-        while rclpy.ok() and time.monotonic() < end:
-            executor.spin_once(timeout_sec=0.05)
+        follow_run(executor, node.watch)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except RuntimeError as exc:  # the server could not start (the port is taken, ...)
