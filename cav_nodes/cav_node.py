@@ -37,11 +37,16 @@ actor's stochastic policy, instead of the argmax), ``network_seed``, ``seed`` (t
 episode seed), ``spec_json`` (empty: take
 the bridge's), ``run_id`` (empty: accept the first run seen), ``bridge_timeout_s`` and
 ``autostart`` (configure and activate on its own once it has a spec: the default when run alone;
-``cav-launch`` passes ``false`` and drives the transitions itself).
+``cav-launch`` passes ``false`` and drives the transitions itself), and the fault injector's
+``impair_delay_ms``, ``impair_loss`` and ``impair_seed`` (off by default:
+:mod:`cav_core.impairment`; on, every state message the node receives and every command it
+sends crosses a seeded link that delays and loses them, and the node logs the link's counts as
+one ``impairment {json}`` line at exit, which ``cav-launch`` puts in the run's results).
 """
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 import time
@@ -60,6 +65,7 @@ from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackRet
 from sensor_msgs.msg import Range
 from std_msgs.msg import String
 
+from cav_core.impairment import INBOUND, OUTBOUND, ImpairedLink, Impairment
 from cav_core.spec import CavSpec, RunDescription, SpecError
 from cav_nodes.policies import AgentPolicy, make_agent_policy
 from cav_nodes.v2x import observe_agent
@@ -100,6 +106,17 @@ class CavNode(LifecycleNode):
         self.run_id = str(p("run_id", "").value)
         self.bridge_timeout_s = float(p("bridge_timeout_s", 5.0).value)
         self.autostart = bool(p("autostart", True).value)
+        self.impairment = Impairment(
+            float(p("impair_delay_ms", 0.0, ParameterDescriptor(dynamic_typing=True)).value),
+            float(p("impair_loss", 0.0, ParameterDescriptor(dynamic_typing=True)).value),
+            int(p("impair_seed", 0).value),
+        )
+        self.links: tuple[ImpairedLink, ImpairedLink] | None = (
+            (ImpairedLink(self.impairment, self.slot, INBOUND),
+             ImpairedLink(self.impairment, self.slot, OUTBOUND))
+            if self.impairment.active else None
+        )
+        """The fault injector's inbound and outbound links (``None``: off)."""
         self.spec: CavSpec | None = CavSpec.from_json(spec_json, "spec_json") if spec_json else None
         self.bridge_run: RunDescription | None = None
         self.fatal: tuple[int, str] | None = None
@@ -210,19 +227,66 @@ class CavNode(LifecycleNode):
         self._subscribe_inputs(run.spec)
 
     def _on_odom(self, slot: int, msg: Odometry) -> None:
+        self._receive(lambda: self._take_odom(slot, msg))
+
+    def _on_gap(self, msg: Range) -> None:
+        self._receive(lambda: self._take_gap(msg))
+
+    def _on_junction(self, msg: DiagnosticArray) -> None:
+        self._receive(lambda: self._take_junction(msg))
+
+    def _receive(self, deliver: Callable[[], None]) -> None:
+        """A state message off the wire: to the node's logic now, or through the injector."""
+        now = time.monotonic()
+        self.last_message = now  # the link is alive, whatever the injector does with it
+        if self.links is None:
+            deliver()
+        else:
+            self.links[INBOUND].offer(deliver, now)
+
+    def _send(self, msg: AccelStamped) -> None:
+        """A command to the wire: now, or through the injector."""
+        if self.links is None:
+            self._publish(msg)
+        else:
+            self.links[OUTBOUND].offer(msg, time.monotonic())
+
+    def _publish(self, msg: AccelStamped) -> None:
+        if self.cmd_pub is not None and self.active:
+            self.cmd_pub.publish(msg)
+
+    def pump(self, now_s: float) -> float | None:
+        """Hand on what the injector's links hold for ``now_s``; when the next is due."""
+        if self.links is None:
+            return None
+        inbound, outbound = self.links
+        for deliver in inbound.due(now_s):
+            deliver()
+        for msg in outbound.due(now_s):
+            self._publish(msg)
+        times = [t for t in (inbound.next_due_s(), outbound.next_due_s()) if t is not None]
+        return min(times) if times else None
+
+    def impairment_report(self) -> dict[str, object]:
+        """The injector's settings and each direction's counts."""
+        report: dict[str, object] = {"slot": self.slot, **self.impairment.as_dict()}
+        if self.links is not None:
+            report["inbound"], report["outbound"] = (link.counts() for link in self.links)
+        return report
+
+    def _take_odom(self, slot: int, msg: Odometry) -> None:
         reading = decode_odometry(msg)
         self._store(reading.stamp_ns, slot, reading)
 
-    def _on_gap(self, msg: Range) -> None:
+    def _take_gap(self, msg: Range) -> None:
         stamp, gap = decode_front_gap(msg)
         self._store(stamp, _GAP, gap)
 
-    def _on_junction(self, msg: DiagnosticArray) -> None:
+    def _take_junction(self, msg: DiagnosticArray) -> None:
         report = decode_junction(msg)
         self._store(report.stamp_ns, _JUNCTION, report)
 
     def _store(self, stamp: int, key: object, value: object) -> None:
-        self.last_message = time.monotonic()
         if not self.active or self.fatal is not None or stamp <= self.last_acted:
             return
         state = self.pending.get(stamp)
@@ -266,7 +330,7 @@ class CavNode(LifecycleNode):
             np.asarray(obs, dtype=np.float32), np.asarray(mask, dtype=np.int8), vehicle
         )
         if vehicle is not None:
-            self.cmd_pub.publish(encode_command(stamp, vehicle, action))
+            self._send(encode_command(stamp, vehicle, action))
             self.decisions += 1
 
     # ------------------------------------------------------------------ lifetime
@@ -349,8 +413,11 @@ def main(argv: list[str] | None = None) -> int:
         executor.add_node(node)
         next_check = 0.0
         next_waiting_log = time.monotonic() + WAITING_LOG_PERIOD_S
+        next_due: float | None = None
         while rclpy.ok():
-            executor.spin_once(timeout_sec=0.5)
+            wait = 0.5 if next_due is None else min(0.5, max(0.0, next_due - time.monotonic()))
+            executor.spin_once(timeout_sec=wait)
+            next_due = node.pump(time.monotonic())
             if node.fatal is not None:
                 code, reason = node.fatal
                 node.get_logger().error(reason)
@@ -379,6 +446,8 @@ def main(argv: list[str] | None = None) -> int:
             folder = os.environ["CAV_PROFILE_DIR"]
             profiler.dump_stats(os.path.join(folder, f"cav_{node.slot}.prof"))
         if node is not None:
+            if node.links is not None:
+                node.get_logger().info(f"impairment {json.dumps(node.impairment_report())}")
             node.destroy_node()
         rclpy.try_shutdown()
     return code

@@ -44,6 +44,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
+from cav_core.impairment import Impairment
 from cav_core.spec import CavSpec
 from cav_nodes.policies import (
     BASELINE_POLICIES,
@@ -58,6 +59,7 @@ from sim_bridge.env import spec_for
 from sim_bridge.metrics import METRIC_KEYS
 from sim_bridge.report import ci95_record, format_table, mean_record, plot_run
 from sim_bridge.scenario import generate
+from stack.netns import HostPair, HostsError, check_can_split, enter
 from viz import FOXGLOVE_PORT
 
 ROS_EXTRA_KEYS = ("fallback_steps", "late_commands", "invalid_commands")
@@ -83,13 +85,18 @@ class Child:
     given_up: bool = False
     managed: bool = True
     """A lifecycle node the launcher configures and activates (the Foxglove server is not)."""
+    namespace: str | None = None
+    """The network namespace it runs in (``--split-hosts``), ``None``: the launcher's."""
+    extra_env: dict[str, str] = field(default_factory=dict)
 
     def start(self, env: dict[str, str]) -> None:
         if self.log_path is not None:
             self.log = self.log_path.open("ab")
+        argv = self.argv if self.namespace is None else [
+            "ip", "netns", "exec", self.namespace, *self.argv]  # ip execs: the pid is the child's
         self.proc = subprocess.Popen(
-            self.argv,
-            env=env,
+            argv,
+            env={**env, **self.extra_env},
             stdout=subprocess.PIPE if self.log is None else self.log,
             stderr=subprocess.STDOUT if self.log is not None else None,
             start_new_session=True,  # Ctrl-C reaches the launcher only; it stops the children
@@ -106,6 +113,13 @@ class Child:
     @property
     def returncode(self) -> int | None:
         return None if self.proc is None else self.proc.returncode
+
+    def impairment_report(self) -> dict[str, Any] | None:
+        """The last ``impairment {json}`` line a CAV node logged (its injector's counts)."""
+        if self.log_path is None or not self.log_path.exists():
+            return None
+        hits = re.findall(r"impairment (\{.*\})", self.log_path.read_text(errors="replace"))
+        return json.loads(hits[-1]) if hits else None
 
     def last_error(self) -> str | None:
         """The reason a managed node logged for a failed transition or a fatal stop."""
@@ -126,6 +140,10 @@ class LaunchResult:
     status: str = "complete"
     failures: list[str] = field(default_factory=list)
     restarts: dict[str, int] = field(default_factory=dict)
+    impairment: dict[str, Any] = field(default_factory=dict)
+    """Per CAV node, what its fault injector did (``--impair``; from the node's log)."""
+    hosts: dict[str, Any] = field(default_factory=dict)
+    """``--split-hosts``: the two namespaces, their addresses, the bytes the link carried."""
 
 
 def ros_environment(domain_id: int | None) -> dict[str, str]:
@@ -188,6 +206,9 @@ def build_children(
                     epsilon=float(args.epsilon),
                     sample=bool(args.sample),
                     network_seed=args.network_seed,
+                    impair_delay_ms=float(args.impairment.delay_ms),
+                    impair_loss=float(args.impairment.loss),
+                    impair_seed=int(args.impairment.seed),
                     spec_json=spec_json,
                     run_id=run_id,
                     autostart=False,
@@ -241,6 +262,11 @@ class Supervisor:
         self.run_id = uuid.uuid4().hex[:12]
         self.env = ros_environment(args.domain_id)
         self.children = build_children(args, run_dir, spec, self.run_id)
+        self.hosts: HostPair | None = HostPair(self.run_id) if args.split_hosts else None
+        if self.hosts is not None:
+            for child in self.children:
+                child.namespace = self.hosts.namespace_of(child.name)
+                child.extra_env = self.hosts.environment(child.namespace)
         self.bridge = self.children[-1]
         self.managed = {c.name: c for c in self.children[:-1] if c.managed}
         self.events: list[dict[str, Any]] = []
@@ -258,6 +284,10 @@ class Supervisor:
              f"ROS_AUTOMATIC_DISCOVERY_RANGE={self.env['ROS_AUTOMATIC_DISCOVERY_RANGE']} "
              f"logs in {self.run_dir / 'logs'}")
         try:
+            if self.hosts is not None:
+                self.hosts.create()
+                _say(f"hosts: road side {self.hosts.road_side} ({self.hosts.road_side_ip}), "
+                     f"vehicles {self.hosts.vehicles} ({self.hosts.vehicles_ip})")
             for child in self.children:
                 child.start(self.env)
             self._write_pids()
@@ -278,15 +308,30 @@ class Supervisor:
             self._show_progress()
             self._stop(grace_s=0.0 if self.result.status != "complete" else 15.0)
             self._finish()
+        except HostsError as exc:
+            self._fail(f"could not split the hosts: {exc}")
         finally:
             self._stop(grace_s=0.0)
             if self.manager is not None:
                 self._stop_manager()
+            if self.hosts is not None:
+                if self.hosts.created:
+                    self.result.hosts = {
+                        "road_side": self.hosts.road_side, "road_side_ip": self.hosts.road_side_ip,
+                        "vehicles": self.hosts.vehicles, "vehicles_ip": self.hosts.vehicles_ip,
+                        "link_bytes": self.hosts.link_bytes(),
+                    }
+                self.hosts.remove()
             signal.signal(signal.SIGINT, previous_handler)
             for child in self.children:
                 if child.log is not None:
                     child.log.close()
         self.result.restarts = {c.name: c.restarts for c in self.children if c.restarts}
+        if self.args.impairment.active:
+            self.result.impairment = {
+                c.name: report for c in self.children
+                if (report := c.impairment_report()) is not None
+            }
         return self.result
 
     def _on_sigint(self, *_: object) -> None:
@@ -304,6 +349,9 @@ class Supervisor:
         # The launcher's own node joins the run's domain (rclpy reads it from the environment).
         os.environ["ROS_DOMAIN_ID"] = self.env["ROS_DOMAIN_ID"]
         os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = self.env["ROS_AUTOMATIC_DISCOVERY_RANGE"]
+        if self.hosts is not None:  # the manager sits on the road side, like the bridge
+            os.environ.update(self.hosts.environment(self.hosts.road_side))
+            enter(self.hosts.road_side)
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.signals import SignalHandlerOptions
@@ -484,6 +532,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                              f"{FOXGLOVE_PORT} if none given)")
     parser.add_argument("--foxglove-host", default="127.0.0.1",
                         help="address the Foxglove server binds to (default: localhost only)")
+    parser.add_argument("--impair", metavar="DELAY_MS:LOSS",
+                        help="the CAV nodes' fault injector: mean one-way delay (ms) and share "
+                             "of messages lost, both directions (e.g. 20:0.2); seeded by --seed")
+    parser.add_argument("--split-hosts", action="store_true",
+                        help="bridge and recorder in one network namespace, the CAV nodes in "
+                             "another (created for the run, removed after it; needs root)")
     parser.add_argument("--no-markers", action="store_true",
                         help="record the contract topics only (lean training bags: no road, "
                              "vehicle markers, poses or metrics)")
@@ -539,6 +593,16 @@ def validate(args: argparse.Namespace) -> CavSpec:
         raise ValueError(f"--domain-id {args.domain_id} must be in [0, {MAX_DOMAIN_ID}]")
     if args.restart and args.no_restart:
         raise ValueError("--restart and --no-restart contradict each other")
+    try:
+        args.impairment = (Impairment.parse(args.impair, seed=args.seed)
+                           if args.impair else Impairment(seed=args.seed))
+    except ValueError as exc:
+        raise ValueError(f"--impair: {exc}") from None
+    if args.split_hosts:
+        try:
+            check_can_split()
+        except HostsError as exc:
+            raise ValueError(str(exc)) from None
     if args.no_markers and args.record is None:
         raise ValueError("--no-markers only changes what --record writes: give --record too")
     if args.foxglove is not None:
@@ -595,6 +659,10 @@ def write_report(args: argparse.Namespace, result: LaunchResult) -> None:
         "deadline_misses": results.get("deadline_misses"),
         "restarts": result.restarts,
     }
+    if args.impairment.active:  # recorded when on: settings and each node's counts
+        report["impairment"] = {**args.impairment.as_dict(), "nodes": result.impairment}
+    if args.split_hosts:
+        report["hosts"] = result.hosts
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(report, indent=1, allow_nan=False))
     _say(f"wrote {args.json} ({len(records)} episode(s), {result.status})")
