@@ -598,6 +598,10 @@ def _floats(text: str) -> list[float]:
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="cav-report", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="report", required=True)
+    from training.impairment import add_arguments
+
+    add_arguments(sub.add_parser(
+        "impairment", help="real-time runs over delay and loss settings (training.impairment)"))
     methods = sub.add_parser("methods", help="the method table over seeds (see the module doc)")
     methods.add_argument("--runs", type=Path, required=True, help="folder of training runs")
     methods.add_argument("--out", type=Path, required=True)
@@ -621,6 +625,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    if args.report == "impairment":
+        from training.impairment import main_impairment
+
+        return main_impairment(args)
     try:
         if args.episodes < 1 or args.seed < 0 or args.workers < 1 or args.steps < 1:
             raise ValueError("--episodes, --workers and --steps must be >= 1, --seed >= 0")

@@ -1,0 +1,188 @@
+"""The stack across hosts and over an impaired link.
+
+- pure: the fault injector's draws (seeded, in order, the loss share and mean delay asked for);
+- ROS + network namespaces: a lockstep episode with the bridge on one host and the CAV nodes on
+  another equals the episode of one host bit for bit, and the link between them carried it; an
+  interrupted split run still removes its namespaces; the impaired real-time mode at 20 % loss
+  has no collision and the fallback covers every command that did not arrive.
+
+Every ROS process runs with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (on the split hosts, with
+the other host as its static peer) and a domain id of its own; every namespace a test's run
+creates is removed at the end of the test, whatever happened.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import signal
+import subprocess
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cav_core.impairment import INBOUND, OUTBOUND, ImpairedLink, Impairment
+from msgs_schema.observation import OBS_FIELDS
+from tests.ros_helpers import (
+    fresh_domain_id,
+    launch_argv,
+    process_group,
+    replay_in_process,
+    ros_env,
+    wait_for_line,
+)
+
+
+# ---------------------------------------------------------------------------------- pure
+def test_impairment_text_and_bounds() -> None:
+    assert Impairment.parse("20:0.2", seed=4) == Impairment(20.0, 0.2, 4)
+    assert not Impairment().active and Impairment(0.0, 0.05).active
+    for bad in ("20", "x:0.1", "20:1.0", "-5:0.1", "nan:0.1", "20:-0.1"):
+        with pytest.raises(ValueError):
+            Impairment.parse(bad)
+
+
+def test_a_link_loses_and_delays_as_asked_in_order_and_reproducibly() -> None:
+    impairment = Impairment(delay_ms=20.0, loss=0.2, seed=9)
+    link: ImpairedLink[int] = ImpairedLink(impairment, slot=3, direction=INBOUND)
+    n = 20_000
+    kept = [k for k in range(n) if link.offer(k, now_s=k * 0.001)]
+    assert link.lost == n - len(kept)
+    assert link.lost / n == pytest.approx(0.2, abs=0.01)
+    times = [t for t, _ in link.queue]
+    assert times == sorted(times)  # in order: never before a message offered ahead of it
+    delays = [t - k * 0.001 for (t, _), k in zip(link.queue, kept, strict=True)]
+    # FIFO only ever adds to an exponential delay; the raw draws' mean is the mean asked for.
+    assert min(delays) >= 0.0 and np.mean(delays) >= 0.020
+    raw = np.random.default_rng([9, 3, INBOUND])
+    draws = [raw.exponential(20.0) for _ in range(n) if raw.random() >= 0.2]
+    assert np.mean(draws) == pytest.approx(20.0, rel=0.05)
+    now = kept[100] * 0.001
+    assert link.due(now) == [k for k, t in zip(kept, times, strict=True) if t <= now]
+    # The same seed, slot and direction lose the same messages; the other direction others.
+    again: ImpairedLink[int] = ImpairedLink(impairment, slot=3, direction=INBOUND)
+    assert [k for k in range(n) if again.offer(k, k * 0.001)] == kept
+    other: ImpairedLink[int] = ImpairedLink(impairment, slot=3, direction=OUTBOUND)
+    assert [k for k in range(n) if other.offer(k, k * 0.001)] != kept
+
+
+def test_without_delay_a_message_is_due_at_once() -> None:
+    link: ImpairedLink[str] = ImpairedLink(Impairment(0.0, 0.5, seed=1), slot=0,
+                                           direction=OUTBOUND)
+    offered = [m for m in "abcdefgh" if link.offer(m, 5.0)]
+    assert link.due(5.0) == offered and link.next_due_s() is None
+
+
+# ---------------------------------------------------------------------------------- hosts
+needs_netns = pytest.mark.skipif(
+    os.geteuid() != 0 or shutil.which("ip") is None,
+    reason="network namespaces need root and iproute2",
+)
+
+
+def _cav_namespaces() -> set[str]:
+    result = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True)
+    return {line.split()[0] for line in result.stdout.splitlines()
+            if line.startswith("cav-")}
+
+
+@pytest.fixture
+def clean_namespaces() -> Iterator[None]:
+    """Whatever namespaces the test's runs leave (a killed launcher cannot clean up) go."""
+    before = _cav_namespaces()
+    try:
+        yield
+    finally:
+        for ns in _cav_namespaces() - before:
+            subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+
+
+@needs_netns
+@pytest.mark.ros
+@pytest.mark.sumo
+def test_split_hosts_give_the_episode_of_one_host_bit_for_bit(
+    tmp_path: Path, clean_namespaces: None,
+) -> None:
+    from cav_nodes.policies import TeamPolicy
+    from sim_bridge.config import EnvConfig
+    from sim_bridge.env import IntersectionEnv
+
+    before = _cav_namespaces()
+    report_path, domain = tmp_path / "split.json", fresh_domain_id()
+    argv = launch_argv("--episodes", "1", "--seed", "21", "--policy", "untrained",
+                       "--set", "episode_steps=60", "--split-hosts", "--json", str(report_path),
+                       "--run-dir", str(tmp_path / "run"), "--domain-id", str(domain))
+    with process_group(argv, ros_env(domain)) as proc:
+        assert proc.wait(timeout=300) == 0
+    report = json.loads(report_path.read_text())
+    hosts = report["hosts"]
+    assert hosts["road_side"] != hosts["vehicles"]
+    # Everything crossed the link: DDS saw no other way between the two hosts.
+    assert min(hosts["link_bytes"].values()) > 100_000
+    assert _cav_namespaces() == before  # removed after the run
+    assert report["episodes"][0]["fallback_steps"] == 0
+    env = IntersectionEnv(EnvConfig.from_kwargs(episode_steps=60))
+    try:  # the same seed and network in process: identical metrics and series
+        replay_in_process(report, env, TeamPolicy.build("untrained"))
+    finally:
+        env.close()
+
+
+@needs_netns
+@pytest.mark.ros
+@pytest.mark.sumo
+def test_an_interrupted_split_run_still_removes_its_namespaces(
+    tmp_path: Path, clean_namespaces: None,
+) -> None:
+    before = _cav_namespaces()
+    domain = fresh_domain_id()
+    argv = launch_argv("--episodes", "50", "--seed", "2", "--policy", "accelerate",
+                       "--split-hosts", "--run-dir", str(tmp_path / "run"),
+                       "--domain-id", str(domain))
+    with process_group(argv, ros_env(domain), stderr=subprocess.PIPE, text=True) as proc:
+        assert proc.stderr is not None
+        lines = wait_for_line(proc.stderr, "stepping", timeout_s=180)
+        assert any("hosts: road side cav-" in line for line in lines)
+        assert len(_cav_namespaces() - before) == 2
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=60) == 130
+    assert _cav_namespaces() == before
+
+
+@pytest.mark.ros
+@pytest.mark.sumo
+def test_impaired_real_time_at_20_percent_loss_has_no_collision_and_the_fallback_covers(
+    tmp_path: Path,
+) -> None:
+    from training.bags import read_bag_episodes
+
+    report_path, bag, domain = tmp_path / "impaired.json", tmp_path / "bag", fresh_domain_id()
+    argv = launch_argv("--episodes", "1", "--seed", "40", "--policy", "default",
+                       "--set", "warmup_steps=300", "--set", "episode_steps=120",
+                       "--mode", "realtime", "--impair", "20:0.2", "--record", str(bag),
+                       "--no-markers", "--json", str(report_path),
+                       "--run-dir", str(tmp_path / "run"), "--domain-id", str(domain))
+    with process_group(argv, ros_env(domain)) as proc:
+        assert proc.wait(timeout=300) == 0
+    report = json.loads(report_path.read_text())
+    (episode,) = report["episodes"]
+    assert episode["collisions"] == 0
+    assert episode["fallback_steps"] > 0
+    impairment = report["impairment"]
+    assert (impairment["delay_ms"], impairment["loss"], impairment["seed"]) == (20.0, 0.2, 40)
+    lost = sum(n["inbound"]["lost"] + n["outbound"]["lost"] for n in impairment["nodes"].values())
+    offered = sum(n["inbound"]["offered"] + n["outbound"]["offered"]
+                  for n in impairment["nodes"].values())
+    assert len(impairment["nodes"]) == 8 and 0.1 < lost / offered < 0.3
+    # Every occupied slot-step got either the agent's valid command or the fallback: none was
+    # left without a driver (the bag's step status says which, per slot and step).
+    (decoded,) = read_bag_episodes(bag)
+    occupied = decoded.obs[:-1, :, OBS_FIELDS.index("occupied")] > 0.5
+    covered = (decoded.actions >= 0) | decoded.fallback
+    assert np.array_equal(covered, occupied)
+    assert int(decoded.fallback.sum()) == episode["fallback_steps"]
+    assert math.isfinite(episode["avg_speed_mps"])
