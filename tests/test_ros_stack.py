@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 import yaml
 
+from cav_core.impairment import Impairment
 from cav_nodes.policies import TeamPolicy
 from msgs_schema import topics
 from sim_bridge.bags import recover_bag
@@ -175,6 +176,7 @@ def test_bridge_death_leaves_nodes_exiting_cleanly_and_a_killed_recorder_a_reada
     args = Namespace(
         record=bag, policy="keep", epsilon=0.0, sample=False, network_seed=0, overrides={},
         foxglove=None, foxglove_host="127.0.0.1", no_markers=False,
+        impairment=Impairment(seed=8), split_hosts=False,
         episodes=2,
         seed=8, density=150.0, mode="lockstep", sumo_output=None, deadline=1.0,
     )
