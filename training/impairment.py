@@ -14,9 +14,9 @@ a lean bag, and its step status (what the bridge applied, slot by slot) must sho
 occupied slot-step, either the agent's valid command or the fallback (``uncovered`` counts the
 others and must be 0).
 
-Writes ``impairment.md`` and ``impairment.json`` (every run's report) under ``--out``; each
-cell's ``cav-launch`` JSON is kept under ``--out/runs/`` and reused when it is there (a killed
-table resumes).
+Writes ``impairment.md`` and ``impairment.json`` (every cell's figures) under ``--out``; each
+cell's ``cav-launch`` JSON, bag and logs are kept under ``--out/runs/`` (git ignores them) and
+reused when complete (a killed table resumes).
 """
 
 from __future__ import annotations
