@@ -186,3 +186,21 @@ def test_impaired_real_time_at_20_percent_loss_has_no_collision_and_the_fallback
     assert np.array_equal(covered, occupied)
     assert int(decoded.fallback.sum()) == episode["fallback_steps"]
     assert math.isfinite(episode["avg_speed_mps"])
+
+
+def test_the_impairment_table_needs_its_unimpaired_cell(tmp_path: Path, capsys) -> None:
+    from training.methods import main
+
+    assert main(["impairment", "--out", str(tmp_path), "--delays", "20,50"]) == 2
+    assert "must include 0 (the unimpaired cell)" in capsys.readouterr().err
+    assert main(["impairment", "--out", str(tmp_path), "--episodes", "0"]) == 2
+    assert not any(tmp_path.iterdir())  # nothing ran, nothing written
+
+
+def test_launch_refuses_a_malformed_impairment(capsys) -> None:
+    from stack.launch import main
+
+    assert main(["--impair", "20"]) == 2
+    assert "--impair: impairment '20' must be DELAY_MS:LOSS" in capsys.readouterr().err
+    assert main(["--impair", "20:1.5"]) == 2
+    assert "must be a share in [0, 1)" in capsys.readouterr().err
