@@ -17,12 +17,12 @@ import os
 import shutil
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Collection, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any, cast
 
-from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
 from rosbags.typesys import Stores, get_typestore
 
@@ -33,6 +33,21 @@ if TYPE_CHECKING:
     from rosbags.rosbag2.storage_mcap import McapWriter
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+
+
+def read_messages(bag: Path, wanted: Collection[str] | None = None) -> Iterator[tuple[str, Any]]:
+    """``(topic, message)`` of every message of a complete bag, in order, or of the topics in
+    ``wanted`` only (the others are not even decoded)."""
+    with Reader(bag) as reader:
+        connections = [c for c in reader.connections if wanted is None or c.topic in wanted]
+        for connection, _, raw in reader.messages(connections=connections):
+            yield connection.topic, TYPESTORE.deserialize_cdr(raw, connection.msgtype)
+
+
+def bag_topics(bag: Path) -> set[str]:
+    """The topics a complete bag holds (from its index: nothing is decoded)."""
+    with Reader(bag) as reader:
+        return {c.topic for c in reader.connections}
 
 
 class BagWriter:

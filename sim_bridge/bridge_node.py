@@ -321,12 +321,7 @@ class BridgeNode(Node):
             self.junction_readers or self._listened(self.junction_pub)
         ):
             occupied = [vid is not None for vid in run_ids]
-            driven = set(env.policy_slots())
-            deferred = (
-                [s for s in range(self.n) if occupied[s] and s not in driven]
-                if env.config.cav_driver == "policy" else []
-            )
-            values = junction_values(occupied, env.junction, deferred)
+            values = junction_values(occupied, env.junction, env.deferred_slots())
             self.junction_pub.publish(encode_junction(stamp, values, self._junction_msg))
         # The slots' inputs go first: the CAV nodes wait for them, only the recorder (or a
         # monitor, a viewer) for these, which are not even built when nobody listens.

@@ -353,6 +353,14 @@ class IntersectionEnv:
         deferred = self._deferred_slots
         return [s for s, vid in enumerate(self.holders) if vid is not None and s not in deferred]
 
+    def deferred_slots(self) -> list[int]:
+        """Occupied slots whose vehicle SUMO still drives although the policy drives the CAVs
+        (the shield could not take it over yet); ``[]`` when the policy drives nobody."""
+        if not self._policy_driven:
+            return []
+        deferred = self._deferred_slots
+        return [s for s, vid in enumerate(self.holders) if vid is not None and s in deferred]
+
     def paper_masks(self) -> np.ndarray:
         """The paper's masks of the slots now, ``(n_agents, N_ACTIONS)`` int8: rules 1-4 of
         :mod:`cav_core.masks` on the leader's gap alone, without the shield's stop lines and

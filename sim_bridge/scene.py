@@ -50,12 +50,7 @@ def slot_roles(env: IntersectionEnv, fallback_slots: Collection[int]) -> list[st
     occupied = [vid is not None for vid in env.holders]
     states: Sequence[str | None] = [None] * len(occupied)
     if env.junction is not None:
-        driven = set(env.policy_slots())
-        deferred = (
-            [s for s, here in enumerate(occupied) if here and s not in driven]
-            if env.config.cav_driver == "policy" else []
-        )
-        states = slot_states(occupied, env.junction, deferred)
+        states = slot_states(occupied, env.junction, env.deferred_slots())
     return [role_of(slot, states[slot], slot in fallback_slots) for slot in range(len(occupied))]
 
 
@@ -68,12 +63,12 @@ def vehicle_boxes(
     sim = env.sumo
     boxes = []
     roles = slot_roles(env, fallback_slots)
-    holders = {}
+    holders = set()
     for slot, vid in enumerate(env.holders):
         reading = env.readings[slot]
         if vid is None or reading is None:
             continue
-        holders[vid] = slot
+        holders.add(vid)
         length, width = sim.footprint(vid)
         boxes.append(box_from_front(
             run_vehicle_id(vid, episode), slot, roles[slot], (reading.x_m, reading.y_m),

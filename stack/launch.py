@@ -316,11 +316,7 @@ class Supervisor:
                 self._stop_manager()
             if self.hosts is not None:
                 if self.hosts.created:
-                    self.result.hosts = {
-                        "road_side": self.hosts.road_side, "road_side_ip": self.hosts.road_side_ip,
-                        "vehicles": self.hosts.vehicles, "vehicles_ip": self.hosts.vehicles_ip,
-                        "link_bytes": self.hosts.link_bytes(),
-                    }
+                    self.result.hosts = self.hosts.summary()
                 self.hosts.remove()
             signal.signal(signal.SIGINT, previous_handler)
             for child in self.children:

@@ -92,6 +92,12 @@ class HostPair:
             raise
         return self
 
+    def summary(self) -> dict[str, object]:
+        """What the run's results say of its hosts: names, addresses, the link's bytes."""
+        return {"road_side": self.road_side, "road_side_ip": self.road_side_ip,
+                "vehicles": self.vehicles, "vehicles_ip": self.vehicles_ip,
+                "link_bytes": self.link_bytes()}
+
     def link_bytes(self) -> dict[str, int]:
         """Bytes the link has carried each way so far (the veth's own counters)."""
         import json

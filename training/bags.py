@@ -31,13 +31,12 @@ from __future__ import annotations
 
 import logging
 from collections import defaultdict
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from rosbags.rosbag2 import Reader
 
 from cav_core.spec import CavSpec, RunDescription, SpecError
 from cav_nodes.v2x import observe_agent
@@ -45,7 +44,7 @@ from msgs_schema import topics
 from msgs_schema.episode import Episode
 from msgs_schema.junction import decode_junction
 from msgs_schema.records import StepStatus, decode_front_gap, decode_odometry, decode_step_status
-from sim_bridge.bags import TYPESTORE
+from sim_bridge.bags import read_messages
 
 log = logging.getLogger(__name__)
 CONTRACT_TOPICS = frozenset(spec.name for spec in topics.contract_topics())
@@ -65,15 +64,6 @@ class BagContents:
     """The spec the episodes were decoded with."""
     run: RunDescription | None
     """The run description the bag carries (``None``: an older bag without one)."""
-
-
-def _messages(bag: Path, wanted: frozenset[str] | None = None) -> Iterator[tuple[str, Any]]:
-    """``(topic, message)`` of every message in the bag, or of the topics in ``wanted`` only
-    (the others, such as a viewer's markers, are not even decoded)."""
-    with Reader(bag) as reader:
-        connections = [c for c in reader.connections if wanted is None or c.topic in wanted]
-        for connection, _, raw in reader.messages(connections=connections):
-            yield connection.topic, TYPESTORE.deserialize_cdr(raw, connection.msgtype)
 
 
 def default_scenario_spec(overrides: Mapping[str, Any] | None = None) -> CavSpec:
@@ -116,7 +106,7 @@ def read_bag(
     states: dict[int, dict[str, Any]] = defaultdict(dict)
     runs: list[RunDescription] = []
     try:
-        for topic, msg in _messages(bag, CONTRACT_TOPICS):
+        for topic, msg in read_messages(bag, CONTRACT_TOPICS):
             if topic == topics.STEP_TOPIC:
                 status = decode_step_status(msg)
                 states[status.stamp_ns]["status"] = status

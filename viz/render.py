@@ -18,14 +18,13 @@ from __future__ import annotations
 
 import math
 from collections import defaultdict
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from PIL import Image, ImageDraw, ImageFont
-from rosbags.rosbag2 import Reader
 
+from cav_core.spec import RunDescription
 from msgs_schema import topics
 from msgs_schema.records import StepStatus, decode_step_status, from_time
 from msgs_schema.scene import (
@@ -41,7 +40,7 @@ from msgs_schema.scene import (
     decode_road_markers,
     decode_vehicle_markers,
 )
-from sim_bridge.bags import TYPESTORE
+from sim_bridge.bags import bag_topics, read_messages
 
 MAP_PX = 720
 """Side of the square top-down view, pixels."""
@@ -92,18 +91,6 @@ class Episode:
     """Collision events up to and including each state."""
 
 
-def _messages(bag: Path, wanted: set[str]) -> Iterator[tuple[str, Any]]:
-    with Reader(bag) as reader:
-        connections = [c for c in reader.connections if c.topic in wanted]
-        present = {c.topic for c in connections}
-        for needed in (topics.ROAD_TOPIC, topics.MARKERS_TOPIC, topics.STEP_TOPIC):
-            if needed not in present:
-                raise RenderError(f"bag {bag} has no {needed} (recorded with the recorder's "
-                                  "markers off?): nothing to draw")
-        for connection, _, raw in reader.messages(connections=connections):
-            yield connection.topic, TYPESTORE.deserialize_cdr(raw, connection.msgtype)
-
-
 def read_episode(bag: Path, episode: int = 0) -> Episode:
     """The ``episode``-th episode recorded in ``bag`` (0: the first one it holds), every state
     of it that has its step status and its markers."""
@@ -117,7 +104,12 @@ def read_episode(bag: Path, episode: int = 0) -> Episode:
     wanted = {topics.ROAD_TOPIC, topics.MARKERS_TOPIC, topics.METRICS_TOPIC, topics.STEP_TOPIC,
               topics.SPEC_TOPIC}
     try:
-        for topic, msg in _messages(bag, wanted):
+        present = bag_topics(bag)
+        for needed in (topics.ROAD_TOPIC, topics.MARKERS_TOPIC, topics.STEP_TOPIC):
+            if needed not in present:
+                raise RenderError(f"bag {bag} has no {needed} (recorded with the recorder's "
+                                  "markers off?): nothing to draw")
+        for topic, msg in read_messages(bag, wanted):
             if topic == topics.ROAD_TOPIC:
                 road = decode_road_markers(msg)
             elif topic == topics.MARKERS_TOPIC:
@@ -129,8 +121,6 @@ def read_episode(bag: Path, episode: int = 0) -> Episode:
                 status = decode_step_status(msg)
                 by_stamp[status.stamp_ns]["status"] = status
             elif topic == topics.SPEC_TOPIC:
-                from cav_core.spec import RunDescription
-
                 step_length_s = RunDescription.from_json(msg.data, str(bag)).spec.step_length_s
     except RenderError:
         raise
