@@ -71,6 +71,12 @@ class BagWriter:
     def write(self, topic: str, timestamp_ns: int, data: bytes) -> None:
         self.writer.write(self.connections[topic], timestamp_ns, data)
         self.count += 1
+        self.flush_if_due()
+
+    def flush_if_due(self) -> None:
+        """Flush if ``flush_interval_s`` has passed since the last flush. Called on every write
+        and, by the recorder, between messages too, so the last messages before a quiet spell
+        reach the disk without waiting for the next one."""
         if time.monotonic() - self._last_flush >= self.flush_interval_s:
             self.flush()
 

@@ -123,9 +123,11 @@ def main(argv: list[str] | None = None) -> int:
         executor.add_node(node)
         recorder = node
 
-        def check() -> float:  # until every topic has matched, often; then twice a second
+        def check() -> float:  # until every topic has matched, often; then four times a second
             recorder.check_matched()
-            return 0.5 if recorder.ready else 0.05
+            if recorder.bag is not None:  # what came before a quiet spell reaches the disk too
+                recorder.bag.flush_if_due()
+            return 0.25 if recorder.ready else 0.05
 
         follow_run(executor, node.watch, check)
     except (KeyboardInterrupt, ExternalShutdownException):

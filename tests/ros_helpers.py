@@ -62,6 +62,12 @@ def _launched_pids(argv: list[str]) -> list[int]:
     return list(json.loads(pids_file.read_text()).values())
 
 
+PATIENT = ("--deadline", "10")
+"""Launch flags for the tests that compare the stack's decisions with the same policy in process:
+they test what is decided, not how fast, so a node slowed by a loaded machine (ten processes on
+two cores at a cold start) must not have its slot replaced by the fallback at the 1 s default."""
+
+
 def launch_argv(*args: str) -> list[str]:
     return [sys.executable, "-m", "stack.launch", *args]
 

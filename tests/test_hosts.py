@@ -28,6 +28,7 @@ import pytest
 from cav_core.impairment import INBOUND, OUTBOUND, ImpairedLink, Impairment
 from msgs_schema.observation import OBS_FIELDS
 from tests.ros_helpers import (
+    PATIENT,
     fresh_domain_id,
     launch_argv,
     process_group,
@@ -113,7 +114,7 @@ def test_split_hosts_give_the_episode_of_one_host_bit_for_bit(
 
     before = _cav_namespaces()
     report_path, domain = tmp_path / "split.json", fresh_domain_id()
-    argv = launch_argv("--episodes", "1", "--seed", "21", "--policy", "untrained",
+    argv = launch_argv(*PATIENT, "--episodes", "1", "--seed", "21", "--policy", "untrained",
                        "--set", "episode_steps=60", "--split-hosts", "--json", str(report_path),
                        "--run-dir", str(tmp_path / "run"), "--domain-id", str(domain))
     with process_group(argv, ros_env(domain)) as proc:

@@ -242,7 +242,7 @@ def test_a_mappo_checkpoint_drives_the_cav_nodes_greedily(tmp_path: Path) -> Non
     without a fallback step, and every action they took (decoded from the recorded bag) is the
     trainer's greedy action (the argmax of the actor's masked logits) for the same episode."""
     from cav_nodes.checkpoint import load_checkpoint
-    from tests.ros_helpers import fresh_domain_id, launch_argv, process_group, ros_env
+    from tests.ros_helpers import PATIENT, fresh_domain_id, launch_argv, process_group, ros_env
     from training.bags import read_bag
     from training.replay import collate
 
@@ -251,7 +251,7 @@ def test_a_mappo_checkpoint_drives_the_cav_nodes_greedily(tmp_path: Path) -> Non
     checkpoint = out / "checkpoints" / "last"
     domain = fresh_domain_id()
     bag, report = tmp_path / "bag", tmp_path / "drive.json"
-    argv = launch_argv("--episodes", "1", "--seed", "17", "--policy", str(checkpoint),
+    argv = launch_argv(*PATIENT, "--episodes", "1", "--seed", "17", "--policy", str(checkpoint),
                        "--set", "episode_steps=40", "--set", "warmup_steps=100",
                        "--record", str(bag), "--json", str(report),
                        "--run-dir", str(tmp_path / "stack"), "--domain-id", str(domain))
@@ -278,7 +278,8 @@ def test_a_mappo_checkpoint_drives_the_cav_nodes_greedily(tmp_path: Path) -> Non
     from tests.ros_helpers import replay_in_process
 
     sampled = tmp_path / "sampled.json"
-    argv = launch_argv("--episodes", "1", "--seed", "17", "--policy", str(checkpoint), "--sample",
+    argv = launch_argv(*PATIENT, "--episodes", "1", "--seed", "17", "--policy", str(checkpoint),
+                       "--sample",
                        "--set", "episode_steps=40", "--set", "warmup_steps=100",
                        "--json", str(sampled), "--run-dir", str(tmp_path / "stack-sampled"),
                        "--domain-id", str(domain))

@@ -7,6 +7,7 @@ own, and is killed at the end of its test whatever happened.
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -27,6 +28,7 @@ from sim_bridge.env import IntersectionEnv, spec_for
 from sim_bridge.scenario import generate
 from stack.launch import build_children
 from tests.ros_helpers import (
+    PATIENT,
     fresh_domain_id,
     launch_argv,
     pid_alive,
@@ -50,7 +52,7 @@ def test_lockstep_stack_equals_the_environment_and_records_a_bag(tmp_path: Path,
     environment produced."""
     bag, out, run_dir = tmp_path / "bag", tmp_path / "out.json", tmp_path / "run"
     domain = fresh_domain_id()
-    argv = launch_argv("--episodes", "2", "--seed", "31", "--policy", "untrained",
+    argv = launch_argv(*PATIENT, "--episodes", "2", "--seed", "31", "--policy", "untrained",
                        "--record", str(bag), "--json", str(out), "--run-dir", str(run_dir),
                        "--domain-id", str(domain))
     with process_group(argv, ros_env(domain)) as proc:
@@ -167,6 +169,21 @@ def test_malformed_and_stale_commands_are_rejected_and_counted(tmp_path: Path) -
     assert np.isfinite(episode["avg_speed_mps"])
 
 
+def _steps_printed(stream) -> int:
+    """How many more progress lines ``stream`` holds now (its writer is stopped: read it to empty,
+    without blocking, then make it blocking again)."""
+    time.sleep(0.2)  # the stopped writer's last line reaches the pipe
+    fd = stream.fileno()
+    os.set_blocking(fd, False)
+    count = 0
+    try:
+        while line := stream.readline():
+            count += b'"progress"' in line
+    finally:
+        os.set_blocking(fd, True)
+    return count
+
+
 def test_bridge_death_leaves_nodes_exiting_cleanly_and_a_killed_recorder_a_readable_bag(
     tmp_path: Path,
 ) -> None:
@@ -188,12 +205,25 @@ def test_bridge_death_leaves_nodes_exiting_cleanly_and_a_killed_recorder_a_reada
                       .replace("wait_for_start:=true", "wait_for_start:=false")
                       for a in child.argv]
     bridge = children[-1]
+    bridge.argv += ["-p", "progress_every:=1"]  # a line per step: the test knows what was sent
     try:
         for child in children:
             child.start(env)
-        kill_recorder_at = wait_for_line(bridge.proc.stdout, '"step": 100', timeout_s=180)
-        del kill_recorder_at
+        wait_for_line(bridge.proc.stdout, '"step": 100', timeout_s=180)
+        # Freeze the bridge, let the recorder drain what it was sent (it flushes between messages
+        # too), then kill it mid-run: the bag is open, its summary unwritten.
+        bridge.proc.send_signal(signal.SIGSTOP)
+        last_sent = 100 + _steps_printed(bridge.proc.stdout)
+        bag_file = next(bag.glob("*.mcap"))
+        size, quiet_since = -1, time.monotonic()
+        drain_deadline = time.monotonic() + 3.5  # within the recorder's 5 s bridge timeout
+        while time.monotonic() < drain_deadline and time.monotonic() - quiet_since < 1.0:
+            time.sleep(0.05)
+            if bag_file.stat().st_size != size:
+                size, quiet_since = bag_file.stat().st_size, time.monotonic()
         children[0].proc.send_signal(signal.SIGKILL)
+        children[0].proc.wait(timeout=10)
+        bridge.proc.send_signal(signal.SIGCONT)
         wait_for_line(bridge.proc.stdout, '"step": 160', timeout_s=60)
         bridge.proc.send_signal(signal.SIGKILL)
         bridge.proc.wait(timeout=10)
@@ -225,9 +255,9 @@ def test_bridge_death_leaves_nodes_exiting_cleanly_and_a_killed_recorder_a_reada
             topics_seen.add(channel.topic)
             steps += channel.topic == topics.STEP_TOPIC
     assert topics_seen == {spec.name for spec in topics.contract_topics() + topics.viz_topics()}
-    # Killed just after step 100 (101 states) with a 0.25 s flush period, at ~100 states/s: all
-    # but the last moments are there.
-    assert 101 - 60 <= steps <= 102
+    # Every state the bridge had sent before it froze is there: states 0..last_sent, and perhaps
+    # the one it published but had not yet printed.
+    assert last_sent + 1 <= steps <= last_sent + 2
     episodes = read_bag_episodes(recovered)
     assert episodes == []  # the only episode was cut short, so none is complete
 
@@ -281,7 +311,7 @@ def test_train_from_a_tiny_recorded_bag_and_drive_the_nodes_with_the_checkpoint(
     checkpoint = out / "checkpoints" / "last"
     assert json.loads((checkpoint / "meta.json").read_text())["steps"] == 40
     report = tmp_path / "drive.json"
-    drive = launch_argv("--episodes", "1", "--seed", "13", "--policy", str(checkpoint),
+    drive = launch_argv(*PATIENT, "--episodes", "1", "--seed", "13", "--policy", str(checkpoint),
                         "--set", "episode_steps=30", "--json", str(report),
                         "--run-dir", str(tmp_path / "r2"), "--domain-id", str(domain))
     with process_group(drive, ros_env(domain)) as proc:
@@ -332,7 +362,7 @@ def test_bag_without_the_shield_decodes_with_its_own_spec_and_trains_with_those_
     bags = tmp_path / "bags"
     bag, run_dir = bags / "noshield", tmp_path / "run"
     domain = fresh_domain_id()
-    argv = launch_argv("--episodes", "1", "--seed", "41", "--policy", "untrained",
+    argv = launch_argv(*PATIENT, "--episodes", "1", "--seed", "41", "--policy", "untrained",
                        "--epsilon", "0.3", "--set", "safety_shield=false",
                        "--record", str(bag), "--run-dir", str(run_dir),
                        "--domain-id", str(domain))

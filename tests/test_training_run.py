@@ -155,7 +155,7 @@ def test_overlapped_loop_lowers_the_loss_on_a_fixed_batch(tmp_path) -> None:
 def test_a_checkpoint_of_the_overlapped_loop_drives_the_cav_nodes(tmp_path) -> None:
     """A tiny run with its collectors as separate processes writes a checkpoint that the eight
     CAV node processes load and drive a lockstep episode with, without a fallback step."""
-    from tests.ros_helpers import fresh_domain_id, launch_argv, process_group, ros_env
+    from tests.ros_helpers import PATIENT, fresh_domain_id, launch_argv, process_group, ros_env
 
     out = tmp_path / "run"
     assert train_main(["--steps", "300", "--workers", "2", "--batch-size", "2",
@@ -165,7 +165,7 @@ def test_a_checkpoint_of_the_overlapped_loop_drives_the_cav_nodes(tmp_path) -> N
     assert json.loads((checkpoint / "meta.json").read_text())["steps"] == 300
     domain = fresh_domain_id()
     report = tmp_path / "drive.json"
-    drive = launch_argv("--episodes", "1", "--seed", "13", "--policy", str(checkpoint),
+    drive = launch_argv(*PATIENT, "--episodes", "1", "--seed", "13", "--policy", str(checkpoint),
                         "--set", "episode_steps=30", "--json", str(report),
                         "--run-dir", str(tmp_path / "stack"), "--domain-id", str(domain))
     with process_group(drive, ros_env(domain)) as proc:

@@ -266,6 +266,7 @@ def test_lockstep_stack_equals_the_environment_and_its_bag_decodes(
     from sim_bridge.config import EnvConfig
     from sim_bridge.env import IntersectionEnv
     from tests.ros_helpers import (
+        PATIENT,
         fresh_domain_id,
         launch_argv,
         process_group,
@@ -278,7 +279,7 @@ def test_lockstep_stack_equals_the_environment_and_its_bag_decodes(
     domain = fresh_domain_id()
     overrides = {"obs": obs_mode, "episode_steps": 40, "warmup_steps": 100}
     sets = [arg for k, v in overrides.items() for arg in ("--set", f"{k}={v}")]
-    argv = launch_argv("--episodes", "2", "--seed", "31", "--policy", "untrained", *sets,
+    argv = launch_argv(*PATIENT, "--episodes", "2", "--seed", "31", "--policy", "untrained", *sets,
                        "--record", str(bag), "--json", str(out), "--run-dir", str(run_dir),
                        "--domain-id", str(domain))
     with process_group(argv, ros_env(domain)) as proc:
