@@ -42,6 +42,10 @@ the bridge's), ``run_id`` (empty: accept the first run seen), ``bridge_timeout_s
 :mod:`cav_core.impairment`; on, every state message the node receives and every command it
 sends crosses a seeded link that delays and loses them, and the node logs the link's counts as
 one ``impairment {json}`` line at exit, which ``cav-launch`` puts in the run's results).
+
+It spins rclpy's ``EventsExecutor``, as the bridge does: with ten processes on two cores, the
+default executor's bookkeeping on every spin held the lockstep loop to about half the rate of the
+raw rclpy echo baseline (``cav-bench ros``).
 """
 
 from __future__ import annotations
@@ -60,7 +64,8 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import AccelStamped
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException
+from rclpy.experimental import EventsExecutor
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from sensor_msgs.msg import Range
 from std_msgs.msg import String
@@ -409,7 +414,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"cav-node: bad parameter: {type(exc).__name__}: {exc}", file=sys.stderr,
                   flush=True)
             return EXIT_BAD_PARAMETERS
-        executor = SingleThreadedExecutor()
+        executor = EventsExecutor()
         executor.add_node(node)
         next_check = 0.0
         next_waiting_log = time.monotonic() + WAITING_LOG_PERIOD_S

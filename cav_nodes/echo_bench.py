@@ -6,8 +6,12 @@ of 8 slots a ``nav_msgs/Odometry`` and a ``sensor_msgs/Range``; each echo proces
 has both of its slot's messages with a ``geometry_msgs/AccelStamped`` carrying the same stamp, and
 the round ends when all 8 answers are in. Nothing else: no simulation, no policy, no decoding.
 
-``python -m cav_nodes.echo_bench publisher --rounds N --out FILE`` /
-``python -m cav_nodes.echo_bench echo --slot I``.
+All processes spin rclpy's default ``SingleThreadedExecutor`` (the raw baseline), or with
+``--executor events`` its ``EventsExecutor``, the one the stack's nodes spin (the baseline a
+stack on the same executor is compared with as well).
+
+``python -m cav_nodes.echo_bench publisher --rounds N --out FILE [--executor events]`` /
+``python -m cav_nodes.echo_bench echo --slot I [--executor events]``.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import AccelStamped
 from nav_msgs.msg import Odometry
 from rclpy.executors import SingleThreadedExecutor
+from rclpy.experimental import EventsExecutor
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Range
 
@@ -33,7 +38,11 @@ from msgs_schema.topics import N_SLOTS
 ECHO_SLOTS = N_SLOTS
 
 
-def run_echo(slot: int) -> None:
+EXECUTORS = {"default": SingleThreadedExecutor, "events": EventsExecutor}
+"""The executors ``--executor`` names."""
+
+
+def run_echo(slot: int, executor_name: str = "default") -> None:
     node = rclpy.create_node(f"echo_{slot}")
     pub = node.create_publisher(AccelStamped, f"/bench_{slot}/cmd", QOS)
     done = {"stop": False}
@@ -63,7 +72,7 @@ def run_echo(slot: int) -> None:
     node.create_subscription(
         Range, f"/bench_{slot}/range", lambda m: on_message(m, m.header.frame_id), QOS  # type: ignore[attr-defined]
     )
-    executor = SingleThreadedExecutor()
+    executor = EXECUTORS[executor_name]()
     executor.add_node(node)
     while rclpy.ok() and not done["stop"]:
         executor.spin_once(timeout_sec=0.5)
@@ -72,7 +81,7 @@ def run_echo(slot: int) -> None:
     node.destroy_node()
 
 
-def run_publisher(rounds: int, out: str, timeout_s: float) -> None:
+def run_publisher(rounds: int, out: str, timeout_s: float, executor_name: str = "default") -> None:
     node = rclpy.create_node("echo_publisher")
     pubs = [node.create_publisher(Odometry, f"/bench_{i}/odom", QOS) for i in range(ECHO_SLOTS)]
     range_pubs = [
@@ -98,7 +107,7 @@ def run_publisher(rounds: int, out: str, timeout_s: float) -> None:
         )
         for i in range(ECHO_SLOTS)
     ]
-    executor = SingleThreadedExecutor()
+    executor = EXECUTORS[executor_name]()
     executor.add_node(node)
     start = time.monotonic()
     while not (
@@ -155,13 +164,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rounds", type=int, default=400)
     parser.add_argument("--out", default="echo.json")
     parser.add_argument("--timeout", type=float, default=120.0)
+    parser.add_argument("--executor", choices=tuple(EXECUTORS), default="default")
     args = parser.parse_args(argv)
     rclpy.init()
     try:
         if args.role == "echo":
-            run_echo(args.slot)
+            run_echo(args.slot, args.executor)
         else:
-            run_publisher(args.rounds, args.out, args.timeout)
+            run_publisher(args.rounds, args.out, args.timeout, args.executor)
     finally:
         rclpy.try_shutdown()
     return 0

@@ -24,6 +24,10 @@ stdout as JSON lines (read by ``cav-launch``); the run's records are written to 
 after every episode (``complete`` false until the last one, ``interrupted`` true after Ctrl-C),
 so a run that stops early keeps the results of its finished episodes.
 
+It spins rclpy's ``EventsExecutor`` (as the CAV nodes and the recorder do): the default
+executor rebuilds its wait set on every spin, which in the lockstep loop cost more than the
+messages themselves.
+
 Run on its own: ``cav-bridge --ros-args -p episodes:=2 -p seed:=0 -p density:=150.0``.
 """
 
@@ -43,7 +47,8 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import AccelStamped, PoseStamped, Vector3Stamped
 from nav_msgs.msg import Odometry
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException
+from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Range
@@ -190,7 +195,7 @@ class BridgeNode(Node):
         self.create_subscription(String, topics.SPEC_TOPIC, self._on_spec, LATCHED_QOS)
         self.create_subscription(String, topics.START_TOPIC, self._on_start, LATCHED_QOS)
         self.spec_pub.publish(String(data=self.description.to_json()))
-        self.executor_ = SingleThreadedExecutor()
+        self.executor_ = EventsExecutor()
         self.executor_.add_node(self)
         self.state_index = 0
         self.deadline_misses = 0

@@ -2,7 +2,9 @@
 
 - baseline: ``cav_nodes.echo_bench``: one publisher and 8 echo processes exchanging, per round,
   the stack's per-state message set (clock, step status, odometry + range per slot, one command
-  back per slot), nothing else;
+  back per slot), nothing else, on rclpy's default executor; and the same echo on the
+  ``EventsExecutor`` the stack's nodes spin (a second figure: the stack against raw rclpy on its
+  own executor);
 - stack: ``cav-launch`` in lockstep with the ``accelerate`` policy (traffic flows: the time-0
   vehicles start at rest, which ``keep`` would leave standing) and 8 CAV processes (no recorder);
   its bridge times every step (commands in, SUMO step, publishing) and every decision round trip
@@ -14,7 +16,7 @@
 - real time: ``cav-launch --mode realtime`` for ``--realtime-steps`` steps at 10 Hz, counting
   deadline misses (a step whose work overran its 100 ms period) and fallback steps.
 
-The baseline and the stacks alternate ``--repeats`` times so machine noise hits them alike; the
+The baselines and the stacks alternate ``--repeats`` times so machine noise hits them alike; the
 figures are medians over repeats. The last line reads ``ratio=<float>`` (stack steps/s over
 baseline rounds/s, no recorder).
 """
@@ -41,18 +43,22 @@ def _env(domain: int) -> dict[str, str]:
     return env
 
 
-def run_echo(rounds: int, domain: int, workdir: Path) -> dict[str, float]:
-    """One baseline run; rounds/s and round-trip percentiles."""
+def run_echo(
+    rounds: int, domain: int, workdir: Path, executor: str = "default"
+) -> dict[str, float]:
+    """One baseline run on ``executor`` (``default`` or ``events``); rounds/s and round-trip
+    percentiles."""
     out = workdir / f"echo_{domain}.json"
     env = _env(domain)
     echoes = [
-        subprocess.Popen([sys.executable, "-m", ECHO_MODULE, "echo", "--slot", str(i)], env=env)
+        subprocess.Popen([sys.executable, "-m", ECHO_MODULE, "echo", "--slot", str(i),
+                          "--executor", executor], env=env)
         for i in range(N_SLOTS)
     ]
     try:
         subprocess.run(
             [sys.executable, "-m", ECHO_MODULE, "publisher", "--rounds", str(rounds),
-             "--out", str(out)],
+             "--out", str(out), "--executor", executor],
             env=env, check=True, timeout=600,
         )
     finally:
@@ -98,22 +104,24 @@ def main_ros(repeats: int = 3, episodes: int = 2, realtime_steps: int = 2000) ->
     base_domain = 150 + os.getpid() % 40
     with tempfile.TemporaryDirectory(prefix="cav-bench-ros-") as tmp:
         workdir = Path(tmp)
-        echo, stack, lean, markers = [], [], [], []
+        echo, events_echo, stack, lean, markers = [], [], [], [], []
         for k in range(repeats):
-            domain = base_domain + 4 * k
+            domain = base_domain + 5 * k
             echo.append(run_echo(episodes * 200, domain, workdir))
             stack.append(run_stack(episodes, domain + 1, workdir))
+            events_echo.append(run_echo(episodes * 200, domain + 4, workdir, "events"))
             lean.append(run_stack(episodes, domain + 2, workdir, extra=(
                 "--record", str(workdir / f"bag_lean_{k}"), "--no-markers")))
             markers.append(run_stack(episodes, domain + 3, workdir, extra=(
                 "--record", str(workdir / f"bag_markers_{k}"))))
-            print(f"repeat {k + 1}/{repeats}: baseline {echo[-1]['per_s']:.1f} rounds/s, "
+            print(f"repeat {k + 1}/{repeats}: baseline {echo[-1]['per_s']:.1f} rounds/s "
+                  f"({events_echo[-1]['per_s']:.1f} on the EventsExecutor), "
                   f"stack {stack[-1]['per_s']:.1f} steps/s, recording without markers "
                   f"{lean[-1]['per_s']:.1f}, with markers {markers[-1]['per_s']:.1f}", flush=True)
         realtime = None
         if realtime_steps > 0:
             steps = max(1, realtime_steps)
-            realtime = run_stack(1, base_domain + 4 * repeats, workdir, "realtime",
+            realtime = run_stack(1, base_domain + 5 * repeats, workdir, "realtime",
                                  ("--set", f"episode_steps={steps}"))
 
     def median(runs: list[dict[str, float]], key: str) -> float:
@@ -122,6 +130,9 @@ def main_ros(repeats: int = 3, episodes: int = 2, realtime_steps: int = 2000) ->
     ratio = median(stack, "per_s") / median(echo, "per_s")
     print(f"raw rclpy echo (1 publisher, 8 echo processes): {median(echo, 'per_s'):.1f} rounds/s,"
           f" round trip p50 {median(echo, 'p50_ms'):.2f} ms, p99 {median(echo, 'p99_ms'):.2f} ms")
+    print(f"raw rclpy echo on the EventsExecutor: {median(events_echo, 'per_s'):.1f} rounds/s, "
+          f"round trip p50 {median(events_echo, 'p50_ms'):.2f} ms; the stack against it: "
+          f"{median(stack, 'per_s') / median(events_echo, 'per_s'):.3f}")
     print(f"lockstep stack (bridge + 8 CAV processes): {median(stack, 'per_s'):.1f} steps/s, "
           f"decision round trip p50 {median(stack, 'p50_ms'):.2f} ms, "
           f"p99 {median(stack, 'p99_ms'):.2f} ms, "
