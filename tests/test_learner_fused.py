@@ -23,6 +23,12 @@ different order by the two paths: entries of magnitude ~10 differ by a few 1e-6,
 1e-5 is widened by 1e-5 of the entry (about 100 float32 ulps)."""
 
 
+LOSS_RTOL = 1e-6
+"""The loss is a sum of thousands of float32 squared errors (magnitude ~100s) whose order differs
+between the two paths: a few ulps of the total (6e-8 of 242 seen), so 1e-6 of it on top of the
+absolute 1e-5."""
+
+
 def assert_grads_close(fused: list[torch.Tensor], reference: list[torch.Tensor]) -> None:
     for g_f, g_r in zip(fused, reference, strict=True):
         torch.testing.assert_close(g_f, g_r, rtol=GRAD_RTOL, atol=ATOL)
@@ -107,7 +113,7 @@ def test_fused_q_values_loss_and_gradients_equal_the_cell_loop(variant: str,
     loss_f, grads_f = loss_and_grads(learner, batch)
     learner.fused = False
     loss_r, grads_r = loss_and_grads(learner, batch)
-    torch.testing.assert_close(loss_f, loss_r, rtol=0.0, atol=ATOL)
+    torch.testing.assert_close(loss_f, loss_r, rtol=LOSS_RTOL, atol=ATOL)
     assert any(float(g.abs().max()) > 1e-3 for g in grads_r)  # a real gradient to compare
     assert_grads_close(grads_f, grads_r)
 
@@ -122,7 +128,7 @@ def test_default_dimensions_and_vehicle_resets_mid_chunk() -> None:
     loss_f, grads_f = loss_and_grads(learner, batch)
     learner.fused = False
     loss_r, grads_r = loss_and_grads(learner, batch)
-    torch.testing.assert_close(loss_f, loss_r, rtol=0.0, atol=ATOL)
+    torch.testing.assert_close(loss_f, loss_r, rtol=LOSS_RTOL, atol=ATOL)
     assert_grads_close(grads_f, grads_r)
 
 
