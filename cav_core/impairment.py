@@ -1,8 +1,7 @@
 """A seeded fault injector for a vehicle's link: late and lost messages (pure, no ROS).
 
-A real CAV talks to the road side over a radio that delays messages and loses some. This
-machine's kernel has no ``netem``, so the stack cannot be impaired below DDS; the CAV node puts
-an :class:`ImpairedLink` between the rclpy layer and its logic instead, one per direction
+A real CAV talks to the road side over a radio that delays messages and loses some. The CAV
+node puts an :class:`ImpairedLink` between the rclpy layer and its logic, one per direction
 (inbound: the slot's odometry, range and junction state before the node sees them; outbound:
 its command before it is published). Each message independently
 
@@ -13,6 +12,10 @@ its command before it is published). Each message independently
   three times it), and delivered in order: a message is never delivered before one offered
   ahead of it on the same link (DDS keeps a writer's order), so a long delay holds up the
   messages behind it.
+
+Below DDS, where a reliable topic's retransmissions can repair a loss, the same link model runs
+on Ethernet frames between two hosts (:mod:`stack.wire`, ``--split-hosts --wire``; this kernel
+has no ``netem``, so that relay is a user-space process).
 
 The draws come from a NumPy generator seeded with ``(seed, slot, direction)``: the same run
 with the same seed loses and delays the same messages. Off (``delay_ms == loss == 0``) by

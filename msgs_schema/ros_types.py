@@ -6,6 +6,8 @@ wheels.
 
 from __future__ import annotations
 
+import os
+
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import AccelStamped, PoseStamped, Vector3Stamped
 from nav_msgs.msg import Odometry
@@ -15,10 +17,25 @@ from sensor_msgs.msg import Range
 from std_msgs.msg import String
 from visualization_msgs.msg import MarkerArray
 
-from msgs_schema.topics import QOS_DEPTH
+from msgs_schema.topics import QOS_DEPTH, QOS_ENV, QOS_RELIABILITIES
 
-QOS = QoSProfile(depth=QOS_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
-"""Every contract topic: reliable, keep-last 100, volatile."""
+QOS_CHOICES = {"reliable": ReliabilityPolicy.RELIABLE, "best-effort": ReliabilityPolicy.BEST_EFFORT}
+""":data:`~msgs_schema.topics.QOS_RELIABILITIES` as rclpy policies."""
+
+
+def state_qos(reliability: str = "reliable") -> QoSProfile:
+    """The per-state topics' profile: keep-last 100, volatile, ``reliability`` as named in
+    :data:`QOS_CHOICES`; ``ValueError`` naming the choices otherwise."""
+    if reliability not in QOS_RELIABILITIES:
+        raise ValueError(
+            f"{QOS_ENV}={reliability!r}: expected one of {', '.join(QOS_RELIABILITIES)}"
+        )
+    return QoSProfile(depth=QOS_DEPTH, reliability=QOS_CHOICES[reliability])
+
+
+QOS = state_qos(os.environ.get(QOS_ENV, "reliable"))
+"""Every contract (and viewer) topic published per state: reliable unless the run chose
+``best-effort`` (README: "QoS"), keep-last 100, volatile."""
 LATCHED_QOS = QoSProfile(
     depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
 )

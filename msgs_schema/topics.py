@@ -139,6 +139,11 @@ JUNCTION_FRAME = "junction"
 STEP_STATUS_NAME = "intersection"
 JUNCTION_STATUS_NAME = "junction"
 QOS_DEPTH = 100
+QOS_ENV = "CAV_QOS"
+"""Environment variable that chooses the reliability of the per-state topics for every process
+of a run (``cav-launch --qos`` sets it): one of :data:`QOS_RELIABILITIES`."""
+QOS_RELIABILITIES = ("reliable", "best-effort")
+"""The per-state topics' reliability choices; ``reliable`` is the default."""
 
 
 def odom_topic(slot: int) -> str:

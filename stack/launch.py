@@ -53,7 +53,7 @@ from cav_nodes.policies import (
     policy_needs,
     resolve_policy,
 )
-from msgs_schema.topics import N_SLOTS
+from msgs_schema.topics import N_SLOTS, QOS_ENV, QOS_RELIABILITIES
 from sim_bridge.config import EnvConfig, configure_env, parse_overrides
 from sim_bridge.env import spec_for
 from sim_bridge.metrics import METRIC_KEYS
@@ -144,6 +144,14 @@ class LaunchResult:
     """Per CAV node, what its fault injector did (``--impair``; from the node's log)."""
     hosts: dict[str, Any] = field(default_factory=dict)
     """``--split-hosts``: the two namespaces, their addresses, the bytes the link carried."""
+
+
+def _copy_lines(stream: Any, path: Path) -> None:
+    """Append what a child prints to its log file, until it closes its output."""
+    with path.open("a") as log:
+        for line in stream:
+            log.write(line)
+            log.flush()
 
 
 def ros_environment(domain_id: int | None) -> dict[str, str]:
@@ -261,8 +269,14 @@ class Supervisor:
         self.run_dir = run_dir
         self.run_id = uuid.uuid4().hex[:12]
         self.env = ros_environment(args.domain_id)
+        self.env[QOS_ENV] = args.qos  # every process of the run, the same profile
         self.children = build_children(args, run_dir, spec, self.run_id)
-        self.hosts: HostPair | None = HostPair(self.run_id) if args.split_hosts else None
+        self.hosts: HostPair | None = (
+            HostPair(self.run_id, wire=args.wire_impairment is not None)
+            if args.split_hosts else None
+        )
+        self.wire: subprocess.Popen | None = None
+        self.wire_counts: dict[str, Any] | None = None
         if self.hosts is not None:
             for child in self.children:
                 child.namespace = self.hosts.namespace_of(child.name)
@@ -288,6 +302,8 @@ class Supervisor:
                 self.hosts.create()
                 _say(f"hosts: road side {self.hosts.road_side} ({self.hosts.road_side_ip}), "
                      f"vehicles {self.hosts.vehicles} ({self.hosts.vehicles_ip})")
+                if self.args.wire_impairment is not None:
+                    self._start_wire()
             for child in self.children:
                 child.start(self.env)
             self._write_pids()
@@ -315,8 +331,11 @@ class Supervisor:
             if self.manager is not None:
                 self._stop_manager()
             if self.hosts is not None:
+                self._stop_wire()
                 if self.hosts.created:
                     self.result.hosts = self.hosts.summary()
+                    if self.wire_counts is not None:
+                        self.result.hosts["wire_frames"] = self.wire_counts
                 self.hosts.remove()
             signal.signal(signal.SIGINT, previous_handler)
             for child in self.children:
@@ -329,6 +348,46 @@ class Supervisor:
                 if (report := c.impairment_report()) is not None
             }
         return self.result
+
+    def _start_wire(self) -> None:
+        """The relay between the hosts (:mod:`stack.wire`), in the wire namespace; returns once
+        it forwards (``HostsError`` if it cannot)."""
+        assert self.hosts is not None and self.args.wire_impairment is not None
+        impairment = self.args.wire_impairment
+        log = self.run_dir / "logs" / "wire.log"
+        self.wire_out = self.run_dir / "wire.json"
+        self.wire_out.unlink(missing_ok=True)
+        self.wire = subprocess.Popen(
+            ["ip", "netns", "exec", self.hosts.wire_ns, sys.executable, "-m", "stack.wire",
+             "--road", self.hosts.wire_road_if, "--vehicles", self.hosts.wire_vehicles_if,
+             "--delay-ms", repr(impairment.delay_ms), "--loss", repr(impairment.loss),
+             "--seed", str(impairment.seed), "--out", str(self.wire_out)],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+            start_new_session=True,
+        )
+        assert self.wire.stdout is not None
+        first = self.wire.stdout.readline()
+        if "forwarding" not in first:
+            self.wire.wait(timeout=10)
+            raise HostsError(f"the wire relay did not start: {first.strip()}")
+        threading.Thread(target=_copy_lines, args=(self.wire.stdout, log), daemon=True).start()
+        _say(f"wire: {self.hosts.wire_ns}, {impairment.delay_ms:g} ms mean one-way delay, "
+             f"{impairment.loss:.0%} of frames lost, both ways")
+
+    def _stop_wire(self) -> None:
+        """Stop the relay (it writes its counts) and keep them for the run's results."""
+        if self.wire is None:
+            return
+        if self.wire.poll() is None:
+            self.wire.send_signal(signal.SIGTERM)
+            try:
+                self.wire.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.wire.kill()
+                self.wire.wait()
+        if self.wire_out.exists():
+            self.wire_counts = json.loads(self.wire_out.read_text())
+        self.wire = None
 
     def _on_sigint(self, *_: object) -> None:
         self.interrupted = True
@@ -534,6 +593,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--split-hosts", action="store_true",
                         help="bridge and recorder in one network namespace, the CAV nodes in "
                              "another (created for the run, removed after it; needs root)")
+    parser.add_argument("--wire", metavar="DELAY_MS:LOSS",
+                        help="with --split-hosts: impair the link between the hosts itself, "
+                             "below DDS (frames delayed and lost by a relay between them, where "
+                             "reliable QoS can repair them); seeded by --seed")
+    parser.add_argument("--qos", choices=QOS_RELIABILITIES, default="reliable",
+                        help="reliability of the per-state topics (states, commands, viewer "
+                             "topics) in every process of the run (default: reliable)")
     parser.add_argument("--no-markers", action="store_true",
                         help="record the contract topics only (lean training bags: no road, "
                              "vehicle markers, poses or metrics)")
@@ -599,6 +665,14 @@ def validate(args: argparse.Namespace) -> CavSpec:
             check_can_split()
         except HostsError as exc:
             raise ValueError(str(exc)) from None
+    args.wire_impairment = None
+    if args.wire is not None:
+        if not args.split_hosts:
+            raise ValueError("--wire impairs the link between the hosts: give --split-hosts too")
+        try:
+            args.wire_impairment = Impairment.parse(args.wire, seed=args.seed)
+        except ValueError as exc:
+            raise ValueError(f"--wire: {exc}") from None
     if args.no_markers and args.record is None:
         raise ValueError("--no-markers only changes what --record writes: give --record too")
     if args.foxglove is not None:
@@ -659,6 +733,7 @@ def write_report(args: argparse.Namespace, result: LaunchResult) -> None:
         report["impairment"] = {**args.impairment.as_dict(), "nodes": result.impairment}
     if args.split_hosts:
         report["hosts"] = result.hosts
+    report["qos"] = args.qos
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(report, indent=1, allow_nan=False))
     _say(f"wrote {args.json} ({len(records)} episode(s), {result.status})")

@@ -5,9 +5,12 @@ Like nav2's lifecycle manager (and ``launch_ros``' lifecycle events): for every 
 on ``/<name>/change_state`` (``configure`` from *unconfigured*, ``activate`` from *inactive*) until
 the node is active. Asking the state before every request makes it safe to retry: a request or
 an answer lost while a respawned node's services are still being discovered is simply asked
-again, and a transition is never requested twice. A node whose ``configure`` fails is reported
-as failed (the launcher then reads the reason from its log). The manager never blocks: the
-launcher calls :meth:`LifecycleManager.poll` from its supervision loop.
+again. A request can also arrive late, after its retry (a lossy link between hosts, where the
+reliable transport repairs it): every request names its transition by label as well as by id, so
+one that no longer fits the node's state is refused (``success`` false) instead of raising in
+the node, and a refused ``configure`` counts as a failure only if the node is still
+*unconfigured* when asked next (the launcher then reads the reason from its log). The manager
+never blocks: the launcher calls :meth:`LifecycleManager.poll` from its supervision loop.
 
 It also watches the latched ``/intersection/spec``: a run description with another run id than
 this launch's is a second stack on the same ROS domain.
@@ -47,6 +50,9 @@ class ManagedNode:
     """Last known lifecycle state (``unknown`` until asked)."""
     failed: str | None = None
     """Why the node cannot be brought up (its ``configure`` failed)."""
+    refused_configure: bool = False
+    """The last ``configure`` answered ``success`` false: a failure if the node is still
+    unconfigured, a late duplicate if it is not."""
     pending: Any = None
     pending_kind: str = ""
     pending_since: float = 0.0
@@ -83,6 +89,7 @@ class LifecycleManager(Node):
         """The node's process was started again: bring the new one up from scratch."""
         node = self.managed[name]
         node.label, node.failed, node.pending, node.pending_kind = "unknown", None, None, ""
+        node.refused_configure = False
 
     def all_active(self) -> bool:
         return all(n.active for n in self.managed.values())
@@ -113,8 +120,8 @@ class LifecycleManager(Node):
             # resets it), so a transition is requested only from a freshly asked state.
             if node.label in NEXT_TRANSITION:
                 transition_id, label = NEXT_TRANSITION[node.label]
-                node.pending = node.change_state.call_async(
-                    ChangeState.Request(transition=Transition(id=transition_id))
+                node.pending = node.change_state.call_async(  # by label too: see the docstring
+                    ChangeState.Request(transition=Transition(id=transition_id, label=label))
                 )
                 node.pending_kind = label
             else:
@@ -130,7 +137,9 @@ class LifecycleManager(Node):
             return
         if kind == "get_state":
             node.label = str(result.current_state.label)
+            if node.refused_configure and node.label == "unconfigured":
+                node.failed = "configure failed"
+            node.refused_configure = False
             return
-        if not result.success and kind == "configure":
-            node.failed = "configure failed"
+        node.refused_configure = not result.success and kind == "configure"
         node.label = "unknown"  # ask again before the next request

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 
 NAME_PREFIX = "cav-"
 """Every namespace this module creates is named ``cav-<run id>-<role>``."""
-ROAD_SIDE, VEHICLES = "road", "veh"
+ROAD_SIDE, VEHICLES, WIRE = "road", "veh", "wire"
 _CLONE_NEWNET = 0x40000000
 
 
@@ -51,9 +51,12 @@ def check_can_split() -> None:
 
 @dataclass
 class HostPair:
-    """The two namespaces of one run and the link between them."""
+    """The two namespaces of one run and the link between them. With ``wire``, a third namespace
+    sits on the link: each host's veth ends there (``wire_road_if``, ``wire_vehicles_if``), and
+    :mod:`stack.wire` forwards between them, impaired; the hosts keep one /30."""
 
     run_id: str
+    wire: bool = False
     road_side: str = field(init=False)
     vehicles: str = field(init=False)
     road_side_ip: str = field(init=False)
@@ -61,6 +64,9 @@ class HostPair:
     created: list[str] = field(default_factory=list)
     road_if: str = field(init=False)
     vehicles_if: str = field(init=False)
+    wire_ns: str = field(init=False)
+    wire_road_if: str = field(init=False)
+    wire_vehicles_if: str = field(init=False)
 
     def __post_init__(self) -> None:
         self.road_side = f"{NAME_PREFIX}{self.run_id}-{ROAD_SIDE}"
@@ -71,6 +77,8 @@ class HostPair:
         self.road_side_ip, self.vehicles_ip = f"10.{a}.{b}.{c + 1}", f"10.{a}.{b}.{c + 2}"
         tag = f"{zlib.crc32(self.run_id.encode()):08x}"
         self.road_if, self.vehicles_if = f"cr{tag}", f"cv{tag}"  # at most 15 characters
+        self.wire_ns = f"{NAME_PREFIX}{self.run_id}-{WIRE}"
+        self.wire_road_if, self.wire_vehicles_if = f"wr{tag}", f"wv{tag}"
 
     def create(self) -> HostPair:
         """Both namespaces, loopback up in each, the veth pair with its addresses."""
@@ -81,8 +89,18 @@ class HostPair:
                 _ip("netns", "add", ns)
                 self.created.append(ns)
                 _ip("-n", ns, "link", "set", "lo", "up")
-            _ip("-n", self.road_side, "link", "add", road_if, "type", "veth", "peer", "name",
-                veh_if, "netns", self.vehicles)
+            if self.wire:  # each host's veth ends in the wire namespace, on the relay
+                _ip("netns", "add", self.wire_ns)
+                self.created.append(self.wire_ns)
+                _ip("-n", self.wire_ns, "link", "set", "lo", "up")
+                for ns, iface, far in ((self.road_side, road_if, self.wire_road_if),
+                                       (self.vehicles, veh_if, self.wire_vehicles_if)):
+                    _ip("-n", ns, "link", "add", iface, "type", "veth", "peer", "name", far,
+                        "netns", self.wire_ns)
+                    _ip("-n", self.wire_ns, "link", "set", far, "up")
+            else:
+                _ip("-n", self.road_side, "link", "add", road_if, "type", "veth", "peer",
+                    "name", veh_if, "netns", self.vehicles)
             for ns, iface, addr in ((self.road_side, road_if, self.road_side_ip),
                                     (self.vehicles, veh_if, self.vehicles_ip)):
                 _ip("-n", ns, "addr", "add", f"{addr}/30", "dev", iface)
@@ -94,9 +112,14 @@ class HostPair:
 
     def summary(self) -> dict[str, object]:
         """What the run's results say of its hosts: names, addresses, the link's bytes."""
-        return {"road_side": self.road_side, "road_side_ip": self.road_side_ip,
-                "vehicles": self.vehicles, "vehicles_ip": self.vehicles_ip,
-                "link_bytes": self.link_bytes()}
+        summary: dict[str, object] = {
+            "road_side": self.road_side, "road_side_ip": self.road_side_ip,
+            "vehicles": self.vehicles, "vehicles_ip": self.vehicles_ip,
+            "link_bytes": self.link_bytes(),
+        }
+        if self.wire:
+            summary["wire"] = self.wire_ns
+        return summary
 
     def link_bytes(self) -> dict[str, int]:
         """Bytes the link has carried each way so far (the veth's own counters)."""

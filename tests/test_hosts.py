@@ -78,6 +78,33 @@ def test_without_delay_a_message_is_due_at_once() -> None:
     assert link.due(5.0) == offered and link.next_due_s() is None
 
 
+def _udp_frame(fragment_offset: int = 0, protocol: int = 17) -> bytes:
+    """An Ethernet frame of an IPv4 datagram (UDP checksum 0xABCD) with ``fragment_offset``."""
+    import struct
+
+    payload = b"payload!"
+    udp = struct.pack("!HHHH", 7400, 7411, 8 + len(payload), 0xABCD) + payload
+    ip = struct.pack("!BBHHHBBH4s4s", 0x45, 0, 20 + len(udp), 1, fragment_offset, 64, protocol,
+                     0, bytes([10, 0, 0, 1]), bytes([10, 0, 0, 2]))
+    return bytes(6) + bytes([2, 0, 0, 0, 0, 1]) + b"\x08\x00" + ip + udp
+
+
+def test_the_wire_clears_the_checksum_of_a_udp_datagram_first_fragment_only() -> None:
+    from stack.wire import clear_udp_checksum, is_ipv4
+
+    frame = _udp_frame()
+    cleared = clear_udp_checksum(frame)
+    assert is_ipv4(frame) and len(cleared) == len(frame)
+    assert cleared[14 + 20 + 6:14 + 20 + 8] == b"\x00\x00"  # the UDP checksum: none
+    assert cleared[:40] == frame[:40] and cleared[42:] == frame[42:]  # nothing else changed
+    later_fragment = _udp_frame(fragment_offset=185)  # payload, not a UDP header, at that place
+    assert clear_udp_checksum(later_fragment) == later_fragment
+    tcp = _udp_frame(protocol=6)
+    assert clear_udp_checksum(tcp) == tcp
+    arp = bytes(12) + b"\x08\x06" + bytes(28)
+    assert not is_ipv4(arp) and clear_udp_checksum(arp) == arp
+
+
 # ---------------------------------------------------------------------------------- hosts
 needs_netns = pytest.mark.skipif(
     os.geteuid() != 0 or shutil.which("ip") is None,

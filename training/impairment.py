@@ -14,6 +14,13 @@ a lean bag, and its step status (what the bridge applied, slot by slot) must sho
 occupied slot-step, either the agent's valid command or the fallback (``uncovered`` counts the
 others and must be 0).
 
+With ``--wire`` the impairment sits on the link between two hosts instead (``--split-hosts
+--wire DELAY_MS:LOSS``, :mod:`stack.wire`): Ethernet frames are delayed and lost below DDS, where
+reliable QoS can repair a loss and best effort cannot, and ``--qos reliable,best-effort`` runs
+every cell under each reliability of the per-state topics (``cav-launch --qos``): the measure
+of what the QoS choice changes under loss. Lost / offered then counts frames, and the table adds
+the bytes the link carried per step (retransmissions and acknowledgements included).
+
 Writes ``impairment.md`` and ``impairment.json`` (every cell's figures) under ``--out``; each
 cell's ``cav-launch`` JSON, bag and logs are kept under ``--out/runs/`` (git ignores them) and
 reused when complete (a killed table resumes).
@@ -50,18 +57,34 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--density", type=float, default=150.0)
     parser.add_argument("--split-hosts", action="store_true",
                         help="every run with the bridge and the nodes on two hosts")
+    parser.add_argument("--wire", action="store_true",
+                        help="impair the link between the two hosts (frames, below DDS) "
+                             "instead of the nodes' messages; implies --split-hosts")
+    parser.add_argument("--qos", default="reliable",
+                        help="reliabilities of the per-state topics to run every cell under "
+                             "(comma-separated: reliable, best-effort)")
 
 
-def _cell_name(delay_ms: float, loss: float) -> str:
-    return f"d{delay_ms:g}ms-l{loss:g}"
+Cell = tuple[str, float, float]
+"""``(qos, delay_ms, loss)``."""
 
 
-def run_cell(args: argparse.Namespace, delay_ms: float, loss: float, domain: int) -> dict:
+def _cell_name(cell: Cell, wire: bool = False) -> str:
+    qos, delay_ms, loss = cell
+    base = f"d{delay_ms:g}ms-l{loss:g}"
+    if not wire and qos == "reliable":
+        return base  # the nodes' injector table's own names (its cached runs stay valid)
+    return f"{'wire-' if wire else ''}{qos}-{base}"
+
+
+def run_cell(args: argparse.Namespace, cell: Cell, domain: int) -> dict:
     """One real-time run of the stack for the cell (or the one already on disk)."""
+    qos, delay_ms, loss = cell
+    name = _cell_name(cell, args.wire)
     runs = args.out / "runs"
     runs.mkdir(parents=True, exist_ok=True)
-    path = runs / f"{_cell_name(delay_ms, loss)}.json"
-    bag = runs / f"{_cell_name(delay_ms, loss)}-bag"
+    path = runs / f"{name}.json"
+    bag = runs / f"{name}-bag"
     if path.exists() and (bag / "metadata.yaml").exists():
         report = json.loads(path.read_text())
         if report.get("status") == "complete":
@@ -74,19 +97,21 @@ def run_cell(args: argparse.Namespace, delay_ms: float, loss: float, domain: int
     argv = [sys.executable, "-m", "stack.launch", "--mode", "realtime", "--policy",
             args.policy, "--density", str(args.density), "--episodes", str(args.episodes),
             "--seed", str(args.seed), "--set", "warmup_steps=300", "--json", str(path),
-            "--run-dir", str(runs / _cell_name(delay_ms, loss)), "--domain-id", str(domain),
-            "--record", str(bag), "--no-markers"]
-    if delay_ms > 0 or loss > 0:
+            "--run-dir", str(runs / name), "--domain-id", str(domain),
+            "--record", str(bag), "--no-markers", "--qos", qos]
+    if args.wire:  # the wire relay runs in every cell, the unimpaired one too (0 ms, 0 %)
+        argv += ["--wire", f"{delay_ms:g}:{loss:g}"]
+    elif delay_ms > 0 or loss > 0:
         argv += ["--impair", f"{delay_ms:g}:{loss:g}"]
-    if args.split_hosts:
+    if args.split_hosts or args.wire:
         argv.append("--split-hosts")
     env = dict(os.environ)
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    print(f"[impairment] {_cell_name(delay_ms, loss)}: {' '.join(argv[2:])}", flush=True)
+    print(f"[impairment] {name}: {' '.join(argv[2:])}", flush=True)
     subprocess.run(argv, env=env, check=False, stdout=subprocess.DEVNULL)
     report = json.loads(path.read_text())
     if report.get("status") != "complete":
-        raise RuntimeError(f"the run of {_cell_name(delay_ms, loss)} ended {report['status']}: "
+        raise RuntimeError(f"the run of {name} ended {report['status']}: "
                            f"{report.get('failures')}")
     return report
 
@@ -126,9 +151,18 @@ def summarise(
     if fallback_in_bag != fallback:
         raise RuntimeError(f"{bag}: {fallback_in_bag} fallback slot-steps in the bag, "
                            f"{fallback} in the run's report")
-    nodes = (report.get("impairment") or {}).get("nodes", {})
-    lost = sum(n["inbound"]["lost"] + n["outbound"]["lost"] for n in nodes.values())
-    offered = sum(n["inbound"]["offered"] + n["outbound"]["offered"] for n in nodes.values())
+    hosts = report.get("hosts") or {}
+    if "wire_frames" in hosts:  # frames on the wire between the hosts
+        ways = [hosts["wire_frames"][k] for k in ("road_side_to_vehicles",
+                                                  "vehicles_to_road_side")]
+        lost = sum(way["lost"] for way in ways)
+        offered = sum(way["offered"] for way in ways)
+    else:  # messages at the nodes' injectors
+        nodes = (report.get("impairment") or {}).get("nodes", {})
+        lost = sum(n["inbound"]["lost"] + n["outbound"]["lost"] for n in nodes.values())
+        offered = sum(n["inbound"]["offered"] + n["outbound"]["offered"] for n in nodes.values())
+    steps = sum(e["steps"] for e in episodes)
+    link_bytes = sum((hosts.get("link_bytes") or {}).values())
     return {
         "episodes": len(episodes),
         "deadline_misses": report["deadline_misses"],
@@ -145,31 +179,39 @@ def summarise(
         "delay_vs_unimpaired_s": _mean_ci(d_delay),
         "messages_lost": lost,
         "messages_offered": offered,
+        "link_bytes_per_step": link_bytes / steps if steps and link_bytes else None,
     }
 
 
-def table(cells: dict[tuple[float, float], dict[str, Any]], args: argparse.Namespace) -> str:
+def table(cells: dict[Cell, dict[str, Any]], args: argparse.Namespace) -> str:
+    where = ("the relay on the link between the two hosts delays (exponential, mean below) and "
+             "loses Ethernet frames both ways, below DDS" if args.wire else
+             "the CAV nodes' injector delays (exponential, mean below) and loses messages both "
+             "ways")
+    unit = "frames" if args.wire else "messages"
     lines = [
         f"Real-time runs at 10 Hz, policy `{args.policy}`, {args.density:g} veh/h/lane, warm "
-        f"start, seeds {args.seed}..{args.seed + args.episodes - 1} in every cell; the CAV "
-        "nodes' injector delays (exponential, mean below) and loses messages both ways. "
-        "Mean ± 95 % CI over episodes; differences paired by seed against 0 ms, 0 %.",
+        f"start, seeds {args.seed}..{args.seed + args.episodes - 1} in every cell; {where}. "
+        "Mean ± 95 % CI over episodes; differences paired by seed against 0 ms, 0 % under the "
+        "same QoS.",
         "",
-        "| delay ms | loss | deadline misses | fallback slot-steps (share) | late cmds | "
+        "| QoS | delay ms | loss | deadline misses | fallback slot-steps (share) | late cmds | "
         "invalid cmds | uncovered | collisions | speed m/s | vs unimpaired | delay s | "
-        "vs unimpaired | lost / offered |",
-        "| " + " | ".join(["---"] * 13) + " |",
+        f"vs unimpaired | {unit} lost / offered | link kB/step |",
+        "| " + " | ".join(["---"] * 15) + " |",
     ]
-    for (delay_ms, loss), c in sorted(cells.items()):
+    for (qos, delay_ms, loss), c in sorted(cells.items()):
+        per_step = c.get("link_bytes_per_step")
         lines.append(
-            f"| {delay_ms:g} | {loss:.0%} | {c['deadline_misses']} | {c['fallback_steps']} "
-            f"({c['fallback_share']:.1%}) | {c['late_commands']} | {c['invalid_commands']} | "
-            f"{c['uncovered_slot_steps']} | {c['collisions']} | "
+            f"| {qos} | {delay_ms:g} | {loss:.0%} | {c['deadline_misses']} | "
+            f"{c['fallback_steps']} ({c['fallback_share']:.1%}) | {c['late_commands']} | "
+            f"{c['invalid_commands']} | {c['uncovered_slot_steps']} | {c['collisions']} | "
             f"{c['speed_mps'][0]:.2f} ± {c['speed_mps'][1]:.2f} | "
             f"{c['speed_vs_unimpaired_mps'][0]:+.2f} ± {c['speed_vs_unimpaired_mps'][1]:.2f} | "
             f"{c['delay_s'][0]:.2f} ± {c['delay_s'][1]:.2f} | "
             f"{c['delay_vs_unimpaired_s'][0]:+.2f} ± {c['delay_vs_unimpaired_s'][1]:.2f} | "
-            f"{c['messages_lost']} / {c['messages_offered']} |"
+            f"{c['messages_lost']} / {c['messages_offered']} | "
+            f"{'-' if per_step is None else f'{per_step / 1000:.1f}'} |"
         )
     holds = all(c["collisions"] == 0 and c["uncovered_slot_steps"] == 0 for c in cells.values())
     lines += ["", f"0 collisions in every cell and every missed command covered by the "
@@ -179,31 +221,40 @@ def table(cells: dict[tuple[float, float], dict[str, Any]], args: argparse.Names
 
 def main_impairment(args: argparse.Namespace) -> int:
     """Run (or reuse) every cell, then write the table and the JSON."""
+    from msgs_schema.topics import QOS_RELIABILITIES
+
     try:
         delays = [float(d) for d in args.delays.split(",") if d]
         losses = [float(x) for x in args.losses.split(",") if x]
+        qos_list = [q for q in args.qos.split(",") if q]
         if 0.0 not in delays or 0.0 not in losses:
             raise ValueError("--delays and --losses must include 0 (the unimpaired cell)")
         if args.episodes < 1 or args.seed < 0:
             raise ValueError("--episodes must be >= 1 and --seed >= 0")
+        if not qos_list or any(q not in QOS_RELIABILITIES for q in qos_list):
+            raise ValueError(f"--qos {args.qos!r}: expected a comma-separated list of "
+                             f"{', '.join(QOS_RELIABILITIES)}")
     except ValueError as exc:
         print(f"cav-report: {exc}", file=sys.stderr)
         return 2
     domain = 150 + os.getpid() % 50
-    reports = {}
-    for k, (delay_ms, loss) in enumerate((d, x) for d in delays for x in losses):
-        reports[(delay_ms, loss)] = run_cell(args, delay_ms, loss, domain + k % 30)
-    baseline = reports[(0.0, 0.0)]
+    grid = [(q, d, x) for q in qos_list for d in delays for x in losses]
+    reports = {cell: run_cell(args, cell, domain + k % 30) for k, cell in enumerate(grid)}
     cells = {
-        (d, x): summarise(report, baseline, args.out / "runs" / f"{_cell_name(d, x)}-bag")
-        for (d, x), report in reports.items()
+        cell: summarise(report, reports[(cell[0], 0.0, 0.0)],
+                        args.out / "runs" / f"{_cell_name(cell, args.wire)}-bag")
+        for cell, report in reports.items()
     }
     args.out.mkdir(parents=True, exist_ok=True)
     text = table(cells, args)
-    (args.out / "impairment.md").write_text("# Late and lost messages\n\n" + text)
+    title = ("# Lost frames on the wire, reliable against best effort" if args.wire else
+             "# Late and lost messages")
+    (args.out / "impairment.md").write_text(f"{title}\n\n{text}")
     (args.out / "impairment.json").write_text(json.dumps({
         "policy": args.policy, "density": args.density, "seeds": [args.seed, args.episodes],
-        "cells": [{"delay_ms": d, "loss": x, **cells[(d, x)]} for d, x in sorted(cells)],
+        "impaired": "wire" if args.wire else "nodes",
+        "cells": [{"qos": q, "delay_ms": d, "loss": x, **cells[(q, d, x)]}
+                  for q, d, x in sorted(cells)],
     }, indent=1, allow_nan=False))
     print(text)
     print(f"wrote {args.out / 'impairment.md'} and {args.out / 'impairment.json'}")

@@ -1,0 +1,172 @@
+"""An impaired wire between the two hosts (``--split-hosts --wire DELAY_MS:LOSS``): frames are
+delayed and lost *below* DDS, where its reliable QoS can repair what is lost.
+
+The CAV nodes' injector (:mod:`cav_core.impairment` in the node) drops whole messages above DDS:
+no DDS mechanism sees those losses, so reliable and best-effort topics behave alike under it. To
+measure what the QoS choice changes, the loss has to hit the packets. This kernel has no
+``netem`` (nor a ``tc`` drop action, iptables or nft), so the wire is a user-space relay: a third
+network namespace sits between the road side and the vehicles, holding the far end of each
+host's veth, and this process forwards every Ethernet frame from one to the other through a
+seeded :class:`~cav_core.impairment.ImpairedLink` per direction, the same link model as the
+nodes' injector (exponential one-way delay of the given mean, FIFO, independent loss):
+
+- IPv4 frames (every DDS packet: the hosts speak UDP only) go through the link; others (ARP)
+  pass at once, so the hosts always find each other;
+- loss is per frame, as on a real link: a datagram larger than the MTU travels as IP fragments
+  and is lost if any of them is;
+- a forwarded UDP datagram's checksum is cleared (0: "none", legal in IPv4): a veth leaves the
+  checksum to be completed by the hardware it does not have, and a frame re-sent from a packet
+  socket would otherwise arrive with a partial one and be dropped.
+
+The hosts keep their addresses on one /30; to them the wire is a switch that loses frames. The
+relay writes its counts (frames offered, lost, forwarded each way; frames passed untouched) as
+JSON to ``--out`` when stopped (SIGTERM or SIGINT).
+
+Run by the launcher inside the wire namespace: ``python -m stack.wire --road IF --vehicles IF
+--delay-ms 20 --loss 0.05 --seed 0 --out FILE``. Needs ``CAP_NET_RAW`` (root).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import select
+import signal
+import socket
+import struct
+import sys
+import time
+from pathlib import Path
+
+from cav_core.impairment import INBOUND, OUTBOUND, ImpairedLink, Impairment
+
+WIRE_LINK_ID = 8
+"""The links' slot in the draws' seed ``(seed, slot, direction)``: after the 8 CAV slots, so the
+wire never draws what a node's injector draws."""
+ETH_P_ALL = 0x0003
+ETHERTYPE_IPV4 = b"\x08\x00"
+IPPROTO_UDP = 17
+_ETH_HEADER = 14
+MAX_FRAME = 65536
+
+
+def is_ipv4(frame: bytes) -> bool:
+    """Whether an Ethernet frame carries IPv4 (the frames the wire impairs)."""
+    return len(frame) >= _ETH_HEADER + 20 and frame[12:14] == ETHERTYPE_IPV4
+
+
+def clear_udp_checksum(frame: bytes) -> bytes:
+    """The frame with its UDP checksum set to 0 (none) if it is the first (or only) fragment of
+    an IPv4 UDP datagram; any other frame unchanged."""
+    if not is_ipv4(frame) or frame[_ETH_HEADER + 9] != IPPROTO_UDP:
+        return frame
+    fragment_offset = struct.unpack_from("!H", frame, _ETH_HEADER + 6)[0] & 0x1FFF
+    if fragment_offset != 0:
+        return frame
+    at = _ETH_HEADER + (frame[_ETH_HEADER] & 0x0F) * 4 + 6
+    if len(frame) < at + 2:
+        return frame
+    return frame[:at] + b"\x00\x00" + frame[at + 2:]
+
+
+class WireRelay:
+    """Forwards frames between two interfaces of this namespace, through one impaired link per
+    direction (``road -> vehicles``: :data:`~cav_core.impairment.INBOUND`, as for a node)."""
+
+    def __init__(self, road_if: str, vehicles_if: str, impairment: Impairment) -> None:
+        self.sockets = []
+        for name in (road_if, vehicles_if):
+            sock = socket.socket(socket.AF_PACKET, socket.SOCK_RAW, socket.htons(ETH_P_ALL))
+            sock.bind((name, 0))
+            sock.setblocking(False)
+            self.sockets.append(sock)
+        self.links: list[ImpairedLink[bytes]] = [
+            ImpairedLink(impairment, WIRE_LINK_ID, INBOUND),  # road side -> vehicles
+            ImpairedLink(impairment, WIRE_LINK_ID, OUTBOUND),  # vehicles -> road side
+        ]
+        self.passed = [0, 0]
+        """Non-IPv4 frames forwarded untouched, per direction."""
+        self.forwarded = [0, 0]
+        self.running = True
+
+    def _receive(self, side: int, now_s: float) -> None:
+        sock, out = self.sockets[side], self.sockets[1 - side]
+        while True:
+            try:
+                frame, address = sock.recvfrom(MAX_FRAME)
+            except BlockingIOError:
+                return
+            if address[2] == socket.PACKET_OUTGOING:  # what this relay itself sent
+                continue
+            if is_ipv4(frame):
+                self.links[side].offer(frame, now_s)
+            else:
+                self.passed[side] += 1
+                out.send(frame)
+
+    def _deliver(self, now_s: float) -> None:
+        for side, link in enumerate(self.links):
+            out = self.sockets[1 - side]
+            for frame in link.due(now_s):
+                try:
+                    out.send(clear_udp_checksum(frame))
+                    self.forwarded[side] += 1
+                except OSError:  # the far interface is going away with its namespace
+                    pass
+
+    def run(self) -> None:
+        """Forward until :attr:`running` is cleared (a signal handler does it)."""
+        while self.running:
+            now = time.monotonic()
+            due = [t for link in self.links if (t := link.next_due_s()) is not None]
+            timeout = max(0.0, min(due) - now) if due else 0.2
+            try:
+                readable, _, _ = select.select(self.sockets, [], [], min(timeout, 0.2))
+            except InterruptedError:
+                continue
+            now = time.monotonic()
+            for sock in readable:
+                self._receive(self.sockets.index(sock), now)
+            self._deliver(time.monotonic())
+
+    def counts(self) -> dict[str, dict[str, int]]:
+        """Per direction: frames offered to the link, lost, forwarded, passed untouched."""
+        out = {}
+        for side, key in ((0, "road_side_to_vehicles"), (1, "vehicles_to_road_side")):
+            counts = self.links[side].counts()
+            out[key] = {"offered": counts["offered"], "lost": counts["lost"],
+                        "forwarded": self.forwarded[side], "passed_non_ip": self.passed[side]}
+        return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``python -m stack.wire`` (the launcher starts it in the wire namespace)."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--road", required=True, help="interface towards the road side")
+    parser.add_argument("--vehicles", required=True, help="interface towards the vehicles")
+    parser.add_argument("--delay-ms", type=float, default=0.0)
+    parser.add_argument("--loss", type=float, default=0.0)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, required=True, help="JSON of the counts, at exit")
+    args = parser.parse_args(argv)
+    try:
+        impairment = Impairment(args.delay_ms, args.loss, args.seed)
+        relay = WireRelay(args.road, args.vehicles, impairment)
+    except (ValueError, OSError) as exc:
+        print(f"cav-wire: {exc}", file=sys.stderr, flush=True)
+        return 2
+
+    def stop(*_: object) -> None:
+        relay.running = False
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+    print("cav-wire: forwarding", flush=True)
+    relay.run()
+    report = {**impairment.as_dict(), "unit": "ethernet frame", **relay.counts()}
+    args.out.write_text(json.dumps(report, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
