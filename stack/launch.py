@@ -546,6 +546,8 @@ class Supervisor:
                      f"collisions {event['collisions']}")
             elif kind == "matched":
                 _say(f"all topics matched after {event['after_s']} s; stepping")
+                if self.wire is not None and self.wire.poll() is None:
+                    self.wire.send_signal(signal.SIGUSR1)  # the run's messages: impaired now
             elif kind == "error":
                 _say(f"bridge error: {event['message']}")
         self._seen = len(self.events)

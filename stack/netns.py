@@ -11,7 +11,11 @@ so nothing is discovered on any other interface, and Fast DDS is told to use UDP
 (``FASTDDS_BUILTIN_TRANSPORTS=UDPv4``: its shared-memory transport would otherwise carry the
 data between processes of one machine whatever their namespaces).
 
-:class:`HostPair` creates both namespaces and the link, and removes everything it created on
+With ``--wire`` a third namespace (``cav-<run id>-wire``) sits on the link: each host's veth
+ends there instead of in the other host, and :mod:`stack.wire` forwards the frames between the
+two ends, delayed and lost as asked (the hosts still share the /30 and see a switch).
+
+:class:`HostPair` creates the namespaces and the link, and removes everything it created on
 :meth:`HostPair.remove` (idempotent; the launcher calls it in a ``finally``, and
 :func:`remove_stale` clears what a killed launcher left). Needs root and iproute2's ``ip``.
 """

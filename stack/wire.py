@@ -18,6 +18,17 @@ nodes' injector (exponential one-way delay of the given mean, FIFO, independent 
   checksum to be completed by the hardware it does not have, and a frame re-sent from a packet
   socket would otherwise arrive with a partial one and be dropped.
 
+Loss is what the wire is for. Its delay is the same model on a whole link, and that compounds:
+one FIFO per direction carries every frame, and a frame's draw only ever adds to the wait of the
+frames queued behind it, so a burst of a state's frames (some 40) leaves with the largest of
+their draws, several times the mean asked for. A delay per message and node is the nodes'
+injector's (``--impair``), which the delay table uses.
+
+The wire is clean until the relay gets ``SIGUSR1``, which the launcher sends when the bridge
+starts stepping: discovery and the nodes' bring-up (lifecycle services) cross a clean link, and
+the impairment hits the run's messages, as the nodes' injector does. (Over a lossy link from the
+start, bring-up did not always finish within the launcher's 120 s here: see the README.)
+
 The hosts keep their addresses on one /30; to them the wire is a switch that loses frames. The
 relay writes its counts (frames offered, lost, forwarded each way; frames passed untouched) as
 JSON to ``--out`` when stopped (SIGTERM or SIGINT).
@@ -55,6 +66,11 @@ def is_ipv4(frame: bytes) -> bool:
     return len(frame) >= _ETH_HEADER + 20 and frame[12:14] == ETHERTYPE_IPV4
 
 
+def is_fragment(frame: bytes) -> bool:
+    """Whether an IPv4 frame is a fragment of a larger datagram (more fragments, or an offset)."""
+    return is_ipv4(frame) and struct.unpack_from("!H", frame, _ETH_HEADER + 6)[0] & 0x3FFF != 0
+
+
 def clear_udp_checksum(frame: bytes) -> bytes:
     """The frame with its UDP checksum set to 0 (none) if it is the first (or only) fragment of
     an IPv4 UDP datagram; any other frame unchanged."""
@@ -87,6 +103,12 @@ class WireRelay:
         self.passed = [0, 0]
         """Non-IPv4 frames forwarded untouched, per direction."""
         self.forwarded = [0, 0]
+        self.fragments = [0, 0]
+        """IPv4 frames that were fragments of a larger datagram, per direction."""
+        self.clean = [0, 0]
+        """IPv4 frames forwarded before the impairment started, per direction."""
+        self.impairing = False
+        """Set by :meth:`start_impairing` (``SIGUSR1``); until then every frame passes."""
         self.running = True
 
     def _receive(self, side: int, now_s: float) -> None:
@@ -98,8 +120,12 @@ class WireRelay:
                 return
             if address[2] == socket.PACKET_OUTGOING:  # what this relay itself sent
                 continue
-            if is_ipv4(frame):
+            if is_ipv4(frame) and self.impairing:
+                self.fragments[side] += is_fragment(frame)
                 self.links[side].offer(frame, now_s)
+            elif is_ipv4(frame):
+                self.clean[side] += 1
+                out.send(clear_udp_checksum(frame))
             else:
                 self.passed[side] += 1
                 out.send(frame)
@@ -113,6 +139,10 @@ class WireRelay:
                     self.forwarded[side] += 1
                 except OSError:  # the far interface is going away with its namespace
                     pass
+
+    def start_impairing(self) -> None:
+        """From now on IPv4 frames go through the impaired links."""
+        self.impairing = True
 
     def run(self) -> None:
         """Forward until :attr:`running` is cleared (a signal handler does it)."""
@@ -130,12 +160,15 @@ class WireRelay:
             self._deliver(time.monotonic())
 
     def counts(self) -> dict[str, dict[str, int]]:
-        """Per direction: frames offered to the link, lost, forwarded, passed untouched."""
+        """Per direction, once impairing: frames offered to the link, lost, forwarded (and of the
+    offered, IP fragments); before it: IPv4 frames forwarded clean; non-IP frames passed."""
         out = {}
         for side, key in ((0, "road_side_to_vehicles"), (1, "vehicles_to_road_side")):
             counts = self.links[side].counts()
             out[key] = {"offered": counts["offered"], "lost": counts["lost"],
-                        "forwarded": self.forwarded[side], "passed_non_ip": self.passed[side]}
+                        "forwarded": self.forwarded[side], "passed_non_ip": self.passed[side],
+                        "ip_fragments": self.fragments[side],
+                        "clean_before_start": self.clean[side]}
         return out
 
 
@@ -161,6 +194,7 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGUSR1, lambda *_: relay.start_impairing())
     print("cav-wire: forwarding", flush=True)
     relay.run()
     report = {**impairment.as_dict(), "unit": "ethernet frame", **relay.counts()}

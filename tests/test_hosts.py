@@ -216,12 +216,61 @@ def test_impaired_real_time_at_20_percent_loss_has_no_collision_and_the_fallback
     assert math.isfinite(episode["avg_speed_mps"])
 
 
+def _wire_run(tmp_path: Path, qos: str) -> tuple[dict, Path]:
+    """A real-time episode across two hosts whose link loses 20 % of the frames (``--wire``),
+    under ``qos``; the run's JSON and its lean bag."""
+    report_path, bag, domain = tmp_path / f"{qos}.json", tmp_path / f"{qos}-bag", fresh_domain_id()
+    argv = launch_argv("--episodes", "1", "--seed", "42", "--policy", "default",
+                       "--set", "warmup_steps=300", "--set", "episode_steps=100",
+                       "--mode", "realtime", "--split-hosts", "--wire", "0:0.2", "--qos", qos,
+                       "--record", str(bag), "--no-markers", "--json", str(report_path),
+                       "--run-dir", str(tmp_path / f"run-{qos}"), "--domain-id", str(domain))
+    with process_group(argv, ros_env(domain)) as proc:
+        assert proc.wait(timeout=300) == 0
+    return json.loads(report_path.read_text()), bag
+
+
+@needs_netns
+@pytest.mark.ros
+@pytest.mark.sumo
+def test_frames_lost_on_the_wire_hold_up_reliable_topics_and_skip_best_effort_ones(
+    tmp_path: Path, clean_namespaces: None,
+) -> None:
+    """Below DDS the QoS choice matters: at 20 % frame loss a reliable topic delivers in order,
+    so one lost frame holds every later state of that topic until the writer's repair (seconds,
+    at Fast DDS's default heartbeat), while best effort drops it and delivers the next. Both runs
+    stay safe (no collision, the fallback drives every slot-step without a valid command); the
+    fallback share is higher under reliable."""
+    from training.impairment import coverage
+
+    before = _cav_namespaces()
+    shares = {}
+    for qos in ("best-effort", "reliable"):
+        report, bag = _wire_run(tmp_path, qos)
+        assert report["qos"] == qos and report["status"] == "complete"
+        (episode,) = report["episodes"]
+        assert episode["collisions"] == 0 and episode["fallback_steps"] > 0
+        frames = report["hosts"]["wire_frames"]
+        assert (frames["loss"], frames["seed"], frames["unit"]) == (0.2, 42, "ethernet frame")
+        for way in ("road_side_to_vehicles", "vehicles_to_road_side"):
+            counts = frames[way]
+            assert counts["offered"] > 1000 and 0.15 < counts["lost"] / counts["offered"] < 0.25
+            assert counts["forwarded"] == counts["offered"] - counts["lost"]  # nothing queued
+        occupied, fallback, uncovered = coverage(bag)
+        assert uncovered == 0 and fallback == episode["fallback_steps"]
+        shares[qos] = fallback / occupied
+    assert shares["reliable"] > shares["best-effort"]
+    assert _cav_namespaces() == before  # the wire's namespace went with the hosts'
+
+
 def test_the_impairment_table_needs_its_unimpaired_cell(tmp_path: Path, capsys) -> None:
     from training.methods import main
 
     assert main(["impairment", "--out", str(tmp_path), "--delays", "20,50"]) == 2
     assert "must include 0 (the unimpaired cell)" in capsys.readouterr().err
     assert main(["impairment", "--out", str(tmp_path), "--episodes", "0"]) == 2
+    assert main(["impairment", "--out", str(tmp_path), "--qos", "reliable,fast"]) == 2
+    assert "--qos 'reliable,fast'" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())  # nothing ran, nothing written
 
 
@@ -232,3 +281,9 @@ def test_launch_refuses_a_malformed_impairment(capsys) -> None:
     assert "--impair: impairment '20' must be DELAY_MS:LOSS" in capsys.readouterr().err
     assert main(["--impair", "20:1.5"]) == 2
     assert "must be a share in [0, 1)" in capsys.readouterr().err
+    assert main(["--wire", "20:0.1"]) == 2
+    assert "--wire impairs the link between the hosts: give --split-hosts too" in (
+        capsys.readouterr().err)
+    with pytest.raises(SystemExit):
+        main(["--qos", "sometimes"])
+    assert "invalid choice: 'sometimes'" in capsys.readouterr().err
