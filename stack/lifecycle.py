@@ -129,7 +129,9 @@ class LifecycleManager(Node):
                 node.pending_kind = "get_state"
             node.pending_since = now
 
-    def _answered(self, node: ManagedNode) -> None:
+    @staticmethod
+    def _answered(node: ManagedNode) -> None:
+        """Take the answer of ``node``'s pending request into what the manager knows of it."""
         result = node.pending.result()
         kind = node.pending_kind
         node.pending, node.pending_kind = None, ""

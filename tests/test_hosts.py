@@ -19,6 +19,8 @@ import os
 import shutil
 import signal
 import subprocess
+import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -216,6 +218,83 @@ def test_impaired_real_time_at_20_percent_loss_has_no_collision_and_the_fallback
     assert math.isfinite(episode["avg_speed_mps"])
 
 
+_RECEIVE = """
+import socket, sys
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+s.bind((sys.argv[1], 7400))
+s.settimeout(3.0)
+print("bound", flush=True)
+got = []
+try:
+    while True:
+        got.append(int(s.recv(2048)[:6]))
+except TimeoutError:
+    pass
+print(" ".join(map(str, got)), flush=True)
+"""
+_SEND = """
+import socket, sys, time
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+for k in range(int(sys.argv[2]), int(sys.argv[3])):
+    s.sendto(b"%06d" % k + bytes(200), (sys.argv[1], 7400))
+    time.sleep(0.0005)
+"""
+
+
+@needs_netns
+def test_the_wire_is_clean_until_started_then_loses_the_share_asked_and_counts_every_frame(
+    tmp_path: Path, clean_namespaces: None,
+) -> None:
+    """Real frames through :mod:`stack.wire` between two hosts of a :class:`HostPair`: before
+    ``SIGUSR1`` every datagram arrives; after it a share near the loss asked is lost, and what
+    the relay says it forwarded is exactly what arrived, in order."""
+    import uuid
+
+    from stack.netns import HostPair
+
+    hosts = HostPair(uuid.uuid4().hex[:12], wire=True).create()
+    relay = receiver = None
+    try:
+        assert set(_cav_namespaces()) >= {hosts.road_side, hosts.vehicles, hosts.wire_ns}
+        out = tmp_path / "wire.json"
+        relay = subprocess.Popen(
+            ["ip", "netns", "exec", hosts.wire_ns, sys.executable, "-m", "stack.wire",
+             "--road", hosts.wire_road_if, "--vehicles", hosts.wire_vehicles_if,
+             "--loss", "0.3", "--seed", "5", "--out", str(out)],
+            stdout=subprocess.PIPE, text=True)
+        assert relay.stdout is not None and "forwarding" in relay.stdout.readline()
+        receiver = subprocess.Popen(
+            ["ip", "netns", "exec", hosts.vehicles, sys.executable, "-c", _RECEIVE,
+             hosts.vehicles_ip], stdout=subprocess.PIPE, text=True)
+        assert receiver.stdout is not None and "bound" in receiver.stdout.readline()
+
+        def send(first: int, last: int) -> None:
+            subprocess.run(["ip", "netns", "exec", hosts.road_side, sys.executable, "-c", _SEND,
+                            hosts.vehicles_ip, str(first), str(last)], check=True)
+
+        send(0, 500)  # clean: the link is not impaired yet
+        relay.send_signal(signal.SIGUSR1)
+        time.sleep(0.3)
+        send(500, 2500)
+        received = [int(k) for k in receiver.communicate(timeout=30)[0].split()]
+        relay.send_signal(signal.SIGTERM)
+        assert relay.wait(timeout=10) == 0
+    finally:
+        for proc in (relay, receiver):
+            if proc is not None and proc.poll() is None:
+                proc.kill()
+        hosts.remove()
+    counts = json.loads(out.read_text())["road_side_to_vehicles"]
+    assert received[:500] == list(range(500))  # every datagram before the start, in order
+    impaired = received[500:]
+    assert impaired == sorted(impaired) and set(impaired) <= set(range(500, 2500))
+    assert counts["offered"] == 2000 and counts["forwarded"] == len(impaired)
+    assert counts["lost"] == 2000 - len(impaired)
+    assert 0.25 < counts["lost"] / 2000 < 0.35
+    assert counts["clean_before_start"] >= 500 and counts["ip_fragments"] == 0
+    assert not {hosts.road_side, hosts.vehicles, hosts.wire_ns} & _cav_namespaces()
+
+
 def _wire_run(tmp_path: Path, qos: str) -> tuple[dict, Path]:
     """A real-time episode across two hosts whose link loses 20 % of the frames (``--wire``),
     under ``qos``; the run's JSON and its lean bag."""
@@ -287,3 +366,39 @@ def test_launch_refuses_a_malformed_impairment(capsys) -> None:
     with pytest.raises(SystemExit):
         main(["--qos", "sometimes"])
     assert "invalid choice: 'sometimes'" in capsys.readouterr().err
+
+
+class _Answer:
+    """A finished service call (what ``call_async`` returns, once answered)."""
+
+    def __init__(self, result: object) -> None:
+        self._result = result
+
+    def done(self) -> bool:
+        return True
+
+    def result(self) -> object:
+        return self._result
+
+
+def test_a_refused_configure_fails_a_node_only_if_it_is_still_unconfigured() -> None:
+    """A late duplicate ``configure`` (a request repaired after its retry, over a lossy link) is
+    refused by a node that is already inactive: no failure. A node still unconfigured after a
+    refused ``configure`` has failed."""
+    from lifecycle_msgs.srv import ChangeState, GetState
+
+    from stack.lifecycle import LifecycleManager, ManagedNode
+
+    def state(label: str) -> _Answer:
+        response = GetState.Response()
+        response.current_state.label = label
+        return _Answer(response)
+
+    for label_after, failed in (("inactive", None), ("unconfigured", "configure failed")):
+        node = ManagedNode("cav_0", get_state=None, change_state=None)
+        node.pending, node.pending_kind = _Answer(ChangeState.Response(success=False)), "configure"
+        LifecycleManager._answered(node)
+        assert node.label == "unknown" and node.failed is None  # asked again before judging
+        node.pending, node.pending_kind = state(label_after), "get_state"
+        LifecycleManager._answered(node)
+        assert (node.label, node.failed) == (label_after, failed)
