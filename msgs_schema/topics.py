@@ -1,7 +1,8 @@
 """The ROS 2 topic contract between the SUMO bridge, the CAV nodes and the recorder.
 
 Standard interfaces only (a custom interface package cannot be built from the available wheels).
-Every topic uses :data:`QOS` (reliable, keep-last 100, volatile) except the latched
+Every topic uses :data:`~msgs_schema.ros_types.QOS` (keep-last 100, volatile; reliable unless
+the run chose best effort, :data:`QOS_ENV`) except the latched
 ``/intersection/spec``, ``/stack/start`` and ``/recorder/ready`` (reliable, transient local,
 depth 1: a late joiner still gets the last value). Times are ROS time: the bridge
 publishes ``/clock`` and stamps every message with it; it advances by one step length (0.1 s) per

@@ -65,6 +65,8 @@ from viz import FOXGLOVE_PORT
 ROS_EXTRA_KEYS = ("fallback_steps", "late_commands", "invalid_commands")
 MAX_DOMAIN_ID = 232
 """The largest ROS domain id Fast DDS maps to valid UDP ports (ROS 2 documents 0-232)."""
+WIRE_START_TIMEOUT_S = 10.0
+"""How long the wire relay may take to open its sockets."""
 FATAL_NODE_CODES = {2: "bad parameters", 3: "spec mismatch", 4: "foreign run on the domain"}
 """Exit codes of a CAV node that a respawn would not cure."""
 MAX_RESTARTS = 5
@@ -144,14 +146,6 @@ class LaunchResult:
     """Per CAV node, what its fault injector did (``--impair``; from the node's log)."""
     hosts: dict[str, Any] = field(default_factory=dict)
     """``--split-hosts``: the two namespaces, their addresses, the bytes the link carried."""
-
-
-def _copy_lines(stream: Any, path: Path) -> None:
-    """Append what a child prints to its log file, until it closes its output."""
-    with path.open("a") as log:
-        for line in stream:
-            log.write(line)
-            log.flush()
 
 
 def ros_environment(domain_id: int | None) -> dict[str, str]:
@@ -275,7 +269,9 @@ class Supervisor:
             HostPair(self.run_id, wire=args.wire_impairment is not None)
             if args.split_hosts else None
         )
-        self.wire: subprocess.Popen | None = None
+        self.wire: subprocess.Popen[bytes] | None = None
+        self.wire_out = run_dir / "wire.json"
+        """The relay's counts, written when it stops."""
         self.wire_counts: dict[str, Any] | None = None
         if self.hosts is not None:
             for child in self.children:
@@ -350,43 +346,53 @@ class Supervisor:
         return self.result
 
     def _start_wire(self) -> None:
-        """The relay between the hosts (:mod:`stack.wire`), in the wire namespace; returns once
-        it forwards (``HostsError`` if it cannot)."""
+        """The relay between the hosts (:mod:`stack.wire`), in the wire namespace, logging to
+        ``logs/wire.log``; returns once it forwards (``HostsError`` if it has not within
+        :data:`WIRE_START_TIMEOUT_S`)."""
         assert self.hosts is not None and self.args.wire_impairment is not None
         impairment = self.args.wire_impairment
-        log = self.run_dir / "logs" / "wire.log"
-        self.wire_out = self.run_dir / "wire.json"
+        log_path = self.run_dir / "logs" / "wire.log"
         self.wire_out.unlink(missing_ok=True)
-        self.wire = subprocess.Popen(
-            ["ip", "netns", "exec", self.hosts.wire_ns, sys.executable, "-m", "stack.wire",
-             "--road", self.hosts.wire_road_if, "--vehicles", self.hosts.wire_vehicles_if,
-             "--delay-ms", repr(impairment.delay_ms), "--loss", repr(impairment.loss),
-             "--seed", str(impairment.seed), "--out", str(self.wire_out)],
-            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-            start_new_session=True,
-        )
-        assert self.wire.stdout is not None
-        first = self.wire.stdout.readline()
-        if "forwarding" not in first:
-            self.wire.wait(timeout=10)
-            raise HostsError(f"the wire relay did not start: {first.strip()}")
-        threading.Thread(target=_copy_lines, args=(self.wire.stdout, log), daemon=True).start()
+        with log_path.open("w") as log:
+            self.wire = subprocess.Popen(
+                ["ip", "netns", "exec", self.hosts.wire_ns, sys.executable, "-m", "stack.wire",
+                 "--road", self.hosts.wire_road_if, "--vehicles", self.hosts.wire_vehicles_if,
+                 "--delay-ms", repr(impairment.delay_ms), "--loss", repr(impairment.loss),
+                 "--seed", str(impairment.seed), "--out", str(self.wire_out)],
+                stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+            )
+        deadline = time.monotonic() + WIRE_START_TIMEOUT_S
+        while "forwarding" not in log_path.read_text(errors="replace"):
+            if self.wire.poll() is not None or time.monotonic() > deadline:
+                self.wire.kill()
+                self.wire.wait()
+                self.wire = None
+                text = log_path.read_text(errors="replace").strip()
+                raise HostsError(f"the wire relay did not start: {text or 'no output'}")
+            time.sleep(0.05)
         _say(f"wire: {self.hosts.wire_ns}, {impairment.delay_ms:g} ms mean one-way delay, "
              f"{impairment.loss:.0%} of frames lost, both ways")
 
     def _stop_wire(self) -> None:
-        """Stop the relay (it writes its counts) and keep them for the run's results."""
+        """Stop the relay (it writes its counts) and keep them for the run's results; a relay
+        that died during the run fails it (its link carried nothing after that). Never raises."""
         if self.wire is None:
             return
-        if self.wire.poll() is None:
+        died = self.wire.poll() is not None
+        if not died:
             self.wire.send_signal(signal.SIGTERM)
             try:
                 self.wire.wait(timeout=10)
             except subprocess.TimeoutExpired:
                 self.wire.kill()
                 self.wire.wait()
-        if self.wire_out.exists():
+        try:
             self.wire_counts = json.loads(self.wire_out.read_text())
+        except (OSError, ValueError) as exc:
+            self._fail(f"the wire relay left no counts ({exc}); see logs/wire.log")
+        if died:
+            self._fail(f"the wire relay exited with {self.wire.returncode} during the run; "
+                       "see logs/wire.log")
         self.wire = None
 
     def _on_sigint(self, *_: object) -> None:

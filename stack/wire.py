@@ -24,10 +24,12 @@ frames queued behind it, so a burst of a state's frames (some 40) leaves with th
 their draws, several times the mean asked for. A delay per message and node is the nodes'
 injector's (``--impair``), which the delay table uses.
 
-The wire is clean until the relay gets ``SIGUSR1``, which the launcher sends when the bridge
-starts stepping: discovery and the nodes' bring-up (lifecycle services) cross a clean link, and
-the impairment hits the run's messages, as the nodes' injector does. (Over a lossy link from the
-start, bring-up did not always finish within the launcher's 120 s here: see the README.)
+The wire is clean until the relay gets ``SIGUSR1``, which the launcher sends as soon as it reads
+the bridge's "matched" event (every topic matched, stepping begins): discovery and the nodes'
+bring-up (lifecycle services) cross a clean link, and the impairment hits the run's messages, as
+the nodes' injector does (a CAV node respawned later comes up over the impaired link). Over a
+link lossy from the start, bring-up did not always finish within the launcher's 120 s here
+(README: "Across hosts").
 
 The hosts keep their addresses on one /30; to them the wire is a switch that loses frames. The
 relay writes its counts (frames offered, lost, forwarded each way; frames passed untouched) as
@@ -40,6 +42,7 @@ Run by the launcher inside the wire namespace: ``python -m stack.wire --road IF 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import select
 import signal
@@ -55,6 +58,10 @@ WIRE_LINK_ID = 8
 """The links' slot in the draws' seed ``(seed, slot, direction)``: after the 8 CAV slots, so the
 wire never draws what a node's injector draws."""
 ETH_P_ALL = 0x0003
+SOCKET_BUFFER_BYTES = 16 << 20
+"""Receive and send buffer of each packet socket."""
+_SO_RCVBUFFORCE, _SO_SNDBUFFORCE = 33, 32
+_SOL_PACKET, _PACKET_STATISTICS, _PACKET_IGNORE_OUTGOING = 263, 6, 23
 ETHERTYPE_IPV4 = b"\x08\x00"
 IPPROTO_UDP = 17
 _ETH_HEADER = 14
@@ -92,8 +99,22 @@ class WireRelay:
     def __init__(self, road_if: str, vehicles_if: str, impairment: Impairment) -> None:
         self.sockets = []
         for name in (road_if, vehicles_if):
-            sock = socket.socket(socket.AF_PACKET, socket.SOCK_RAW, socket.htons(ETH_P_ALL))
-            sock.bind((name, 0))
+            # Protocol 0 receives nothing until bound: no frame of another interface is queued
+            # on this socket before it is bound to its own.
+            sock = socket.socket(socket.AF_PACKET, socket.SOCK_RAW, 0)
+            # Room for the bursts of a stack's start (ten processes discovering each other) while
+            # this process waits for a core: what overflows the buffer is lost unasked.
+            for option, force in ((socket.SO_RCVBUF, _SO_RCVBUFFORCE),
+                                  (socket.SO_SNDBUF, _SO_SNDBUFFORCE)):
+                try:
+                    sock.setsockopt(socket.SOL_SOCKET, force, SOCKET_BUFFER_BYTES)
+                except OSError:  # without CAP_NET_ADMIN: as large as the system allows
+                    sock.setsockopt(socket.SOL_SOCKET, option, SOCKET_BUFFER_BYTES)
+            # Not even a copy of what this relay sends (half the frames to read); on an older
+            # kernel the copies are skipped in _receive.
+            with contextlib.suppress(OSError):
+                sock.setsockopt(_SOL_PACKET, _PACKET_IGNORE_OUTGOING, 1)
+            sock.bind((name, ETH_P_ALL))
             sock.setblocking(False)
             self.sockets.append(sock)
         self.links: list[ImpairedLink[bytes]] = [
@@ -107,12 +128,31 @@ class WireRelay:
         """IPv4 frames that were fragments of a larger datagram, per direction."""
         self.clean = [0, 0]
         """IPv4 frames forwarded before the impairment started, per direction."""
+        self.kernel_drops = [0, 0]
+        """Frames the kernel dropped because a socket's buffer was full, per direction."""
+        self.send_errors = [0, 0]
+        """Frames the far interface refused (a full queue, or the namespace going away)."""
         self.impairing = False
         """Set by :meth:`start_impairing` (``SIGUSR1``); until then every frame passes."""
         self.running = True
 
+    def _send(self, side: int, frame: bytes) -> bool:
+        """Send ``frame`` out of the far side of ``side``; a refusal is counted, never raised."""
+        out = self.sockets[1 - side]
+        for attempt in range(2):
+            try:
+                out.send(frame)
+                return True
+            except BlockingIOError:  # the interface's queue is full: wait for room, once
+                if attempt == 0:
+                    select.select([], [out], [], 0.05)
+            except OSError:
+                break
+        self.send_errors[side] += 1
+        return False
+
     def _receive(self, side: int, now_s: float) -> None:
-        sock, out = self.sockets[side], self.sockets[1 - side]
+        sock = self.sockets[side]
         while True:
             try:
                 frame, address = sock.recvfrom(MAX_FRAME)
@@ -124,21 +164,14 @@ class WireRelay:
                 self.fragments[side] += is_fragment(frame)
                 self.links[side].offer(frame, now_s)
             elif is_ipv4(frame):
-                self.clean[side] += 1
-                out.send(clear_udp_checksum(frame))
+                self.clean[side] += self._send(side, clear_udp_checksum(frame))
             else:
-                self.passed[side] += 1
-                out.send(frame)
+                self.passed[side] += self._send(side, frame)
 
     def _deliver(self, now_s: float) -> None:
         for side, link in enumerate(self.links):
-            out = self.sockets[1 - side]
             for frame in link.due(now_s):
-                try:
-                    out.send(clear_udp_checksum(frame))
-                    self.forwarded[side] += 1
-                except OSError:  # the far interface is going away with its namespace
-                    pass
+                self.forwarded[side] += self._send(side, clear_udp_checksum(frame))
 
     def start_impairing(self) -> None:
         """From now on IPv4 frames go through the impaired links."""
@@ -159,16 +192,27 @@ class WireRelay:
                 self._receive(self.sockets.index(sock), now)
             self._deliver(time.monotonic())
 
+    def _read_kernel_drops(self) -> None:
+        """Add the kernel's drop counts of each socket (reading them resets them)."""
+        for side, sock in enumerate(self.sockets):
+            stats = sock.getsockopt(_SOL_PACKET, _PACKET_STATISTICS, 8)
+            self.kernel_drops[side] += struct.unpack("II", stats)[1]
+
     def counts(self) -> dict[str, dict[str, int]]:
-        """Per direction, once impairing: frames offered to the link, lost, forwarded (and of the
-    offered, IP fragments); before it: IPv4 frames forwarded clean; non-IP frames passed."""
+        """Per direction, once impairing: frames offered to the link, lost, forwarded, still
+        queued, refused by the far interface (offered = lost + forwarded + queued + refused),
+        and of the offered, IP fragments; before it: IPv4 frames forwarded clean; non-IP frames
+        passed; frames the kernel dropped before the relay read them (a full buffer)."""
+        self._read_kernel_drops()
         out = {}
         for side, key in ((0, "road_side_to_vehicles"), (1, "vehicles_to_road_side")):
             counts = self.links[side].counts()
             out[key] = {"offered": counts["offered"], "lost": counts["lost"],
                         "forwarded": self.forwarded[side], "passed_non_ip": self.passed[side],
+                        "queued": counts["queued"], "send_errors": self.send_errors[side],
                         "ip_fragments": self.fragments[side],
-                        "clean_before_start": self.clean[side]}
+                        "clean_before_start": self.clean[side],
+                        "kernel_drops": self.kernel_drops[side]}
         return out
 
 
@@ -195,11 +239,26 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
     signal.signal(signal.SIGUSR1, lambda *_: relay.start_impairing())
+    _stop_with_parent()
     print("cav-wire: forwarding", flush=True)
-    relay.run()
-    report = {**impairment.as_dict(), "unit": "ethernet frame", **relay.counts()}
-    args.out.write_text(json.dumps(report, indent=1))
+    try:
+        relay.run()
+    finally:  # the counts, whatever stopped the relay
+        report = {**impairment.as_dict(), "unit": "ethernet frame", **relay.counts()}
+        partial = args.out.with_suffix(".partial")
+        partial.write_text(json.dumps(report, indent=1))
+        partial.replace(args.out)  # whole or not at all
     return 0
+
+
+def _stop_with_parent() -> None:
+    """Ask the kernel for a SIGTERM when the launcher dies (a killed launcher must not leave a
+    relay holding the wire namespace)."""
+    import ctypes
+
+    pr_set_pdeathsig = 1
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.prctl(pr_set_pdeathsig, signal.SIGTERM, 0, 0, 0)
 
 
 if __name__ == "__main__":

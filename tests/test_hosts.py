@@ -273,6 +273,7 @@ def test_the_wire_is_clean_until_started_then_loses_the_share_asked_and_counts_e
                             hosts.vehicles_ip, str(first), str(last)], check=True)
 
         send(0, 500)  # clean: the link is not impaired yet
+        time.sleep(0.3)  # the relay has forwarded all of them
         relay.send_signal(signal.SIGUSR1)
         time.sleep(0.3)
         send(500, 2500)

@@ -19,7 +19,9 @@ With ``--wire`` the impairment sits on the link between two hosts instead (``--s
 reliable QoS can repair a loss and best effort cannot, and ``--qos reliable,best-effort`` runs
 every cell under each reliability of the per-state topics (``cav-launch --qos``): the measure
 of what the QoS choice changes under loss. Lost / offered then counts frames, and the table adds
-the bytes the link carried per step (retransmissions and acknowledgements included).
+the link's bytes over the whole run (both ways, bring-up included, retransmissions and
+acknowledgements too) per step. In the JSON, ``messages_lost`` and ``messages_offered`` then
+count frames (``"impaired": "wire"``).
 
 Writes ``impairment.md`` and ``impairment.json`` (every cell's figures) under ``--out``; each
 cell's ``cav-launch`` JSON, bag and logs are kept under ``--out/runs/`` (git ignores them) and
