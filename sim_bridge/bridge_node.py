@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import sys
 import time
 import traceback
@@ -503,6 +504,9 @@ def main(argv: list[str] | None = None) -> int:
         node.run()
     except (KeyboardInterrupt, ExternalShutdownException):
         code = 130
+        # The launcher may signal twice (at Ctrl-C, then when it stops the run): a second
+        # interrupt must not cut the results short while they are written.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
         if node is not None and node.records:
             node.write_results(complete=False, interrupted=True)
     except (ForeignRunError, SpecError, TimeoutError) as exc:  # a clear message, no traceback

@@ -426,6 +426,12 @@ class Supervisor:
         self.executor.add_node(self.manager)
 
     def _stop_manager(self) -> None:
+        """Take the manager out of its executor and shut both down before rclpy itself (a node
+        destroyed while still in an executor can crash the interpreter on its way out)."""
+        executor = getattr(self, "executor", None)
+        if executor is not None:
+            executor.remove_node(self.manager)
+            executor.shutdown(timeout_sec=1.0)
         self.manager.destroy_node()
         self._rclpy.try_shutdown()
 
