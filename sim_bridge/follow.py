@@ -19,6 +19,11 @@ from msgs_schema import topics
 from msgs_schema.records import decode_step_status
 from msgs_schema.ros_types import MESSAGE_CLASSES
 
+DRAIN_QUIET_S = 0.5
+"""After the run: a follower stops once no message has come for this long..."""
+DRAIN_MAX_S = 15.0
+"""...or after this long at most."""
+
 
 class RunWatch:
     """What a follower knows of the run: whether it is over, whether the bridge is alive."""
@@ -51,9 +56,10 @@ class RunWatch:
 def follow_run(
     executor: Any, watch: RunWatch, on_check: Callable[[], float] = lambda: 0.5,
 ) -> None:
-    """Spin until the run is done or the bridge has gone, then half a second more for what is
-    still queued (the run's last commands). ``on_check`` runs every time the bridge is checked
-    (graph queries are costly: not every spin) and returns the seconds to the next check."""
+    """Spin until the run is done or the bridge has gone, then until what is still queued has
+    arrived (the topics quiet for :data:`DRAIN_QUIET_S`, at most :data:`DRAIN_MAX_S`).
+    ``on_check`` runs every time the bridge is checked (graph queries are costly: not every
+    spin) and returns the seconds to the next check."""
     next_check = 0.0
     while rclpy.ok() and not watch.run_done:
         executor.spin_once(timeout_sec=0.1)
@@ -63,6 +69,12 @@ def follow_run(
             if not watch.bridge_alive():
                 break
             next_check = now + period
-    end = time.monotonic() + 0.5
-    while rclpy.ok() and time.monotonic() < end:
+    # What is still queued: the run's last states and commands arrive on several topics, and a
+    # follower that lags (a loaded machine) sees the final step status before the rest. Spin
+    # until the topics have been quiet for DRAIN_QUIET_S (at most DRAIN_MAX_S).
+    cap = time.monotonic() + DRAIN_MAX_S
+    while rclpy.ok() and time.monotonic() < cap:
         executor.spin_once(timeout_sec=0.05)
+        last = watch.last_message
+        if last is None or time.monotonic() - last > DRAIN_QUIET_S:
+            break
