@@ -160,13 +160,13 @@ class WireRelay:
                 return
             if address[2] == socket.PACKET_OUTGOING:  # what this relay itself sent
                 continue
-            if is_ipv4(frame) and self.impairing:
+            if not is_ipv4(frame):
+                self.passed[side] += self._send(side, frame)
+            elif self.impairing:
                 self.fragments[side] += is_fragment(frame)
                 self.links[side].offer(frame, now_s)
-            elif is_ipv4(frame):
-                self.clean[side] += self._send(side, clear_udp_checksum(frame))
             else:
-                self.passed[side] += self._send(side, frame)
+                self.clean[side] += self._send(side, clear_udp_checksum(frame))
 
     def _deliver(self, now_s: float) -> None:
         for side, link in enumerate(self.links):
