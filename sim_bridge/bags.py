@@ -6,19 +6,29 @@ pending chunk and flushes it to disk every ``flush_interval_s`` (0.25 s); a kill
 therefore leaves an MCAP file without its summary and no ``metadata.yaml``, whose complete
 chunks hold all but the last moments. :func:`recover_bag` reads those chunks back (with the
 independent ``mcap`` stream reader, stopping at the first damaged or missing record) and writes
-them into a new, complete bag, atomically and only once; every way it can fail raises
-:class:`RecoveryError`.
+them into a new, complete bag, atomically; every way it can fail raises :class:`RecoveryError`.
+
+A recovery records which state of its source it was taken from (the ``.mcap``'s size and
+modification time): running it again leaves a recovery of the same source as it is, and redoes
+one taken from an earlier state (say, while the recorder was still writing), replacing it only
+once the new one is complete and holds no fewer messages. A bag written with ``lock=True`` (the
+recorder's) holds :data:`LOCK_NAME` (the writer's process id and host) until it is closed;
+recovery warns (:attr:`RecoveryReport.warnings`) when the source looks still being written: its
+writer's lock held by a live process, the file growing while it was read, or, without a lock, no
+``metadata.yaml`` and a modification moments ago.
 """
 
 from __future__ import annotations
 
 import io
+import json
 import os
 import shutil
+import socket
 import tempfile
 import time
 from collections.abc import Callable, Collection, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any, cast
 
@@ -54,12 +64,18 @@ class BagWriter:
     """Write serialized (CDR) messages of known topics into a new bag folder."""
 
     def __init__(
-        self, path: Path, topics: tuple[TopicSpec, ...], flush_interval_s: float = 0.25
+        self, path: Path, topics: tuple[TopicSpec, ...], flush_interval_s: float = 0.25,
+        lock: bool = False,
     ) -> None:
         self.path = Path(path)
         self.writer = Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
         self.writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
         self.writer.open()
+        self.lock: Path | None = None
+        """:data:`LOCK_NAME` in the bag while it is written (``lock=True``), removed by close."""
+        if lock:
+            self.lock = self.path / LOCK_NAME
+            self.lock.write_text(json.dumps({"pid": os.getpid(), "host": socket.gethostname()}))
         self.connections = {
             spec.name: self.writer.add_connection(spec.name, spec.msgtype, typestore=TYPESTORE)
             for spec in topics
@@ -91,13 +107,84 @@ class BagWriter:
         self._last_flush = time.monotonic()
 
     def close(self) -> None:
-        """Finish the MCAP summary and write ``metadata.yaml``."""
+        """Finish the MCAP summary and write ``metadata.yaml`` (then drop the lock, if any)."""
         self.writer.close()
+        if self.lock is not None:
+            self.lock.unlink(missing_ok=True)
+            self.lock = None
+
+
+LOCK_NAME = ".recording.lock"
+"""File in a bag folder while its writer (with ``lock=True``) has not closed it: JSON with the
+writer's ``pid`` and ``host``. A killed writer leaves it behind, with a dead process id."""
+RECENT_S = 5.0
+"""A bag without ``metadata.yaml`` (and no lock) modified less than this long ago may still be
+being written."""
+
+
+def truncated_mcap(bag: Path) -> Path | None:
+    """The ``.mcap`` of a bag with a ``metadata.yaml`` whose file does not end with the MCAP
+    magic (cut short: copied while written, a full disk...), or ``None`` (not such a bag)."""
+    bag = Path(bag)
+    if not (bag / "metadata.yaml").exists():
+        return None
+    try:
+        source = mcap_file(bag)
+        size = source.stat().st_size
+        with source.open("rb") as stream:
+            if size < 2 * len(_MCAP_MAGIC):
+                return source
+            stream.seek(size - len(_MCAP_MAGIC))
+            return None if stream.read() == _MCAP_MAGIC else source
+    except OSError:
+        return None
+
+
+def truncation_hint(bag: Path) -> str | None:
+    """A message for a truncated bag (see :func:`truncated_mcap`) naming the repair, or ``None``."""
+    source = truncated_mcap(bag)
+    if source is None:
+        return None
+    return (f"bag {bag} looks truncated: {source.name} does not end with the MCAP end magic "
+            f"(the file was cut short); run `cav-bag recover {bag}` to rebuild a complete bag "
+            "from what it holds")
+
+
+def writer_alive(bag: Path) -> str | None:
+    """Why ``bag`` is still being written by a live writer of this host (its lock names a live
+    process), ``"unknown"`` for a lock of another host or an unreadable one, ``None`` for no
+    lock or a dead writer's."""
+    lock = Path(bag) / LOCK_NAME
+    try:
+        held = json.loads(lock.read_text())
+        pid, host = int(held["pid"]), str(held["host"])
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError, KeyError, TypeError):
+        return "unknown"
+    if host != socket.gethostname():
+        return "unknown"
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return None
+    except PermissionError:
+        pass
+    try:  # a zombie is no writer
+        with open(f"/proc/{pid}/stat") as f:
+            if f.read().rsplit(")", 1)[-1].split()[0] == "Z":
+                return None
+    except (OSError, IndexError):
+        pass
+    return f"its writer (process {pid}) still holds {LOCK_NAME}"
 
 
 #: Key in a recovered bag's ``metadata.yaml`` ``custom_data``: the absolute path of the bag it was
 #: recovered from. A second recovery finds it and leaves the earlier output alone.
 RECOVERED_FROM_KEY = "cav.recovered_from"
+#: Key beside :data:`RECOVERED_FROM_KEY`: ``"<size>:<mtime_ns>"`` of the source ``.mcap`` when the
+#: recovery read it. A recovery whose source has changed since is stale and redone.
+RECOVERED_STATE_KEY = "cav.recovered_from_state"
 
 _MCAP_MAGIC = b"\x89MCAP0\r\n"
 
@@ -111,14 +198,20 @@ class RecoveryReport:
     """What :func:`recover_bag` did.
 
     ``messages`` is the number of messages in ``recovered``; ``already`` is true when
-    ``recovered`` was left as an earlier recovery of the same bag had written it (and
-    ``messages`` was read from it) instead of being written now.
+    ``recovered`` was left as an earlier recovery of the same bag, of the same state of its
+    ``.mcap``, had written it (and ``messages`` was read from it) instead of being written now;
+    ``replaced`` is the message count of a stale earlier recovery this one replaced.
+    ``warnings`` say why the source may still be being written (the recovery is then a
+    snapshot: recover again once its recorder has stopped); a heuristic, so they take no part
+    in comparing reports.
     """
 
     source: Path
     recovered: Path
     messages: int
     already: bool = False
+    warnings: tuple[str, ...] = field(default=(), compare=False)
+    replaced: int | None = None
 
 
 def mcap_file(bag: Path) -> Path:
@@ -248,8 +341,10 @@ def _read_mcap(
     return topics, messages, stopped
 
 
-def _existing_recovery(bag: Path, out: Path) -> RecoveryReport:
-    """Report on an output folder that exists already, or raise if it is not a finished recovery.
+def _existing_recovery(bag: Path, out: Path) -> tuple[RecoveryReport, str | None]:
+    """Report on an output folder that exists already, with the source state it was recovered
+    from (``None`` for a recovery that did not record it), or raise if it is not a finished
+    recovery.
 
     Finished means: a complete bag (``metadata.yaml``, opens with ``rosbags``) whose metadata
     says it was recovered from this very bag. Anything else (a half-written folder, another bag)
@@ -273,7 +368,41 @@ def _existing_recovery(bag: Path, out: Path) -> RecoveryReport:
     if custom.get(RECOVERED_FROM_KEY) != str(bag.resolve()):
         raise RecoveryError(f"{bag}: output {out} exists and is not a recovery of this bag; "
                             f"{remove}")
-    return RecoveryReport(bag, out, count, already=True)
+    state = custom.get(RECOVERED_STATE_KEY)
+    return RecoveryReport(bag, out, count, already=True), None if state is None else str(state)
+
+
+def _live_warnings(bag: Path, source: Path, first: os.stat_result) -> list[str]:
+    """Why ``bag`` may still be being written (empty: it looks finished or abandoned).
+
+    ``first`` is the source's stat taken before it was read (the second look is after reading
+    it); a live lock, growth between the looks, or (without a lock, or with a lock of another
+    host) no ``metadata.yaml`` and a modification less than :data:`RECENT_S` ago are signs of
+    a writer. A lock whose process is dead says the writer has gone.
+    """
+    warnings = []
+    alive = writer_alive(bag)
+    complete = (bag / "metadata.yaml").exists()
+    if alive is not None and alive != "unknown":
+        warnings.append(alive)
+    lock_says_dead = alive is None and (bag / LOCK_NAME).exists()
+    try:
+        now = source.stat()
+    except OSError:
+        now = first
+    if (now.st_size, now.st_mtime_ns) != (first.st_size, first.st_mtime_ns):
+        warnings.append(f"{source.name} changed while it was read ({first.st_size} -> "
+                        f"{now.st_size} bytes)")
+    elif not complete and not lock_says_dead and not warnings:
+        age = time.time() - now.st_mtime
+        if age < RECENT_S:
+            warnings.append(f"it has no metadata.yaml and {source.name} was modified {age:.1f} s "
+                            "ago")
+    if warnings:
+        warnings = [f"{bag} may still be being recorded ({'; '.join(warnings)}): this recovery "
+                    "is a snapshot of it; stop its recorder, then run the recovery again (it "
+                    "redoes a recovery whose source has changed)"]
+    return warnings
 
 
 def _fsync(path: Path) -> None:
@@ -301,9 +430,14 @@ def recover_bag(bag: Path, out: Path | None = None) -> RecoveryReport:
 
     Safe to repeat and to interrupt: the new bag is written into a hidden temporary sibling of
     ``out`` and renamed into place only once complete, so ``out`` either does not exist or is
-    whole. If ``out`` exists already and is an earlier recovery of ``bag``, it is left as it is
-    and the report says ``already=True``; if it exists and is anything else, nothing is written.
-    (A recovery killed mid-way may leave a ``.<out name>.*.partial`` folder, never ``out``.)
+    whole. If ``out`` exists already and is an earlier recovery of ``bag`` taken from the
+    ``.mcap`` as it is now (same size and modification time), it is left as it is and the
+    report says ``already=True``; an earlier recovery of another state of the ``.mcap`` (or one
+    that did not record it) is stale: it is recovered again and replaced, unless the new
+    recovery holds fewer messages (then nothing is replaced and :class:`RecoveryError` says
+    so). If ``out`` exists and is anything else, nothing is written. (A recovery killed mid-way
+    may leave a ``.<out name>.*.partial`` folder, never ``out``.) ``warnings`` in the report
+    say when ``bag`` looks still being written.
 
     Raises :class:`RecoveryError`, and nothing else, for every failure: ``bag`` missing or not
     a folder, none or several ``.mcap`` files, not an MCAP file, no message readable, ``out``
@@ -328,13 +462,31 @@ def _recover(bag: Path, out: Path) -> RecoveryReport:
         source = mcap_file(bag)
     except FileNotFoundError as exc:
         raise RecoveryError(str(exc)) from None
+    try:
+        first = source.stat()
+    except OSError as exc:
+        raise RecoveryError(f"{bag}: cannot read {source.name}: {exc}") from exc
+    state = f"{first.st_size}:{first.st_mtime_ns}"
+    stale: RecoveryReport | None = None
     if out.exists() or out.is_symlink():
-        return _existing_recovery(bag, out)
+        existing, recorded = _existing_recovery(bag, out)
+        if recorded == state:
+            warnings = _live_warnings(bag, source, first)
+            return RecoveryReport(bag, out, existing.messages, already=True,
+                                  warnings=tuple(warnings))
+        stale = existing
 
     topics, messages, stopped = _read_mcap(bag, source)
+    warnings = _live_warnings(bag, source, first)
     if not messages:
         raise RecoveryError(f"{bag}: nothing to recover: no complete message in {source.name} "
                             f"(reading stopped {stopped})")
+    if stale is not None and len(messages) < stale.messages:
+        raise RecoveryError(
+            f"{bag}: output {out} is an earlier recovery of this bag ({stale.messages} messages) "
+            f"and {source.name} has changed since, but now yields only {len(messages)} messages "
+            f"(reading stopped {stopped}): {out} is left as it is; remove it (or choose another "
+            "output) to recover what the bag holds now")
 
     staging: Path | None = None
     try:
@@ -344,17 +496,26 @@ def _recover(bag: Path, out: Path) -> RecoveryReport:
         staged = staging / out.name  # so the .mcap inside is named after ``out``
         writer = BagWriter(staged, tuple(TopicSpec(name, t) for name, t in topics.items()))
         writer.writer.set_custom_data(RECOVERED_FROM_KEY, str(bag.resolve()))
+        writer.writer.set_custom_data(RECOVERED_STATE_KEY, state)
         for topic, stamp, data in sorted(messages, key=lambda m: m[1]):  # stable: ties keep order
             writer.write(topic, stamp, data)
         writer.close()
         for path in staged.iterdir():
             _fsync(path)
         _fsync(staged)
+        if stale is not None:
+            # Swap: the stale recovery moves into the staging folder (deleted below) and the
+            # new one into place; ``out`` is missing only between the two renames.
+            os.rename(out, staging / f"{out.name}.stale")
         os.rename(staged, out)  # atomic: ``out`` appears complete or not at all
         _fsync(out.parent)
     except Exception as exc:
+        moved = staging / f"{out.name}.stale" if staging is not None else None
+        if moved is not None and moved.exists() and not out.exists():
+            os.rename(moved, out)  # put the earlier recovery back
         raise RecoveryError(f"{bag}: cannot write the recovered bag {out}: {exc}") from exc
     finally:
         if staging is not None:
             shutil.rmtree(staging, ignore_errors=True)
-    return RecoveryReport(bag, out, len(messages))
+    return RecoveryReport(bag, out, len(messages), warnings=tuple(warnings),
+                          replaced=None if stale is None else stale.messages)

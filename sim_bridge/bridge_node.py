@@ -19,7 +19,9 @@ bridge stops with an error instead of mixing the two runs' messages. Before the 
 waits until every CAV node (and the recorder, if expected) has matched its topics (in the
 ``v2x`` observation mode every node reads every slot's odometry and the junction state), so no
 message of the run is lost, and, with ``wait_for_start``, until the launcher has published this
-run's id on ``/stack/start`` (every managed node is active). Progress and episode records go to
+run's id on ``/stack/start`` (every managed node is active). It says on stderr at once what it
+waits for (``waiting for 8 CAV node(s) on ROS_DOMAIN_ID=D ...``) and, every ``wait_report_s``
+(10 s), what is still missing. Progress and episode records go to
 stdout as JSON lines (read by ``cav-launch``); the run's records are written to ``results_path``
 after every episode (``complete`` false until the last one, ``interrupted`` true after Ctrl-C),
 so a run that stops early keeps the results of its finished episodes.
@@ -98,6 +100,11 @@ def emit(event: str, **fields: Any) -> None:
     print(json.dumps({"event": event, **fields}, allow_nan=False), flush=True)
 
 
+def say(text: str) -> None:
+    """One line for the person watching, on stderr (stdout is the launcher's JSON)."""
+    print(f"cav-bridge: {text}", file=sys.stderr, flush=True)
+
+
 class BridgeNode(Node):
     """Publishes the environment's state, applies the CAV nodes' commands."""
 
@@ -111,6 +118,8 @@ class BridgeNode(Node):
         self.expected_nodes = int(p("expected_cav_nodes", 8).value)
         self.expect_recorder = bool(p("expect_recorder", False).value)
         self.start_timeout_s = float(p("start_timeout_s", 120.0).value)
+        self.wait_report_s = float(p("wait_report_s", 10.0).value)
+        """How often, while waiting to start, the bridge says on stderr what is still missing."""
         self.results_path = str(p("results_path", "").value)
         self.sumo_output = str(p("sumo_output_dir", "").value)
         self.progress_every = int(p("progress_every", 20).value)
@@ -233,36 +242,72 @@ class BridgeNode(Node):
 
     # ------------------------------------------------------------------ start-up
     def _matched(self) -> bool:
+        return not self._missing()
+
+    def _missing(self) -> list[str]:
+        """What the first step still waits for (empty: everything has matched), in words."""
+        missing: list[str] = []
         if not self.started:
-            return False
+            missing.append("the launcher's start (/stack/start with this run's id)")
         n = self.expected_nodes
         extra = 1 if self.expect_recorder else 0
         if self.expect_recorder and not self.recorder_ready:
-            return False
+            missing.append(f"the recorder ({topics.RECORDER_READY_TOPIC})")
+        nodes, short = [], []
         for i in range(self.n):
             if i < n and self.cmd_subs[i].get_publisher_count() < 1:
-                return False
+                nodes.append(i)
             want = (1 if i < n else 0) + extra
             # A V2X node reads every slot's odometry, its own slot's front gap only.
-            if self.odom_pubs[i].get_subscription_count() < (n + extra if self.v2x else want):
-                return False
-            if self.gap_pubs[i].get_subscription_count() < want:
-                return False
-        if self.step_pub.get_subscription_count() < extra:
-            return False
-        if self.junction_pub.get_subscription_count() < (n if self.junction_readers else 0) + extra:
-            return False
-        return self.clock_pub.get_subscription_count() >= extra
+            odom_want = n + extra if self.v2x else want
+            if (got := self.odom_pubs[i].get_subscription_count()) < odom_want:
+                short.append(f"{topics.odom_topic(i)} ({got} of {odom_want})")
+            if (got := self.gap_pubs[i].get_subscription_count()) < want:
+                short.append(f"{topics.front_gap_topic(i)} ({got} of {want})")
+        if nodes:
+            missing.append(f"{len(nodes)} of {n} CAV node(s) (no command publisher for slot(s) "
+                           f"{', '.join(map(str, nodes))})")
+        junction_want = (n if self.junction_readers else 0) + extra
+        for publisher, topic, want in (
+            (self.step_pub, topics.STEP_TOPIC, extra),
+            (self.junction_pub, topics.JUNCTION_TOPIC, junction_want),
+            (self.clock_pub, topics.CLOCK_TOPIC, extra),
+        ):
+            if (got := publisher.get_subscription_count()) < want:
+                short.append(f"{topic} ({got} of {want})")
+        if short:
+            more = f" and {len(short) - 4} more topic(s)" if len(short) > 4 else ""
+            missing.append("subscribers of " + ", ".join(short[:4]) + more)
+        return missing
+
+    def _waiting_for(self) -> str:
+        """What the bridge waits for before its first step, said once at start."""
+        domain = os.environ.get("ROS_DOMAIN_ID", "0")
+        what = f"{self.expected_nodes} CAV node(s)"
+        if self.expect_recorder:
+            what += " and the recorder"
+        if self.wait_for_start:
+            what += " and the launcher's start"
+        return (f"waiting for {what} on ROS_DOMAIN_ID={domain} (up to "
+                f"{self.start_timeout_s:g} s) before the first step")
 
     def wait_for_matching(self) -> None:
         start = time.monotonic()
-        while not self._matched():
-            if time.monotonic() - start > self.start_timeout_s:
+        say(self._waiting_for())
+        next_report = start + self.wait_report_s
+        missing = self._missing()
+        while missing:
+            now = time.monotonic()
+            if now - start > self.start_timeout_s:
                 raise TimeoutError(
                     f"not every CAV node / recorder matched (or no start from the launcher) "
-                    f"within {self.start_timeout_s:.0f} s"
+                    f"within {self.start_timeout_s:.0f} s; still missing: {'; '.join(missing)}"
                 )
+            if now >= next_report:
+                say(f"still waiting after {now - start:.0f} s for: {'; '.join(missing)}")
+                next_report = now + self.wait_report_s
             self.spin_once(0.05)
+            missing = self._missing()
         emit("matched", after_s=round(time.monotonic() - start, 3))
         self._listeners_until = 0.0  # count the subscribers anew for the first state
 

@@ -3,7 +3,8 @@
 Both subscribe to every topic of the run, raw, and must stop when the run does: when the step
 status says ``run_done``, or when the bridge has gone (left the graph, or been silent for
 ``bridge_timeout_s``: a killed process stays in DDS discovery for a while). :class:`RunWatch`
-keeps that state from the messages they see; :func:`follow_run` is their spin loop.
+keeps that state from the messages they see; :func:`follow_run` is their spin loop. A follower
+asked to stop (``RunWatch.stop_requested``: the recorder's SIGINT) leaves the loop at once.
 """
 
 from __future__ import annotations
@@ -33,6 +34,9 @@ class RunWatch:
         self.bridge_timeout_s = bridge_timeout_s
         self.run_done = False
         self.last_message: float | None = None
+        self.stop_requested: Callable[[], bool] = lambda: False
+        """Whether the follower was asked to stop (a signal): :func:`follow_run` returns at once,
+        without draining."""
 
     def saw(self, topic: str, data: bytes) -> None:
         """A raw message of ``topic`` arrived (latched topics come before the first step and are
@@ -62,6 +66,8 @@ def follow_run(
     spin) and returns the seconds to the next check."""
     next_check = 0.0
     while rclpy.ok() and not watch.run_done:
+        if watch.stop_requested():
+            return
         executor.spin_once(timeout_sec=0.1)
         now = time.monotonic()
         if now >= next_check:
@@ -73,7 +79,7 @@ def follow_run(
     # follower that lags (a loaded machine) sees the final step status before the rest. Spin
     # until the topics have been quiet for DRAIN_QUIET_S (at most DRAIN_MAX_S).
     cap = time.monotonic() + DRAIN_MAX_S
-    while rclpy.ok() and time.monotonic() < cap:
+    while rclpy.ok() and time.monotonic() < cap and not watch.stop_requested():
         executor.spin_once(timeout_sec=0.05)
         last = watch.last_message
         if last is None or time.monotonic() - last > DRAIN_QUIET_S:

@@ -14,12 +14,17 @@ drives them. Once active and every subscription has matched a publisher it publi
 ``/recorder/ready`` (latched) so the bridge starts stepping only when no message can be lost. It
 stops at the end of the run (the step status says ``run_done``), on SIGINT/SIGTERM, or when the
 bridge has gone; a ``SIGKILL`` leaves a bag that :func:`sim_bridge.bags.recover_bag` reads back.
+SIGINT and SIGTERM do not interrupt it where it is: the first asks the spin loop to stop, and
+any further one (Ctrl-C pressed twice, a launcher signalling again) is ignored with a note while
+the bag is closed, so ``metadata.yaml`` is always written. While it records, the bag holds the
+writer's lock (:data:`sim_bridge.bags.LOCK_NAME`), so a recovery can tell it is still written.
 
 Run on its own: ``cav-record --ros-args -p output:=bags/run1 [-p markers:=false]``.
 """
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 import time
@@ -65,7 +70,7 @@ class RecorderNode(LifecycleNode):
             )
             return TransitionCallbackReturn.FAILURE
         try:
-            self.bag = BagWriter(self.output, self.specs)
+            self.bag = BagWriter(self.output, self.specs, lock=True)
         except OSError as exc:
             self.get_logger().error(f"configure failed: cannot create {self.output}: {exc}")
             return TransitionCallbackReturn.FAILURE
@@ -112,13 +117,36 @@ class RecorderNode(LifecycleNode):
             self.get_logger().info("all contract topics matched")
 
 
+class StopSignals:
+    """SIGINT/SIGTERM handler: the first one asks the recorder to stop (``requested``), none
+    raises, so no signal cuts a message's write or the bag's close short; later ones only say
+    that the bag is being closed."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self.noted = False
+
+    def __call__(self, signum: int, frame: Any) -> None:
+        if self.requested and not self.noted:  # os.write: a print could re-enter a print
+            os.write(2, b"cav-record: stopping; the bag is being closed (metadata.yaml), "
+                        b"further signals are ignored\n")
+            self.noted = True
+        self.requested = True
+
+    def install(self) -> None:
+        signal.signal(signal.SIGINT, self)
+        signal.signal(signal.SIGTERM, self)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``cav-record``."""
     rclpy.init(args=argv if argv is not None else sys.argv)
-    signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+    stop = StopSignals()
+    stop.install()  # after rclpy.init, which installs handlers of its own
     node = None
     try:
         node = RecorderNode()
+        node.watch.stop_requested = lambda: stop.requested
         executor = EventsExecutor()
         executor.add_node(node)
         recorder = node
@@ -133,12 +161,17 @@ def main(argv: list[str] | None = None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        stop.requested = True  # from here on every SIGINT/SIGTERM is only noted
         if node is not None and node.bag is not None:
             node.bag.close()
             node.get_logger().info(f"bag closed: {node.bag.count} messages")
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+        # The bag is closed: ignore signals outright now (rclpy's shutdown and Python's own
+        # finalization put back handlers under which a late signal would kill the process).
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
     return 0
 
 

@@ -7,6 +7,11 @@ state of a CAV's slot, or the fallback) from ``/intersection/markers``, the epis
 ``/intersection/metrics``. One frame per state of the episode (step 0, the reset, included), at
 the scenario's step length (10 frames/s: real time), with a progress bar. A bag recorded with
 the recorder's markers off cannot be animated; that is an error naming the missing topic.
+Both outputs (``--out`` and ``--still``) are checked writable before anything is drawn; an
+episode that the bag holds only in part (it does not end terminated or truncated, or does not
+start at step 0: a recording cut short) is drawn with a warning saying so (:class:`Rendered`).
+A bag whose ``.mcap`` was cut short (no MCAP end magic) is an error pointing at ``cav-bag
+recover``.
 
 Frames are drawn with Pillow on a fixed palette (every colour drawn is in it, so a GIF keeps
 them exactly); ``.gif`` is written by Pillow, ``.mp4`` (H.264) by the ``ffmpeg`` that
@@ -16,7 +21,9 @@ vehicle it drew and the view that maps pixels back to metres (tests check them a
 
 from __future__ import annotations
 
+import logging
 import math
+import os
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,7 +47,9 @@ from msgs_schema.scene import (
     decode_road_markers,
     decode_vehicle_markers,
 )
-from sim_bridge.bags import bag_topics, read_messages
+from sim_bridge.bags import bag_topics, read_messages, truncation_hint
+
+log = logging.getLogger(__name__)
 
 MAP_PX = 720
 """Side of the square top-down view, pixels."""
@@ -90,6 +99,43 @@ class Episode:
     collisions: tuple[int, ...] = field(default=())
     """Collision events up to and including each state."""
 
+    @property
+    def incomplete(self) -> str | None:
+        """Why the bag holds only part of the episode (``None``: from step 0 to its end)."""
+        if not self.states:
+            return "it has no states"
+        first, last = self.states[0].status, self.states[-1].status
+        why = []
+        if first.step != 0:
+            why.append(f"it starts at step {first.step}, not at the reset (step 0)")
+        if not (last.terminated or last.truncated):
+            why.append(f"it ends at step {last.step} without terminating or being truncated "
+                       "(the recording stopped during the episode)")
+        return "; ".join(why) or None
+
+    @property
+    def ending(self) -> str:
+        """How the episode ends in the bag, in words."""
+        last = self.states[-1].status if self.states else None
+        if last is None:
+            return "no states"
+        if last.terminated:
+            return f"terminated at step {last.step}"
+        if last.truncated:
+            return f"truncated at step {last.step}"
+        return f"INCOMPLETE: last state step {last.step}"
+
+
+@dataclass(frozen=True)
+class Rendered:
+    """What :func:`render` wrote: frames, and whether the bag held the whole episode."""
+
+    frames: int
+    ending: str
+    """``terminated at step S``, ``truncated at step S`` or ``INCOMPLETE: ...``."""
+    incomplete: str | None = None
+    """Why the episode drawn is only part of one (``None``: all of it)."""
+
 
 def read_episode(bag: Path, episode: int = 0) -> Episode:
     """The ``episode``-th episode recorded in ``bag`` (0: the first one it holds), every state
@@ -98,6 +144,8 @@ def read_episode(bag: Path, episode: int = 0) -> Episode:
     if not (bag / "metadata.yaml").exists():
         raise RenderError(f"bag {bag} has no metadata.yaml (not a bag, or a killed recorder's: "
                           "repair it with `cav-bag recover`)")
+    if (hint := truncation_hint(bag)) is not None:
+        raise RenderError(hint)
     road = None
     step_length_s = 0.1
     by_stamp: dict[int, dict[str, Any]] = defaultdict(dict)
@@ -249,19 +297,56 @@ def _palette_image() -> Image.Image:
     return palette
 
 
+def check_output(path: Path, flag: str) -> None:
+    """Raise :class:`RenderError` naming ``flag`` unless a file can be written at ``path``
+    (its folder is created if missing, as rendering would; nothing else is left behind)."""
+    path = Path(path)
+    if path.is_dir():
+        raise RenderError(f"{flag} {path}: is a folder, not a file")
+    existed = path.exists()
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with path.open("ab"):
+            pass
+    except OSError as exc:
+        raise RenderError(f"{flag} {path}: cannot be written ({exc.strerror or exc})") from exc
+    if not existed:
+        os.unlink(path)
+
+
 def render_episode(
     bag: Path, out: Path, episode: int = 0, still: Path | None = None
 ) -> int:
     """Write the animation of the bag's ``episode`` to ``out`` (``.gif`` or ``.mp4``), and its
     busiest frame (the first with the most vehicles) to ``still`` (a PNG) if given. Returns the
-    number of frames written."""
+    number of frames written (:func:`render` says whether the episode was whole too)."""
+    return render(bag, out, episode, still).frames
+
+
+def render(bag: Path, out: Path, episode: int = 0, still: Path | None = None) -> Rendered:
+    """:func:`render_episode`, returning how the episode ends and, with a warning logged,
+    whether the bag holds only part of it. Both outputs are checked before anything is read or
+    drawn (:class:`RenderError` naming ``--out`` or ``--still``)."""
     out = Path(out)
     suffix = out.suffix.lower()
     if suffix not in (".gif", ".mp4"):
-        raise RenderError(f"{out}: the animation must be a .gif or an .mp4")
+        raise RenderError(f"--out {out}: the animation must be a .gif or an .mp4")
+    if still is not None:
+        still = Path(still)
+        if still.suffix.lower() not in Image.registered_extensions():
+            raise RenderError(f"--still {still}: not an image file name (use .png)")
+        if still.resolve() == out.resolve():
+            raise RenderError(f"--still {still}: the same file as --out")
+    check_output(out, "--out")
+    if still is not None:
+        check_output(still, "--still")
     recorded = read_episode(bag, episode)
     if not recorded.states:
         raise RenderError(f"bag {bag}: episode {episode} has no states to draw")
+    incomplete = recorded.incomplete
+    if incomplete is not None:
+        log.warning("bag %s: episode %d is incomplete: %s; drawing the %d state(s) it holds",
+                    bag, episode, incomplete, len(recorded.states))
     view = View.of_road(recorded.road)
     background = draw_road(recorded.road, view)
     total = len(recorded.states)
@@ -270,35 +355,40 @@ def render_episode(
                    recorded.step_length_s).image
         for k, state in enumerate(recorded.states)
     )
-    out.parent.mkdir(parents=True, exist_ok=True)
     frame_ms = round(recorded.step_length_s * 1000)
     busiest = max(range(total), key=lambda k: (len(recorded.states[k].boxes), -k))
     kept_still = None
-    if suffix == ".gif":
-        palette = _palette_image()
-        indexed = []
-        for k, image in enumerate(frames):
-            if k == busiest:
-                kept_still = image
-            indexed.append(image.quantize(palette=palette, dither=Image.Dither.NONE))
-        indexed[0].save(out, save_all=True, append_images=indexed[1:], duration=frame_ms,
-                        loop=0, optimize=False, disposal=1)
-    else:
-        import imageio_ffmpeg
-
-        writer = imageio_ffmpeg.write_frames(
-            str(out), (view.size_px, view.size_px + PANEL_PX), fps=1000.0 / frame_ms,
-            codec="libx264", macro_block_size=16, quality=7,
-        )
-        writer.send(None)
-        try:
+    try:
+        if suffix == ".gif":
+            palette = _palette_image()
+            indexed = []
             for k, image in enumerate(frames):
                 if k == busiest:
                     kept_still = image
-                writer.send(image.tobytes())
-        finally:
-            writer.close()
+                indexed.append(image.quantize(palette=palette, dither=Image.Dither.NONE))
+            indexed[0].save(out, save_all=True, append_images=indexed[1:], duration=frame_ms,
+                            loop=0, optimize=False, disposal=1)
+        else:
+            import imageio_ffmpeg
+
+            writer = imageio_ffmpeg.write_frames(
+                str(out), (view.size_px, view.size_px + PANEL_PX), fps=1000.0 / frame_ms,
+                codec="libx264", macro_block_size=16, quality=7,
+            )
+            writer.send(None)
+            try:
+                for k, image in enumerate(frames):
+                    if k == busiest:
+                        kept_still = image
+                    writer.send(image.tobytes())
+            finally:
+                writer.close()
+    except OSError as exc:
+        raise RenderError(f"--out {out}: cannot be written ({exc})") from exc
     if still is not None and kept_still is not None:
-        Path(still).parent.mkdir(parents=True, exist_ok=True)
-        kept_still.save(still)
-    return total
+        try:
+            kept_still.save(still)
+        except OSError as exc:
+            raise RenderError(f"--still {still}: cannot be written ({exc}); the animation is "
+                              f"in {out}") from exc
+    return Rendered(total, recorded.ending, incomplete)
