@@ -10,7 +10,7 @@ writes into every bag). Rewards, applied actions, fallback flags and episode bou
 the step status.
 
 - The road side's junction state (``/intersection/junction``, recorded whenever the bridge
-  publishes it) goes in too, through :func:`cav_nodes.v2x.observe_agent`, the function the CAV
+  publishes it) goes in too, through :func:`cav_core.v2x.observe_agent`, the function the CAV
   nodes call: a bag of the ``v2x`` observation mode decodes into the V2X observations (every
   slot's odometry and the junction state of each stamp), bit for bit as the environment and the
   nodes compute them, and needs that topic in every state (a bag without it is refused, naming
@@ -39,12 +39,15 @@ from typing import Any
 import numpy as np
 
 from cav_core.spec import CavSpec, RunDescription, SpecError
-from cav_nodes.v2x import observe_agent
+from cav_core.v2x import observe_agent
 from msgs_schema import topics
 from msgs_schema.episode import Episode
 from msgs_schema.junction import decode_junction
 from msgs_schema.records import StepStatus, decode_front_gap, decode_odometry, decode_step_status
 from sim_bridge.bags import read_messages
+from sim_bridge.config import EnvConfig
+from sim_bridge.env import spec_for
+from sim_bridge.scenario import generate
 
 log = logging.getLogger(__name__)
 CONTRACT_TOPICS = frozenset(spec.name for spec in topics.contract_topics())
@@ -69,10 +72,6 @@ class BagContents:
 def default_scenario_spec(overrides: Mapping[str, Any] | None = None) -> CavSpec:
     """The spec of the default scenario with ``overrides`` (generates the scenario's files,
     cached, to know where its junction begins)."""
-    from sim_bridge.config import EnvConfig
-    from sim_bridge.env import spec_for
-    from sim_bridge.scenario import generate
-
     config = EnvConfig.from_kwargs(**dict(overrides or {}))
     return spec_for(config, generate(config.scenario, step_length_s=config.step_length_s))
 

@@ -40,21 +40,34 @@ def main(argv: list[str] | None = None) -> int:
     collect.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
                          help="collectors as Ray actors (local Ray, or the cluster at ADDRESS)")
     args = parser.parse_args(argv)
+    positive = {flag: getattr(args, flag[2:], 1)
+                for flag in ("--episodes", "--repeats", "--steps", "--budget")}
+    if args.which == "train":
+        positive["--workers"] = args.workers
+    bad = [f"{flag} {value}" for flag, value in positive.items() if value < 1]
+    if args.which == "ros" and args.realtime_steps < 0:
+        bad.append(f"--realtime-steps {args.realtime_steps}")
+    if args.which == "env" and args.seed < 0:
+        bad.append(f"--seed {args.seed}")
+    if bad:
+        parser.error(f"{', '.join(bad)}: must be >= 1 (--realtime-steps and --seed >= 0)")
+    # Each benchmark is imported when chosen: ``ros`` loads rclpy, ``train`` and ``collect``
+    # torch and the trainer, and none of them should pay for the others' imports.
     if args.which == "env":
-        from training.bench_env import main_env
+        from bench.env import main_env  # (see above)
 
         main_env(args.episodes, args.seed, args.density)
     elif args.which == "ros":
-        from training.bench_ros import main_ros
+        from bench.ros import main_ros  # (see above)
 
         main_ros(args.repeats, args.episodes, args.realtime_steps)
     elif args.which == "train":
-        from training.bench_train import main_train
+        from bench.train import main_train  # (see above)
 
         main_train(steps=args.steps, budget=args.budget, workers=args.workers, ray=args.ray,
                    keep=args.keep)
     elif args.which == "collect":
-        from training.bench_train import main_collect
+        from bench.train import main_collect  # (see above)
 
         counts = [int(n) for n in args.workers.split(",") if n.strip()]
         if not counts or min(counts) < 1:

@@ -10,8 +10,8 @@ All processes spin rclpy's default ``SingleThreadedExecutor`` (the raw baseline)
 ``--executor events`` its ``EventsExecutor``, the one the stack's nodes spin (the baseline a
 stack on the same executor is compared with as well).
 
-``python -m cav_nodes.echo_bench publisher --rounds N --out FILE [--executor events]`` /
-``python -m cav_nodes.echo_bench echo --slot I [--executor events]``.
+``python -m bench.echo publisher --rounds N --out FILE [--executor events]`` /
+``python -m bench.echo echo --slot I [--executor events]``.
 """
 
 from __future__ import annotations

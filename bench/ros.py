@@ -1,6 +1,6 @@
 """``cav-bench ros``: the lockstep stack against a raw rclpy echo baseline, in the same run.
 
-- baseline: ``cav_nodes.echo_bench``: one publisher and 8 echo processes exchanging, per round,
+- baseline: ``bench.echo``: one publisher and 8 echo processes exchanging, per round,
   the stack's per-state message set (clock, step status, odometry + range per slot, one command
   back per slot), nothing else, on rclpy's default executor; and the same echo on the
   ``EventsExecutor`` the stack's nodes spin (a second figure: the stack against raw rclpy on its
@@ -33,7 +33,7 @@ from pathlib import Path
 
 from msgs_schema.topics import N_SLOTS
 
-ECHO_MODULE = "cav_nodes.echo_bench"
+ECHO_MODULE = "bench.echo"
 
 
 def _env(domain: int) -> dict[str, str]:

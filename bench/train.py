@@ -28,6 +28,8 @@ from cav_nodes.agent_net import untrained_network
 from cav_nodes.policies import NetworkTeam
 from sim_bridge.config import EnvConfig
 from sim_bridge.env import IntersectionEnv
+from training.collect import CollectorSpec, Job, export_weights, make_pool
+from training.learner import time_updates
 from training.replay import collate
 from training.rollout import collect_episode
 
@@ -35,8 +37,6 @@ from training.rollout import collect_episode
 def learner_rates(episodes: int = 4, batch_size: int = 64, updates: int = 3) -> dict[str, float]:
     """Updates/s of the learner's fused recurrence and of the ``GRUCell`` loop on one batch of
     ``batch_size`` real episodes (1 thread)."""
-    from training.learner import time_updates
-
     torch.set_num_threads(1)
     env = IntersectionEnv(EnvConfig())
     try:
@@ -103,12 +103,9 @@ def main_train(steps: int = 100_000, budget: int = 1_500_000, workers: int = 2,
 def collection_rate(workers: int, episodes_each: int, ray: str | None) -> float:
     """Env steps/s of ``workers`` collectors running ``episodes_each`` epsilon-greedy episodes
     each, timed from the first job out to the last episode in (pool start-up excluded)."""
-    from training.collect import CollectorSpec, Job, make_pool
-    from training.train import _weights
-
     spec = CollectorSpec(150.0, {}, untrained_network(0).config.as_dict())
     pool = make_pool(workers, spec, ray)
-    weights = _weights(untrained_network(0))
+    weights = export_weights(untrained_network(0))
     try:
         for index in range(workers):  # warm-up: every collector starts its SUMO
             pool.submit(index, Job("train", 10_000 + index, 0, epsilon=0.3), weights)

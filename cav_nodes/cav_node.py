@@ -17,7 +17,7 @@ environment); ``v2x``, also the other 7 slots' ``odom`` and the whole junction s
 ``spec_json`` the mode is known once the bridge's spec has arrived: the subscriptions are made
 then, before ``configure`` can succeed.) Messages are kept by stamp; while active it acts on a
 state once every message of that stamp it needs has arrived (stamps older than the last one it
-acted on are dropped, and at most 16 are kept): one call of :func:`cav_nodes.v2x.observe_agent`
+acted on are dropped, and at most 16 are kept): one call of :func:`cav_core.v2x.observe_agent`
 turns them into the observation and the mask (the function the bag reader calls; the same
 arithmetic as the environment's; in both modes a slot the junction state reports ``deferred``,
 still driven by SUMO, gets the no-op alone), the policy picks an action (keeping the GRU hidden
@@ -72,8 +72,8 @@ from std_msgs.msg import String
 
 from cav_core.impairment import INBOUND, OUTBOUND, ImpairedLink, Impairment
 from cav_core.spec import CavSpec, RunDescription, SpecError
+from cav_core.v2x import observe_agent
 from cav_nodes.policies import AgentPolicy, make_agent_policy
-from cav_nodes.v2x import observe_agent
 from msgs_schema import topics
 from msgs_schema.codec import decode_front_gap, decode_odometry, encode_command
 from msgs_schema.junction import JunctionReport, decode_junction

@@ -55,6 +55,7 @@ from cav_nodes.agent_net import (
     sample_masked,
     untrained_network,
 )
+from cav_nodes.checkpoint import load_checkpoint, read_checkpoint_spec
 from msgs_schema.actions import ACCELERATIONS_MPS2, NOOP_ACTION
 from msgs_schema.topics import N_SLOTS
 
@@ -253,8 +254,6 @@ class NetworkPolicy:
 
 def load_checkpoint_network(folder: Path, spec: CavSpec | None) -> AgentNetwork:
     """The agent network of a checkpoint folder, checked against ``spec``."""
-    from cav_nodes.checkpoint import load_checkpoint
-
     return load_checkpoint(folder, spec=spec).agent
 
 
@@ -287,8 +286,6 @@ def policy_needs(name: str) -> PolicyNeeds:
     folder = Path(resolve_policy(name))
     overrides = dict(kind.scenario_overrides)
     if folder.is_dir():
-        from cav_nodes.checkpoint import read_checkpoint_spec
-
         spec = read_checkpoint_spec(folder)
         overrides["obs"] = spec.obs_mode if spec is not None else "paper"
     return PolicyNeeds(name, kind.cav_driver, overrides)

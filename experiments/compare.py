@@ -1,6 +1,6 @@
 """``cav-compare``: every policy beside the references, on the same seeds, in one table.
 
-For each density and protocol (:data:`training.evaluate.PROTOCOLS`: ``cold``, ``warm``, or
+For each density and protocol (:data:`experiments.evaluate.PROTOCOLS`: ``cold``, ``warm``, or
 ``continuous:SECONDS``) every policy runs the same episodes (seeds ``S .. S+N-1``). The table gives
 each metric's mean and 95 % confidence interval over the episodes, the paired difference of
 average speed against the best rule (``sumo``, ``signal``, ``accelerate``: episode by episode, so
@@ -29,8 +29,17 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
-from sim_bridge.config import EnvConfig, configure_env, parse_overrides
+import torch
+
+from cav_core.seeds import REPORT_FIRST, check_evaluation_seeds
+from cav_nodes.policies import TeamPolicy, policy_needs
+from experiments.evaluate import PROTOCOLS, protocol_overrides, unshielded_load_spec
+from sim_bridge.config import EnvConfig, configure_env, parse_number_list, parse_overrides
+from sim_bridge.env import spec_for
+from sim_bridge.scenario import generate
 from sim_bridge.stats import gap_share, mean_ci95, paired_difference
+from training.collect import seed_blocks
+from training.rollout import run_episodes
 
 RULES = ("sumo", "signal", "accelerate")
 """The rule-based references a learned policy must beat."""
@@ -48,8 +57,6 @@ TABLE_KEYS = (
 
 def protocol_settings(protocol: str) -> tuple[dict[str, Any], float | None]:
     """``(overrides, duration_s)`` of a protocol: ``cold``, ``warm``, ``continuous:SECONDS``."""
-    from training.evaluate import PROTOCOLS
-
     if protocol in PROTOCOLS:
         return dict(PROTOCOLS[protocol]), None
     name, _, seconds = protocol.partition(":")
@@ -71,13 +78,6 @@ def run_cell(
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """Run ``count`` episodes of one policy in one density and protocol (in this process);
     return the config used and the records without their time series."""
-    import torch
-
-    from cav_nodes.policies import TeamPolicy, policy_needs
-    from sim_bridge.env import spec_for
-    from sim_bridge.scenario import generate
-    from training.evaluate import protocol_overrides, run_episodes, unshielded_load_spec
-
     torch.set_num_threads(1)
     protocol_set, duration = protocol_settings(protocol)
     merged = protocol_overrides({**protocol_set, **overrides}, duration)
@@ -193,8 +193,6 @@ def plot_speeds(results: dict[str, Any], path: Path) -> Path:
 def protocol_of(config: dict[str, Any]) -> str:
     """The protocol name a run's nested config corresponds to (``cold``, ``warm`` or
     ``continuous:SECONDS``)."""
-    from training.evaluate import PROTOCOLS
-
     steps, warmup = config["episode_steps"], config["warmup_steps"]
     if steps == 200:
         for name, overrides in PROTOCOLS.items():
@@ -254,7 +252,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--protocols", default="warm",
                         help="comma-separated: cold, warm, continuous:SECONDS (default warm)")
     parser.add_argument("--episodes", type=int, default=100)
-    parser.add_argument("--seed", type=int, default=5000, help="first seed (held-out: 5000)")
+    parser.add_argument("--seed", type=int, default=REPORT_FIRST,
+                        help=f"first seed (default {REPORT_FIRST:,}, the first held-out seed; "
+                             "see cav_core.seeds)")
     parser.add_argument("--workers", type=int, default=2, help="parallel processes")
     parser.add_argument("--out", type=Path, default=Path("runs/compare"))
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
@@ -271,20 +271,22 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     try:
         policies = [p for p in args.policies.split(",") if p]
-        densities = [float(d) for d in args.densities.split(",") if d]
+        densities = parse_number_list(args.densities, "--densities", minimum=0.0)
         protocols = [p for p in args.protocols.split(",") if p]
         for protocol in protocols:
             protocol_settings(protocol)
         overrides = parse_overrides(args.set)
         added = [load_added_run(item) for item in args.add]
-        if args.episodes < 1 or args.workers < 1 or args.seed < 0 or not policies:
-            raise ValueError("--episodes and --workers must be >= 1, --seed >= 0, and at least "
-                             "one policy given")
+        if args.episodes < 1 or args.workers < 1 or not policies:
+            raise ValueError("--episodes and --workers must be >= 1, and at least one policy "
+                             "given")
+        stream = check_evaluation_seeds(args.seed, args.episodes)
     except ValueError as exc:
         print(f"cav-compare: {exc}", file=sys.stderr)
         return 2
-    from training.collect import seed_blocks
-
+    if stream != "report":
+        print(f"cav-compare: seeds {args.seed}.. are {stream} seeds, not held out",
+              file=sys.stderr)
     blocks = seed_blocks(args.seed, args.episodes, args.workers)
     parts: dict[tuple[str, float, str], list[tuple[int, list[dict[str, Any]]]]] = {}
     configs: dict[tuple[str, float, str], dict[str, Any]] = {}

@@ -1,7 +1,10 @@
 """``cav-eval``: run a policy for N seeded episodes, print the metrics table, write JSON and PNG.
 
 Episode ``k`` uses seed ``S + k``, so two policies evaluated with the same ``--seed`` see the same
-traffic (the same SUMO random streams) and their figures compare episode by episode. The JSON
+traffic (the same SUMO random streams) and their figures compare episode by episode. The default
+``--seed`` is the first held-out seed (:data:`cav_core.seeds.REPORT_FIRST`); seeds that meet the
+training stream are refused, and the tool says which stream its seeds are on
+(:mod:`cav_core.seeds`). The JSON
 holds every episode's record, the ``mean`` of each metric and ``ci95`` beside it (the half-width of
 its 95 % confidence interval over the episodes).
 
@@ -27,15 +30,27 @@ import json
 import math
 import sys
 from pathlib import Path
-from typing import Any, cast
+from typing import Any
 
+import torch
+
+from cav_core.seeds import REPORT_FIRST, check_evaluation_seeds, stream_of
 from cav_core.spec import CavSpec
-from cav_nodes.policies import POLICIES, NetworkTeam, TeamPolicy, policy_needs
+from cav_nodes.checkpoint import read_checkpoint_spec
+from cav_nodes.policies import POLICIES, TeamPolicy, policy_needs, resolve_policy
 from sim_bridge.config import EnvConfig, configure_env, parse_overrides
-from sim_bridge.env import IntersectionEnv, spec_for
+from sim_bridge.env import spec_for
 from sim_bridge.metrics import METRIC_KEYS
-from sim_bridge.report import ci95_record, format_table, mean_record, plot_series
+from sim_bridge.report import (
+    check_writable,
+    ci95_record,
+    format_table,
+    mean_record,
+    plot_series,
+)
 from sim_bridge.scenario import generate
+from training.collect import check_ray_address, init_ray, seed_blocks
+from training.rollout import run_episodes
 
 REPORTED_KEYS: tuple[str, ...] = (
     *METRIC_KEYS, "avg_cav_speed_mps", "episode_reward", "crossed_vehicles", "served_share",
@@ -44,75 +59,11 @@ REPORTED_KEYS: tuple[str, ...] = (
 """Keys of the JSON's ``mean`` and ``ci95`` (those present in every record)."""
 
 
-def run_episodes(
-    policy: TeamPolicy | NetworkTeam,
-    episodes: int,
-    seed: int,
-    config: EnvConfig,
-    sumo_output_dir: Path | None = None,
-    progress: bool = False,
-) -> list[dict[str, Any]]:
-    """Run ``episodes`` episodes of ``policy`` and return one record per episode.
-
-    Each record holds ``seed``, the metrics of :mod:`sim_bridge.metrics` and the per-step
-    ``speed_series`` and ``fuel_series`` (``None`` where the road was empty). With the shield on
-    and a policy that has preferences (a network, a rule; not ``random``), also the shield's
-    interventions: ``interventions_per_vehicle`` (decisions where the action the policy would
-    have taken under the paper's mask alone, :meth:`IntersectionEnv.paper_masks`, was not the
-    one it took under the shield's, per vehicle it drove) and ``intervention_share`` (the same
-    per decision).
-    """
-    if episodes < 1:
-        raise ValueError(f"episodes={episodes} must be >= 1")
-    env = IntersectionEnv(config, sumo_output_dir=sumo_output_dir)
-    count_interventions = config.safety_shield and config.cav_driver == "policy"
-    records = []
-    try:
-        for k in range(episodes):
-            episode_seed = seed + k
-            env.reset(seed=episode_seed)
-            policy.reset(episode_seed)
-            done = False
-            overridden = decided = 0
-            driven: set[str] = set()
-            while not done:
-                actions = policy.act(env.get_obs(), env.get_avail_actions(), env.holders)
-                if count_interventions:
-                    preferred = policy.preferred(env.paper_masks())
-                    for slot in env.policy_slots():
-                        if preferred[slot] is not None:
-                            decided += 1
-                            overridden += preferred[slot] != actions[slot]
-                            driven.add(cast(str, env.holders[slot]))
-                _, terminated, info = env.step(actions)
-                done = terminated or info["truncated"]
-            record: dict[str, Any] = {"seed": episode_seed, **info["episode"]}
-            if count_interventions and decided:
-                record["interventions_per_vehicle"] = overridden / len(driven)
-                record["intervention_share"] = overridden / decided
-            record["speed_series"] = _nan_to_none(env.metrics.speed_series)
-            record["fuel_series"] = _nan_to_none(env.metrics.fuel_series)
-            records.append(record)
-            if progress:
-                print(
-                    f"  episode {k + 1}/{episodes} seed {episode_seed}: "
-                    f"speed {record['avg_speed_mps']:.2f} m/s, "
-                    f"collisions {record['collisions']}",
-                    file=sys.stderr,
-                    flush=True,
-                )
-    finally:
-        env.close()
-    return records
-
-
 def _episodes_chunk(
     policy_name: str, epsilon: float, network_seed: int, spec: CavSpec, count: int,
     first_seed: int, config: EnvConfig, sumo_output_dir: Path | None,
 ) -> list[dict[str, Any]]:
     """Build the policy here (in a Ray worker) and run ``count`` episodes from ``first_seed``."""
-    import torch
-
     torch.set_num_threads(1)
     policy = TeamPolicy.build(policy_name, epsilon=epsilon, network_seed=network_seed, spec=spec)
     return run_episodes(policy, count, first_seed, config, sumo_output_dir)
@@ -130,9 +81,7 @@ def run_episodes_on_ray(
     machine) and runs a contiguous block of seeds; every episode depends on its seed only, so
     the records equal those of one serial run (a test checks it).
     """
-    import ray
-
-    from training.collect import init_ray, seed_blocks
+    import ray  # only with --ray: importing Ray costs a second
 
     owns = not ray.is_initialized()
     if owns:
@@ -148,18 +97,17 @@ def run_episodes_on_ray(
             ray.shutdown()
 
 
-def _nan_to_none(values: list[float]) -> list[float | None]:
-    return [None if math.isnan(v) else v for v in values]
-
-
 def build_report(
     policy_name: str, config: EnvConfig, records: list[dict[str, Any]]
 ) -> dict[str, Any]:
     """The JSON document: config, per-episode records and the mean of the metrics."""
     numeric = [key for key in REPORTED_KEYS if all(key in r for r in records)]
+    seeds = sorted(int(r["seed"]) for r in records)
     return {
         "policy": policy_name,
         "config": config.as_dict(),
+        "seeds": [seeds[0], seeds[-1]],
+        "seed_stream": stream_of(seeds[0], seeds[-1] - seeds[0] + 1),
         "episodes": records,
         "mean": mean_record(records, numeric),
         "ci95": ci95_record(records, numeric),
@@ -202,9 +150,6 @@ def unshielded_load_spec(policy_name: str, spec: CavSpec) -> CavSpec:
     shield may be run without it (``--set safety_shield=false``: what the network alone has
     learnt, the shield's own contribution taken away). Its only difference is then the mask's
     stopping margin, which the network never reads; every other field must still match."""
-    from cav_nodes.checkpoint import read_checkpoint_spec
-    from cav_nodes.policies import resolve_policy
-
     folder = Path(resolve_policy(policy_name))
     if spec.shielded or not folder.is_dir():
         return spec
@@ -224,7 +169,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--network-seed", type=int, default=0, help="weights of 'untrained'")
     parser.add_argument("--density", type=float, default=150.0, help="veh/h/lane (default 150)")
     parser.add_argument("--episodes", type=int, default=5)
-    parser.add_argument("--seed", type=int, default=0, help="seed of the first episode")
+    parser.add_argument("--seed", type=int, default=REPORT_FIRST,
+                        help="seed of the first episode (default: the first held-out seed, "
+                             f"{REPORT_FIRST:,}; see cav_core.seeds)")
     parser.add_argument("--duration", type=float, default=None, metavar="SECONDS",
                         help="continuous protocol: SECONDS of traffic per episode after a "
                              f"{CONTINUOUS_WARMUP_STEPS // 10} s warm-up (see the module doc)")
@@ -248,18 +195,19 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    import torch
-
     torch.set_num_threads(1)  # one thread per process (a network of 64 units gains nothing more)
     try:
         if args.episodes < 1 or args.seed < 0 or args.workers < 1:
             raise ValueError(f"--episodes {args.episodes} and --workers {args.workers} must be "
                              f">= 1 and --seed {args.seed} >= 0")
-        from stack.launch import check_writable
-
+        stream = check_evaluation_seeds(args.seed, args.episodes)
         for flag, path in (("--json", args.json), ("--plot", args.plot)):
             if path is not None:
                 check_writable(path, flag)
+        if args.sumo_output is not None:
+            check_writable(args.sumo_output, "--sumo-output", folder=True)
+        if args.ray is not None:
+            check_ray_address(args.ray)
         requested = parse_overrides(args.set)
         overrides = protocol_overrides(requested, args.duration)
         needs = policy_needs(args.policy)
@@ -278,7 +226,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     print(
         f"evaluating policy '{policy.name}' at {args.density:g} veh/h/lane, "
-        f"{args.episodes} episodes from seed {args.seed}",
+        f"{args.episodes} episodes from seed {args.seed} ({stream} seeds"
+        f"{', held out' if stream == 'report' else ', not held out'})",
         file=sys.stderr,
     )
     if args.ray is None:

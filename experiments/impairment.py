@@ -26,6 +26,13 @@ count frames (``"impaired": "wire"``).
 Writes ``impairment.md`` and ``impairment.json`` (every cell's figures) under ``--out``; each
 cell's ``cav-launch`` JSON, bag and logs are kept under ``--out/runs/`` (git ignores them) and
 reused when complete (a killed table resumes).
+
+Every run uses the ROS domain ``--domain-id`` (default: ``ROS_DOMAIN_ID`` if set; else each cell
+a domain of its own from a range derived from the process id). A cell whose run fails (the
+launcher refuses it, or it ends ``failed``: a busy domain, a dead node) stops the table with a
+message naming the cell, its status, failures and logs, and exit 1: the cells finished so far
+stay for a resume, and ``--out/INCOMPLETE`` says that the folder holds no table of this run (it
+goes when a table is written; a table left there by an earlier run is not this run's).
 """
 
 from __future__ import annotations
@@ -41,10 +48,22 @@ from typing import Any
 
 import numpy as np
 
+from bags.decode import read_bag_episodes
+from msgs_schema.observation import OBS_FIELDS
+from msgs_schema.topics import QOS_RELIABILITIES
+from sim_bridge.config import parse_number_list
 from sim_bridge.stats import ci95
 
 DEFAULT_DELAYS_MS = (0.0, 20.0, 50.0)
 DEFAULT_LOSSES = (0.0, 0.05, 0.2)
+MAX_DOMAIN_ID = 232
+"""The largest ROS domain id (``cav-launch``'s bound, :data:`stack.launch.MAX_DOMAIN_ID`)."""
+INCOMPLETE = "INCOMPLETE"
+"""The marker a failed table leaves in ``--out``."""
+
+
+class CellError(RuntimeError):
+    """A cell's run did not end complete (or its figures do not add up)."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -65,6 +84,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--qos", default="reliable",
                         help="reliabilities of the per-state topics to run every cell under "
                              "(comma-separated: reliable, best-effort)")
+    parser.add_argument("--domain-id", type=int, default=None,
+                        help="ROS_DOMAIN_ID of every run (default: ROS_DOMAIN_ID if set, else "
+                             "a domain per cell derived from the process id)")
+
+
+def domain_of(args: argparse.Namespace) -> int | None:
+    """The domain every run uses (``--domain-id``, else ``ROS_DOMAIN_ID``), ``None`` for the
+    derived ones; ``ValueError`` naming where a bad one came from."""
+    if args.domain_id is not None:
+        value, source = str(args.domain_id), "--domain-id"
+    elif os.environ.get("ROS_DOMAIN_ID", "").strip():
+        value, source = os.environ["ROS_DOMAIN_ID"].strip(), "ROS_DOMAIN_ID"
+    else:
+        return None
+    try:
+        domain = int(value)
+    except ValueError:
+        raise ValueError(f"{source} {value!r} must be a ROS domain id in "
+                         f"[0, {MAX_DOMAIN_ID}]") from None
+    if not 0 <= domain <= MAX_DOMAIN_ID:
+        raise ValueError(f"{source} {domain} must be a ROS domain id in [0, {MAX_DOMAIN_ID}]")
+    return domain
 
 
 Cell = tuple[str, float, float]
@@ -108,13 +149,20 @@ def run_cell(args: argparse.Namespace, cell: Cell, domain: int) -> dict:
     if args.split_hosts or args.wire:
         argv.append("--split-hosts")
     env = dict(os.environ)
+    env["ROS_DOMAIN_ID"] = str(domain)
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     print(f"[impairment] {name}: {' '.join(argv[2:])}", flush=True)
-    subprocess.run(argv, env=env, check=False, stdout=subprocess.DEVNULL)
-    report = json.loads(path.read_text())
+    code = subprocess.run(argv, env=env, check=False, stdout=subprocess.DEVNULL).returncode
+    logs = runs / name / "logs"
+    try:
+        report = json.loads(path.read_text())
+    except (OSError, ValueError):
+        raise CellError(f"cell {name}: cav-launch exited with {code} and wrote no results "
+                         f"(its message is above; logs in {logs})") from None
     if report.get("status") != "complete":
-        raise RuntimeError(f"the run of {name} ended {report['status']}: "
-                           f"{report.get('failures')}")
+        raise CellError(f"cell {name}: the run ended {report.get('status')} (cav-launch exit "
+                         f"{code}): {'; '.join(report.get('failures') or []) or 'no reason'}; "
+                         f"logs in {logs}")
     return report
 
 
@@ -125,9 +173,6 @@ def _mean_ci(values: list[float]) -> tuple[float, float]:
 def coverage(bag: Path) -> tuple[int, int, int]:
     """``(occupied, fallback, uncovered)`` slot-steps of a bag's episodes, from the step status:
     ``uncovered`` occupied slot-steps had neither a valid command applied nor the fallback."""
-    from msgs_schema.observation import OBS_FIELDS
-    from training.bags import read_bag_episodes
-
     occupied_total = fallback_total = uncovered = 0
     for episode in read_bag_episodes(bag):
         occupied = episode.obs[:-1, :, OBS_FIELDS.index("occupied")] > 0.5
@@ -151,7 +196,7 @@ def summarise(
     occupied, fallback_in_bag, uncovered = coverage(bag)
     fallback = sum(e["fallback_steps"] for e in episodes)
     if fallback_in_bag != fallback:
-        raise RuntimeError(f"{bag}: {fallback_in_bag} fallback slot-steps in the bag, "
+        raise CellError(f"{bag}: {fallback_in_bag} fallback slot-steps in the bag, "
                            f"{fallback} in the run's report")
     hosts = report.get("hosts") or {}
     if "wire_frames" in hosts:  # frames on the wire between the hosts
@@ -223,11 +268,9 @@ def table(cells: dict[Cell, dict[str, Any]], args: argparse.Namespace) -> str:
 
 def main_impairment(args: argparse.Namespace) -> int:
     """Run (or reuse) every cell, then write the table and the JSON."""
-    from msgs_schema.topics import QOS_RELIABILITIES
-
     try:
-        delays = [float(d) for d in args.delays.split(",") if d]
-        losses = [float(x) for x in args.losses.split(",") if x]
+        delays = parse_number_list(args.delays, "--delays", minimum=0.0)
+        losses = parse_number_list(args.losses, "--losses", minimum=0.0, maximum=1.0)
         qos_list = [q for q in args.qos.split(",") if q]
         if 0.0 not in delays or 0.0 not in losses:
             raise ValueError("--delays and --losses must include 0 (the unimpaired cell)")
@@ -236,18 +279,43 @@ def main_impairment(args: argparse.Namespace) -> int:
         if not qos_list or any(q not in QOS_RELIABILITIES for q in qos_list):
             raise ValueError(f"--qos {args.qos!r}: expected a comma-separated list of "
                              f"{', '.join(QOS_RELIABILITIES)}")
+        fixed_domain = domain_of(args)
     except ValueError as exc:
         print(f"cav-report: {exc}", file=sys.stderr)
         return 2
-    domain = 150 + os.getpid() % 50
+    base_domain = 150 + os.getpid() % 50
     grid = [(q, d, x) for q in qos_list for d in delays for x in losses]
-    reports = {cell: run_cell(args, cell, domain + k % 30) for k, cell in enumerate(grid)}
-    cells = {
-        cell: summarise(report, reports[(cell[0], 0.0, 0.0)],
-                        args.out / "runs" / f"{_cell_name(cell, args.wire)}-bag")
-        for cell, report in reports.items()
-    }
+    marker = args.out / INCOMPLETE
+    reports: dict[Cell, dict[str, Any]] = {}
+    try:
+        for k, cell in enumerate(grid):
+            domain = fixed_domain if fixed_domain is not None else base_domain + k % 30
+            reports[cell] = run_cell(args, cell, domain)
+        cells = {
+            cell: summarise(report, reports[(cell[0], 0.0, 0.0)],
+                            args.out / "runs" / f"{_cell_name(cell, args.wire)}-bag")
+            for cell, report in reports.items()
+        }
+    except (CellError, OSError) as exc:
+        done = [_cell_name(c, args.wire) for c in reports]
+        missing = [_cell_name(c, args.wire) for c in grid if c not in reports]
+        with_table = [f for f in ("impairment.md", "impairment.json") if (args.out / f).exists()]
+        try:
+            args.out.mkdir(parents=True, exist_ok=True)
+            marker.write_text(
+                f"cav-report impairment did not finish: {exc}\n"
+                f"cells finished (kept under runs/, reused by the next run): "
+                f"{', '.join(done) or 'none'}\n"
+                f"cells not run or failed: {', '.join(missing) or 'none'}\n"
+                + (f"{' and '.join(with_table)} here are not of this run.\n" if with_table
+                   else ""))
+        except OSError:
+            pass
+        print(f"cav-report: impairment: {exc}", file=sys.stderr)
+        print(f"cav-report: no table written; {marker} says what is missing", file=sys.stderr)
+        return 1
     args.out.mkdir(parents=True, exist_ok=True)
+    marker.unlink(missing_ok=True)
     text = table(cells, args)
     title = ("# Lost frames on the wire, reliable against best effort" if args.wire else
              "# Late and lost messages")

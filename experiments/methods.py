@@ -30,6 +30,7 @@ top-down view of the junction under the best learned run).
 from __future__ import annotations
 
 import argparse
+import csv
 import hashlib
 import json
 import math
@@ -42,13 +43,29 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import matplotlib
 import numpy as np
+import torch
 
-from sim_bridge.config import EnvConfig, parse_overrides
+from cav_core.seeds import REPORT_FIRST, check_evaluation_seeds
+from cav_nodes.policies import TeamPolicy, policy_needs
+from experiments.evaluate import PROTOCOLS, unshielded_load_spec
+from experiments.impairment import add_arguments as add_impairment_arguments
+from experiments.impairment import main_impairment
+from sim_bridge.config import EnvConfig, configure_env, parse_number_list, parse_overrides
+from sim_bridge.env import IntersectionEnv, spec_for
+from sim_bridge.report import nanmean_rows, plot_run
+from sim_bridge.scenario import generate
 from sim_bridge.stats import mean_ci95
+from training.config import TrainConfig
+from training.registry import METHOD_NAMES
+from training.rollout import run_episodes
+from training.train import train
 
-METHODS = ("qmix", "qmix-original", "vdn", "iql", "mappo", "ippo")
-"""Every training variant, in table order."""
+matplotlib.use("Agg")
+
+METHODS = METHOD_NAMES
+"""Every training method of the registry (training.registry), in table order."""
 REFERENCES = ("overpass", "sumo", "signal", "accelerate")
 SHIELDED_REFERENCES = ("accelerate",)
 """References the shield applies to (SUMO drives the others, which are the same either way)."""
@@ -91,31 +108,36 @@ class RunInfo:
     """Environment steps of its last checkpoint."""
 
     @property
+    def finished(self) -> bool:
+        return self.trained >= self.budget
+
+    @property
     def cell(self) -> tuple[str, float, str]:
         return self.variant, self.density, self.obs
 
 
 def read_run(path: Path) -> RunInfo | None:
-    """The run in ``path``, or ``None`` if it is not a finished ``cav-train`` run folder (one
-    still training has checkpoints too, written at its evaluations, but fewer steps than its
-    budget)."""
+    """The run in ``path``, or ``None`` if it is not a ``cav-train`` run folder. A run still
+    training (or stopped: its last checkpoint has fewer steps than its budget) is returned with
+    :attr:`RunInfo.finished` false."""
     config_path, last = path / "config.json", path / "checkpoints" / "last" / "meta.json"
     if not (config_path.is_file() and last.is_file() and (path / "checkpoints" / "best").is_dir()):
         return None
     config = json.loads(config_path.read_text())
-    train, env = config["train"], config["env"]
+    train_config, env = config["train"], config["env"]
     trained = int(json.loads(last.read_text())["steps"])
-    if trained < int(train["steps"]):
-        return None
-    return RunInfo(path=path, variant=train["variant"], density=float(train["density"]),
-                   obs=str(env.get("obs", "paper")), seed=int(train["seed"]),
-                   budget=int(train["steps"]), trained=trained)
+    return RunInfo(path=path, variant=train_config["variant"],
+                   density=float(train_config["density"]), obs=str(env.get("obs", "paper")),
+                   seed=int(train_config["seed"]), budget=int(train_config["steps"]),
+                   trained=trained)
 
 
-def discover_runs(runs_dir: Path) -> list[RunInfo]:
-    """Every finished run folder directly under ``runs_dir``, in name order."""
+def discover_runs(runs_dir: Path) -> tuple[list[RunInfo], list[RunInfo]]:
+    """The finished and the unfinished run folders directly under ``runs_dir``, in name order
+    (the table holds the finished ones and names the others)."""
     found = [read_run(p) for p in sorted(runs_dir.iterdir()) if p.is_dir()]
-    return [r for r in found if r is not None]
+    runs = [r for r in found if r is not None]
+    return [r for r in runs if r.finished], [r for r in runs if not r.finished]
 
 
 # ---------------------------------------------------------------------- evaluation
@@ -123,15 +145,6 @@ def evaluate_policy(policy: str, density: float, overrides: dict[str, Any], firs
                     episodes: int) -> dict[str, Any]:
     """``episodes`` greedy episodes of ``policy`` (a name or a checkpoint folder): per-episode
     records without their series, and the mean speed and fuel series over the episodes."""
-    import torch
-
-    from cav_nodes.policies import TeamPolicy, policy_needs
-    from sim_bridge.config import configure_env
-    from sim_bridge.env import spec_for
-    from sim_bridge.report import nanmean_rows
-    from sim_bridge.scenario import generate
-    from training.evaluate import run_episodes, unshielded_load_spec
-
     torch.set_num_threads(1)
     needs = policy_needs(policy)
     config = EnvConfig.from_kwargs(density=density, cav_driver=needs.cav_driver,
@@ -211,8 +224,6 @@ def run_jobs(jobs: list[EvalJob], first_seed: int, episodes: int, workers: int
 
 def protocol_overrides_of(protocol: str) -> dict[str, Any]:
     """The config overrides of an episodic protocol (``cold``, ``warm``)."""
-    from training.evaluate import PROTOCOLS
-
     if protocol not in PROTOCOLS:
         raise ValueError(f"--protocol {protocol!r} must be one of {sorted(PROTOCOLS)}")
     return dict(PROTOCOLS[protocol])
@@ -420,12 +431,7 @@ def plot_episodes(summary: dict[str, Any], results: dict[Path, dict[str, Any]],
                   step_length_s: float = 0.1) -> Path:
     """Speed and fuel of all vehicles over an episode (mean over episodes, then over seeds),
     one line per method (shield on) and per reference: the paper's figures 5-8."""
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from sim_bridge.report import nanmean_rows
 
     fig, (ax_speed, ax_fuel) = plt.subplots(2, 1, figsize=(9, 7), sharex=True)
     lines: list[tuple[str, list[Any], list[Any], str]] = []
@@ -461,8 +467,6 @@ def plot_episodes(summary: dict[str, Any], results: dict[Path, dict[str, Any]],
 def learning_curve(run: RunInfo, window: int = 10) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(env_steps, episode_reward, collisions)`` of a run's training episodes, each a rolling
     mean over ``window`` episodes (the exploration episodes the paper's figure 4 plots)."""
-    import csv
-
     with (run.path / "metrics.csv").open(newline="") as handle:
         rows = [r for r in csv.DictReader(handle) if r.get("episode_reward", "") != ""]
     steps = np.array([float(r["env_steps"]) for r in rows])
@@ -482,9 +486,6 @@ def plot_learning(summary: dict[str, Any], runs: list[RunInfo], density: float,
                   path: Path) -> Path:
     """Training episode reward and collisions per episode over training, per method: the mean
     over seeds and the min-max band (the paper's figure 4 and its shading)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, (ax_reward, ax_collisions) = plt.subplots(2, 1, figsize=(9, 7), sharex=True)
@@ -519,10 +520,6 @@ def plot_snapshot(checkpoint: Path, density: float, obs: str, protocol: str, see
     """A top-down view of the junction ``at_step`` steps into held-out episode ``seed`` under
     ``checkpoint`` (with the shield; the last step if the episode is shorter), beside that
     episode's speed and fuel."""
-    from cav_nodes.policies import TeamPolicy
-    from sim_bridge.env import IntersectionEnv
-    from sim_bridge.report import plot_run
-
     config = EnvConfig.from_kwargs(density=density, obs=obs,
                                    **{**protocol_overrides_of(protocol), **(extra or {})})
     env = IntersectionEnv(config)
@@ -557,15 +554,24 @@ def run_name(variant: str, obs: str, density: float, seed: int) -> str:
     return f"{variant}-{obs}-d{density:g}-s{seed}"
 
 
+def grid_config(out: Path, variant: str, density: float, obs: str, seed: int, steps: int,
+                workers: int, settings: dict[str, Any], ray: str | None) -> TrainConfig:
+    """The :class:`TrainConfig` of one run of the grid: evaluations every 50 episodes on 5
+    selection seeds, exploration of the value methods annealed over a third of a short budget
+    (the paper's 100,000 steps otherwise), the evaluation's scenario (``settings``)."""
+    return TrainConfig(variant=variant, density=density, seed=seed, steps=steps,
+                       workers=workers, eval_every_episodes=50, eval_episodes=5,
+                       epsilon_anneal_steps=min(100_000, max(1, steps // 3)), out=str(out),
+                       overwrite=True, env={**settings, "obs": obs}, ray=ray)
+
+
 def train_grid(runs_dir: Path, variants: list[str], densities: list[float], obs_modes: list[str],
                seeds: list[int], steps: int, workers: int, protocol: str,
                extra: dict[str, Any] | None = None, ray: str | None = None) -> None:
     """Train every run of the grid that ``runs_dir`` does not hold finished (one at a time),
-    in the evaluation's scenario (the protocol's warm-up, ``extra``). Exploration of the
-    value-based variants anneals over a third of a short budget (the paper's 100,000 steps
-    otherwise). ``ray``: each run's collectors are Ray actors (``cav-train --ray``)."""
-    from training.train import main as train_main
-
+    in the evaluation's scenario (the protocol's warm-up, ``extra``); a stopped run (its
+    resumable state kept) is resumed, not restarted. ``ray``: each run's collectors are Ray
+    actors (``cav-train --ray``)."""
     runs_dir.mkdir(parents=True, exist_ok=True)
     settings = {**protocol_overrides_of(protocol), **(extra or {})}
     for density in densities:
@@ -573,40 +579,39 @@ def train_grid(runs_dir: Path, variants: list[str], densities: list[float], obs_
             for obs in obs_modes:
                 for variant in variants:
                     out = runs_dir / run_name(variant, obs, density, seed)
-                    if read_run(out) is not None:
+                    found = read_run(out)
+                    if found is not None and found.finished:
                         continue
-                    print(f"[methods] training {out.name} ({steps:,} steps)", file=sys.stderr,
+                    config = grid_config(out, variant, density, obs, seed, steps, workers,
+                                         settings, ray)
+                    if (out / "state" / "state.json").is_file():
+                        config.resume, config.overwrite = str(out), False
+                    print(f"[methods] training {out.name} ({steps:,} steps"
+                          f"{', resumed' if config.resume else ''})", file=sys.stderr,
                           flush=True)
-                    argv = ["--variant", variant, "--density", f"{density:g}", "--seed",
-                            str(seed), "--steps", str(steps), "--workers", str(workers),
-                            "--eval-every", "50", "--eval-episodes", "5",
-                            "--epsilon-anneal-steps", str(min(100_000, max(1, steps // 3))),
-                            "--out", str(out), "--overwrite"]
-                    for name, value in {**settings, "obs": obs}.items():
-                        argv += ["--set", f"{name}={value}"]
-                    if ray is not None:
-                        argv += ["--ray", ray] if ray else ["--ray"]
-                    if train_main(argv) != 0:
-                        raise RuntimeError(f"training {out} failed")
+                    code = train(config)
+                    if code != 0:
+                        raise RuntimeError(f"training {out} stopped (exit code {code}); run the "
+                                           "same command again to resume it")
 
 
 # ---------------------------------------------------------------------- entry point
-def _floats(text: str) -> list[float]:
-    return [float(v) for v in text.split(",") if v]
-
-
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="cav-report", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="cav-report", description="Reports: the method table over methods, densities, "
+        "observation modes and training seeds (methods), and real-time runs under delay and "
+        "loss (impairment).")
     sub = parser.add_subparsers(dest="report", required=True)
-    from training.impairment import add_arguments
-
-    add_arguments(sub.add_parser(
-        "impairment", help="real-time runs over delay and loss settings (training.impairment)"))
+    add_impairment_arguments(sub.add_parser(
+        "impairment", help="real-time runs over delay and loss settings (experiments.impairment)"))
     methods = sub.add_parser("methods", help="the method table over seeds (see the module doc)")
     methods.add_argument("--runs", type=Path, required=True, help="folder of training runs")
     methods.add_argument("--out", type=Path, required=True)
     methods.add_argument("--episodes", type=int, default=100)
-    methods.add_argument("--seed", type=int, default=5000, help="first held-out episode seed")
+    methods.add_argument("--seed", type=int, default=REPORT_FIRST,
+                         help=f"first held-out episode seed (default {REPORT_FIRST:,}: the "
+                              "report stream of cav_core.seeds, which no run trains or selects "
+                              "on)")
     methods.add_argument("--protocol", default="warm", help="cold or warm")
     methods.add_argument("--workers", type=int, default=2)
     methods.add_argument("--train", action="store_true", help="train the missing grid runs first")
@@ -626,12 +631,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     if args.report == "impairment":
-        from training.impairment import main_impairment
-
         return main_impairment(args)
     try:
-        if args.episodes < 1 or args.seed < 0 or args.workers < 1 or args.steps < 1:
-            raise ValueError("--episodes, --workers and --steps must be >= 1, --seed >= 0")
+        if args.episodes < 1 or args.workers < 1 or args.steps < 1:
+            raise ValueError("--episodes, --workers and --steps must be >= 1")
+        check_evaluation_seeds(args.seed, args.episodes, report=True)
         protocol_overrides_of(args.protocol)
         variants = [v for v in args.variants.split(",") if v]
         unknown = sorted(set(variants) - set(METHODS))
@@ -641,7 +645,7 @@ def main(argv: list[str] | None = None) -> int:
         bad_obs = sorted(set(obs_modes) - {"paper", "v2x"})
         if bad_obs:
             raise ValueError(f"--obs {bad_obs} must be paper or v2x")
-        densities = _floats(args.densities)
+        densities = parse_number_list(args.densities, "--densities", minimum=0.0)
         seeds = [int(s) for s in args.seeds.split(",") if s]
         if not args.train and not args.runs.is_dir():
             raise ValueError(f"--runs {args.runs} is not a folder")
@@ -655,7 +659,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.train:
         train_grid(args.runs, variants, densities, obs_modes, seeds, args.steps, args.workers,
                    args.protocol, extra, args.ray)
-    runs = discover_runs(args.runs)
+    runs, unfinished = discover_runs(args.runs)
+    for run in unfinished:
+        print(f"cav-report: left out {run.path.name}: trained {run.trained:,} of its "
+              f"{run.budget:,} steps (resume it with cav-train --resume {run.path})",
+              file=sys.stderr)
     if not runs:
         print(f"cav-report: no finished training run under {args.runs}", file=sys.stderr)
         return 1
@@ -673,6 +681,9 @@ def main(argv: list[str] | None = None) -> int:
     for run in runs:  # each run's whole configuration beside the table (small files)
         shutil.copyfile(run.path / "config.json", configs / f"{run.path.name}.json")
     table = markdown(summary, densities, args.protocol, args.seed, args.episodes)
+    if unfinished:
+        table += "\n\nLeft out, not trained to their budget: " + ", ".join(
+            f"{r.path.name} ({r.trained:,} of {r.budget:,} steps)" for r in unfinished) + "."
     (args.out / "methods.md").write_text(table + "\n")
     for density in densities:
         plot_episodes(summary, results, index, density, args.out / f"episode_{density:g}.png")

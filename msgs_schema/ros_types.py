@@ -35,7 +35,7 @@ def state_qos(reliability: str = "reliable") -> QoSProfile:
 
 QOS = state_qos(os.environ.get(QOS_ENV, "reliable"))
 """Every contract (and viewer) topic published per state: reliable unless the run chose
-``best-effort`` (README: "QoS"), keep-last 100, volatile."""
+``best-effort`` (docs/across-hosts.md, QoS), keep-last 100, volatile."""
 LATCHED_QOS = QoSProfile(
     depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
 )

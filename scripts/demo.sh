@@ -17,7 +17,7 @@ episodes="${EPISODES:-3}"
 policy="${POLICY:-default}"
 stamp="$(date +%Y%m%d-%H%M%S)"
 mkdir -p out/demo
-.venv/bin/cav-launch --policy "$policy" --density 150 --episodes "$episodes" --seed 1000 \
+.venv/bin/cav-launch --policy "$policy" --density 150 --episodes "$episodes" --seed 2000000 \
   --set warmup_steps=300 \
   --record "out/demo/bag-$stamp" --json out/demo/ros_stack.json --plot out/demo/ros_stack.png \
   --sumo-output out/demo/sumo --run-dir "out/demo/run-$stamp"
@@ -29,7 +29,7 @@ echo "open out/demo/bag-$stamp in Foxglove (Open local file: its .mcap) with the
   "viz/foxglove_layout.json"
 echo
 .venv/bin/cav-compare --policies sumo,signal,accelerate,overpass --densities 150 \
-  --protocols warm --episodes "$episodes" --seed 1000 --add "ros-$policy=out/demo/ros_stack.json" \
+  --protocols warm --episodes "$episodes" --seed 2000000 --add "ros-$policy=out/demo/ros_stack.json" \
   --out out/demo/compare 2>/dev/null
 echo
 .venv/bin/cav-scenario --out out/demo/scenario

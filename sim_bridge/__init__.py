@@ -29,11 +29,11 @@ if TYPE_CHECKING:
 
 def __getattr__(name: str) -> Any:
     if name == "IntersectionEnv":
-        from sim_bridge.env import IntersectionEnv
+        from sim_bridge.env import IntersectionEnv  # on first use: it loads libsumo
 
         return IntersectionEnv
     if name == "IntersectionParallelEnv":
-        from sim_bridge.pz_env import IntersectionParallelEnv
+        from sim_bridge.pz_env import IntersectionParallelEnv  # on first use: libsumo
 
         return IntersectionParallelEnv
     raise AttributeError(f"module 'sim_bridge' has no attribute {name!r}")
@@ -58,8 +58,9 @@ def make_env(
 
     The pymarl-style interface is ``env.pymarl`` (an :class:`IntersectionEnv`).
     """
+    # Imported here so that ``import sim_bridge`` does not load libsumo (see the docstring).
     from sim_bridge.env import IntersectionEnv
-    from sim_bridge.pz_env import IntersectionParallelEnv
+    from sim_bridge.pz_env import IntersectionParallelEnv  # (the same reason)
 
     env_config = EnvConfig.from_kwargs(density=density, **config)
     inner = IntersectionEnv(

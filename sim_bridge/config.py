@@ -332,3 +332,27 @@ def parse_overrides(pairs: list[str], flag: str = "--set") -> dict[str, Any]:
         except json.JSONDecodeError:
             overrides[name] = value
     return overrides
+
+
+def parse_number_list(text: str, flag: str, minimum: float | None = None,
+                      maximum: float | None = None) -> list[float]:
+    """A comma-separated list of numbers (``"150,300"``), each finite and within
+    ``[minimum, maximum]`` where given; ``ValueError`` naming ``flag`` and the bad item."""
+    values = []
+    for item in (part.strip() for part in text.split(",")):
+        if not item:
+            continue
+        try:
+            value = float(item)
+        except ValueError:
+            raise ValueError(f"{flag} {text!r}: {item!r} is not a number") from None
+        if not math.isfinite(value):
+            raise ValueError(f"{flag} {text!r}: {item!r} is not finite")
+        if minimum is not None and value < minimum:
+            raise ValueError(f"{flag} {text!r}: {item} is below {minimum:g}")
+        if maximum is not None and value > maximum:
+            raise ValueError(f"{flag} {text!r}: {item} is above {maximum:g}")
+        values.append(value)
+    if not values:
+        raise ValueError(f"{flag} {text!r} names no value")
+    return values

@@ -1,8 +1,11 @@
-"""Metrics table and plots of evaluation runs (pure formatting; no simulation here)."""
+"""Metrics table and plots of evaluation runs (pure formatting; no simulation here), and the
+check every command line runs on its output paths before it starts (:func:`check_writable`)."""
 
 from __future__ import annotations
 
 import math
+import os
+import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -19,6 +22,68 @@ _HEADERS = {
     "throughput_veh_h": "throughput veh/h",
     "mean_delay_s": "mean delay s",
 }
+
+
+PSEUDO_FILESYSTEMS = frozenset({
+    "proc", "sysfs", "cgroup", "cgroup2", "debugfs", "tracefs", "securityfs", "configfs",
+    "pstore", "bpf", "efivarfs", "fusectl", "binfmt_misc", "autofs", "mqueue", "devpts", "nsfs",
+    "selinuxfs", "rpc_pipefs",
+})
+"""Kernel filesystems whose files are not places for results (``os.access`` may still say
+*writable* there, to root)."""
+
+
+def _filesystem_of(path: Path) -> str | None:
+    """The type of the filesystem ``path`` (existing) lies on, from ``/proc/self/mountinfo``
+    (``None`` where that cannot be read)."""
+    try:
+        lines = Path("/proc/self/mountinfo").read_text().splitlines()
+    except OSError:
+        return None
+    target = os.path.realpath(path)
+    best, fstype = "", None
+    for line in lines:
+        fields = line.split()
+        if "-" not in fields or len(fields) < 5:
+            continue
+        mount = fields[4].replace("\\040", " ")
+        inside = target == mount or target.startswith(mount.rstrip("/") + "/")
+        if inside and len(mount) >= len(best):  # the innermost mount wins (later ones too)
+            best, fstype = mount, fields[fields.index("-") + 1]
+    return fstype
+
+
+def check_writable(path: Path, flag: str, folder: bool = False) -> None:
+    """Raise ``ValueError`` naming ``flag`` unless ``path`` (a file, or a folder with ``folder``)
+    can be created or written: it is not of the other kind, it is not on a kernel filesystem
+    (``/proc``, ``/sys``: :data:`PSEUDO_FILESYSTEMS`), and its nearest existing ancestor is a
+    folder in which a file can actually be created (tried: a temporary file is created there and
+    removed at once, since ``os.access`` can say *writable* where nothing can be created). An
+    existing file must be writable. Leaves nothing behind."""
+    path = Path(path)
+    if path.exists() and path.is_dir() != folder:
+        raise ValueError(f"{flag} {path} is {'a file' if folder else 'a folder'}")
+    ancestor = path if path.exists() else path.parent
+    while not ancestor.exists():
+        ancestor = ancestor.parent
+    fstype = _filesystem_of(ancestor)
+    if fstype in PSEUDO_FILESYSTEMS:
+        raise ValueError(f"{flag} {path} is not writable: {ancestor} is on the kernel's {fstype} "
+                         "filesystem, not a place for files")
+    if path.exists() and not folder:
+        if not os.access(path, os.W_OK):
+            raise ValueError(f"{flag} {path} is not writable")
+        return
+    folder_to_try = path if path.exists() else ancestor
+    if not folder_to_try.is_dir():
+        raise ValueError(f"{flag} {path} is not writable: {folder_to_try} is not a folder")
+    try:
+        fd, probe = tempfile.mkstemp(dir=folder_to_try, prefix=".cav-write-check-")
+    except OSError as exc:
+        raise ValueError(f"{flag} {path} is not writable: cannot create a file in "
+                         f"{folder_to_try} ({exc.strerror or exc})") from None
+    os.close(fd)
+    os.unlink(probe)
 
 
 def mean_record(records: Sequence[dict[str, Any]], keys: Sequence[str]) -> dict[str, float]:

@@ -1,5 +1,5 @@
 """The ROS benchmark's baseline runs: real rclpy processes exchanging the stack's per-state
-message set (``cav_nodes.echo_bench``), on rclpy's default executor and on the EventsExecutor the
+message set (``bench.echo``), on rclpy's default executor and on the EventsExecutor the
 stack's nodes spin. Speed is never asserted; that every round is answered is."""
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ pytestmark = [pytest.mark.ros]
 def test_the_echo_baseline_answers_every_round_on_either_executor(
     tmp_path: Path, executor: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from training.bench_ros import run_echo
+    from bench.ros import run_echo
 
     monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     domain = fresh_domain_id()

@@ -1,4 +1,8 @@
-"""Dependencies point one way: ``training -> cav_nodes -> sim_bridge -> cav_core -> msgs_schema``.
+"""Dependencies point one way, each folder standing only on the ones below it (:data:`LAYERS`):
+``msgs_schema`` (the contract) <- ``cav_core`` (the pure agent core) <- ``sim_bridge`` and
+``cav_nodes`` <- ``viz`` <- ``stack`` and ``bags`` <- ``training`` <- ``experiments`` <-
+``bench``; no import cycle anywhere, and no import of the project's own modules inside a function
+unless a comment on it says why.
 
 Two kinds of check:
 
@@ -36,14 +40,30 @@ ROS = (
 )
 SUMO = ("libsumo", "traci", "sumolib")
 TORCH = ("torch",)
-UPPER_LAYERS = ("sim_bridge", "cav_nodes", "training", "viz")
+UPPER_LAYERS = ("sim_bridge", "cav_nodes", "training", "viz", "stack", "bags", "experiments",
+                "bench")
 """The project's packages above the pure core and the contract."""
+LAYERS: dict[str, frozenset[str]] = {
+    "msgs_schema": frozenset(),
+    "cav_core": frozenset({"msgs_schema"}),
+    "sim_bridge": frozenset({"msgs_schema", "cav_core"}),
+    "cav_nodes": frozenset({"msgs_schema", "cav_core"}),
+    "viz": frozenset({"msgs_schema", "cav_core", "sim_bridge"}),
+    "stack": frozenset({"msgs_schema", "cav_core", "sim_bridge", "cav_nodes", "viz"}),
+    "bags": frozenset({"msgs_schema", "cav_core", "sim_bridge", "viz"}),
+    "training": frozenset({"msgs_schema", "cav_core", "sim_bridge", "cav_nodes", "bags"}),
+    "experiments": frozenset({"msgs_schema", "cav_core", "sim_bridge", "cav_nodes", "bags",
+                              "training"}),
+    "bench": frozenset({"msgs_schema", "cav_core", "sim_bridge", "cav_nodes", "bags",
+                        "training"}),
+}
+"""What each folder may import of the project: a vehicle (``cav_nodes``) needs no simulator; the
+road side (``sim_bridge``) no agent network; the launcher (``stack``) no trainer; the trainer no
+experiment, launcher or benchmark; nothing imports the benchmarks or the experiments except what
+sits above them."""
 
 MSGS_SCHEMA_ROS_MODULES = frozenset({"codec", "ros_types"})
 """The only modules of ``msgs_schema`` that build ROS messages (everything else is pure)."""
-CAV_NODES_LAUNCHER = "launch.py"
-"""The launcher starts the bridge and is the one file of ``cav_nodes`` allowed to import
-``sim_bridge`` (while it is still there: it is moving to a package of its own)."""
 
 
 def _modules(package: str) -> list[str]:
@@ -205,21 +225,18 @@ def test_the_import_scanner_sees_every_kind_of_import(tmp_path: Path) -> None:
         "def lazy():\n"
         "    from sim_bridge.config import EnvConfig\n"
         "    import importlib\n"
-        "    return importlib.import_module('training.evaluate')\n"
+        "    return importlib.import_module('experiments.evaluate')\n"
         "from . import sibling\n"
     )
     modules = [m for _, m in _imported_modules(package / "mod.py")]
     assert "sim_bridge.env" in modules and "training" in modules
-    assert "sim_bridge.config" in modules and "training.evaluate" in modules
+    assert "sim_bridge.config" in modules and "experiments.evaluate" in modules
     assert "pkg.sibling" in modules and "os" in modules
 
 
 def test_cav_nodes_import_nothing_from_sim_bridge_or_training() -> None:
-    """A vehicle runs ``cav_nodes``: it must not need the simulator side or the trainer. The
-    launcher is the one exception, only while it still lives here."""
-    launcher = ROOT / "cav_nodes" / CAV_NODES_LAUNCHER
-    skip = frozenset({CAV_NODES_LAUNCHER}) if launcher.exists() else frozenset()
-    bad = _violations("cav_nodes", ("sim_bridge", "training"), skip)
+    """A vehicle runs ``cav_nodes``: it must not need the simulator side or the trainer."""
+    bad = _violations("cav_nodes", ("sim_bridge", "training", "stack", "bags", "experiments"))
     assert not bad, "cav_nodes must not depend on sim_bridge or training:\n" + "\n".join(bad)
 
 
@@ -257,3 +274,124 @@ def test_pure_msgs_schema_sources_import_no_ros_sumo_or_torch_anywhere() -> None
 def test_sim_bridge_imports_neither_cav_nodes_nor_training() -> None:
     bad = _violations("sim_bridge", ("cav_nodes", "training"))
     assert not bad, "sim_bridge must not depend on cav_nodes or training:\n" + "\n".join(bad)
+
+
+@pytest.mark.parametrize("package", sorted(LAYERS))
+def test_each_folder_imports_only_the_folders_below_it(package: str) -> None:
+    others = tuple(p for p in LAYERS if p != package and p not in LAYERS[package])
+    bad = _violations(package, others)
+    assert not bad, f"{package} may import only {sorted(LAYERS[package])}:\n" + "\n".join(bad)
+
+
+def test_every_project_folder_has_a_rule() -> None:
+    folders = {p.parent.name for p in ROOT.glob("*/__init__.py")} - {"tests"}
+    assert folders == set(LAYERS), folders ^ set(LAYERS)
+
+
+def _project_modules() -> dict[str, Path]:
+    return {(f"{path.parent.name}.{path.stem}" if path.stem != "__init__" else path.parent.name):
+            path for package in LAYERS for path in sorted((ROOT / package).glob("*.py"))}
+
+
+def _module_graph() -> dict[str, set[str]]:
+    """Each project module and the project modules it imports anywhere (``from pkg import mod``
+    counts as importing ``pkg.mod`` when that is a module)."""
+    modules = _project_modules()
+    graph: dict[str, set[str]] = {}
+    for name, path in modules.items():
+        found = set()
+        for _, imported in _imported_modules(path):
+            while imported and imported not in modules:
+                imported = imported.rpartition(".")[0]
+            if imported and imported != name:
+                found.add(imported)
+        graph[name] = found
+    return graph
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    found: list[list[str]] = []
+
+    def visit(node: str) -> None:
+        index[node] = low[node] = len(index)
+        stack.append(node)
+        on_stack.add(node)
+        for nxt in graph.get(node, ()):
+            if nxt not in index:
+                visit(nxt)
+                low[node] = min(low[node], low[nxt])
+            elif nxt in on_stack:
+                low[node] = min(low[node], index[nxt])
+        if low[node] == index[node]:
+            component = []
+            while True:
+                top = stack.pop()
+                on_stack.discard(top)
+                component.append(top)
+                if top == node:
+                    break
+            if len(component) > 1:
+                found.append(sorted(component))
+
+    for node in sorted(graph):
+        if node not in index:
+            visit(node)
+    return found
+
+
+def test_the_cycle_finder_finds_a_cycle() -> None:
+    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+    assert _cycles({"a": {"b"}, "b": set()}) == []
+
+
+def test_no_import_cycle_among_the_project_modules() -> None:
+    """Not even through an import inside a function (the static scan sees those too)."""
+    graph = _module_graph()
+    assert "training.train" in graph and "training.on_policy" in graph["training.train"]
+    assert not _cycles(graph), _cycles(graph)
+
+
+def _function_level_project_imports(path: Path) -> list[tuple[int, str, bool]]:
+    """``(line, module, explained)`` for each import of a project module inside a function;
+    ``explained``: a comment on the import's line or the line above says why."""
+    source = path.read_text()
+    lines = source.splitlines()
+    tree = ast.parse(source)
+    out = []
+    for func in ast.walk(tree):
+        if not isinstance(func, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            continue
+        for node in ast.walk(func):
+            if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                names = [node.module]
+            elif isinstance(node, ast.Import):
+                names = [alias.name for alias in node.names]
+            else:
+                continue
+            for name in names:
+                if name.split(".")[0] in LAYERS:
+                    here, above = lines[node.lineno - 1], lines[node.lineno - 2]
+                    explained = "#" in here or above.strip().startswith("#")
+                    out.append((node.lineno, name, explained))
+    return out
+
+
+def test_project_modules_are_imported_at_module_level_unless_a_comment_says_why() -> None:
+    bad = [f"{path.relative_to(ROOT)}:{line} imports {module} inside a function"
+           for path in _project_modules().values()
+           for line, module, explained in _function_level_project_imports(path)
+           if not explained]
+    assert not bad, "\n".join(bad)
+
+
+def test_the_function_level_scanner_sees_an_unexplained_import(tmp_path: Path) -> None:
+    (tmp_path / "mod.py").write_text(
+        "def f():\n    from training import train\n"
+        "def g():\n    # lazy: only with --ray\n    from training import collect\n")
+    found = _function_level_project_imports(tmp_path / "mod.py")
+    assert found == [(2, "training", False), (5, "training", True)]

@@ -8,10 +8,10 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 
+from bench.env import run_env_bench
+from experiments.evaluate import main as eval_main
 from sim_bridge.metrics import METRIC_KEYS
 from sim_bridge.scenario import main as scenario_main
-from training.bench_env import run_env_bench
-from training.evaluate import main as eval_main
 
 pytestmark = pytest.mark.sumo
 

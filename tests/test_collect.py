@@ -8,9 +8,8 @@ import pytest
 
 from cav_nodes.agent_net import AgentNetConfig, untrained_network
 from sim_bridge.config import EnvConfig
-from training.collect import CollectorSpec, Job, LocalPool, RayPool, Result
-from training.evaluate import run_episodes
-from training.train import _weights
+from training.collect import CollectorSpec, Job, LocalPool, RayPool, Result, export_weights
+from training.rollout import run_episodes
 
 pytestmark = pytest.mark.sumo
 
@@ -22,7 +21,7 @@ EVAL = [Job("eval", 100, 0, count=2, tag=1), Job("eval", 102, 0, count=1, tag=1)
 
 def _run(pool, jobs: list[Job]) -> dict[tuple[str, int], Result]:
     """Every job through ``pool`` (alternating collectors), results by (kind, seed)."""
-    weights = _weights(untrained_network(5))
+    weights = export_weights(untrained_network(5))
     try:
         for k, job in enumerate(jobs):
             pool.submit(k % pool.size, job, weights if k < pool.size else None)
@@ -71,7 +70,7 @@ def test_cav_eval_on_ray_gives_the_records_of_a_serial_run(tmp_path) -> None:
     pytest.importorskip("ray")
     import json
 
-    from training.evaluate import main as eval_main
+    from experiments.evaluate import main as eval_main
 
     common = ["--policy", "untrained", "--network-seed", "2", "--episodes", "3", "--seed", "40",
               "--set", "episode_steps=50"]

@@ -20,13 +20,13 @@ from pathlib import Path
 
 import pytest
 
+from bags import cli as bag_cli
+from bags.decode import BagError, read_bag_dir, read_bags
+from experiments import evaluate as evaluate_module
 from msgs_schema.topics import CLOCK_TOPIC, contract_topics
 from sim_bridge.bags import TYPESTORE, BagWriter
 from tests.ros_helpers import process_group, ros_env, wait_for_line
-from training import bag_cli
-from training import evaluate as evaluate_module
 from training import train as train_module
-from training.bags import BagError, read_bag_dir, read_bags
 
 SHIPPED = Path(__file__).resolve().parents[1] / "policies" / "qmix-150"
 RECOVER = "cav-bag recover"
@@ -309,13 +309,13 @@ def test_train_refuses_an_unknown_set_name(train, tmp_path) -> None:
 
 
 @pytest.mark.sumo
-def test_train_refuses_a_corrupt_resume_checkpoint(train, tmp_path) -> None:
+def test_train_refuses_a_corrupt_warm_start_checkpoint(train, tmp_path) -> None:
     ckpt = tmp_path / "ckpt"
     ckpt.mkdir()
     (ckpt / "meta.json").write_text("{not json")
     (ckpt / "model.safetensors").write_bytes(b"")
     out = tmp_path / "run"
-    code, err = train("--resume", str(ckpt), "--out", str(out))
+    code, err = train("--warm-start", str(ckpt), "--out", str(out))
     assert code != 0
     assert "meta.json" in err
     assert not out.exists()
@@ -400,14 +400,14 @@ def killed_bag(tmp_path) -> Path:
 
 
 def test_read_bags_warns_and_skips_a_bag_without_metadata(killed_bag, caplog) -> None:
-    caplog.set_level(logging.WARNING, logger="training.bags")
+    caplog.set_level(logging.WARNING, logger="bags.decode")
     assert read_bags(killed_bag.parent) == []
-    warnings = [r.getMessage() for r in caplog.records if r.name == "training.bags"]
+    warnings = [r.getMessage() for r in caplog.records if r.name == "bags.decode"]
     assert any(str(killed_bag) in w and RECOVER in w for w in warnings), warnings
 
 
 def test_read_bag_dir_skips_a_bag_without_metadata(killed_bag, caplog) -> None:
-    caplog.set_level(logging.WARNING, logger="training.bags")
+    caplog.set_level(logging.WARNING, logger="bags.decode")
     assert read_bag_dir(killed_bag.parent) == []
     assert any(str(killed_bag) in r.getMessage() for r in caplog.records)
 
@@ -450,7 +450,7 @@ def test_train_strict_stops_at_a_bag_without_metadata(killed_bag, train, tmp_pat
 
 def test_train_skips_a_bag_without_metadata_and_finds_nothing(killed_bag, train, tmp_path,
                                                               caplog) -> None:
-    caplog.set_level(logging.WARNING, logger="training.bags")
+    caplog.set_level(logging.WARNING, logger="bags.decode")
     out = tmp_path / "run"
     code, err = train("--source", "bags", "--bags", str(killed_bag.parent), "--out", str(out))
     assert code != 0

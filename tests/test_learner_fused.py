@@ -11,8 +11,9 @@ import torch
 import training.recurrence as recurrence
 from cav_nodes.agent_net import AgentNetConfig, AgentNetwork
 from msgs_schema.episode import Episode
-from training.learner import VARIANTS, Learner, LearnerConfig, UnrollInputs, time_updates
+from training.learner import Learner, LearnerConfig, UnrollInputs, time_updates
 from training.recurrence import Workspace, unroll_agent
+from training.registry import VALUE_METHODS, method
 from training.replay import Batch, collate
 
 SMALL = AgentNetConfig(obs_dim=4, n_actions=5, n_agents=3, hidden_dim=16)
@@ -97,11 +98,11 @@ def chunk_rows(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) 
     return int(request.param)
 
 
-@pytest.mark.parametrize("variant", VARIANTS)
+@pytest.mark.parametrize("variant", VALUE_METHODS)
 def test_fused_q_values_loss_and_gradients_equal_the_cell_loop(variant: str,
                                                                 chunk_rows: int) -> None:
     batch = random_batch(1)
-    learner = Learner(LearnerConfig.for_variant(variant), SMALL, seed=3)
+    learner = Learner(method(variant).config(), SMALL, seed=3)
     perturb(learner, 4)
     fused = learner.agent_qs(learner.agent, batch)
     reference = learner.agent_qs_cell_loop(learner.agent, batch)
@@ -132,10 +133,10 @@ def test_default_dimensions_and_vehicle_resets_mid_chunk() -> None:
     assert_grads_close(grads_f, grads_r)
 
 
-@pytest.mark.parametrize("variant", VARIANTS)
+@pytest.mark.parametrize("variant", VALUE_METHODS)
 def test_updates_keep_fused_and_reference_learners_together(variant: str) -> None:
     # A short target period so that a copy of the targets happens inside the run too.
-    config = LearnerConfig.for_variant(variant, target_update_period=2, lr_decay_period=2)
+    config = method(variant).config(target_update_period=2, lr_decay_period=2)
     fused = Learner(config, SMALL, seed=7, fused=True)
     reference = Learner(config, SMALL, seed=7, fused=False)
     for k in range(4):

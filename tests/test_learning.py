@@ -12,8 +12,9 @@ import torch
 
 from cav_nodes.agent_net import AgentNetConfig
 from msgs_schema.episode import Episode
-from training.learner import Learner, LearnerConfig
+from training.learner import Learner
 from training.mixers import QMixer, VDNMixer
+from training.registry import method
 from training.replay import collate, last_actions_of
 from training.targets import one_step_targets, q_lambda_targets
 
@@ -91,8 +92,8 @@ def two_step_episode(rng: np.random.Generator, first: tuple[int, int] | None = N
 
 
 def train_two_step(variant: str) -> Learner:
-    cfg = LearnerConfig.for_variant(
-        variant, lr=3e-3, reward_clip=None, target_update_period=20, td_lambda=0.0
+    cfg = method(variant).config(
+        lr=3e-3, reward_clip=None, target_update_period=20, td_lambda=0.0
     )
     learner = Learner(cfg, AgentNetConfig(obs_dim=3, n_actions=2, n_agents=2), seed=0)
     rng = np.random.default_rng(0)

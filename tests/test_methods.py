@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from experiments.methods import METRICS, main, run_name
 from sim_bridge.stats import ci95
-from training.methods import METRICS, main, run_name
 
 pytestmark = pytest.mark.sumo
 SETS = ["--set", "episode_steps=40", "--set", "warmup_steps=50"]
@@ -20,7 +20,7 @@ SETS = ["--set", "episode_steps=40", "--set", "warmup_steps=50"]
 def test_the_method_table_of_a_tiny_grid(tmp_path: Path, capsys) -> None:
     runs, out = tmp_path / "runs", tmp_path / "report"
     argv = ["methods", "--runs", str(runs), "--out", str(out), "--episodes", "2",
-            "--seed", "7000", "--train", "--variants", "qmix,mappo", "--densities", "150",
+            "--seed", "2000000", "--train", "--variants", "qmix,mappo", "--densities", "150",
             "--obs", "paper", "--seeds", "0,1", "--steps", "400", *SETS]
     assert main(argv) == 0
     names = sorted(p.name for p in runs.iterdir() if p.is_dir())
@@ -39,9 +39,9 @@ def test_the_method_table_of_a_tiny_grid(tmp_path: Path, capsys) -> None:
             per_run = []
             for seed in (0, 1):
                 folder = runs / run_name(variant, "paper", 150.0, seed) / "eval"
-                [cache] = folder.glob(f"warm-s7000x2-set*-{tag}.json")
+                [cache] = folder.glob(f"warm-s2000000x2-set*-{tag}.json")
                 records = json.loads(cache.read_text())["episodes"]
-                assert [r["seed"] for r in records] == [7000, 7001]
+                assert [r["seed"] for r in records] == [2000000, 2000001]
                 per_run.append(np.mean([r[key] for r in records]))
             assert cell["figures"][key]["mean"] == pytest.approx(np.mean(per_run))
             assert cell["figures"][key]["ci95"] == pytest.approx(ci95(per_run))
@@ -78,7 +78,10 @@ def test_the_method_table_of_a_tiny_grid(tmp_path: Path, capsys) -> None:
     assert main(again) == 0
     err = capsys.readouterr().err
     assert "2 evaluations of 2 episodes to run" in err
-    assert "s9" not in (out / "methods.md").read_text()
+    assert "left out qmix-paper-d150-s9: trained 400 of its 800 steps" in err
+    table = (out / "methods.md").read_text()
+    assert "| `qmix` | paper | 2 |" in table  # the cell holds the two finished seeds only
+    assert "Left out, not trained to their budget: qmix-paper-d150-s9 (400 of 800 steps)" in table
 
 
 def test_the_report_refuses_bad_input(tmp_path: Path, capsys) -> None:
@@ -92,3 +95,10 @@ def test_the_report_refuses_bad_input(tmp_path: Path, capsys) -> None:
     assert "axes" in capsys.readouterr().err
     assert main(["methods", "--runs", str(tmp_path), "--out", str(tmp_path)]) == 1
     assert "no finished training run" in capsys.readouterr().err
+    # a reported figure needs held-out seeds; a bad density list names its flag
+    assert main(["methods", "--runs", str(tmp_path), "--out", str(tmp_path),
+                 "--seed", "5000"]) == 2
+    assert "held-out" in capsys.readouterr().err
+    assert main(["methods", "--runs", str(tmp_path), "--out", str(tmp_path),
+                 "--densities", "abc"]) == 2
+    assert "--densities 'abc'" in capsys.readouterr().err

@@ -20,7 +20,7 @@ from msgs_schema.observation import (
 )
 from sim_bridge.config import EnvConfig
 from sim_bridge.env import IntersectionEnv
-from training.evaluate import run_episodes
+from training.rollout import run_episodes
 
 SPEC = CavSpec(junction_entry_m=10.4, **CavSpec.layout_fields("v2x"))
 

@@ -164,7 +164,7 @@ def _ppo_run(out: Path, variant: str = "mappo", *extra: str) -> int:
 @pytest.mark.sumo
 def test_a_tiny_mappo_run_writes_its_folder_checkpoints_and_resumes(tmp_path: Path) -> None:
     from cav_nodes.checkpoint import load_checkpoint
-    from training.evaluate import main as eval_main
+    from experiments.evaluate import main as eval_main
 
     out = tmp_path / "run"
     assert _ppo_run(out) == 0
@@ -185,10 +185,16 @@ def test_a_tiny_mappo_run_writes_its_folder_checkpoints_and_resumes(tmp_path: Pa
                       "--set", "episode_steps=40", "--json", str(report)]) == 0
     assert json.loads(report.read_text())["episodes"][0]["steps"] == 40
 
-    # resumed: the run continues in the same folder from the checkpoint's actor and critic
+    # resumed when finished: the run is done, nothing is added (tests/test_resume.py stops and
+    # resumes a run midway); warm-started: a new run from the checkpoint's actor and critic
     assert _ppo_run(out, "mappo", "--resume", str(out / "checkpoints" / "last")) == 0
-    rows = list(csv.DictReader((out / "metrics.csv").open()))
-    assert len([r for r in rows if r["episode_reward"] != ""]) == 32
+    assert list(csv.DictReader((out / "metrics.csv").open())) == rows
+    warm = tmp_path / "warm"
+    assert _ppo_run(warm, "mappo", "--warm-start", str(out / "checkpoints" / "last")) == 0
+    warm_rows = list(csv.DictReader((warm / "metrics.csv").open()))
+    assert len([r for r in warm_rows if r["episode_reward"] != ""]) == 16
+    assert json.loads((warm / "config.json").read_text())["train"]["warm_start"] == str(
+        out / "checkpoints" / "last")
 
 
 @pytest.mark.sumo
@@ -241,9 +247,9 @@ def test_a_mappo_checkpoint_drives_the_cav_nodes_greedily(tmp_path: Path) -> Non
     """The eight CAV node processes load a ``mappo`` checkpoint and drive a lockstep episode
     without a fallback step, and every action they took (decoded from the recorded bag) is the
     trainer's greedy action (the argmax of the actor's masked logits) for the same episode."""
+    from bags.decode import read_bag
     from cav_nodes.checkpoint import load_checkpoint
     from tests.ros_helpers import PATIENT, fresh_domain_id, launch_argv, process_group, ros_env
-    from training.bags import read_bag
     from training.replay import collate
 
     out = tmp_path / "run"

@@ -10,11 +10,12 @@ from pathlib import Path
 import pytest
 
 from cav_nodes.policies import TeamPolicy
+from experiments import compare
+from experiments.evaluate import main as eval_main
+from experiments.evaluate import protocol_overrides
 from sim_bridge.config import EnvConfig
 from sim_bridge.stats import ci95, gap_share, paired_difference, t_quantile_975
-from training import compare
-from training.evaluate import main as eval_main
-from training.evaluate import protocol_overrides, run_episodes
+from training.rollout import run_episodes
 
 
 def test_t_quantiles_and_intervals() -> None:

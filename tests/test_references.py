@@ -22,7 +22,7 @@ from cav_nodes.policies import (
 from sim_bridge.config import EnvConfig, ScenarioConfig, configure_env, parse_overrides
 from sim_bridge.env import IntersectionEnv
 from sim_bridge.scenario import generate, sumo_binary
-from training.evaluate import run_episodes
+from training.rollout import run_episodes
 
 SEEDS = 900
 """First seed of these checks (seeds from 5000 on are held out for the reported evaluations)."""

@@ -19,6 +19,8 @@ import numpy as np
 import pytest
 import yaml
 
+from bags import cli as bag_cli
+from bags.decode import read_bag_episodes
 from cav_core.impairment import Impairment
 from cav_nodes.policies import TeamPolicy
 from msgs_schema import topics
@@ -37,8 +39,6 @@ from tests.ros_helpers import (
     ros_env,
     wait_for_line,
 )
-from training import bag_cli
-from training.bags import read_bag_episodes
 from training.rollout import collect_episode
 
 pytestmark = [pytest.mark.ros, pytest.mark.sumo]
@@ -339,7 +339,7 @@ except ImportError:
     pass
 else:
     raise SystemExit("rclpy imported although blocked")
-from training.bags import read_bag_episodes
+from bags.decode import read_bag_episodes
 episodes = read_bag_episodes(sys.argv[1])
 assert not any(m.split(".")[0] in BLOCKED for m in sys.modules), "a ROS module was imported"
 with open(sys.argv[2], "wb") as f:
@@ -356,7 +356,8 @@ def test_bag_without_the_shield_decodes_with_its_own_spec_and_trains_with_those_
     it uses those masks and stores that spec; a contradicting ``--set`` is refused."""
     import pickle
 
-    from training.train import TrainConfig, load_bags
+    from training.config import TrainConfig
+    from training.train import load_bags
     from training.train import main as train_main
 
     bags = tmp_path / "bags"
@@ -383,7 +384,7 @@ def test_bag_without_the_shield_decodes_with_its_own_spec_and_trains_with_those_
     with out.open("rb") as f:
         assert pickle.load(f)[0].equals(reference) == []
 
-    episodes, spec = load_bags(TrainConfig(source="bags", bags=str(bags),
+    episodes, spec, _ = load_bags(TrainConfig(source="bags", bags=str(bags),
                                            env={"safety_shield": False}))
     assert spec.stop_margin_m is None and episodes[0].equals(reference) == []
     run = tmp_path / "train"
@@ -391,6 +392,34 @@ def test_bag_without_the_shield_decodes_with_its_own_spec_and_trains_with_those_
                        "--batch-size", "1", "--out", str(run)]) == 0
     meta = json.loads((run / "checkpoints" / "last" / "meta.json").read_text())
     assert meta["spec"]["stop_margin_m"] is None
+    # The run folder records the configuration the data was recorded with, not the command
+    # line's defaults (safety_shield=true there).
+    recorded = json.loads((run / "config.json").read_text())
+    assert recorded["env"]["safety_shield"] is False
+    assert recorded["env"]["scenario"]["density_veh_h_lane"] == 150.0
+    # A bag run resumes exactly too: stopped after 2 updates, continued, it ends as the
+    # uninterrupted one.
+    import training.run as run_module
+
+    original_log = run_module.Run.log
+
+    def stop_after_two(self, row):  # type: ignore[no-untyped-def]
+        original_log(self, row)
+        if self.metrics_rows >= 2 and not self.config.resume:
+            self.stop.requested = True
+
+    whole, stopped = tmp_path / "whole", tmp_path / "stopped"
+    four_updates = ["--source", "bags", "--bags", str(bags), "--steps", "800", "--batch-size", "1"]
+    assert train_main([*four_updates, "--out", str(whole)]) == 0
+    run_module.Run.log = stop_after_two  # type: ignore[method-assign]
+    try:
+        assert train_main([*four_updates, "--out", str(stopped)]) == 130
+        assert len((stopped / "metrics.csv").read_text().splitlines()) == 1 + 2
+        assert train_main(["--resume", str(stopped)]) == 0
+    finally:
+        run_module.Run.log = original_log  # type: ignore[method-assign]
+    assert _rows_without_wall(stopped) == _rows_without_wall(whole)
+    assert len(_rows_without_wall(whole)) == 4
     capsys.readouterr()
     assert train_main(["--source", "bags", "--bags", str(bags), "--steps", "200", "--strict",
                        "--out", str(tmp_path / "t2"), "--set", "safety_shield=true"]) == 1
@@ -399,6 +428,13 @@ def test_bag_without_the_shield_decodes_with_its_own_spec_and_trains_with_those_
     assert not (tmp_path / "t2").exists()
     assert bag_cli.main(["info", str(bag)]) == 0
     assert "safety shield off" in capsys.readouterr().out
+
+
+def _rows_without_wall(run: Path) -> list[dict[str, str]]:
+    import csv
+
+    with (run / "metrics.csv").open(newline="") as handle:
+        return [{k: v for k, v in row.items() if k != "wall_s"} for row in csv.DictReader(handle)]
 
 
 def _broken_checkpoint(folder: Path) -> Path:

@@ -15,7 +15,7 @@ from cav_nodes.policies import TeamPolicy
 from msgs_schema.actions import NOOP_ACTION
 from sim_bridge.config import EnvConfig
 from sim_bridge.env import IntersectionEnv
-from training.evaluate import run_episodes
+from training.rollout import run_episodes
 
 EMPTY = [math.inf] * 8
 

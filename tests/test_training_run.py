@@ -12,8 +12,8 @@ import torch
 from cav_nodes.agent_net import untrained_network
 from cav_nodes.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from cav_nodes.policies import NetworkPolicy, make_agent_policy
+from experiments.evaluate import main as eval_main
 from msgs_schema.observation import ObservationNormalisation
-from training.evaluate import main as eval_main
 from training.train import main as train_main
 
 pytestmark = pytest.mark.sumo
@@ -119,15 +119,17 @@ def test_overlapped_loop_lowers_the_loss_on_a_fixed_batch(tmp_path) -> None:
     from cav_nodes.policies import NetworkTeam
     from sim_bridge.config import EnvConfig
     from sim_bridge.env import IntersectionEnv
+    from training.config import TrainConfig
     from training.replay import collate
     from training.rollout import collect_episode
-    from training.train import Run, TrainConfig, sim_spec, train_sim
+    from training.run import Run
+    from training.train import sim_spec, train_sim
 
     out = tmp_path / "run"
     config = TrainConfig(steps=3000, workers=2, batch_size=4, episodes_per_update=1,
                          eval_every_episodes=30, eval_episodes=2, out=str(out), seed=4,
                          env={"episode_steps": 50}, learner={"lr": 1e-3, "gamma": 0.5})
-    run = Run(config, sim_spec(config))
+    run = Run(config, sim_spec(config), config.env_config)
     try:
         train_sim(run)
     finally:

@@ -15,8 +15,8 @@ from hypothesis import strategies as st
 
 from cav_core.shield import CONFLICTS, JunctionState, junction_state
 from cav_core.spec import CavSpec
+from cav_core.v2x import observe_agent
 from cav_nodes.policies import NetworkPolicy, TeamPolicy, make_agent_policy
-from cav_nodes.v2x import observe_agent
 from msgs_schema import topics
 from msgs_schema.junction import (
     JUNCTION_STATES,
@@ -212,7 +212,7 @@ def test_observe_agent_of_the_published_state_equals_the_environments_rows(obs_m
 
 
 def test_a_v2x_bag_without_the_junction_topic_is_refused_naming_it() -> None:
-    from training.bags import BagError, _episodes
+    from bags.decode import BagError, _episodes
 
     readings = {f"odom{i}": OdomReading(0, None) for i in range(N)}
     gaps = {f"gap{i}": math.inf for i in range(N)}
@@ -263,6 +263,7 @@ def test_lockstep_stack_equals_the_environment_and_its_bag_decodes(
     ``obs=paper`` its own topics and its deferred flag; in both modes the stack's records, the
     recorded bag's observations and masks and the applied actions equal the in-process run's of
     the same (untrained, layout-sized) network bit for bit."""
+    from bags.decode import read_bag
     from sim_bridge.config import EnvConfig
     from sim_bridge.env import IntersectionEnv
     from tests.ros_helpers import (
@@ -273,7 +274,6 @@ def test_lockstep_stack_equals_the_environment_and_its_bag_decodes(
         replay_in_process,
         ros_env,
     )
-    from training.bags import read_bag
 
     bag, out, run_dir = tmp_path / "bag", tmp_path / "out.json", tmp_path / "run"
     domain = fresh_domain_id()

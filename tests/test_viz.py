@@ -221,7 +221,7 @@ def test_launch_refuses_a_taken_foxglove_port_and_no_markers_without_a_bag(
 
 
 def test_render_refuses_what_it_cannot_draw(tmp_path: Path, capsys) -> None:
-    from training import bag_cli
+    from bags import cli as bag_cli
 
     assert bag_cli.main(["render", str(tmp_path), "--out", str(tmp_path / "a.gif")]) == 1
     assert "has no metadata.yaml" in capsys.readouterr().err
@@ -442,7 +442,7 @@ def test_render_writes_one_frame_per_state_drawn_where_the_bag_puts_them(
 ) -> None:
     from PIL import Image
 
-    from training import bag_cli
+    from bags import cli as bag_cli
     from viz.render import PALETTE, View, draw_frame, draw_road, read_episode
 
     gif, still = tmp_path / "episode1.gif", tmp_path / "still.png"
@@ -500,8 +500,8 @@ def test_render_writes_one_frame_per_state_drawn_where_the_bag_puts_them(
 def test_a_lean_bag_has_the_contract_topics_only_and_cannot_be_animated(
     tmp_path: Path, capsys,
 ) -> None:
-    from training import bag_cli
-    from training.bags import read_bag_episodes
+    from bags import cli as bag_cli
+    from bags.decode import read_bag_episodes
 
     bag, domain = tmp_path / "lean", fresh_domain_id()
     argv = launch_argv("--episodes", "1", "--seed", "5", "--policy", "accelerate",

@@ -7,7 +7,7 @@ collector per process) and a copy of the agent network. It runs :class:`Job` s:
   training scenario (for a PPO actor: each action drawn from its masked softmax), returned as an
   :class:`~msgs_schema.episode.Episode` with its metrics;
 - ``eval``: ``count`` greedy episodes of the same batched network on the evaluation scenario,
-  from seed ``seed`` on, returned as the records of :func:`training.evaluate.run_episodes`
+  from seed ``seed`` on, returned as the records of :func:`training.rollout.run_episodes`
   (greedy, the batched forward picks the actions of the nodes' per-slot :class:`NetworkPolicy`
   up to float rounding, at a fraction of its cost).
 
@@ -24,7 +24,7 @@ Two pools run collectors behind the same three calls (``submit``, ``poll``, ``cl
 - :class:`RayPool`: Ray actors (``num_cpus=1`` each, so each one is its own process with its own
   libsumo), on a local Ray instance or an existing cluster (``address``). Every machine of the
   cluster needs the project installed at the same path (``./scripts/setup-venv.sh``) and the
-  same Python (see the README).
+  same Python (docs/training.md, Ray).
 """
 
 from __future__ import annotations
@@ -33,11 +33,20 @@ import contextlib
 import multiprocessing as mp
 import os
 import queue
+import signal
+import socket
 import traceback
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
+import torch
+
+from cav_nodes.agent_net import AgentNetConfig, AgentNetwork
+from cav_nodes.policies import NetworkTeam
+from sim_bridge.config import EnvConfig
+from sim_bridge.env import IntersectionEnv
+from training.rollout import collect_episode, run_episodes
 
 COLLECTOR_NICENESS = 10
 """Collector processes run at this lower CPU priority: the learner is the loop's serial chain, so
@@ -45,6 +54,13 @@ on a machine it shares with collectors it takes a core first and they use what i
 cores, equal priority left the learner about 70 % of a core)."""
 Weights = dict[str, np.ndarray]
 """An agent network's state dict as NumPy arrays (what crosses process boundaries)."""
+RAY_CONNECT_TIMEOUT_S = 30.0
+"""How long ``--ray ADDRESS`` may take to answer before the command gives up, naming it."""
+
+
+def export_weights(agent: AgentNetwork) -> Weights:
+    """The agent network's weights as NumPy copies: what a collector loads."""
+    return {k: v.detach().cpu().numpy().copy() for k, v in agent.state_dict().items()}
 
 
 @dataclass(frozen=True)
@@ -94,11 +110,6 @@ class Collector:
     """One environment and one agent network; runs jobs (see the module docstring)."""
 
     def __init__(self, spec: CollectorSpec) -> None:
-        import torch
-
-        from cav_nodes.agent_net import AgentNetConfig, AgentNetwork
-        from sim_bridge.config import EnvConfig
-
         torch.set_num_threads(1)
         self.train_config = EnvConfig.from_kwargs(density=spec.density, **spec.env_overrides)
         self.eval_config = EnvConfig.from_kwargs(
@@ -111,8 +122,6 @@ class Collector:
 
     def load(self, version: int, weights: Weights) -> None:
         """Take the learner's weights ``version``."""
-        import torch
-
         # A copy: arrays from Ray's object store are read-only.
         self.network.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in
                                       weights.items()})
@@ -128,10 +137,6 @@ class Collector:
         return self._eval(job)
 
     def _train(self, job: Job) -> Result:
-        from cav_nodes.policies import NetworkTeam
-        from sim_bridge.env import IntersectionEnv
-        from training.rollout import collect_episode
-
         if self._env is None:
             self._env = IntersectionEnv(self.train_config)
         team = NetworkTeam(self.network, self._env.n_agents, job.epsilon,
@@ -140,9 +145,6 @@ class Collector:
         return Result(job, episode=episode, summary=self._env.metrics.summary())
 
     def _eval(self, job: Job) -> Result:
-        from cav_nodes.policies import NetworkTeam
-        from training.evaluate import run_episodes
-
         self.close()  # the process's one libsumo goes to the evaluation's environment
         team = NetworkTeam(self.network, self.eval_config.n_agents, epsilon=0.0)
         return Result(job, records=run_episodes(team, job.count, job.seed, self.eval_config))
@@ -185,7 +187,9 @@ class CollectorPool(Protocol):
 # ---------------------------------------------------------------------- local processes
 def _serve(index: int, spec: CollectorSpec, jobs: Any, results: Any) -> None:
     """A local collector process: jobs from its queue until ``None``; an error is sent back
-    (with its traceback) instead of a result, and ends the process."""
+    (with its traceback) instead of a result, and ends the process. Ctrl-C is the trainer's to
+    handle (it saves a resumable state and closes the pool): the collector ignores it."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     os.nice(COLLECTOR_NICENESS)
     collector = Collector(spec)
     try:
@@ -321,6 +325,25 @@ class RayPool:
                 ray.kill(actor)
         if self._owns_ray:
             ray.shutdown()
+
+
+def check_ray_address(address: str, timeout_s: float = RAY_CONNECT_TIMEOUT_S) -> None:
+    """``ValueError`` naming ``--ray ADDRESS`` unless its head answers a TCP connection within
+    ``timeout_s`` (``""``, a local instance, and ``auto``, which Ray resolves itself, pass).
+    Checked before anything is created: Ray's own connect waits for minutes."""
+    if address in ("", "auto"):
+        return
+    target = address.removeprefix("ray://")
+    host, sep, port_text = target.rpartition(":")
+    if not sep or not host or not port_text.isdigit():
+        raise ValueError(f"--ray {address}: give HEAD:PORT (e.g. 10.0.0.5:6379) or auto")
+    try:
+        with socket.create_connection((host.strip("[]"), int(port_text)), timeout=timeout_s):
+            pass
+    except OSError as exc:
+        reason = "no answer" if isinstance(exc, TimeoutError) else (exc.strerror or str(exc))
+        raise ValueError(f"--ray {address}: the Ray head cannot be reached within "
+                         f"{timeout_s:g} s ({reason})") from None
 
 
 def init_ray(address: str, size: int) -> None:

@@ -1,6 +1,8 @@
 """The value-decomposition learner: agent network (shared, from ``cav_nodes``) + mixer.
 
-Variants (:data:`VARIANTS`), all over the same code:
+Methods (the recipes are in :mod:`training.registry`), all over the same code, which reads the
+recipe's choices from :class:`LearnerConfig` fields (``mixer``, ``optimiser``, ``init``,
+``target``), never from the method's name:
 
 - ``qmix``: the paper's modified QMIX: Peng's Q(lambda) targets on ``Q_tot`` (lambda 0.4,
   gamma 0.99), per-step reward clipped to ``[-5, 10]``, Adam at 1e-4 whose rate is multiplied by
@@ -35,12 +37,29 @@ from training.recurrence import Workspace, unroll_agent
 from training.replay import Batch
 from training.targets import one_step_targets, q_lambda_targets
 
-VARIANTS = ("qmix", "qmix-original", "vdn", "iql")
+MIXERS = ("qmix", "vdn", "none")
+OPTIMISERS = ("adam", "rmsprop")
+INITS = ("paper", "torch")
+TARGETS = ("q_lambda", "one_step")
 
 
 @dataclass(frozen=True)
 class LearnerConfig:
+    """One value-decomposition recipe; the defaults are the paper's modified QMIX."""
+
     variant: str = "qmix"
+    """The method's name (recorded with the run and the checkpoint; the code reads the fields
+    below, not this)."""
+    mixer: str = "qmix"
+    """qmix (the monotonic hypernetwork mixer), vdn (a sum) or none (independent learners, each
+    agent regressed on the team reward)."""
+    optimiser: str = "adam"
+    """adam, or rmsprop (alpha 0.99, eps 1e-5, as pymarl)."""
+    init: str = "paper"
+    """paper (Xavier-normal linear layers, orthogonal GRU, zero biases) or torch (PyTorch's
+    defaults)."""
+    target: str = "q_lambda"
+    """q_lambda (Peng's Q(lambda) on Q_tot with ``td_lambda``) or one_step."""
     gamma: float = 0.99
     td_lambda: float = 0.4
     reward_clip: tuple[float, float] | None = (-5.0, 10.0)
@@ -54,17 +73,10 @@ class LearnerConfig:
     mixer_embed_dim: int = 32
 
     def __post_init__(self) -> None:
-        if self.variant not in VARIANTS:
-            raise ValueError(f"variant {self.variant!r} must be one of {VARIANTS}")
-
-    @classmethod
-    def for_variant(cls, variant: str, **overrides: Any) -> LearnerConfig:
-        """The variant's defaults (``qmix-original``: one-step, RMSProp, no clipping)."""
-        if variant == "qmix-original":
-            base = {"td_lambda": 0.0, "reward_clip": None, "lr": 5e-4, "lr_decay": 1.0}
-        else:
-            base = {}
-        return cls(variant=variant, **{**base, **overrides})
+        for name, allowed in (("mixer", MIXERS), ("optimiser", OPTIMISERS), ("init", INITS),
+                              ("target", TARGETS)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name}={getattr(self, name)!r} must be one of {allowed}")
 
     def as_dict(self) -> dict[str, object]:
         return asdict(self)
@@ -126,15 +138,15 @@ class Learner:
         self.agent = AgentNetwork(agent_config)
         c = self.agent.config
         self.state_dim = c.n_agents * c.obs_dim
-        if config.variant in ("qmix", "qmix-original"):
+        if config.mixer == "qmix":
             self.mixer: nn.Module | None = QMixer(
                 self.state_dim, c.n_agents, config.mixer_embed_dim
             )
-        elif config.variant == "vdn":
+        elif config.mixer == "vdn":
             self.mixer = VDNMixer()
         else:
             self.mixer = None
-        if config.variant != "qmix-original":
+        if config.init == "paper":
             init_weights(self.agent)
             if self.mixer is not None:
                 init_weights(self.mixer)
@@ -144,7 +156,7 @@ class Learner:
             list(self.mixer.parameters()) if self.mixer is not None else []
         )
         self.params = params
-        if config.variant == "qmix-original":
+        if config.optimiser == "rmsprop":
             self.optimizer: torch.optim.Optimizer = torch.optim.RMSprop(
                 params, lr=config.lr, alpha=0.99, eps=1e-5
             )
@@ -242,7 +254,7 @@ class Learner:
             next_values, q_taken = per_agent(next_values), per_agent(q_taken)
         else:
             reward_, term_, filled_ = reward, batch.terminated, filled
-        if cfg.variant == "qmix-original" or cfg.td_lambda == 0.0:
+        if cfg.target == "one_step" or cfg.td_lambda == 0.0:
             targets = one_step_targets(reward_, term_, filled_, next_values, cfg.gamma)
         else:
             targets = q_lambda_targets(reward_, term_, filled_, next_values, cfg.gamma,
@@ -272,6 +284,31 @@ class Learner:
             "target_mean": float(targets[mask].mean()) if mask.any() else 0.0,
             "lr": float(self.optimizer.param_groups[0]["lr"]),
         }
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything an exact resume needs: the online and target networks, the optimiser's
+        moments, the learning-rate schedule and the update count (tensors and plain values)."""
+        return {
+            "agent": self.agent.state_dict(),
+            "mixer": self.mixer.state_dict() if self.mixer is not None else None,
+            "target_agent": self.target_agent.state_dict(),
+            "target_mixer": (self.target_mixer.state_dict()
+                             if self.target_mixer is not None else None),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "updates": self.updates,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Take a :meth:`state_dict` of a learner of the same recipe."""
+        self.agent.load_state_dict(state["agent"])
+        self.target_agent.load_state_dict(state["target_agent"])
+        if self.mixer is not None and self.target_mixer is not None:
+            self.mixer.load_state_dict(state["mixer"])
+            self.target_mixer.load_state_dict(state["target_mixer"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.updates = int(state["updates"])
 
     def sync_targets(self) -> None:
         self.target_agent.load_state_dict(self.agent.state_dict())

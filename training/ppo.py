@@ -1,6 +1,7 @@
 """The policy-gradient learner: PPO with the shared GRU agent network as the actor.
 
-Variants (:data:`PPO_VARIANTS`), over the same code:
+Methods (the recipes are in :mod:`training.registry`), over the same code, which reads the
+critic's kind from :attr:`PPOConfig.critic`, never from the method's name:
 
 - ``mappo``: the critic is centralised: ``V(s_t)`` of the global state (the concatenated
   observations, as the QMIX mixer sees it), one value per step for the team reward;
@@ -62,7 +63,7 @@ from training.learner import UnrollInputs, init_gru
 from training.recurrence import Workspace, unroll_agent
 from training.replay import Batch, collate
 
-PPO_VARIANTS = ("mappo", "ippo")
+CRITICS = ("central", "local")
 
 
 @dataclass(frozen=True)
@@ -70,6 +71,9 @@ class PPOConfig:
     """The recipe of the module docstring; every field can be overridden."""
 
     variant: str = "mappo"
+    """The method's name (recorded with the run and the checkpoint)."""
+    critic: str = "central"
+    """central (``V(s_t)`` of the global state: MAPPO) or local (``V_i(o_t^i, i)``: IPPO)."""
     gamma: float = 0.99
     gae_lambda: float = 0.95
     clip: float = 0.2
@@ -92,8 +96,8 @@ class PPOConfig:
     value_norm: bool = True
 
     def __post_init__(self) -> None:
-        if self.variant not in PPO_VARIANTS:
-            raise ValueError(f"variant {self.variant!r} must be one of {PPO_VARIANTS}")
+        if self.critic not in CRITICS:
+            raise ValueError(f"critic={self.critic!r} must be one of {CRITICS}")
         positive = {"epochs": self.epochs, "minibatch_episodes": self.minibatch_episodes,
                     "rollout_episodes": self.rollout_episodes, "total_rollouts":
                     self.total_rollouts, "critic_hidden": self.critic_hidden,
@@ -105,15 +109,6 @@ class PPOConfig:
             bad.append(f"gamma={self.gamma}, gae_lambda={self.gae_lambda}")
         if bad:
             raise ValueError(f"PPO config out of range: {'; '.join(bad)}")
-
-    @classmethod
-    def for_variant(cls, variant: str, **overrides: Any) -> PPOConfig:
-        """The recipe for ``variant``; unknown override names are refused by name."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(overrides) - known)
-        if unknown:
-            raise ValueError(f"unknown PPO setting(s) {unknown}; known: {sorted(known)}")
-        return cls(variant=variant, **overrides)
 
     def as_dict(self) -> dict[str, object]:
         return asdict(self)
@@ -277,7 +272,7 @@ class Critic(nn.Module):
 
     def __init__(self, config: PPOConfig, agent: AgentNetConfig) -> None:
         super().__init__()
-        self.central = config.variant == "mappo"
+        self.central = config.critic == "central"
         self.n_agents, self.obs_dim = agent.n_agents, agent.obs_dim
         inputs = agent.n_agents * agent.obs_dim if self.central else agent.obs_dim + agent.n_agents
         self.body = _mlp(inputs, config.critic_hidden, config.critic_layers)
@@ -366,7 +361,27 @@ class PPOLearner:
         return self.critic
 
     def sync_targets(self) -> None:
-        """No target networks (the trainer's resume calls it for every learner)."""
+        """No target networks (the trainer's warm start calls it for every learner)."""
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything an exact resume needs: actor, critic (with its value statistics), the
+        optimiser's moments, the learning-rate schedule, the minibatch generator, the counts."""
+        return {
+            "agent": self.agent.state_dict(), "critic": self.critic.state_dict(),
+            "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
+            "generator": self._generator.get_state(), "updates": self.updates,
+            "rollouts": self.rollouts,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Take a :meth:`state_dict` of a learner of the same recipe."""
+        self.agent.load_state_dict(state["agent"])
+        self.critic.load_state_dict(state["critic"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self._generator.set_state(state["generator"])
+        self.updates = int(state["updates"])
+        self.rollouts = int(state["rollouts"])
 
     # ---------------------------------------------------------------- forward passes
     def logits(self, batch: Batch) -> torch.Tensor:

@@ -22,6 +22,7 @@ field            shape                  meaning
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -112,6 +113,15 @@ class EpisodeReplay:
 
     def __len__(self) -> int:
         return len(self.episodes)
+
+    @property
+    def rng_state(self) -> dict[str, Any]:
+        """The sampler's generator state (plain values), for an exact resume."""
+        return dict(self._rng.bit_generator.state)
+
+    @rng_state.setter
+    def rng_state(self, state: dict[str, Any]) -> None:
+        self._rng.bit_generator.state = state
 
     def sample(self, batch_size: int) -> Batch:
         picks = self._rng.choice(len(self.episodes), size=min(batch_size, len(self.episodes)),

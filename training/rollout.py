@@ -1,11 +1,23 @@
-"""In-process rollouts: run the environment with a team policy and record an :class:`Episode`."""
+"""In-process rollouts: a team policy on the environment, recorded as an :class:`Episode` (what
+the trainer learns from) or as per-episode metric records (what evaluations report).
+
+Episode ``k`` of :func:`run_episodes` uses seed ``S + k``, so two policies run from the same seed
+see the same traffic (the same SUMO random streams) and their figures compare episode by
+episode.
+"""
 
 from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+from typing import Any, cast
 
 import numpy as np
 
 from cav_nodes.policies import NetworkTeam, TeamPolicy
 from msgs_schema.episode import Episode
+from sim_bridge.config import EnvConfig
 from sim_bridge.env import IntersectionEnv
 
 
@@ -41,3 +53,69 @@ def collect_episode(env: IntersectionEnv, policy: TeamPolicy | NetworkTeam, seed
         terminated=bool(terminated),
         truncated=bool(truncated),
     )
+
+
+def run_episodes(
+    policy: TeamPolicy | NetworkTeam,
+    episodes: int,
+    seed: int,
+    config: EnvConfig,
+    sumo_output_dir: Path | None = None,
+    progress: bool = False,
+) -> list[dict[str, Any]]:
+    """Run ``episodes`` episodes of ``policy`` and return one record per episode.
+
+    Each record holds ``seed``, the metrics of :mod:`sim_bridge.metrics` and the per-step
+    ``speed_series`` and ``fuel_series`` (``None`` where the road was empty). With the shield on
+    and a policy that has preferences (a network, a rule; not ``random``), also the shield's
+    interventions: ``interventions_per_vehicle`` (decisions where the action the policy would
+    have taken under the paper's mask alone, :meth:`IntersectionEnv.paper_masks`, was not the
+    one it took under the shield's, per vehicle it drove) and ``intervention_share`` (the same
+    per decision).
+    """
+    if episodes < 1:
+        raise ValueError(f"episodes={episodes} must be >= 1")
+    env = IntersectionEnv(config, sumo_output_dir=sumo_output_dir)
+    count_interventions = config.safety_shield and config.cav_driver == "policy"
+    records = []
+    try:
+        for k in range(episodes):
+            episode_seed = seed + k
+            env.reset(seed=episode_seed)
+            policy.reset(episode_seed)
+            done = False
+            overridden = decided = 0
+            driven: set[str] = set()
+            while not done:
+                actions = policy.act(env.get_obs(), env.get_avail_actions(), env.holders)
+                if count_interventions:
+                    preferred = policy.preferred(env.paper_masks())
+                    for slot in env.policy_slots():
+                        if preferred[slot] is not None:
+                            decided += 1
+                            overridden += preferred[slot] != actions[slot]
+                            driven.add(cast(str, env.holders[slot]))
+                _, terminated, info = env.step(actions)
+                done = terminated or info["truncated"]
+            record: dict[str, Any] = {"seed": episode_seed, **info["episode"]}
+            if count_interventions and decided:
+                record["interventions_per_vehicle"] = overridden / len(driven)
+                record["intervention_share"] = overridden / decided
+            record["speed_series"] = _nan_to_none(env.metrics.speed_series)
+            record["fuel_series"] = _nan_to_none(env.metrics.fuel_series)
+            records.append(record)
+            if progress:
+                print(
+                    f"  episode {k + 1}/{episodes} seed {episode_seed}: "
+                    f"speed {record['avg_speed_mps']:.2f} m/s, "
+                    f"collisions {record['collisions']}",
+                    file=sys.stderr,
+                    flush=True,
+                )
+    finally:
+        env.close()
+    return records
+
+
+def _nan_to_none(values: list[float]) -> list[float | None]:
+    return [None if math.isnan(v) else v for v in values]

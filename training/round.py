@@ -2,8 +2,8 @@
 
 1. collect: ``cav-launch`` runs the stack with epsilon-greedy CAV nodes on ``--policy`` (a
    checkpoint folder, or ``untrained`` for the first round) and records a bag into ``--bags``;
-2. train: ``cav-train --source bags`` on every bag under ``--bags`` (all rounds so far), resuming
-   from the policy's checkpoint if it is one;
+2. train: ``cav-train --source bags`` on every bag under ``--bags`` (all rounds so far), warm-
+   started from the policy's checkpoint if it is one;
 3. hand over: the new checkpoint is ``<out>/checkpoints/last``, printed on the last line, ready
    for the next round's ``--policy``.
 """
@@ -16,7 +16,10 @@ import sys
 import time
 from pathlib import Path
 
-from training.train import main as train_main
+from cav_core.seeds import training_seed
+from sim_bridge.config import parse_overrides
+from training.config import TrainConfig
+from training.train import train
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -26,7 +29,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, required=True, help="run folder of the training")
     parser.add_argument("--episodes", type=int, default=2)
     parser.add_argument("--epsilon", type=float, default=0.2)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0,
+                        help="the loop's seed: the collection's first episode seed is drawn from "
+                             "the training stream with it and the round's index (cav_core.seeds)")
     parser.add_argument("--steps", type=int, default=20_000, help="training data budget")
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--variant", default="qmix")
@@ -34,10 +39,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                         help="environment override, for the collection and the training alike")
     args = parser.parse_args(argv)
-    bag = args.bags / f"round-{time.strftime('%Y%m%d-%H%M%S')}-seed{args.seed}"
+    try:
+        overrides = parse_overrides(args.set)
+        config = TrainConfig(source="bags", bags=str(args.bags), steps=args.steps,
+                             batch_size=args.batch_size, variant=args.variant, out=str(args.out),
+                             seed=args.seed, env=overrides,
+                             warm_start=args.policy if Path(args.policy).is_dir() else "",
+                             overwrite=True)
+    except ValueError as exc:
+        print(f"cav-round: {exc}", file=sys.stderr)
+        return 2
+    round_index = len(list(args.bags.glob("round-*"))) if args.bags.is_dir() else 0
+    first_seed = training_seed(args.seed, round_index)
+    bag = args.bags / f"round-{time.strftime('%Y%m%d-%H%M%S')}-seed{first_seed}"
     launch = [sys.executable, "-m", "stack.launch", "--policy", args.policy,
               "--epsilon", str(args.epsilon), "--episodes", str(args.episodes),
-              "--seed", str(args.seed), "--record", str(bag),
+              "--seed", str(first_seed), "--record", str(bag),
               "--run-dir", str(args.bags / "logs" / bag.name)]
     if args.domain_id is not None:
         launch += ["--domain-id", str(args.domain_id)]
@@ -47,14 +64,8 @@ def main(argv: list[str] | None = None) -> int:
     if subprocess.run(launch).returncode != 0:
         print("[round] collection failed", file=sys.stderr)
         return 1
-    train_args = ["--source", "bags", "--bags", str(args.bags), "--steps", str(args.steps),
-                  "--batch-size", str(args.batch_size), "--variant", args.variant,
-                  "--out", str(args.out), "--seed", str(args.seed)]
-    for pair in args.set:  # the bags carry their spec: a contradicting --set is an error
-        train_args += ["--set", pair]
-    if Path(args.policy).is_dir():
-        train_args += ["--resume", args.policy]
-    code = train_main(train_args)
+    # The bags carry their spec and configuration: a contradicting --set is an error.
+    code = train(config)
     if code != 0:
         return code
     print(args.out / "checkpoints" / "last")

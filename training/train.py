@@ -1,578 +1,395 @@
-"""``cav-train``: learn the agent network and the mixer, from the in-process scenario or from bags.
+"""``cav-train``: learn the agent network and the mixer (or critic), from the in-process scenario
+or from bags.
 
 ``--source sim``: ``--workers`` collector processes (libsumo runs one simulation per process; Ray
 actors with ``--ray [ADDRESS]``) run the scenario with the agent network, epsilon-greedy (epsilon
 1.0 -> 0.05 over 100,000 steps), and send back whole episodes while the learner updates: one
-update per ``--episodes-per-update`` episodes received once ``min(batch_size, 8)`` are stored,
-with the collectors' weights refreshed every ``--weights-every`` updates (see :func:`train_sim`).
-Evaluations run in the collectors too. ``--steps`` is the budget of
+update per ``--episodes-per-update`` episodes stored once ``min(batch_size, 8)`` are, with the
+collectors' weights refreshed every ``--weights-every`` updates (see :class:`OverlappedLoop`).
+PPO's methods collect and then learn (:mod:`training.on_policy`). ``--steps`` is the budget of
 environment steps (the paper: 1.5 M). ``--source bags``: every bag under ``--bags`` is decoded
-(fallback steps are kept out of the loss), and ``--steps`` worth of episodes (steps / 200 updates)
-are trained on; an unreadable bag is named and skipped, or stops the run with ``--strict``.
+(fallback steps are kept out of the loss) and ``--steps`` worth of updates are made on it; an
+unreadable bag is named and skipped, or stops the run with ``--strict``; the run records the
+configuration the bags were recorded with.
 
-Each run folder holds ``config.json`` (the whole config), ``metrics.csv`` and TensorBoard scalars
-(``charts/episode_reward``, ``charts/collisions``, ``losses/td_loss``, ``charts/epsilon``,
-``charts/learning_rate``, ``charts/mean_q``, ``eval/*``), greedy evaluations on held-out seeds,
-and the checkpoints ``checkpoints/last`` and ``checkpoints/best`` (the paper's rule: fewest
-collisions, then highest reward, over the evaluation episodes).
+Seeds (:mod:`cav_core.seeds`): training episode ``k`` of run seed ``S`` runs seed
+``training_seed(S, k)``, in the training stream; the greedy evaluations that pick the ``best``
+checkpoint (the paper's rule: fewest collisions, then highest reward) run the selection stream;
+neither meets the held-out report stream. ``metrics.csv`` records each episode's ``seed`` and each
+evaluation's ``eval_seeds``.
+
+A run is deterministic: what it collects and learns depends on its configuration only (with
+``--collect-ahead`` recorded in it), not on the collectors' timing nor on how many there are, so
+Ctrl-C (or any stop) followed by ``--resume RUN`` gives the run an uninterrupted one would have
+given (:mod:`training.run`).
 """
 
 from __future__ import annotations
 
-import argparse
-import copy
-import csv
-import json
-import math
-import random
-import shutil
 import sys
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
+from bags.decode import BagError, read_bags
+from cav_core.seeds import SELECTION_FIRST, stream_of, training_seed
 from cav_core.spec import CavSpec
-from cav_nodes.agent_net import AgentNetConfig, AgentNetwork
-from cav_nodes.checkpoint import Checkpoint, save_checkpoint
+from cav_nodes.checkpoint import Checkpoint, load_checkpoint
 from msgs_schema.episode import Episode
-from sim_bridge.config import EnvConfig, parse_overrides
+from sim_bridge.config import EnvConfig
+from sim_bridge.env import spec_for
+from sim_bridge.scenario import generate
 from training.collect import (
     CollectorPool,
     CollectorSpec,
     Job,
     Result,
+    Weights,
+    check_ray_address,
+    export_weights,
     make_pool,
     seed_blocks,
 )
-from training.learner import VARIANTS as VALUE_VARIANTS
-from training.learner import Learner, LearnerConfig
-from training.ppo import PPO_VARIANTS, PPOConfig, PPOLearner
-from training.replay import EpisodeReplay
-
-VARIANTS = (*VALUE_VARIANTS, *PPO_VARIANTS)
-"""Every ``--variant``: the value-decomposition ones (:mod:`training.learner`) and PPO's
-(:mod:`training.ppo`, on policy: :mod:`training.on_policy`)."""
-
-Snapshot = tuple[AgentNetwork, Any]
-"""A frozen copy of the agent network and the mixer (``None`` for IQL)."""
-EVAL_SEED_BASE = 1_000_000
-"""Held-out evaluation seeds start here; training episodes use ``seed * 100_000 + k``."""
-LR_DECAYS_OVER_BUDGET = 509
-"""0.991 ** 509 = 1 %: the learning rate's decay period is set so the budget spans this many."""
-
-
-@dataclass
-class TrainConfig:
-    """Everything a run depends on (written to ``config.json``)."""
-
-    variant: str = "qmix"
-    """qmix (the paper's), qmix-original, vdn, iql, mappo or ippo."""
-    source: str = "sim"
-    """sim (in-process scenario workers) or bags (recorded by the stack)."""
-    bags: str = ""
-    steps: int = 1_500_000
-    """Environment-step budget (sim) or data budget (bags: steps / 200 updates)."""
-    seed: int = 0
-    out: str = "runs/qmix"
-    density: float = 150.0
-    workers: int = 2
-    """Collectors (sim): local processes, or Ray actors with ``ray``."""
-    ray: str | None = None
-    """Run the collectors as Ray actors: ``""`` on a local Ray instance, else the address of an
-    existing cluster (``HEAD:6379`` or ``auto``); ``None``: local processes."""
-    weights_every: int = 1
-    """K: updates between two publications of the learner's weights to the collectors."""
-    batch_size: int = 64
-    buffer_episodes: int = 5000
-    epsilon_start: float = 1.0
-    epsilon_end: float = 0.05
-    epsilon_anneal_steps: int = 100_000
-    episodes_per_update: int = 2
-    """Episodes collected between two updates (pymarl's parallel runner: one update per batch of
-    episodes from its workers); 2 = one per episode of each of the 2 default workers."""
-    eval_every_episodes: int = 200
-    eval_episodes: int = 10
-    strict: bool = False
-    resume: str = ""
-    """A checkpoint folder to start from (agent and, if present, mixer weights); also what lets
-    ``--out`` name an existing run folder (the run continues it: rows are appended)."""
-    overwrite: bool = False
-    """Replace an existing ``--out`` run folder (without it, or ``--resume``, it is refused)."""
-    epsilon: float | None = None
-    """Fixed exploration instead of the annealing schedule (e.g. for resumed rounds)."""
-    learner: dict[str, Any] = field(default_factory=dict)
-    """Overrides of :class:`LearnerConfig` fields."""
-    env: dict[str, Any] = field(default_factory=dict)
-    """``--set`` overrides of the environment's config, on every path: the training scenario
-    (sim), the configuration bags are checked against (bags; a contradiction is an error), and the
-    evaluations, which run the same scenario with ``terminate_on_collision`` off."""
-
-    def __post_init__(self) -> None:
-        if self.variant not in VARIANTS:
-            raise ValueError(f"--variant {self.variant!r} must be one of {VARIANTS}")
-        if self.source not in ("sim", "bags"):
-            raise ValueError(f"--source {self.source!r} must be sim or bags")
-        if self.source == "bags" and not self.bags:
-            raise ValueError("--source bags needs --bags DIR")
-        if self.source == "bags" and self.variant in PPO_VARIANTS:
-            raise ValueError(f"--variant {self.variant} learns on policy, from its own rollouts: "
-                             "--source bags is for the value-based variants")
-        if self.steps < 1 or self.workers < 1 or self.batch_size < 1 or self.weights_every < 1:
-            raise ValueError("--steps, --workers, --batch-size and --weights-every must be >= 1")
-        if self.seed < 0:
-            raise ValueError(f"--seed {self.seed} must be >= 0")
-        if self.episodes_per_update < 1 or self.eval_episodes < 1 or self.eval_every_episodes < 0:
-            raise ValueError(
-                f"--episodes-per-update {self.episodes_per_update} and --eval-episodes "
-                f"{self.eval_episodes} must be >= 1, --eval-every {self.eval_every_episodes} >= 0"
-            )
-        lr = self.learner.get("lr", 1.0)
-        if not (isinstance(lr, (int, float)) and lr > 0.0):
-            raise ValueError(f"--lr {lr} must be > 0")
-        if self.epsilon is not None and not 0.0 <= self.epsilon <= 1.0:
-            raise ValueError(f"--epsilon {self.epsilon} must be in [0, 1]")
-        if self.epsilon_anneal_steps < 1:
-            raise ValueError(f"--epsilon-anneal-steps {self.epsilon_anneal_steps} must be >= 1")
-        EnvConfig.from_kwargs(density=self.density, **self.env)  # unknown or bad --set values
-        self.check_learner_overrides()
-
-    def check_learner_overrides(self) -> None:
-        """Refuse ``learner`` overrides the variant's config does not have, naming them."""
-        if self.variant in PPO_VARIANTS:
-            PPOConfig.for_variant(self.variant, **self.learner)
-            return
-        known = {f.name for f in fields(LearnerConfig)}
-        unknown = sorted(set(self.learner) - known)
-        if unknown:
-            raise ValueError(f"unknown {self.variant} setting(s) {unknown}; known: "
-                             f"{sorted(known - {'variant'})}")
-        LearnerConfig.for_variant(self.variant, **self.learner)
-
-    @property
-    def env_config(self) -> EnvConfig:
-        """The scenario of the run (``--density`` and ``--set``)."""
-        return EnvConfig.from_kwargs(density=self.density, **self.env)
-
-    @property
-    def eval_config(self) -> EnvConfig:
-        """The evaluations' scenario: the run's, episodes never cut short at a collision (so the
-        figures compare across runs)."""
-        return EnvConfig.from_kwargs(
-            density=self.density, **{**self.env, "terminate_on_collision": False}
-        )
+from training.config import (
+    JOBS_AHEAD,
+    RESUMABLE_CHANGES,
+    TrainConfig,
+    epsilon_at,
+    flag_of,
+    given_fields,
+)
+from training.learner import Learner
+from training.on_policy import train_on_policy
+from training.registry import METHODS, method
+from training.run import (
+    Run,
+    Snapshot,
+    StopRequested,
+    check_out_folder,
+    env_config_from_record,
+    resumable_state,
+    snapshot_state,
+    stored_config,
+)
+from training.state import StateError
 
 
-def seed_everything(seed: int) -> None:
-    """The one seeding block: Python, NumPy and torch here; SUMO per episode from its seed."""
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
-
-
-def epsilon_at(config: TrainConfig, steps: int) -> float:
-    if config.epsilon is not None:
-        return config.epsilon
-    frac = min(1.0, steps / max(1, config.epsilon_anneal_steps))
-    return config.epsilon_start + frac * (config.epsilon_end - config.epsilon_start)
-
-
-# ---------------------------------------------------------------------- sim collection
 def _target_updates(config: TrainConfig, episodes: int) -> int:
     """Updates the recipe makes after ``episodes`` episodes: one per ``episodes_per_update``
-    episodes once the replay holds ``min(batch_size, 8)`` (the same count as a loop that stops
-    collection during each update)."""
+    episodes once the replay holds ``min(batch_size, 8)``."""
     warm = min(config.batch_size, 8)
     epu = config.episodes_per_update
     return max(0, episodes // epu - (warm - 1) // epu)
 
 
-def _weights(agent: AgentNetwork) -> dict[str, np.ndarray]:
-    return {k: v.detach().cpu().numpy().copy() for k, v in agent.state_dict().items()}
-
-
-# ---------------------------------------------------------------------- the run
-def check_out_folder(config: TrainConfig) -> None:
-    """Refuse to touch an existing run folder unless ``--resume`` or ``--overwrite`` says so."""
-    out = Path(config.out)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out} exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()) and not (config.resume or config.overwrite):
-        raise ValueError(
-            f"--out {out} holds a run already; give --resume CHECKPOINT to continue it or "
-            "--overwrite to replace it"
-        )
-
-
 def sim_spec(config: TrainConfig) -> CavSpec:
     """The spec of the run's scenario (generates its files, cached)."""
-    from sim_bridge.env import spec_for
-    from sim_bridge.scenario import generate
-
     env = config.env_config
     return spec_for(env, generate(env.scenario, step_length_s=env.step_length_s))
 
 
-class Run:
-    """One training run's folder, learner, replay and logs. Everything that can fail on the
-    user's input (the folder, the resumed checkpoint, the data) is checked before the folder is
-    touched: see :func:`main`."""
+# ---------------------------------------------------------------------- the value methods' loop
+@dataclass(frozen=True)
+class _Planned:
+    """A train job as the loop released it: its index (issue order), seed, weights version and
+    exploration are fixed at release, whenever a collector then runs it."""
 
-    def __init__(
-        self, config: TrainConfig, spec: CavSpec, resume: Checkpoint | None = None
-    ) -> None:
-        self.config = config
-        self.spec = spec
-        self.out = Path(config.out)
-        if config.overwrite and self.out.is_dir() and not config.resume:
-            shutil.rmtree(self.out)
-        self.out.mkdir(parents=True, exist_ok=True)
-        seed_everything(config.seed)
-        self.env_config = config.env_config
-        self.episode_steps = self.env_config.episode_steps
-        learner_overrides = dict(config.learner)
-        agent_config = AgentNetConfig(obs_dim=spec.obs_dim)
-        self.learner_config: LearnerConfig | PPOConfig
-        self.learner: Learner | PPOLearner
-        if config.variant in PPO_VARIANTS:
-            rollout = int(learner_overrides.get("rollout_episodes", PPOConfig.rollout_episodes))
-            learner_overrides.setdefault(
-                "total_rollouts", max(1, math.ceil(config.steps / self.episode_steps / rollout)))
-            self.learner_config = PPOConfig.for_variant(config.variant, **learner_overrides)
-            self.learner = PPOLearner(self.learner_config, agent_config, seed=config.seed)
-        else:
-            episodes_budget = max(
-                1, config.steps // self.episode_steps // config.episodes_per_update)
-            learner_overrides.setdefault(
-                "lr_decay_period", max(1, episodes_budget // LR_DECAYS_OVER_BUDGET)
-            )
-            self.learner_config = LearnerConfig.for_variant(config.variant, **learner_overrides)
-            self.learner = Learner(self.learner_config, agent_config, seed=config.seed)
-        if resume is not None:
-            self.learner.agent.load_state_dict(resume.agent.state_dict())
-            if resume.mixer_state and self.learner.mixer is not None:
-                self.learner.mixer.load_state_dict(resume.mixer_state)
-            self.learner.sync_targets()
-        self.replay = EpisodeReplay(config.buffer_episodes, seed=config.seed)
-        (self.out / "config.json").write_text(json.dumps(
-            {"train": asdict(config), "learner": self.learner_config.as_dict(),
-             "env": self.env_config.as_dict(), "spec": spec.as_dict()}, indent=1))
-        from torch.utils.tensorboard import SummaryWriter
+    index: int
+    seed: int
+    version: int
+    epsilon: float
 
-        self.tb = SummaryWriter(str(self.out / "tb"))
-        metrics = self.out / "metrics.csv"
-        append = bool(config.resume) and metrics.exists() and metrics.stat().st_size > 0
-        self.csv_file = metrics.open("a" if append else "w", newline="")
-        fields = [
-            "episode", "env_steps", "updates", "episode_reward", "collisions", "epsilon",
-            "loss", "learning_rate", "mean_q", "eval_reward", "eval_collisions", "eval_speed",
-            "wall_s",
-        ]
-        if append:  # a resumed run keeps the columns its file has
-            with metrics.open(newline="") as existing:
-                fields = next(csv.reader(existing), fields)
-        self.csv = csv.DictWriter(self.csv_file, fieldnames=fields)
-        if not append:
-            self.csv.writeheader()
-        self.best: tuple[float, float] | None = None
-        self.started = time.monotonic()
-
-    def log(self, row: dict[str, Any]) -> None:
-        """One row of ``metrics.csv`` (``wall_s``: seconds since the run started) and its
-        TensorBoard scalars."""
-        row = {"wall_s": f"{time.monotonic() - self.started:.3f}", **row}
-        self.csv.writerow({k: row.get(k, "") for k in self.csv.fieldnames})
-        self.csv_file.flush()
-        step = int(row["env_steps"])
-        for key, tag in (("episode_reward", "charts/episode_reward"),
-                         ("collisions", "charts/collisions"), ("epsilon", "charts/epsilon"),
-                         ("loss", "losses/td_loss"), ("learning_rate", "charts/learning_rate"),
-                         ("mean_q", "charts/mean_q"), ("eval_reward", "eval/episode_reward"),
-                         ("eval_collisions", "eval/collisions"), ("eval_speed", "eval/avg_speed")):
-            if row.get(key, "") != "":
-                self.tb.add_scalar(tag, float(row[key]), step)
-
-    def save(self, name: str, env_steps: int, extra: dict[str, Any] | None = None,
-             snapshot: Snapshot | None = None) -> Path:
-        """Write checkpoint ``name`` of the learner's networks now, or of ``snapshot``."""
-        agent, mixer = snapshot if snapshot is not None else (self.learner.agent,
-                                                              self.learner.mixer)
-        return save_checkpoint(
-            self.out / "checkpoints" / name, agent, mixer,
-            variant=self.config.variant, steps=env_steps, seed=self.config.seed,
-            spec=self.spec, extra=extra,
-        )
-
-    def snapshot(self) -> Snapshot:
-        """A frozen copy of the agent network and the mixer (what an evaluation judges while
-        the learner moves on)."""
-        mixer = self.learner.mixer
-        return copy.deepcopy(self.learner.agent), copy.deepcopy(mixer) if mixer else None
-
-    def judge(self, records: list[dict[str, Any]], env_steps: int,
-              snapshot: Snapshot) -> dict[str, float]:
-        """The figures of greedy episodes on held-out seeds; keeps ``snapshot`` as the best
-        checkpoint if it is (fewest collisions, then highest reward)."""
-        result = {
-            "eval_reward": float(np.mean([r["episode_reward"] for r in records])),
-            "eval_collisions": float(np.mean([r["collisions"] for r in records])),
-            "eval_speed": float(np.mean([r["avg_speed_mps"] for r in records])),
-        }
-        key = (-result["eval_collisions"], result["eval_reward"])
-        if self.best is None or key > self.best:
-            self.best = key
-            self.save("best", env_steps, extra={"eval": result}, snapshot=snapshot)
-        return result
-
-    def progress(self, env_steps: int, total: int, episode: int, extra: str) -> None:
-        elapsed = time.monotonic() - self.started
-        rate = env_steps / elapsed if elapsed > 0 else 0.0
-        eta = (total - env_steps) / rate if rate > 0 else float("inf")
-        print(f"[train] {env_steps:,}/{total:,} steps ({100 * env_steps / total:5.1f} %), "
-              f"episode {episode}, {rate:,.0f} steps/s, ETA {eta / 60:5.1f} min  {extra}",
-              file=sys.stderr, flush=True)
-
-    def close(self) -> None:
-        self.tb.close()
-        self.csv_file.close()
-        plot_learning_curve(self.out / "metrics.csv", self.out / "learning_curve.png",
-                            title=f"{self.config.variant}, {self.config.density:g} veh/h/lane")
-
-
-def plot_learning_curve(csv_path: Path, png_path: Path, title: str) -> Path | None:
-    """PNG of a run: episode reward and collisions against environment steps (a moving mean
-    over 50 episodes) with the greedy evaluations marked."""
-    rows = list(csv.DictReader(csv_path.open()))
-    if not rows or rows[0].get("episode_reward", "") == "":
-        return None
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    def series(key: str) -> tuple[np.ndarray, np.ndarray]:
-        pts = [(float(r["env_steps"]), float(r[key])) for r in rows if r.get(key, "") != ""]
-        return (np.array([p[0] for p in pts]), np.array([p[1] for p in pts])) if pts else (
-            np.zeros(0), np.zeros(0))
-
-    def smooth(values: np.ndarray, width: int = 50) -> np.ndarray:
-        if len(values) < 2:
-            return values
-        cumsum = np.cumsum(np.insert(values, 0, 0.0))
-        w = np.minimum(np.arange(1, len(values) + 1), width)
-        return (cumsum[1:] - cumsum[np.arange(len(values)) + 1 - w]) / w
-
-    fig, (ax_r, ax_c) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
-    for ax, key, eval_key, label in ((ax_r, "episode_reward", "eval_reward", "episode reward"),
-                                     (ax_c, "collisions", "eval_collisions", "collisions")):
-        x, y = series(key)
-        ax.plot(x, y, color="0.8", linewidth=0.6)
-        ax.plot(x, smooth(y), label="training (moving mean of 50)")
-        ex, ey = series(eval_key)
-        ax.plot(ex, ey, "o-", label="greedy evaluation (held-out seeds)")
-        ax.set_ylabel(label)
-        ax.grid(alpha=0.3)
-    ax_r.legend()
-    ax_c.set_xlabel("environment steps")
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(png_path, dpi=110)
-    plt.close(fig)
-    return png_path
-
-
-JOBS_AHEAD = 2
-"""Train jobs queued per collector, so that none idles while the learner updates."""
+    def job(self) -> Job:
+        return Job("train", self.seed, self.version, epsilon=self.epsilon, tag=self.index)
 
 
 @dataclass
 class _Evaluation:
     """An evaluation under way: its figures arrive in parts, one per collector."""
 
+    tag: int
     episode: int
     env_steps: int
     updates: int
+    version: int
     snapshot: Snapshot
-    parts: int
+    parts: int = 0
     records: list[dict[str, Any]] = field(default_factory=list)
 
 
 class OverlappedLoop:
-    """Collection and learning at once: collectors keep filling the replay while the learner
-    updates (see :func:`train_sim`)."""
+    """Collection and learning at once, deterministic.
+
+    The loop's logic runs on a logical clock, the episodes stored in issue order: episode ``k``
+    is stored only after ``0 .. k-1`` (a result that arrives early waits in :attr:`arrived`),
+    then the learner makes the updates the recipe owes (:func:`_target_updates`), publishing its
+    weights every ``weights_every`` updates, and then the loop releases the train jobs the
+    throttle now allows: at most ``collect_ahead`` (:attr:`TrainConfig.collect_ahead`) beyond
+    what the updates have consumed, within the budget. A released job's seed, weights version
+    and epsilon are fixed then; collectors run released jobs as they have room
+    (:data:`JOBS_AHEAD` each). So every episode, update and evaluation is a function of the
+    configuration alone: the collectors' speed only changes when things happen, never what.
+
+    An episode comes from a policy at most ``weights_every - 1 + collect_ahead /
+    episodes_per_update`` updates behind the learner (2 with the defaults); QMIX learns off
+    policy from a replay of 5,000 episodes, so this lag is far smaller than the replay's own.
+    Evaluations (greedy, the selection seeds) run in the collectors with a snapshot of the
+    networks and are judged in the order they were started; the best checkpoint is that
+    snapshot.
+    """
 
     def __init__(self, run: Run, pool: CollectorPool) -> None:
         self.run = run
         self.cfg = run.config
         self.pool = pool
+        self.ahead = int(run.config.collect_ahead or JOBS_AHEAD * pool.size)
         self.version = 0
-        self.weights = _weights(run.learner.agent)
+        self.weights: dict[int, Weights] = {0: export_weights(run.learner.agent)}
+        self.released: dict[int, _Planned] = {}
+        """Released jobs not stored yet, by index."""
+        self.next_index = 0
+        self.env_steps = 0
+        self.arrived: dict[int, Result] = {}
+        self.unsubmitted: list[int] = []
         self.collector_version = [-1] * pool.size
         self.train_in_flight = [0] * pool.size
-        self.issued = self.episodes = self.env_steps = 0
         self.stats: dict[str, float] = {}
         self.evaluations: dict[int, _Evaluation] = {}
         self.next_tag = 0
+        self.next_judged = 0
         self.last_evaluated = -1
         self.learn_s = 0.0
+        if run.loop_state:
+            self._restore(run.loop_state)
+
+    # ------------------------------------------------------------ state
+    def state(self) -> dict[str, Any]:
+        """The loop's counters, its released jobs and the weights they need, its evaluations
+        under way (re-run on resume: what a collector was doing is lost with it)."""
+        versions = {p.version for p in self.released.values()} | {self.version} | {
+            e.version for e in self.evaluations.values()}
+        return {
+            "version": self.version, "next_index": self.next_index, "env_steps": self.env_steps,
+            "next_tag": self.next_tag, "next_judged": self.next_judged,
+            "last_evaluated": self.last_evaluated, "ahead": self.ahead,
+            "stats": dict(self.stats),
+            "released": [[p.index, p.seed, p.version, p.epsilon]
+                         for p in sorted(self.released.values(), key=lambda p: p.index)],
+            "weights": {str(v): self.weights[v] for v in sorted(versions)},
+            "evaluations": [
+                {"tag": e.tag, "episode": e.episode, "env_steps": e.env_steps,
+                 "updates": e.updates, "version": e.version,
+                 "snapshot": snapshot_state(e.snapshot)}
+                for e in sorted(self.evaluations.values(), key=lambda e: e.tag)],
+        }
+
+    def _restore(self, state: dict[str, Any]) -> None:
+        self.version = int(state["version"])
+        self.next_index = int(state["next_index"])
+        self.env_steps = int(state["env_steps"])
+        self.next_tag, self.next_judged = int(state["next_tag"]), int(state["next_judged"])
+        self.last_evaluated = int(state["last_evaluated"])
+        self.ahead = int(state["ahead"])
+        self.stats = {k: float(v) for k, v in state["stats"].items()}
+        self.weights = {int(v): {k: t.numpy() for k, t in w.items()}
+                        for v, w in state["weights"].items()}
+        for index, seed, version, epsilon in state["released"]:
+            self.released[int(index)] = _Planned(int(index), int(seed), int(version),
+                                                 float(epsilon))
+            self.unsubmitted.append(int(index))
+        for e in state["evaluations"]:
+            evaluation = _Evaluation(int(e["tag"]), int(e["episode"]), int(e["env_steps"]),
+                                     int(e["updates"]), int(e["version"]),
+                                     self.run.snapshot_from(e["snapshot"]))
+            self.evaluations[evaluation.tag] = evaluation
+            self._submit_evaluation(evaluation)
+
+    def save_state(self) -> None:
+        self.run.save_state(self.env_steps, self.state())
 
     # ------------------------------------------------------------ jobs out
+    def _release(self) -> None:
+        """Release the train jobs the throttle and the budget allow now (logical time)."""
+        run, cfg = self.run, self.cfg
+        while True:
+            in_flight = self.next_index - run.stored
+            if self.env_steps + in_flight * run.episode_steps >= cfg.steps:
+                return
+            consumed = run.learner.updates * cfg.episodes_per_update
+            if self.next_index >= min(cfg.batch_size, 8) + consumed + self.ahead:
+                return
+            planned = _Planned(self.next_index, training_seed(cfg.seed, self.next_index),
+                               self.version, epsilon_at(cfg, self.env_steps))
+            self.released[planned.index] = planned
+            self.unsubmitted.append(planned.index)
+            self.next_index += 1
+
     def _submit(self, index: int, job: Job) -> None:
-        stale = self.collector_version[index] != self.version
-        self.pool.submit(index, job, self.weights if stale else None)
-        self.collector_version[index] = self.version
+        stale = self.collector_version[index] != job.version
+        self.pool.submit(index, job, self.weights[job.version] if stale else None)
+        self.collector_version[index] = job.version
+
+    def _dispatch(self) -> None:
+        """Hand released jobs to collectors with room, in index order."""
+        while self.unsubmitted:
+            free = [i for i in range(self.pool.size) if self.train_in_flight[i] < JOBS_AHEAD]
+            if not free:
+                return
+            index = min(free, key=lambda i: (self.train_in_flight[i], i))
+            planned = self.released[self.unsubmitted.pop(0)]
+            self._submit(index, planned.job())
+            self.train_in_flight[index] += 1
 
     def _publish(self) -> None:
-        """A new weights version: jobs issued from now on run with the learner's weights."""
+        """A new weights version: jobs released from now on run with the learner's weights."""
         self.version += 1
-        self.weights = _weights(self.run.learner.agent)
-
-    def _top_up(self) -> None:
-        """Issue train jobs: at most ``JOBS_AHEAD`` per collector, within the step budget, and
-        at most ``JOBS_AHEAD`` per collector ahead of what the updates have consumed (so a slow
-        learner makes the collectors wait instead of changing the updates-per-episode ratio)."""
-        cfg = self.cfg
-        ahead = JOBS_AHEAD * self.pool.size
-        for index in range(self.pool.size):
-            while self.train_in_flight[index] < JOBS_AHEAD:
-                in_flight = sum(self.train_in_flight)
-                if self.env_steps + in_flight * self.run.episode_steps >= cfg.steps:
-                    return
-                consumed = self.run.learner.updates * cfg.episodes_per_update
-                if self.issued >= min(cfg.batch_size, 8) + consumed + ahead:
-                    return
-                self._submit(index, Job("train", cfg.seed * 100_000 + self.issued,
-                                        self.version, epsilon=epsilon_at(cfg, self.env_steps)))
-                self.issued += 1
-                self.train_in_flight[index] += 1
+        self.weights[self.version] = export_weights(self.run.learner.agent)
+        needed = {p.version for p in self.released.values()} | {
+            e.version for e in self.evaluations.values()} | {self.version}
+        for version in [v for v in self.weights if v not in needed]:
+            del self.weights[version]
 
     def _start_evaluation(self) -> None:
-        """Greedy episodes on the held-out seeds with the weights of now, split over the
-        collectors; the last checkpoint is written now."""
+        """Greedy episodes on the selection seeds with the weights of now, split over the
+        collectors; the last checkpoint and the resumable state are written now."""
         self._publish()
-        run, cfg = self.run, self.cfg
+        run = self.run
         run.save("last", self.env_steps)
-        self.last_evaluated = self.episodes
-        blocks = seed_blocks(EVAL_SEED_BASE, cfg.eval_episodes, self.pool.size)
-        tag = self.next_tag
+        self.last_evaluated = run.stored
+        evaluation = _Evaluation(self.next_tag, run.stored, self.env_steps, run.learner.updates,
+                                 self.version, run.snapshot())
         self.next_tag += 1
-        self.evaluations[tag] = _Evaluation(self.episodes, self.env_steps, run.learner.updates,
-                                            run.snapshot(), len(blocks))
+        self.evaluations[evaluation.tag] = evaluation
+        self._submit_evaluation(evaluation)
+        self.save_state()
+
+    def _submit_evaluation(self, evaluation: _Evaluation) -> None:
+        blocks = seed_blocks(SELECTION_FIRST, self.cfg.eval_episodes, self.pool.size)
+        evaluation.parts, evaluation.records = len(blocks), []
         for index, (first, count) in enumerate(blocks):
-            self._submit(index, Job("eval", first, self.version, count=count, tag=tag))
+            self._submit(index, Job("eval", first, evaluation.version, count=count,
+                                    tag=evaluation.tag))
 
     # ------------------------------------------------------------ results in
     def _receive(self, index: int, result: Result) -> None:
         if result.job.kind == "eval":
-            self._receive_evaluation(result)
+            evaluation = self.evaluations[result.job.tag]
+            evaluation.records += result.records
+            evaluation.parts -= 1
+            self._judge_ready()
             return
-        run, cfg = self.run, self.cfg
         self.train_in_flight[index] -= 1
+        self.arrived[result.job.tag] = result
+        while self.run.stored in self.arrived and not self.run.stop.requested:
+            self._store(self.arrived.pop(self.run.stored))
+
+    def _store(self, result: Result) -> None:
+        """Episode ``run.stored`` in order: store, learn, log, evaluate, release."""
+        run, cfg = self.run, self.cfg
+        planned = self.released.pop(run.stored)
         episode, summary = result.episode, result.summary
-        run.replay.add(episode)
+        run.store(episode)
         self.env_steps += episode.length
-        self.episodes += 1
         self._learn()
-        run.log({"episode": self.episodes, "env_steps": self.env_steps,
-                 "updates": run.learner.updates, "episode_reward": summary["episode_reward"],
-                 "collisions": summary["collisions"],
-                 "epsilon": epsilon_at(cfg, self.env_steps),
+        run.log({"episode": run.stored, "env_steps": self.env_steps,
+                 "updates": run.learner.updates, "seed": planned.seed,
+                 "episode_reward": summary["episode_reward"],
+                 "collisions": summary["collisions"], "epsilon": planned.epsilon,
                  "loss": self.stats.get("loss", ""), "learning_rate": self.stats.get("lr", ""),
                  "mean_q": self.stats.get("q_taken_mean", "")})
-        if cfg.eval_every_episodes and self.episodes % cfg.eval_every_episodes == 0:
+        if cfg.eval_every_episodes and run.stored % cfg.eval_every_episodes == 0:
             self._start_evaluation()
-        if self.episodes % 20 == 0:
-            run.progress(self.env_steps, cfg.steps, self.episodes,
+        self._release()
+        if run.stored % 20 == 0:
+            run.progress(self.env_steps, cfg.steps, run.stored,
                          f"reward {summary['episode_reward']:.1f}, "
                          f"collisions {summary['collisions']}, {run.learner.updates} updates")
+        if run.state_due() and not run.stop.requested:
+            self.save_state()
 
-    def _receive_evaluation(self, result: Result) -> None:
-        evaluation = self.evaluations[result.job.tag]
-        evaluation.records += result.records
-        evaluation.parts -= 1
-        if evaluation.parts:
-            return
-        del self.evaluations[result.job.tag]
-        records = sorted(evaluation.records, key=lambda r: r["seed"])
-        figures = self.run.judge(records, evaluation.env_steps, evaluation.snapshot)
-        self.run.log({"episode": evaluation.episode, "env_steps": evaluation.env_steps,
-                      "updates": evaluation.updates, **figures})
+    def _judge_ready(self) -> None:
+        """Judge the finished evaluations in the order they were started."""
+        while (self.next_judged in self.evaluations
+               and self.evaluations[self.next_judged].parts == 0):
+            evaluation = self.evaluations.pop(self.next_judged)
+            self.next_judged += 1
+            records = sorted(evaluation.records, key=lambda r: r["seed"])
+            figures = self.run.judge(records, evaluation.env_steps, evaluation.snapshot)
+            self.run.log({"episode": evaluation.episode, "env_steps": evaluation.env_steps,
+                          "updates": evaluation.updates, **figures})
 
     def _learn(self) -> None:
-        """One update if the recipe's count is ahead of the learner's."""
+        """The updates the recipe owes for the episodes stored."""
         run, cfg = self.run, self.cfg
         learner = run.learner
-        assert isinstance(learner, Learner)  # the value-based variants' loop
-        if learner.updates < _target_updates(cfg, self.episodes):
+        assert isinstance(learner, Learner)  # the value-based methods' loop
+        while learner.updates < _target_updates(cfg, run.stored):
             start = time.perf_counter()
             self.stats = learner.update(run.replay.sample(cfg.batch_size))
             self.learn_s += time.perf_counter() - start
-            if run.learner.updates % cfg.weights_every == 0:
+            if learner.updates % cfg.weights_every == 0:
                 self._publish()
 
     # ------------------------------------------------------------ the loop
-    def run_all(self) -> None:
-        """Until the budget is collected, learned from and evaluated."""
-        while True:
-            self._top_up()
-            behind = self.run.learner.updates < _target_updates(self.cfg, self.episodes)
-            if not (sum(self.train_in_flight) or self.evaluations or behind):
-                break  # nothing was issued: the budget is spent (the throttle implies behind)
-            for index, result in self.pool.poll(0.0 if behind else 0.05):
-                self._receive(index, result)
-            self._learn()
-        if self.last_evaluated != self.episodes:
-            self._start_evaluation()  # the final one
-        while self.evaluations:
+    def run_all(self) -> bool:
+        """Until the budget is collected, learned from and evaluated; ``False`` if a stop was
+        asked for (the resumable state is then saved)."""
+        run = self.run
+        self._release()
+        while run.stored < self.next_index:
+            if run.stop.requested:
+                self.save_state()
+                return False
+            self._dispatch()
             for index, result in self.pool.poll(0.05):
                 self._receive(index, result)
+        if self.last_evaluated != run.stored:
+            self._start_evaluation()  # the final one
+        while self.evaluations:
+            if run.stop.requested:
+                self.save_state()
+                return False
+            for index, result in self.pool.poll(0.05):
+                self._receive(index, result)
+        return True
 
 
-def train_sim(run: Run) -> None:
+def train_sim(run: Run) -> bool:
     """Train from the in-process scenario with ``--workers`` collectors (local processes, or Ray
-    actors with ``--ray``) and the learner overlapped.
-
-    The learner makes the recipe's updates (one per ``episodes_per_update`` episodes received)
-    while the collectors run episodes: each collector holds up to :data:`JOBS_AHEAD` jobs, and
-    no job is issued more than ``JOBS_AHEAD * workers`` episodes ahead of what the updates have
-    consumed. Every ``weights_every`` (K) updates the learner publishes its weights; a job runs
-    with the newest weights when it is issued. An episode therefore comes from a policy at most
-    ``K - 1 + JOBS_AHEAD * workers / episodes_per_update`` updates behind the learner (2 with
-    the defaults, against 0-1 for a loop that stops collecting during updates): QMIX learns off
-    policy from a replay of 5,000 episodes, so this lag is far smaller than the replay's own, and
-    it changes the exploration data only through the epsilon schedule, which follows the steps
-    received. Evaluations (greedy, held-out seeds) run in the collectors with a snapshot of the
-    networks; the best checkpoint is that snapshot.
-    """
+    actors with ``--ray``): the value methods in the :class:`OverlappedLoop`, PPO's on policy.
+    ``False`` when stopped before the budget (a resumable state is saved)."""
     cfg = run.config
-    if cfg.variant in PPO_VARIANTS:
-        from training.on_policy import train_on_policy
-
-        train_on_policy(run)
-        return
+    if run.method.family.on_policy:
+        return train_on_policy(run)
     pool = make_pool(cfg.workers, CollectorSpec(cfg.density, dict(cfg.env),
                                                 run.learner.agent.config.as_dict()), cfg.ray)
     loop = OverlappedLoop(run, pool)
     try:
-        loop.run_all()
+        finished = loop.run_all()
     finally:
         pool.close()
+    if not finished:
+        return False
     run.save("last", loop.env_steps)
+    loop.save_state()
     elapsed = time.monotonic() - run.started
-    print(f"[train] {loop.env_steps:,} steps, {loop.episodes} episodes, "
-          f"{run.learner.updates} updates in {elapsed:.1f} s: "
-          f"{loop.env_steps / max(elapsed, 1e-9):,.0f} steps/s end to end, learner busy "
+    done = loop.env_steps - int(run.loop_state.get("env_steps_at_start", 0))
+    print(f"[train] {loop.env_steps:,} steps, {run.stored} episodes, "
+          f"{run.learner.updates} updates; this process: {elapsed:.1f} s, "
+          f"{done / max(elapsed, 1e-9):,.0f} steps/s end to end, learner busy "
           f"{100 * loop.learn_s / max(elapsed, 1e-9):.0f} %", file=sys.stderr, flush=True)
+    return True
 
 
-def load_bags(config: TrainConfig) -> tuple[list[Episode], CavSpec]:
-    """Every readable episode under ``--bags`` and the one spec they were recorded with (a bag
-    without a spec is decoded with the configuration of the command line, with a warning)."""
-    from training.bags import BagError, read_bags
-
+# ---------------------------------------------------------------------- bags
+def load_bags(config: TrainConfig) -> tuple[list[Episode], CavSpec, EnvConfig]:
+    """Every readable episode under ``--bags``, the one spec they were recorded with, and the
+    configuration they were recorded with (a bag without one is decoded with the command line's,
+    with a warning). Episodes on the selection or report seeds are refused: training on them
+    would spoil the checkpoint choice or the held-out figures."""
     contents = read_bags(Path(config.bags), strict=config.strict,
                          overrides={"density": config.density, **config.env})
     contents = [c for c in contents if c.episodes]
@@ -583,13 +400,34 @@ def load_bags(config: TrainConfig) -> tuple[list[Episode], CavSpec]:
         if other.spec != spec:
             raise BagError(f"the bags under {config.bags} were recorded with different specs: "
                            f"{'; '.join(spec.differences(other.spec))}")
-    return [ep for c in contents for ep in c.episodes], spec
+    recorded = [c.run.flat_config() for c in contents if c.run is not None]
+    env_config = config.env_config
+    if recorded:
+        env_config = env_config_from_record(contents[0].run.config)  # type: ignore[union-attr]
+        for flat in recorded[1:]:
+            different = sorted(k for k in set(flat) | set(recorded[0])
+                               if flat.get(k) != recorded[0].get(k))
+            if different:
+                raise BagError(f"the bags under {config.bags} were recorded with different "
+                               f"configurations ({', '.join(different)})")
+    episodes = [ep for c in contents for ep in c.episodes]
+    for ep in episodes:
+        stream = stream_of(ep.seed)
+        if stream in ("selection", "report"):
+            raise BagError(f"a bag under {config.bags} holds episode seed {ep.seed}, on the "
+                           f"{stream} seeds: record training data on the development or "
+                           f"training seeds (cav_core.seeds)")
+    return episodes, spec, env_config
 
 
-def train_bags(run: Run, episodes: list[Episode]) -> None:
+def train_bags(run: Run, episodes: list[Episode]) -> bool:
     """Updates on recorded episodes (fallback steps are kept out of the loss): ``--steps`` worth
-    of data, one update per episode length."""
+    of data, one update per episode length. ``False`` when stopped before the budget."""
     cfg = run.config
+    held = run.loop_state.get("bags")
+    if held is not None and int(held) != len(episodes):
+        raise StateError(f"the bags under {cfg.bags} hold {len(episodes)} episodes; the run "
+                         f"being resumed was trained on {held}")
     for ep in episodes:
         run.replay.add(ep)
     data_steps = sum(ep.length for ep in episodes)
@@ -598,104 +436,129 @@ def train_bags(run: Run, episodes: list[Episode]) -> None:
           file=sys.stderr)
     updates = max(1, cfg.steps // run.episode_steps)
     learner = run.learner
-    assert isinstance(learner, Learner)  # PPO variants are refused for bags by TrainConfig
-    for k in range(updates):
+    assert isinstance(learner, Learner)  # PPO methods are refused for bags by TrainConfig
+
+    def save_state() -> None:
+        run.save_state(learner.updates * run.episode_steps, {"bags": len(episodes)},
+                       replay_chunks=False)
+
+    while learner.updates < updates:
+        if run.stop.requested:
+            save_state()
+            return False
         stats = learner.update(run.replay.sample(cfg.batch_size))
-        run.log({"episode": k + 1, "env_steps": (k + 1) * run.episode_steps,
-                 "updates": run.learner.updates, "loss": stats["loss"],
-                 "learning_rate": stats["lr"], "mean_q": stats["q_taken_mean"]})
+        k = learner.updates
+        run.log({"episode": k, "env_steps": k * run.episode_steps, "updates": k,
+                 "loss": stats["loss"], "learning_rate": stats["lr"],
+                 "mean_q": stats["q_taken_mean"]})
+        if run.state_due():
+            save_state()
     run.save("last", data_steps)
     run.save("best", data_steps)
+    save_state()
+    return True
 
 
-def parse_learner_overrides(items: list[str]) -> dict[str, Any]:
-    """``NAME=VALUE`` pairs of ``--learner-set``, read as ``--set`` reads them, a list becoming a
-    tuple. Names are checked against the variant's config when the run is built."""
-    return {name: tuple(value) if isinstance(value, list) else value
-            for name, value in parse_overrides(items, "--learner-set").items()}
+# ---------------------------------------------------------------------- entry points
+def _resume_config(given: dict[str, Any]) -> TrainConfig:
+    """The configuration of a resumed run: the one its folder records, with only
+    :data:`RESUMABLE_CHANGES` taken from ``given``; a contradicting flag is an error."""
+    run_dir, _ = resumable_state(Path(given["resume"]))
+    stored = stored_config(run_dir)
+    stored["learner"] = {k: tuple(v) if isinstance(v, list) else v
+                         for k, v in stored.get("learner", {}).items()}
+    stored["env"] = {k: tuple(v) if isinstance(v, list) else v
+                     for k, v in stored.get("env", {}).items()}
+    conflicts = []
+    for name, value in given.items():
+        if name in RESUMABLE_CHANGES:
+            continue
+        if name == "out":
+            if Path(value).resolve() != run_dir.resolve():
+                conflicts.append(f"--out {value} (the run is {run_dir})")
+            continue
+        if name == "overwrite" and value:
+            conflicts.append("--overwrite (a resumed run continues its folder)")
+            continue
+        if stored.get(name) != value:
+            conflicts.append(f"{flag_of(name)} {value!r} (the run has {stored.get(name)!r})")
+    if conflicts:
+        raise ValueError(f"--resume {given['resume']} continues a {stored['variant']} run with "
+                         f"its own configuration; these flags contradict it: "
+                         f"{'; '.join(conflicts)}. Drop them to continue it as it was")
+    stored.update({k: given[k] for k in RESUMABLE_CHANGES if k in given})
+    stored.update(out=str(run_dir), resume=str(run_dir), overwrite=False, warm_start="")
+    return TrainConfig(**stored)
 
 
-def parse_args(argv: list[str] | None) -> TrainConfig:
-    parser = argparse.ArgumentParser(prog="cav-train", description=__doc__.splitlines()[0])
-    parser.add_argument("--variant", default="qmix", help=f"one of {', '.join(VARIANTS)}")
-    parser.add_argument("--source", default="sim", help="sim or bags")
-    parser.add_argument("--bags", default="")
-    parser.add_argument("--steps", type=int, default=1_500_000)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", default="runs/qmix")
-    parser.add_argument("--density", type=float, default=150.0)
-    parser.add_argument("--workers", type=int, default=2, help="collectors (sim)")
-    parser.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
-                        help="run the collectors as Ray actors: on a local Ray instance, or on "
-                             "the cluster at ADDRESS (HEAD:6379 or auto)")
-    parser.add_argument("--weights-every", type=int, default=1, metavar="K",
-                        help="updates between two weight refreshes of the collectors")
-    parser.add_argument("--batch-size", type=int, default=64)
-    parser.add_argument("--episodes-per-update", type=int, default=2)
-    parser.add_argument("--eval-every", type=int, default=200, help="episodes (0: only at end)")
-    parser.add_argument("--eval-episodes", type=int, default=10)
-    parser.add_argument("--strict", action="store_true", help="stop at an unreadable bag")
-    parser.add_argument("--resume", default="",
-                        help="checkpoint folder to start from (continues an existing --out)")
-    parser.add_argument("--overwrite", action="store_true",
-                        help="replace an existing --out run folder")
-    parser.add_argument("--epsilon", type=float, default=None, help="fixed exploration")
-    parser.add_argument("--epsilon-anneal-steps", type=int, default=100_000, metavar="STEPS",
-                        help="steps over which epsilon falls from 1.0 to 0.05 (value-based "
-                             "variants; default the paper's 100,000)")
-    parser.add_argument("--lr", type=float, default=None,
-                        help="initial learning rate (default: the variant's)")
-    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                        help="training environment override, e.g. terminate_on_collision=true")
-    parser.add_argument("--learner-set", action="append", default=[], metavar="NAME=VALUE",
-                        help="learner recipe override (a field of the variant's config, e.g. "
-                             "rollout_episodes=32 or td_lambda=0.8); VALUE is read as JSON")
-    a = parser.parse_args(argv)
-    learner = parse_learner_overrides(a.learner_set)
-    if a.lr is not None:
-        learner["lr"] = a.lr
-    return TrainConfig(variant=a.variant, source=a.source, bags=a.bags, steps=a.steps,
-                       seed=a.seed, out=a.out, density=a.density, workers=a.workers,
-                       ray=a.ray, weights_every=a.weights_every,
-                       batch_size=a.batch_size, episodes_per_update=a.episodes_per_update,
-                       eval_every_episodes=a.eval_every,
-                       eval_episodes=a.eval_episodes, strict=a.strict, resume=a.resume,
-                       overwrite=a.overwrite, epsilon_anneal_steps=a.epsilon_anneal_steps,
-                       epsilon=a.epsilon, env=parse_overrides(a.set), learner=learner)
+def check_warm_start(config: TrainConfig, spec: CavSpec) -> Checkpoint:
+    """The checkpoint ``--warm-start`` names, checked against the scenario and the method: its
+    mixer or critic must be the kind this method builds."""
+    checkpoint = load_checkpoint(Path(config.warm_start), spec=spec)
+    theirs = str(checkpoint.meta.get("variant", ""))
+    ours = method(config.variant)
+    if checkpoint.mixer_state and theirs != config.variant:
+        other = METHODS.get(theirs)
+        same_kind = other is not None and other.family is ours.family and all(
+            other.config().as_dict().get(k) == ours.config().as_dict().get(k)
+            for k in ("mixer", "critic", "mixer_embed_dim", "critic_hidden", "critic_layers"))
+        if not same_kind:
+            theirs_part = "critic" if other is not None and other.family.on_policy else "mixer"
+            ours_part = "critic" if ours.family.on_policy else "mixer"
+            raise ValueError(f"--warm-start {config.warm_start} is a {theirs} checkpoint: its "
+                             f"{theirs_part} does not fit the {ours_part} of a {config.variant} "
+                             "run (warm-start from a checkpoint of the same kind)")
+    return checkpoint
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``cav-train``: every input is checked (flags, ``--set``, the run folder, the
-    resumed checkpoint, the bags) before the run folder is created or touched."""
-    from cav_nodes.checkpoint import load_checkpoint
-    from training.bags import BagError
-
+def train(config: TrainConfig, stop: StopRequested | None = None) -> int:
+    """Run the training ``config`` describes; the exit code of ``cav-train`` (0 done, 1 data
+    error, 2 bad input, 130 stopped with a resumable state). Every input is checked (the run
+    folder, the resumed state, the warm start, the bags, the Ray address) before the run folder
+    is created or touched."""
     torch.set_num_threads(1)
     try:
-        config = parse_args(argv)
         check_out_folder(config)
+        if config.ray is not None:
+            check_ray_address(config.ray)
+        state = None
+        if config.resume:
+            _, state = resumable_state(Path(config.resume))
         episodes: list[Episode] = []
         if config.source == "bags":
-            episodes, spec = load_bags(config)
+            episodes, spec, env_config = load_bags(config)
         else:
-            spec = sim_spec(config)
-        resume = load_checkpoint(Path(config.resume), spec=spec) if config.resume else None
+            spec, env_config = sim_spec(config), config.env_config
+        warm = check_warm_start(config, spec) if config.warm_start else None
     except BagError as exc:
         print(f"cav-train: {exc}", file=sys.stderr)
         return 1
-    except ValueError as exc:  # CheckpointError and SpecError included: the file and the field
+    except ValueError as exc:  # CheckpointError, SpecError, StateError: the file and the field
         print(f"cav-train: {exc}", file=sys.stderr)
         return 2
-    run = Run(config, spec, resume)
-    try:
-        if config.source == "sim":
-            train_sim(run)
-        else:
-            train_bags(run, episodes)
-    finally:
-        run.close()
+    with stop or StopRequested() as stopper:
+        run = Run(config, spec, env_config, state=state, warm=warm, stop=stopper)
+        try:
+            finished = train_sim(run) if config.source == "sim" else train_bags(run, episodes)
+        finally:
+            run.close()
+    if not finished:
+        print(f"[train] stopped: resume with cav-train --resume {run.out}", file=sys.stderr)
+        return 130
     print(f"[train] done: checkpoints in {run.out / 'checkpoints'}", file=sys.stderr)
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``cav-train`` (flags: ``cav-train --help``, generated from
+    :class:`~training.config.TrainConfig`)."""
+    try:
+        given = given_fields(argv)
+        config = _resume_config(given) if given.get("resume") else TrainConfig(**given)
+    except ValueError as exc:
+        print(f"cav-train: {exc}", file=sys.stderr)
+        return 2
+    return train(config)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,272 @@
+"""The configuration of a training run: :class:`TrainConfig` is the only place a default lives.
+
+``cav-train``'s command line is generated from the dataclass's fields: each field is a flag named
+after it (``batch_size`` -> ``--batch-size``; a field's ``metadata["flag"]`` renames it), typed by
+its annotation, with its docstring as the help text and its default as the default. Whoever
+trains (``cav-train``, ``cav-report methods --train``, ``cav-round``) builds a
+:class:`TrainConfig` and calls :func:`training.train.train`, never an argument list.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import inspect
+import itertools
+import math
+import textwrap
+import typing
+from dataclasses import MISSING, dataclass, field, fields
+from typing import Any
+
+from sim_bridge.config import EnvConfig, parse_overrides
+from training.registry import POLICY, method
+
+JOBS_AHEAD = 2
+"""Train jobs queued per collector, so that none idles while the learner updates."""
+LR_DECAYS_OVER_BUDGET = 509
+"""0.991 ** 509 = 1 %: the learning rate's decay period is set so the budget spans this many."""
+SOURCES = ("sim", "bags")
+
+
+@dataclass
+class TrainConfig:
+    """Everything a run depends on (written to the run's ``config.json``)."""
+
+    variant: str = "qmix"
+    """The method: one of the registry's (training.registry): qmix (the paper's), qmix-original,
+    vdn, iql, mappo or ippo."""
+    source: str = "sim"
+    """sim (in-process scenario collectors) or bags (episodes recorded by the stack)."""
+    bags: str = ""
+    """The folder of bags to learn from (--source bags)."""
+    steps: int = 1_500_000
+    """Environment-step budget (sim; the paper's: 1.5 M) or data budget (bags: steps / episode
+    length updates)."""
+    seed: int = 0
+    """The run's seed: network initialisation, replay sampling, and the training episodes' seeds
+    (hashed with the episode index into the training stream, cav_core.seeds)."""
+    out: str = "runs/qmix"
+    """The run folder."""
+    density: float = 150.0
+    """Arrivals, veh/h/lane."""
+    workers: int = 2
+    """Collectors (sim): local processes, or Ray actors with --ray. Given --collect-ahead, the
+    episodes a run collects do not depend on it."""
+    ray: str | None = field(default=None, metadata={"nargs": "?", "const": "",
+                                                    "metavar": "ADDRESS"})
+    """Run the collectors as Ray actors: on a local Ray instance (the flag alone), or on the
+    cluster at ADDRESS (HEAD:6379 or auto)."""
+    weights_every: int = field(default=1, metadata={"metavar": "K"})
+    """Updates between two publications of the learner's weights to the collectors."""
+    collect_ahead: int | None = field(default=None, metadata={"metavar": "EPISODES"})
+    """Episodes the collectors may run beyond what the updates have consumed (value methods):
+    the policy lag, and what keeps collectors busy while the learner updates (default: 2 per
+    collector, so a new run's default follows --workers). Recorded with the run: a resumed run
+    keeps it whatever --workers it is given."""
+    batch_size: int = 64
+    """Episodes per update (value methods)."""
+    buffer_episodes: int = 5000
+    """Replay capacity in episodes (value methods)."""
+    epsilon_start: float = 1.0
+    """Exploration at the first step (value methods)."""
+    epsilon_end: float = 0.05
+    """Exploration after the annealing (value methods)."""
+    epsilon_anneal_steps: int = field(default=100_000, metadata={"metavar": "STEPS"})
+    """Steps over which epsilon falls from --epsilon-start to --epsilon-end (the paper's
+    100,000)."""
+    episodes_per_update: int = 2
+    """Episodes collected between two updates (pymarl's parallel runner: one update per batch of
+    episodes from its workers)."""
+    eval_every_episodes: int = field(default=200, metadata={"flag": "--eval-every"})
+    """Episodes between two greedy evaluations on the selection seeds (0: only at the end)."""
+    eval_episodes: int = 10
+    """Episodes of each greedy evaluation."""
+    strict: bool = False
+    """Stop at an unreadable bag instead of skipping it."""
+    resume: str = ""
+    """Continue an interrupted run exactly: its run folder (or one of its checkpoints). The run's
+    own configuration is used; a flag that contradicts it is refused (--workers and --ray may
+    change: they do not change the run)."""
+    warm_start: str = ""
+    """Start a new run from the weights of this checkpoint folder (agent, and mixer or critic
+    when the method has one): a new run, with fresh counters and schedules."""
+    overwrite: bool = False
+    """Replace an existing --out run folder."""
+    epsilon: float | None = None
+    """Fixed exploration instead of the annealing schedule (e.g. for collect-and-train rounds)."""
+    learner: dict[str, Any] = field(default_factory=dict, metadata={
+        "flag": "--learner-set", "metavar": "NAME=VALUE"})
+    """Learner recipe override, repeatable: a field of the method's config (e.g.
+    rollout_episodes=32 or td_lambda=0.8); VALUE is read as JSON."""
+    env: dict[str, Any] = field(default_factory=dict, metadata={
+        "flag": "--set", "metavar": "NAME=VALUE"})
+    """Environment override, repeatable (e.g. warmup_steps=300), on every path: the training
+    scenario, the configuration bags are checked against, and the evaluations (which run the
+    same scenario with terminate_on_collision off)."""
+
+    def __post_init__(self) -> None:
+        spec = method(self.variant)
+        if self.source not in SOURCES:
+            raise ValueError(f"--source {self.source!r} must be one of {SOURCES}")
+        if self.source == "bags" and not self.bags:
+            raise ValueError("--source bags needs --bags DIR")
+        if self.source == "bags" and not spec.family.learns_from_bags:
+            raise ValueError(f"--variant {self.variant} learns on policy, from its own rollouts: "
+                             "--source bags is for the value-based variants")
+        if self.steps < 1 or self.workers < 1 or self.batch_size < 1 or self.weights_every < 1:
+            raise ValueError("--steps, --workers, --batch-size and --weights-every must be >= 1")
+        if self.buffer_episodes < 1:
+            raise ValueError(f"--buffer-episodes {self.buffer_episodes} must be >= 1")
+        if self.seed < 0:
+            raise ValueError(f"--seed {self.seed} must be >= 0")
+        if self.episodes_per_update < 1 or self.eval_episodes < 1 or self.eval_every_episodes < 0:
+            raise ValueError(
+                f"--episodes-per-update {self.episodes_per_update} and --eval-episodes "
+                f"{self.eval_episodes} must be >= 1, --eval-every {self.eval_every_episodes} >= 0"
+            )
+        lr = self.learner.get("lr", 1.0)
+        if not (isinstance(lr, (int, float)) and lr > 0.0):
+            raise ValueError(f"--lr {lr} must be > 0")
+        if self.epsilon is not None and not 0.0 <= self.epsilon <= 1.0:
+            raise ValueError(f"--epsilon {self.epsilon} must be in [0, 1]")
+        for name in ("epsilon_start", "epsilon_end"):
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"--{name.replace('_', '-')} {value} must be in [0, 1]")
+        if self.epsilon_anneal_steps < 1:
+            raise ValueError(f"--epsilon-anneal-steps {self.epsilon_anneal_steps} must be >= 1")
+        if self.collect_ahead is None:
+            self.collect_ahead = JOBS_AHEAD * self.workers
+        if self.collect_ahead < self.episodes_per_update:
+            raise ValueError(f"--collect-ahead {self.collect_ahead} must be at least "
+                             f"--episodes-per-update {self.episodes_per_update}")
+        if self.resume and self.warm_start:
+            raise ValueError("--resume continues a run, --warm-start begins a new one: give one")
+        EnvConfig.from_kwargs(density=self.density, **self.env)  # unknown or bad --set values
+        spec.config(**self.learner)  # unknown or bad learner settings, named
+
+    @property
+    def env_config(self) -> EnvConfig:
+        """The scenario of the run (``--density`` and ``--set``)."""
+        return EnvConfig.from_kwargs(density=self.density, **self.env)
+
+    @property
+    def eval_config(self) -> EnvConfig:
+        """The evaluations' scenario: the run's, episodes never cut short at a collision (so the
+        figures compare across runs)."""
+        return EnvConfig.from_kwargs(
+            density=self.density, **{**self.env, "terminate_on_collision": False}
+        )
+
+    def learner_overrides(self, episode_steps: int) -> dict[str, Any]:
+        """The learner config's overrides for this run: ``learner`` plus the schedules the
+        budget sets (the value methods' learning-rate decay period, so that
+        :data:`LR_DECAYS_OVER_BUDGET` decays span it; PPO's rollout count, for its linear
+        decay), unless given."""
+        overrides = dict(self.learner)
+        spec = method(self.variant)
+        if spec.family is POLICY:
+            rollout = int(overrides.get("rollout_episodes",
+                                        spec.config().rollout_episodes))  # type: ignore[union-attr]
+            overrides.setdefault(
+                "total_rollouts", max(1, math.ceil(self.steps / episode_steps / rollout)))
+        else:
+            updates_budget = max(1, self.steps // episode_steps // self.episodes_per_update)
+            overrides.setdefault("lr_decay_period",
+                                 max(1, updates_budget // LR_DECAYS_OVER_BUDGET))
+        return overrides
+
+
+def epsilon_at(config: TrainConfig, steps: int) -> float:
+    """The exploration of an episode issued after ``steps`` environment steps."""
+    if config.epsilon is not None:
+        return config.epsilon
+    frac = min(1.0, steps / max(1, config.epsilon_anneal_steps))
+    return config.epsilon_start + frac * (config.epsilon_end - config.epsilon_start)
+
+
+# ---------------------------------------------------------------------- the command line
+RESUMABLE_CHANGES = frozenset({"resume", "workers", "ray"})
+"""Fields a resumed run may take from the command line (they do not change what it computes)."""
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """Each dataclass field's docstring (the string literal under it), read from the source."""
+    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    body = tree.body[0].body  # type: ignore[attr-defined]
+    docs: dict[str, str] = {}
+    for node, after in itertools.pairwise(body):
+        if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
+                and isinstance(after, ast.Expr) and isinstance(after.value, ast.Constant)
+                and isinstance(after.value.value, str)):
+            docs[node.target.id] = " ".join(after.value.value.split())
+    return docs
+
+
+def flag_of(name: str) -> str:
+    """The command-line flag of :class:`TrainConfig` field ``name``."""
+    meta = {f.name: f.metadata for f in fields(TrainConfig)}[name]
+    return str(meta.get("flag", "--" + name.replace("_", "-")))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """``cav-train``'s parser, generated from :class:`TrainConfig`. Every default is
+    ``SUPPRESS``ed, so the namespace holds only what was given (the dataclass fills the rest)."""
+    parser = argparse.ArgumentParser(
+        prog="cav-train", argument_default=argparse.SUPPRESS,
+        description="Learn the agent network and the mixer (or critic), from the in-process "
+                    "scenario or from recorded bags.")
+    docs = field_docs(TrainConfig)
+    hints = typing.get_type_hints(TrainConfig)
+    for f in fields(TrainConfig):
+        default = f.default if f.default is not MISSING else f.default_factory()  # type: ignore[operator]
+        kind = hints[f.name]
+        help_text = docs.get(f.name, "")
+        options: dict[str, Any] = {"dest": f.name, "help": help_text}
+        if kind is bool:
+            options["action"] = "store_true"
+        elif typing.get_origin(kind) is dict:
+            options.update(action="append", metavar=f.metadata.get("metavar", "NAME=VALUE"))
+        else:
+            base = [a for a in typing.get_args(kind) if a is not type(None)] or [kind]
+            options["type"] = base[0]
+            options["help"] = f"{help_text} (default: {default!r})" if default not in (
+                "", None) else help_text
+            for key in ("nargs", "const", "metavar"):
+                if key in f.metadata:
+                    options[key] = f.metadata[key]
+        parser.add_argument(flag_of(f.name), **options)
+    parser.add_argument("--lr", type=float, dest="lr",
+                        help="initial learning rate (default: the method's); the same as "
+                             "--learner-set lr=VALUE")
+    return parser
+
+
+def parse_learner_overrides(items: list[str]) -> dict[str, Any]:
+    """``NAME=VALUE`` pairs of ``--learner-set``, read as ``--set`` reads them, a list becoming a
+    tuple. Names are checked against the method's config when the config is built."""
+    return {name: tuple(value) if isinstance(value, list) else value
+            for name, value in parse_overrides(items, "--learner-set").items()}
+
+
+def given_fields(argv: list[str] | None) -> dict[str, Any]:
+    """The :class:`TrainConfig` fields the command line sets, converted (``--set`` and
+    ``--learner-set`` to dicts, ``--lr`` into ``learner``). Parsing errors exit as argparse
+    does."""
+    given = vars(build_parser().parse_args(argv))
+    if "env" in given:
+        given["env"] = parse_overrides(given["env"])
+    learner = parse_learner_overrides(given.pop("learner", []))
+    lr = given.pop("lr", None)
+    if lr is not None:
+        learner["lr"] = lr
+    if learner:
+        given["learner"] = learner
+    return given
+
+
+def parse_args(argv: list[str] | None) -> TrainConfig:
+    """The :class:`TrainConfig` of a ``cav-train`` command line (``ValueError`` naming the flag
+    on a bad value)."""
+    return TrainConfig(**given_fields(argv))
