@@ -1,8 +1,10 @@
 """``cav-launch``: the whole decentralised stack as separate OS processes.
 
 Before anything starts it checks every flag (``--episodes >= 1``, ``--seed >= 0``,
-``--deadline > 0``, ``--epsilon`` in [0, 1], a domain id DDS allows, a writable ``--json``, a
-``--record`` folder that does not exist yet) and builds the scenario's
+``--deadline > 0``, ``--epsilon`` in [0, 1], a domain id DDS allows, every output path --
+``--json``, ``--plot``, ``--record`` (a folder that does not exist yet), ``--sumo-output``,
+``--run-dir`` -- creatable where it points, :func:`sim_bridge.report.check_writable`) and builds
+the scenario's
 :class:`~cav_core.spec.CavSpec`; a checkpoint policy is loaded and checked against it, so a bad or
 mismatched checkpoint fails here, naming the file and the field, not in ten processes.
 
@@ -21,15 +23,32 @@ that refuses its spec or sees a foreign run (exit codes 3, 4) is not respawned: 
 dead bridge or recorder stops the run with a non-zero exit. Ctrl-C reaches every child at once;
 the results of the finished episodes are still written, marked ``interrupted``.
 
+With ``--split-hosts --wire`` the relay is watched like a child: a relay that dies stops the run
+at once (naming it and its exit code), since the link between the hosts is gone with it. With
+``--split-hosts --foxglove`` the server listens on the road side's loopback and the launcher
+forwards the port from the machine's own namespace (``--foxglove-host``) to it
+(:class:`stack.netns.PortForward`), printing the address to connect to. Every start with root
+removes the network namespaces of launchers that are gone (killed before their clean-up);
+``cav-launch --clean-namespaces`` does only that and prints what it removed.
+
 At the end it prints the metrics table (the one of ``cav-eval`` plus ``fallback_steps``,
 ``late_commands`` and ``invalid_commands``) and writes JSON (``status``: ``complete``,
-``interrupted`` or ``failed``; ``restarts`` per node) and PNG like ``cav-eval``.
+``interrupted`` or ``failed``; ``restarts`` per node) and PNG like ``cav-eval``. A run that
+fails (a node dead in bring-up included) still writes its JSON, ``status`` ``failed`` with the
+``failures``, and exits 1.
+
+Shutdown is bounded: every wait in it (children, relay, the bridge's output, rclpy's shutdown,
+the namespaces) has a timeout, and a last-resort watchdog (:class:`ShutdownWatchdog`), armed
+when shutdown begins, ends a launcher that has still not finished after
+:data:`SHUTDOWN_TIMEOUT_S`: it says what shutdown was waiting for, kills what is left, writes the
+JSON it has (``failed``) and exits 1 (``os._exit``).
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import ctypes
 import json
 import os
 import re
@@ -40,6 +59,7 @@ import sys
 import threading
 import time
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -57,9 +77,16 @@ from msgs_schema.topics import N_SLOTS, QOS_ENV, QOS_RELIABILITIES
 from sim_bridge.config import EnvConfig, configure_env, parse_overrides
 from sim_bridge.env import spec_for
 from sim_bridge.metrics import METRIC_KEYS
-from sim_bridge.report import ci95_record, format_table, mean_record, plot_run
+from sim_bridge.report import check_writable, ci95_record, format_table, mean_record, plot_run
 from sim_bridge.scenario import generate
-from stack.netns import HostPair, HostsError, check_can_split, enter
+from stack.netns import (
+    HostPair,
+    HostsError,
+    PortForward,
+    check_can_split,
+    enter,
+    remove_orphans,
+)
 from viz import FOXGLOVE_PORT
 
 ROS_EXTRA_KEYS = ("fallback_steps", "late_commands", "invalid_commands")
@@ -72,6 +99,92 @@ FATAL_NODE_CODES = {2: "bad parameters", 3: "spec mismatch", 4: "foreign run on 
 MAX_RESTARTS = 5
 """Respawns per node; beyond that its slot stays on the fallback for the rest of the run."""
 START_TIMEOUT_S = 120.0
+SHUTDOWN_TIMEOUT_S = 90.0
+"""The last resort: a shutdown not finished this long after it began ends the launcher."""
+KILL_WAIT_S = 5.0
+"""How long a child may take to go after SIGKILL before the launcher stops waiting for it."""
+MANAGER_STOP_TIMEOUT_S = 10.0
+"""How long rclpy (the lifecycle manager, its executor, the context) may take to shut down."""
+DEFAULT_RUN_DIR = Path("out") / "launch"
+
+
+class ShutdownWatchdog:
+    """The last resort against a shutdown that hangs (a futex in a library, a child that does not
+    go): armed when shutdown begins, it waits ``timeout_s``; unless disarmed by then, it says what
+    shutdown was waiting for (:meth:`step` names it), calls ``on_expire`` (the launcher's: kill
+    what is left, write the JSON it has) and ends the process with ``exit(code)`` (``os._exit``:
+    no lock, thread or library can hold it up). A daemon thread: it never keeps a process
+    alive."""
+
+    def __init__(self, timeout_s: float, on_expire: Callable[[str], None],
+                 exit: Callable[[int], object] = os._exit) -> None:
+        self.timeout_s = timeout_s
+        self.on_expire: Callable[[str], None] | None = on_expire
+        self.exit = exit
+        self.code = 1
+        """The exit status when it fires."""
+        self.waiting_for = "the shutdown to begin"
+        self.fired = False
+        self._done = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def arm(self) -> None:
+        """Start counting (once; later calls do nothing)."""
+        if self._thread is None and not self._done.is_set():
+            self._thread = threading.Thread(target=self._watch, name="shutdown-watchdog",
+                                            daemon=True)
+            self._thread.start()
+
+    def step(self, what: str) -> None:
+        """Shutdown is now waiting for ``what``."""
+        self.waiting_for = what
+
+    def disarm(self) -> None:
+        self._done.set()
+
+    def _watch(self) -> None:
+        if self._done.wait(self.timeout_s):
+            return
+        self.fired = True
+        _say(f"shutdown did not finish within {self.timeout_s:g} s: it was waiting for "
+             f"{self.waiting_for}; exiting with what it has")
+        try:
+            if self.on_expire is not None:
+                self.on_expire(self.waiting_for)
+        except BaseException as exc:
+            _say(f"the watchdog's clean-up failed: {exc!r}")
+        finally:
+            for stream in (sys.stdout, sys.stderr):
+                with contextlib.suppress(Exception):
+                    stream.flush()
+            self.exit(self.code)
+
+
+def _bounded(fn: Callable[[], object], timeout_s: float) -> bool:
+    """Run ``fn`` in a daemon thread for at most ``timeout_s``; whether it finished (an exception
+    in it counts as finished; it is reported)."""
+    def target() -> None:
+        try:
+            fn()
+        except Exception as exc:
+            _say(f"{getattr(fn, '__name__', 'shutdown step')} failed: {exc!r}")
+
+    thread = threading.Thread(target=target, daemon=True)
+    thread.start()
+    thread.join(timeout_s)
+    return not thread.is_alive()
+
+
+_LIBC = ctypes.CDLL(None, use_errno=True)
+_PR_SET_PDEATHSIG = 1
+
+
+def _stop_with_launcher() -> None:
+    """In a child between fork and exec: the kernel sends it SIGTERM when the launcher dies, so
+    a launcher killed with SIGKILL (which runs no clean-up) does not leave its nodes running
+    (they sit in sessions of their own, out of reach of the terminal's signals). Kept across the
+    ``ip netns exec`` of split hosts, which execs the node in the same process."""
+    _LIBC.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
 
 
 @dataclass
@@ -102,6 +215,7 @@ class Child:
             stdout=subprocess.PIPE if self.log is None else self.log,
             stderr=subprocess.STDOUT if self.log is not None else None,
             start_new_session=True,  # Ctrl-C reaches the launcher only; it stops the children
+            preexec_fn=_stop_with_launcher,
         )
 
     def alive(self) -> bool:
@@ -146,6 +260,8 @@ class LaunchResult:
     """Per CAV node, what its fault injector did (``--impair``; from the node's log)."""
     hosts: dict[str, Any] = field(default_factory=dict)
     """``--split-hosts``: the two namespaces, their addresses, the bytes the link carried."""
+    watchdog: ShutdownWatchdog | None = None
+    """Still armed when the caller asked to hold it (``main``: until the results are written)."""
 
 
 def ros_environment(domain_id: int | None) -> dict[str, str]:
@@ -186,8 +302,10 @@ def build_children(
     children = []
     if args.foxglove is not None:
         children.append(
-            Child("foxglove", [py, "-m", "viz.foxglove_server",
-                               *_params(port=args.foxglove, host=args.foxglove_host)],
+            Child("foxglove", [py, "-m", "viz.foxglove_server", *_params(
+                port=args.foxglove,
+                # Split hosts: on the road side's loopback; the launcher forwards the port.
+                host="127.0.0.1" if args.split_hosts else args.foxglove_host)],
                   logs / "foxglove.log", managed=False)
         )
     if args.record:
@@ -258,7 +376,8 @@ def _say(text: str) -> None:
 class Supervisor:
     """Starts, brings up, watches and stops the processes of one run."""
 
-    def __init__(self, args: argparse.Namespace, run_dir: Path, spec: CavSpec) -> None:
+    def __init__(self, args: argparse.Namespace, run_dir: Path, spec: CavSpec,
+                 hold_watchdog: bool = False) -> None:
         self.args = args
         self.run_dir = run_dir
         self.run_id = uuid.uuid4().hex[:12]
@@ -273,6 +392,13 @@ class Supervisor:
         self.wire_out = run_dir / "wire.json"
         """The relay's counts, written when it stops."""
         self.wire_counts: dict[str, Any] | None = None
+        self.wire_reported = False
+        """The relay's death is already among the failures."""
+        self.forward: PortForward | None = None
+        self.watchdog = ShutdownWatchdog(SHUTDOWN_TIMEOUT_S, self._last_resort)
+        self.hold_watchdog = hold_watchdog
+        """Leave the watchdog armed when :meth:`run` returns (``main`` disarms it once the
+        results are written); otherwise :meth:`run` disarms it."""
         if self.hosts is not None:
             for child in self.children:
                 child.namespace = self.hosts.namespace_of(child.name)
@@ -290,6 +416,7 @@ class Supervisor:
     def run(self) -> LaunchResult:
         previous_handler = signal.getsignal(signal.SIGINT)
         signal.signal(signal.SIGINT, self._on_sigint)
+        _clean_orphans_quietly()
         _say(f"run {self.run_id}: ROS_DOMAIN_ID={self.env['ROS_DOMAIN_ID']} "
              f"ROS_AUTOMATIC_DISCOVERY_RANGE={self.env['ROS_AUTOMATIC_DISCOVERY_RANGE']} "
              f"logs in {self.run_dir / 'logs'}")
@@ -300,6 +427,11 @@ class Supervisor:
                      f"vehicles {self.hosts.vehicles} ({self.hosts.vehicles_ip})")
                 if self.args.wire_impairment is not None:
                     self._start_wire()
+                if self.args.foxglove is not None:
+                    self._start_forward()  # before the launcher's thread enters the road side
+            elif self.args.foxglove is not None:
+                _say(f"foxglove: connect to ws://{_host_for_url(self.args.foxglove_host)}:"
+                     f"{self.args.foxglove}")
             for child in self.children:
                 child.start(self.env)
             self._write_pids()
@@ -312,10 +444,12 @@ class Supervisor:
             reader.start()
             if self._bring_up():
                 self._supervise()
+            self.watchdog.arm()  # from here on, shutdown: bounded
             if self.interrupted or self.result.status != "complete":
                 # Ctrl-C or a failure: every child at once (the bridge writes its results), so
                 # no episode goes on after the run has been called off.
                 self._signal_all(signal.SIGINT)
+            self.watchdog.step("the bridge's output to end")
             reader.join(timeout=10 if self.interrupted else 5)
             self._show_progress()
             self._stop(grace_s=0.0 if self.result.status != "complete" else 15.0)
@@ -323,11 +457,20 @@ class Supervisor:
         except HostsError as exc:
             self._fail(f"could not split the hosts: {exc}")
         finally:
+            self.watchdog.arm()
             self._stop(grace_s=0.0)
             if self.manager is not None:
-                self._stop_manager()
+                self.watchdog.step("rclpy to shut down (lifecycle manager, executor, context)")
+                if not _bounded(self._stop_manager, MANAGER_STOP_TIMEOUT_S):
+                    _say(f"rclpy did not shut down within {MANAGER_STOP_TIMEOUT_S:g} s; "
+                         "going on without it")
+            if self.forward is not None:
+                self.watchdog.step("the Foxglove port forward to stop")
+                self.forward.stop()
             if self.hosts is not None:
+                self.watchdog.step("the wire relay to stop")
                 self._stop_wire()
+                self.watchdog.step("the namespaces to be removed")
                 if self.hosts.created:
                     self.result.hosts = self.hosts.summary()
                     if self.wire_counts is not None:
@@ -337,13 +480,58 @@ class Supervisor:
             for child in self.children:
                 if child.log is not None:
                     child.log.close()
+        self._collect()
+        self.watchdog.step("the results to be written")
+        if self.hold_watchdog:
+            self.result.watchdog = self.watchdog
+        else:
+            self.watchdog.disarm()
+        return self.result
+
+    def _collect(self) -> None:
+        """Restarts and the injectors' counts into the result."""
         self.result.restarts = {c.name: c.restarts for c in self.children if c.restarts}
         if self.args.impairment.active:
             self.result.impairment = {
                 c.name: report for c in self.children
                 if (report := c.impairment_report()) is not None
             }
-        return self.result
+
+    def _last_resort(self, waiting_for: str) -> None:
+        """The watchdog's clean-up (it exits the process after it): kill what is left, remove
+        the namespaces, write the JSON with what the run has. Waits for nothing."""
+        self._fail(f"shutdown did not finish within {SHUTDOWN_TIMEOUT_S:g} s (it was waiting "
+                   f"for {waiting_for})")
+        self.watchdog.code = self.result.code or 1
+        for child in self.children:
+            child.signal(signal.SIGKILL)
+        if self.wire is not None:
+            with contextlib.suppress(OSError):
+                self.wire.kill()
+        if self.hosts is not None:
+            self.hosts.remove()
+        path = self.run_dir / "bridge_results.json"
+        with contextlib.suppress(OSError, ValueError):
+            if self.result.results is None and path.exists():
+                self.result.results = json.loads(path.read_text())
+        with contextlib.suppress(Exception):
+            self._collect()
+        if self.args.json is not None:
+            write_report(self.args, self.result)
+
+    def _start_forward(self) -> None:
+        """``--split-hosts --foxglove``: the server binds the road side's loopback; forward the
+        port from this namespace (where the user is) to it, and say where to connect."""
+        assert self.hosts is not None
+        host, port = self.args.foxglove_host, self.args.foxglove
+        try:
+            check_port_free_in(self.hosts.road_side, "127.0.0.1", port, "--foxglove")
+            self.forward = PortForward(host, port, self.hosts.road_side).start()
+        except (OSError, ValueError) as exc:
+            raise HostsError(f"--foxglove {port}: cannot listen on {host}:{port} "
+                             f"({getattr(exc, 'strerror', None) or exc})") from None
+        _say(f"foxglove: connect to ws://{_host_for_url(host)}:{port} (forwarded to the server "
+             f"on 127.0.0.1:{port} in {self.hosts.road_side})")
 
     def _start_wire(self) -> None:
         """The relay between the hosts (:mod:`stack.wire`), in the wire namespace, logging to
@@ -373,26 +561,40 @@ class Supervisor:
         _say(f"wire: {self.hosts.wire_ns}, {impairment.delay_ms:g} ms mean one-way delay, "
              f"{impairment.loss:.0%} of frames lost, both ways")
 
+    def _wire_died(self) -> bool:
+        """Whether the relay has died; the first time, the run fails, naming it and its code
+        (the link between the hosts is gone with it: every message after it is lost)."""
+        if self.wire is None or self.wire.poll() is None:
+            return False
+        if not self.wire_reported:
+            self.wire_reported = True
+            assert self.hosts is not None
+            self._fail(f"the wire relay (stack.wire in {self.hosts.wire_ns}, pid "
+                       f"{self.wire.pid}) exited with {self.wire.returncode} during the run; "
+                       "the link between the hosts is down: stopping the run (see "
+                       "logs/wire.log)")
+        return True
+
     def _stop_wire(self) -> None:
         """Stop the relay (it writes its counts) and keep them for the run's results; a relay
-        that died during the run fails it (its link carried nothing after that). Never raises."""
+        that died during the run fails it (its link carried nothing after that). Never raises;
+        waits at most some 15 s."""
         if self.wire is None:
             return
-        died = self.wire.poll() is not None
+        died = self._wire_died()
         if not died:
             self.wire.send_signal(signal.SIGTERM)
             try:
                 self.wire.wait(timeout=10)
             except subprocess.TimeoutExpired:
                 self.wire.kill()
-                self.wire.wait()
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    self.wire.wait(timeout=KILL_WAIT_S)
         try:
             self.wire_counts = json.loads(self.wire_out.read_text())
         except (OSError, ValueError) as exc:
-            self._fail(f"the wire relay left no counts ({exc}); see logs/wire.log")
-        if died:
-            self._fail(f"the wire relay exited with {self.wire.returncode} during the run; "
-                       "see logs/wire.log")
+            if not died:  # a dead relay has said why already
+                self._fail(f"the wire relay left no counts ({exc}); see logs/wire.log")
         self.wire = None
 
     def _on_sigint(self, *_: object) -> None:
@@ -417,7 +619,7 @@ class Supervisor:
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.signals import SignalHandlerOptions
 
-        from stack.lifecycle import LifecycleManager
+        from stack.lifecycle import LifecycleManager  # imports rclpy: only once the run starts
 
         self._rclpy = rclpy
         rclpy.init(args=[], signal_handler_options=SignalHandlerOptions.NO)
@@ -450,7 +652,7 @@ class Supervisor:
         while not self.manager.all_active():
             self._spin()
             self._show_progress()
-            if self.interrupted or self.result.status != "complete":
+            if self.interrupted or self.result.status != "complete" or self._wire_died():
                 return False
             for name, reason in self.manager.failures().items():
                 detail = self.managed[name].last_error() or reason
@@ -475,7 +677,7 @@ class Supervisor:
         while self.bridge.alive() and not self.interrupted:
             self._spin()
             self._show_progress()
-            if self.result.status != "complete":
+            if self.result.status != "complete" or self._wire_died():
                 return
             for child in self.children[:-1]:
                 if child.alive() or child.given_up or child.returncode == 0:
@@ -527,6 +729,8 @@ class Supervisor:
     def _write_pids(self) -> None:
         """``pids.json``: the process id of every child, for whoever supervises or tests it."""
         pids = {c.name: c.proc.pid for c in self.children if c.proc is not None}
+        if self.wire is not None:
+            pids["wire"] = self.wire.pid
         tmp = self.run_dir / "pids.json.tmp"
         tmp.write_text(json.dumps(pids))
         tmp.replace(self.run_dir / "pids.json")
@@ -534,6 +738,7 @@ class Supervisor:
     def _stop(self, grace_s: float) -> None:
         """Let the children finish on their own for ``grace_s``, then SIGINT, then SIGKILL."""
         children = self.children
+        self.watchdog.step("the children to stop")
         deadline = time.monotonic() + grace_s
         while any(c.alive() for c in children) and time.monotonic() < deadline:
             time.sleep(0.05)
@@ -544,8 +749,15 @@ class Supervisor:
             time.sleep(0.05)
         for child in children:
             child.signal(signal.SIGKILL)
-            if child.proc is not None:
-                child.proc.wait()
+        for child in children:
+            if child.proc is None:
+                continue
+            self.watchdog.step(f"{child.name} (pid {child.proc.pid}) to exit after SIGKILL")
+            try:
+                child.proc.wait(timeout=KILL_WAIT_S)
+            except subprocess.TimeoutExpired:
+                _say(f"{child.name} (pid {child.proc.pid}) has not exited {KILL_WAIT_S:g} s "
+                     "after SIGKILL; not waiting for it")
 
     def _show_progress(self) -> None:
         for event in self.events[self._seen:]:
@@ -565,9 +777,44 @@ class Supervisor:
         self._seen = len(self.events)
 
 
-def run_stack(args: argparse.Namespace, run_dir: Path, spec: CavSpec) -> LaunchResult:
-    """Start every process, bring the managed nodes up, supervise until the bridge ends."""
-    return Supervisor(args, run_dir, spec).run()
+def run_stack(args: argparse.Namespace, run_dir: Path, spec: CavSpec,
+              hold_watchdog: bool = False) -> LaunchResult:
+    """Start every process, bring the managed nodes up, supervise until the bridge ends. With
+    ``hold_watchdog`` the shutdown watchdog stays armed in the result (the caller disarms it)."""
+    return Supervisor(args, run_dir, spec, hold_watchdog=hold_watchdog).run()
+
+
+def clean_namespaces() -> int:
+    """``cav-launch --clean-namespaces``: remove the namespaces of launchers that are gone,
+    saying which; 0, or 1 if one could not be removed, 2 without root or ``ip``."""
+    try:
+        check_can_split()
+    except HostsError as exc:
+        print(f"cav-launch: --clean-namespaces: {exc}", file=sys.stderr)
+        return 2
+    removed, failed = remove_orphans()
+    for ns in removed:
+        print(f"removed {ns}")
+    for ns in failed:
+        print(f"could not remove {ns}", file=sys.stderr)
+    if not removed and not failed:
+        print("no namespace of a launcher that is gone")
+    return 1 if failed else 0
+
+
+def _clean_orphans_quietly() -> None:
+    """At a start with root: remove what launchers that are gone left, saying so."""
+    try:
+        check_can_split()
+    except HostsError:
+        return
+    removed, failed = remove_orphans()
+    if removed:
+        _say(f"removed {len(removed)} network namespace(s) of launchers that are gone: "
+             f"{', '.join(removed)}")
+    if failed:
+        _say(f"could not remove the namespaces {', '.join(failed)} (run `cav-launch "
+             "--clean-namespaces` as root)")
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -593,7 +840,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--json", type=Path)
     parser.add_argument("--plot", type=Path)
     parser.add_argument("--sumo-output", type=Path)
-    parser.add_argument("--run-dir", type=Path, default=None, help="logs and bridge results")
+    parser.add_argument("--run-dir", type=Path, default=None,
+                        help=f"logs and bridge results (default: {DEFAULT_RUN_DIR}/<time>)")
+    parser.add_argument("--clean-namespaces", action="store_true",
+                        help="only remove the network namespaces of --split-hosts launchers "
+                             "that are gone (killed before their clean-up), print them, exit")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE")
     parser.add_argument("--foxglove", type=int, nargs="?", const=FOXGLOVE_PORT,
                         metavar="PORT",
@@ -620,21 +871,6 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
-def check_writable(path: Path, flag: str, folder: bool = False) -> None:
-    """Raise ``ValueError`` unless ``path`` (a file, or a folder with ``folder``) could be
-    created or written: it is not of the other kind and its nearest existing ancestor is a
-    writable folder. Creates nothing."""
-    if path.exists() and path.is_dir() != folder:
-        raise ValueError(f"{flag} {path} is {'a file' if folder else 'a folder'}")
-    ancestor = path.parent
-    while not ancestor.exists():
-        ancestor = ancestor.parent
-    if not ancestor.is_dir() or not os.access(ancestor, os.W_OK | os.X_OK):
-        raise ValueError(f"{flag} {path} is not writable: {ancestor} is not a writable folder")
-    if path.exists() and not os.access(path, os.W_OK):
-        raise ValueError(f"{flag} {path} is not writable")
-
-
 def check_port_free(host: str, port: int, flag: str) -> None:
     """``ValueError`` naming ``flag`` unless a TCP server can listen on ``host:port`` now."""
     if not 1 <= port <= 65535:
@@ -646,6 +882,31 @@ def check_port_free(host: str, port: int, flag: str) -> None:
         except OSError as exc:
             raise ValueError(f"{flag} {port}: cannot listen on {host}:{port} ({exc.strerror})")\
                 from None
+
+
+def check_port_free_in(namespace: str, host: str, port: int, flag: str) -> None:
+    """:func:`check_port_free` inside the network namespace ``namespace`` (from a thread of its
+    own that enters it, so the caller stays where it is)."""
+    errors: list[BaseException] = []
+
+    def probe() -> None:
+        try:
+            enter(namespace)
+            check_port_free(host, port, flag)
+        except (HostsError, ValueError, OSError) as exc:
+            errors.append(exc)
+
+    thread = threading.Thread(target=probe, daemon=True)
+    thread.start()
+    thread.join(timeout=10)
+    if thread.is_alive():
+        raise ValueError(f"{flag} {port}: the port check in {namespace} did not finish")
+    if errors:
+        raise ValueError(f"{errors[0]} (in {namespace})")
+
+
+def _host_for_url(host: str) -> str:
+    return f"[{host}]" if ":" in host else host
 
 
 def validate(args: argparse.Namespace) -> CavSpec:
@@ -701,7 +962,8 @@ def validate(args: argparse.Namespace) -> CavSpec:
         raise ValueError(f"--record {args.record} exists already; bags are never overwritten")
     for flag, path, folder in (("--json", args.json, False), ("--plot", args.plot, False),
                                ("--record", args.record, True),
-                               ("--sumo-output", args.sumo_output, True)):
+                               ("--sumo-output", args.sumo_output, True),
+                               ("--run-dir", args.run_dir or DEFAULT_RUN_DIR, True)):
         if path is not None:
             check_writable(path, flag, folder)
     # The policy's own needs (cav_driver; the junction of signal and overpass) go to the bridge
@@ -718,7 +980,7 @@ def validate(args: argparse.Namespace) -> CavSpec:
     args.files = generate(config.scenario, step_length_s=config.step_length_s)
     spec = spec_for(config, args.files)
     if Path(args.policy).is_dir():
-        from cav_nodes.checkpoint import load_checkpoint
+        from cav_nodes.checkpoint import load_checkpoint  # torch: only for a checkpoint
 
         load_checkpoint(Path(args.policy), spec=spec)  # fail here, not in 8 node processes
         args.policy = str(Path(args.policy).resolve())
@@ -749,21 +1011,44 @@ def write_report(args: argparse.Namespace, result: LaunchResult) -> None:
         report["hosts"] = result.hosts
     report["qos"] = args.qos
     args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(report, indent=1, allow_nan=False))
+    partial = args.json.with_name(args.json.name + ".partial")
+    partial.write_text(json.dumps(report, indent=1, allow_nan=False))
+    partial.replace(args.json)  # whole or not at all (the watchdog may write it too)
     _say(f"wrote {args.json} ({len(records)} episode(s), {result.status})")
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``cav-launch``."""
     args = parse_args(argv)
+    if args.clean_namespaces:
+        return clean_namespaces()
     try:
         spec = validate(args)
     except ValueError as exc:  # CheckpointError and SpecError included
         print(f"cav-launch: {exc}", file=sys.stderr)
         return 2
-    run_dir = args.run_dir or Path("out") / "launch" / time.strftime("%Y%m%d-%H%M%S")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    result = run_stack(args, run_dir, spec)
+    run_dir = args.run_dir or DEFAULT_RUN_DIR / time.strftime("%Y%m%d-%H%M%S")
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        print(f"cav-launch: --run-dir {run_dir}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    result = run_stack(args, run_dir, spec, hold_watchdog=True)
+    try:
+        return _report(args, result)
+    finally:
+        watchdog = getattr(result, "watchdog", None)
+        if watchdog is not None and argv is None:
+            # The command line: the watchdog also covers the interpreter's exit.
+            watchdog.on_expire = None
+            watchdog.code = result.code
+            watchdog.step("the interpreter to exit (the results are written)")
+        elif watchdog is not None:  # called in process (tests): never exit the caller
+            watchdog.disarm()
+
+
+def _report(args: argparse.Namespace, result: LaunchResult) -> int:
+    """The table, the JSON and the plot of a run; its exit status."""
     if result.restarts:
         _say(f"restarts: {result.restarts}")
     records = (result.results or {}).get("episodes", [])

@@ -29,11 +29,13 @@ the bridge's "matched" event (every topic matched, stepping begins): discovery a
 bring-up (lifecycle services) cross a clean link, and the impairment hits the run's messages, as
 the nodes' injector does (a CAV node respawned later comes up over the impaired link). Over a
 link lossy from the start, bring-up did not always finish within the launcher's 120 s here
-(README: "Across hosts").
+(docs/across-hosts.md).
 
 The hosts keep their addresses on one /30; to them the wire is a switch that loses frames. The
 relay writes its counts (frames offered, lost, forwarded each way; frames passed untouched) as
-JSON to ``--out`` when stopped (SIGTERM or SIGINT).
+JSON to ``--out`` when stopped (SIGTERM or SIGINT). The launcher polls it with its children: a
+relay that dies (whatever its exit code) stops the run at once, naming the relay and its code,
+since no frame crosses between the hosts without it.
 
 Run by the launcher inside the wire namespace: ``python -m stack.wire --road IF --vehicles IF
 --delay-ms 20 --loss 0.05 --seed 0 --out FILE``. Needs ``CAP_NET_RAW`` (root).

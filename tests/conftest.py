@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import os
+import subprocess
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+
+from tests.ros_helpers import cav_namespaces
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -38,3 +41,14 @@ def make_pymarl_env():
     yield factory
     for env in created:
         env.close()
+
+
+@pytest.fixture
+def clean_namespaces() -> Iterator[None]:
+    """Whatever namespaces the test's runs leave (a killed launcher cannot clean up) go."""
+    before = cav_namespaces()
+    try:
+        yield
+    finally:
+        for ns in cav_namespaces() - before:
+            subprocess.run(["ip", "netns", "del", ns], capture_output=True)

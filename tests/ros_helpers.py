@@ -6,6 +6,7 @@ import contextlib
 import itertools
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -13,6 +14,8 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+
+import pytest
 
 _counter = itertools.count()
 
@@ -115,3 +118,17 @@ def replay_in_process(report: dict, env, team) -> list:
             None if v != v else v for v in env.metrics.speed_series
         ]
     return reference
+
+
+needs_netns = pytest.mark.skipif(
+    os.geteuid() != 0 or shutil.which("ip") is None,
+    reason="network namespaces need root and iproute2",
+)
+"""Marks a test that creates network namespaces (split hosts)."""
+
+
+def cav_namespaces() -> set[str]:
+    """The network namespaces of this project's launchers that exist now."""
+    result = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True)
+    return {line.split()[0] for line in result.stdout.splitlines()
+            if line.startswith("cav-")}

@@ -15,13 +15,10 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import shutil
 import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -31,8 +28,10 @@ from cav_core.impairment import INBOUND, OUTBOUND, ImpairedLink, Impairment
 from msgs_schema.observation import OBS_FIELDS
 from tests.ros_helpers import (
     PATIENT,
+    cav_namespaces,
     fresh_domain_id,
     launch_argv,
+    needs_netns,
     process_group,
     replay_in_process,
     ros_env,
@@ -108,27 +107,6 @@ def test_the_wire_clears_the_checksum_of_a_udp_datagram_first_fragment_only() ->
 
 
 # ---------------------------------------------------------------------------------- hosts
-needs_netns = pytest.mark.skipif(
-    os.geteuid() != 0 or shutil.which("ip") is None,
-    reason="network namespaces need root and iproute2",
-)
-
-
-def _cav_namespaces() -> set[str]:
-    result = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True)
-    return {line.split()[0] for line in result.stdout.splitlines()
-            if line.startswith("cav-")}
-
-
-@pytest.fixture
-def clean_namespaces() -> Iterator[None]:
-    """Whatever namespaces the test's runs leave (a killed launcher cannot clean up) go."""
-    before = _cav_namespaces()
-    try:
-        yield
-    finally:
-        for ns in _cav_namespaces() - before:
-            subprocess.run(["ip", "netns", "del", ns], capture_output=True)
 
 
 @needs_netns
@@ -141,7 +119,7 @@ def test_split_hosts_give_the_episode_of_one_host_bit_for_bit(
     from sim_bridge.config import EnvConfig
     from sim_bridge.env import IntersectionEnv
 
-    before = _cav_namespaces()
+    before = cav_namespaces()
     report_path, domain = tmp_path / "split.json", fresh_domain_id()
     argv = launch_argv(*PATIENT, "--episodes", "1", "--seed", "21", "--policy", "untrained",
                        "--set", "episode_steps=60", "--split-hosts", "--json", str(report_path),
@@ -153,7 +131,7 @@ def test_split_hosts_give_the_episode_of_one_host_bit_for_bit(
     assert hosts["road_side"] != hosts["vehicles"]
     # Everything crossed the link: DDS saw no other way between the two hosts.
     assert min(hosts["link_bytes"].values()) > 100_000
-    assert _cav_namespaces() == before  # removed after the run
+    assert cav_namespaces() == before  # removed after the run
     assert report["episodes"][0]["fallback_steps"] == 0
     env = IntersectionEnv(EnvConfig.from_kwargs(episode_steps=60))
     try:  # the same seed and network in process: identical metrics and series
@@ -168,7 +146,7 @@ def test_split_hosts_give_the_episode_of_one_host_bit_for_bit(
 def test_an_interrupted_split_run_still_removes_its_namespaces(
     tmp_path: Path, clean_namespaces: None,
 ) -> None:
-    before = _cav_namespaces()
+    before = cav_namespaces()
     domain = fresh_domain_id()
     argv = launch_argv("--episodes", "50", "--seed", "2", "--policy", "accelerate",
                        "--split-hosts", "--run-dir", str(tmp_path / "run"),
@@ -177,10 +155,10 @@ def test_an_interrupted_split_run_still_removes_its_namespaces(
         assert proc.stderr is not None
         lines = wait_for_line(proc.stderr, "stepping", timeout_s=180)
         assert any("hosts: road side cav-" in line for line in lines)
-        assert len(_cav_namespaces() - before) == 2
+        assert len(cav_namespaces() - before) == 2
         proc.send_signal(signal.SIGINT)
         assert proc.wait(timeout=60) == 130
-    assert _cav_namespaces() == before
+    assert cav_namespaces() == before
 
 
 @pytest.mark.ros
@@ -188,7 +166,7 @@ def test_an_interrupted_split_run_still_removes_its_namespaces(
 def test_impaired_real_time_at_20_percent_loss_has_no_collision_and_the_fallback_covers(
     tmp_path: Path,
 ) -> None:
-    from training.bags import read_bag_episodes
+    from bags.decode import read_bag_episodes
 
     report_path, bag, domain = tmp_path / "impaired.json", tmp_path / "bag", fresh_domain_id()
     argv = launch_argv("--episodes", "1", "--seed", "40", "--policy", "default",
@@ -242,6 +220,37 @@ for k in range(int(sys.argv[2]), int(sys.argv[3])):
 
 
 @needs_netns
+@pytest.mark.parametrize("wire", [False, True])
+def test_hosts_are_created_with_their_veths_running_for_a_participant_made_at_once(
+    wire: bool, clean_namespaces: None,
+) -> None:
+    """Fast DDS leaves out an interface that is not yet running when a participant is created;
+    the kernel marks a veth running up to a second after it is set up. ``create`` returns only
+    once both hosts' veths are running, so the launcher's participant, made right after, sees
+    its host's address (before, it announced 127.0.0.1 only about half the time)."""
+    import threading
+    import uuid
+
+    from stack.netns import HostPair, _is_running, enter
+
+    hosts = HostPair(uuid.uuid4().hex[:12], wire=wire).create()
+    seen: dict[str, bool] = {}
+
+    def look(ns: str, iface: str) -> None:
+        enter(ns)
+        seen[ns] = _is_running(iface)
+
+    try:
+        for ns, iface in ((hosts.road_side, hosts.road_if), (hosts.vehicles, hosts.vehicles_if)):
+            thread = threading.Thread(target=look, args=(ns, iface))
+            thread.start()
+            thread.join(timeout=10)
+        assert seen == {hosts.road_side: True, hosts.vehicles: True}
+    finally:
+        hosts.remove()
+
+
+@needs_netns
 def test_the_wire_is_clean_until_started_then_loses_the_share_asked_and_counts_every_frame(
     tmp_path: Path, clean_namespaces: None,
 ) -> None:
@@ -255,7 +264,7 @@ def test_the_wire_is_clean_until_started_then_loses_the_share_asked_and_counts_e
     hosts = HostPair(uuid.uuid4().hex[:12], wire=True).create()
     relay = receiver = None
     try:
-        assert set(_cav_namespaces()) >= {hosts.road_side, hosts.vehicles, hosts.wire_ns}
+        assert set(cav_namespaces()) >= {hosts.road_side, hosts.vehicles, hosts.wire_ns}
         out = tmp_path / "wire.json"
         relay = subprocess.Popen(
             ["ip", "netns", "exec", hosts.wire_ns, sys.executable, "-m", "stack.wire",
@@ -293,7 +302,7 @@ def test_the_wire_is_clean_until_started_then_loses_the_share_asked_and_counts_e
     assert counts["lost"] == 2000 - len(impaired)
     assert 0.25 < counts["lost"] / 2000 < 0.35
     assert counts["clean_before_start"] >= 500 and counts["ip_fragments"] == 0
-    assert not {hosts.road_side, hosts.vehicles, hosts.wire_ns} & _cav_namespaces()
+    assert not {hosts.road_side, hosts.vehicles, hosts.wire_ns} & cav_namespaces()
 
 
 def _wire_run(tmp_path: Path, qos: str) -> tuple[dict, Path]:
@@ -321,9 +330,9 @@ def test_frames_lost_on_the_wire_hold_up_reliable_topics_and_skip_best_effort_on
     at Fast DDS's default heartbeat), while best effort drops it and delivers the next. Both runs
     stay safe (no collision, the fallback drives every slot-step without a valid command); the
     fallback share is higher under reliable."""
-    from training.impairment import coverage
+    from experiments.impairment import coverage
 
-    before = _cav_namespaces()
+    before = cav_namespaces()
     shares = {}
     for qos in ("best-effort", "reliable"):
         report, bag = _wire_run(tmp_path, qos)
@@ -340,11 +349,11 @@ def test_frames_lost_on_the_wire_hold_up_reliable_topics_and_skip_best_effort_on
         assert uncovered == 0 and fallback == episode["fallback_steps"]
         shares[qos] = fallback / occupied
     assert shares["reliable"] > shares["best-effort"]
-    assert _cav_namespaces() == before  # the wire's namespace went with the hosts'
+    assert cav_namespaces() == before  # the wire's namespace went with the hosts'
 
 
 def test_the_impairment_table_needs_its_unimpaired_cell(tmp_path: Path, capsys) -> None:
-    from training.methods import main
+    from experiments.methods import main
 
     assert main(["impairment", "--out", str(tmp_path), "--delays", "20,50"]) == 2
     assert "must include 0 (the unimpaired cell)" in capsys.readouterr().err
