@@ -243,11 +243,16 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def tuples_for_lists(values: dict[str, Any]) -> dict[str, Any]:
+    """``values`` with every list made a tuple: a configuration read back from JSON, in the form
+    the config dataclasses take."""
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
+
+
 def parse_learner_overrides(items: list[str]) -> dict[str, Any]:
     """``NAME=VALUE`` pairs of ``--learner-set``, read as ``--set`` reads them, a list becoming a
     tuple. Names are checked against the method's config when the config is built."""
-    return {name: tuple(value) if isinstance(value, list) else value
-            for name, value in parse_overrides(items, "--learner-set").items()}
+    return tuples_for_lists(parse_overrides(items, "--learner-set"))
 
 
 def given_fields(argv: list[str] | None) -> dict[str, Any]:

@@ -19,6 +19,7 @@ from __future__ import annotations
 import copy
 import csv
 import json
+import random
 import shutil
 import signal
 import sys
@@ -134,8 +135,6 @@ class Run:
         self.out.mkdir(parents=True, exist_ok=True)
         seed_everything(config.seed)
         self.env_config = env_config
-        self.eval_config = EnvConfig.from_kwargs(**{
-            **_flat(env_config.as_dict()), "terminate_on_collision": False})
         self.episode_steps = env_config.episode_steps
         self.learner_config: ConfigLike = self.method.config(
             **config.learner_overrides(self.episode_steps))
@@ -337,26 +336,8 @@ def snapshot_state(snapshot: Snapshot) -> dict[str, Any]:
     return {"agent": agent.state_dict(), "mixer": mixer.state_dict() if mixer else None}
 
 
-def _flat(env: dict[str, Any]) -> dict[str, Any]:
-    """An :meth:`EnvConfig.as_dict` with the scenario's fields lifted (``from_kwargs`` form)."""
-    flat = {k: v for k, v in env.items() if k != "scenario"}
-    flat.update(env.get("scenario", {}))
-    return flat
-
-
-def env_config_from_record(record: dict[str, Any]) -> EnvConfig:
-    """The :class:`EnvConfig` of a recorded nested configuration (a bag's run description)."""
-    flat = _flat(record)
-    for name, value in list(flat.items()):
-        if isinstance(value, list):
-            flat[name] = tuple(value)
-    return EnvConfig.from_kwargs(**flat)
-
-
 def seed_everything(seed: int) -> None:
     """The one seeding block: Python, NumPy and torch here; SUMO per episode from its seed."""
-    import random
-
     random.seed(seed)
     np.random.seed(seed)
     torch.manual_seed(seed)

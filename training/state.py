@@ -16,7 +16,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -76,10 +75,6 @@ def unflatten(value: Any, tensors: dict[str, torch.Tensor]) -> Any:
     if isinstance(value, list):
         return [unflatten(v, tensors) for v in value]
     return value
-
-
-def torch_rng_state() -> torch.Tensor:
-    return torch.get_rng_state()
 
 
 # ---------------------------------------------------------------------- the replay's chunks
@@ -194,7 +189,3 @@ def load_state(run_dir: Path) -> dict[str, Any]:
         raise StateError(f"{folder}/state.json: format {document.get('format')!r}, this version "
                          f"reads {STATE_FORMAT}")
     return unflatten(document["state"], tensors)
-
-
-def iter_chunk_names(folder: Path) -> Iterator[str]:
-    yield from (p.name for p in sorted(folder.glob("chunk-*")))

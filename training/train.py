@@ -60,6 +60,7 @@ from training.config import (
     epsilon_at,
     flag_of,
     given_fields,
+    tuples_for_lists,
 )
 from training.learner import Learner
 from training.on_policy import train_on_policy
@@ -69,7 +70,6 @@ from training.run import (
     Snapshot,
     StopRequested,
     check_out_folder,
-    env_config_from_record,
     resumable_state,
     snapshot_state,
     stored_config,
@@ -403,7 +403,7 @@ def load_bags(config: TrainConfig) -> tuple[list[Episode], CavSpec, EnvConfig]:
     recorded = [c.run.flat_config() for c in contents if c.run is not None]
     env_config = config.env_config
     if recorded:
-        env_config = env_config_from_record(contents[0].run.config)  # type: ignore[union-attr]
+        env_config = EnvConfig.from_kwargs(**tuples_for_lists(recorded[0]))
         for flat in recorded[1:]:
             different = sorted(k for k in set(flat) | set(recorded[0])
                                if flat.get(k) != recorded[0].get(k))
@@ -465,10 +465,8 @@ def _resume_config(given: dict[str, Any]) -> TrainConfig:
     :data:`RESUMABLE_CHANGES` taken from ``given``; a contradicting flag is an error."""
     run_dir, _ = resumable_state(Path(given["resume"]))
     stored = stored_config(run_dir)
-    stored["learner"] = {k: tuple(v) if isinstance(v, list) else v
-                         for k, v in stored.get("learner", {}).items()}
-    stored["env"] = {k: tuple(v) if isinstance(v, list) else v
-                     for k, v in stored.get("env", {}).items()}
+    stored["learner"] = tuples_for_lists(stored.get("learner", {}))
+    stored["env"] = tuples_for_lists(stored.get("env", {}))
     conflicts = []
     for name, value in given.items():
         if name in RESUMABLE_CHANGES:
