@@ -4,17 +4,18 @@ Rule (checked in this order):
 
 1. An empty slot may only take the no-op.
 2. An acceleration is available only if the speed after one step, ``v + a*dt``, stays at most
-   ``v_max`` (with a 1e-9 tolerance). A deceleration that would take the speed below 0 is
-   available only with the stopping rule (5) on, and then only while the vehicle moves: the
-   acceleration is clamped with the speed and the vehicle comes to rest at the end of the step
-   (the paper: accelerations "clamped not to surpass the corresponding extremums"; see
-   :mod:`cav_core.kinematics`). Without rule 5, nothing the mask admits is ever clamped.
+   ``v_max`` (with a 1e-9 tolerance; rule 6 lowers this bound near and inside the junction). A
+   deceleration that would take the speed below 0 is available only with the stopping rule (5)
+   on, and then only while the vehicle moves: the acceleration is clamped with the speed and the
+   vehicle comes to rest at the end of the step (the paper: accelerations "clamped not to surpass
+   the corresponding extremums"; see :mod:`cav_core.kinematics`). Without rule 5, nothing the
+   mask admits is ever clamped.
 3. If the head-to-tail distance to the obstacle ahead is below ``min_gap_m``, only decelerations
    remain (the paper: "when the vehicle approaches the other within the minimal head-to-tail
    distance, it must slow down with available discrete deceleration values").
-4. The no-op never leaves the speed bounds, so it is kept whenever no action survives rules 2-3
-   and 5 (a vehicle too close to its leader but already at rest cannot brake further); every mask
-   thus has at least one available action.
+4. The no-op never leaves the speed bounds of rule 2, so it is kept whenever no action survives
+   rules 2-3, 5 and 6 (a vehicle too close to its leader but already at rest cannot brake
+   further); every mask thus has at least one available action.
 5. Stopping rule (``stop_margin_m`` set; the safety shield of :mod:`cav_core.shield`): an action
    is available only if, after it, full braking (the table's strongest deceleration, ``b``) still
    stops the vehicle at least ``stop_margin_m`` short of the obstacle:
@@ -26,6 +27,52 @@ Rule (checked in this order):
    standing still (a leader only moves forward, a stop line not at all), which makes the rule
    safe without knowing the obstacle's speed.
 
+6. Junction speed rule (the slot's junction limit ``v_j`` set and below ``v_max``; SUMO's
+   speed on the junction's internal lanes, 9.26 m/s for the left turns here): the speed the
+   vehicle may have after the step is capped at the limit of the lane it is on or will enter
+   within its braking distance. Let ``d`` be the distance of its front to the stop line
+   (:func:`cav_core.observe.stop_line_distance_m`, negative once inside the junction; the slot
+   vehicle is released when its front reaches its exit edge, so ``d < 0`` is the whole internal
+   stretch) and ``b`` full braking as in rule 5.
+
+   - Inside (``d < 0``): the speed after the step must stay at most ``v_j``.
+   - Before the line: after the step, full braking must still bring the speed down to ``v_j`` by
+     the line, ``v'^2 <= v_j^2 + 2 b (d - s)``, where the step covers ``s = (v + v') dt / 2`` (the
+     ballistic update, clamped or not: :func:`cav_core.kinematics.step_distance`). With
+     ``h = b dt / 2`` that is ``v'^2 + 2 h v' - (v_j^2 + 2 b d - 2 h v) <= 0``, whose left side
+     grows with ``v' >= 0``, so it holds exactly for ``v'`` up to the positive root::
+
+         u(v, d) = -h + sqrt(h^2 + v_j^2 + 2 b d - 2 h v)
+
+     (a negative radicand, a vehicle far above the curve close to the line, admits no
+     ``v' >= 0``: ``u = -h``, only full braking is left).
+
+   ``min(v_max, u)`` (``min(v_max, v_j)`` inside) replaces ``v_max`` as rule 2's upper speed
+   bound (:func:`junction_speed_bound`): the accelerations and the no-op are available only if
+   they keep it. Unlike ``v_max``, the bound also applies to the decelerations, except full
+   braking, which stays available whenever rule 2 admits it (as in rule 5): a milder deceleration
+   than the curve needs would let the vehicle into the turn too fast, which is exactly what the
+   rule is there to prevent.
+
+   Why full braking is enough: write ``G(v, d) = v_j^2 + 2 b d - v^2`` (the vehicle is on or below
+   the braking curve while ``G >= 0``). Full braking from ``v >= b dt`` gives ``v' = v - b dt`` and
+   ``v^2 - v'^2 = (v - v') (v + v') = b dt (v + v') = 2 b s``, so ``G(v', d - s) = G(v, d)``:
+   exactly preserved. Every other action the rule admits ends with ``v' <= u``, i.e. with
+   ``G(v', d - s) >= 0`` too (to the 1e-9 tolerance). So a vehicle on or below the curve always
+   keeps an action that keeps it there: full braking, or below ``b dt`` (0.35 m/s, where full
+   braking is clamped and without rule 5 not available) the no-op, since its condition
+   ``v^2 + 2 b dt v <= v_j^2 + 2 b d`` then holds (``v^2 + 2 b dt v < 3 (b dt)^2 <= v_j^2`` for any
+   limit of at least 0.61 m/s). When a step takes its front over the line (``d' = d - s < 0``),
+   it does so with ``v'^2 <= v_j^2 + 2 b d' < v_j^2``: it enters the junction at most at ``v_j``,
+   where the inside rule keeps it (the no-op then keeps the bound). A vehicle above the curve
+   (``G < 0``: taken over from SUMO's driving or from a lane without the limit going too fast)
+   keeps only decelerations, and only full braking: for any other action ``v' > v - b dt`` and
+   ``G(v', d - s) = G(v, d) + (v + v') (v - v' - b dt) < G(v, d) < 0``, so ``v' > u``; full
+   braking keeps its excess ``-G`` constant, the least the action table allows. Inside the
+   junction above ``v_j`` it is the same: only the decelerations that end at or below ``v_j``, and
+   full braking. Rule 5 applies unchanged on top: both rules always keep full braking, so
+   together they do too, and rule 4's no-op still closes the list.
+
 The obstacle is whatever the CAV's ``front_gap`` reports: its leader's rear, or the junction's stop
 line while the shield has not granted the junction (see :mod:`msgs_schema.topics`). A missing
 obstacle is ``front_gap_m = inf``.
@@ -33,6 +80,7 @@ obstacle is ``front_gap_m = inf``.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -55,6 +103,39 @@ def stopping_slack_m(gap_m: float, speed_mps: float, brake_mps2: float = MAX_BRA
     return gap_m - speed_mps * speed_mps / (2.0 * brake_mps2)
 
 
+def junction_speed_bound(
+    speed_mps: float,
+    to_stop_line_m: float,
+    junction_speed_mps: float,
+    dt_s: float,
+    v_max_mps: float,
+    brake_mps2: float = MAX_BRAKE_MPS2,
+) -> float:
+    """Upper bound of the speed after the step under rule 6 (m/s), ``v_max`` where it does not bind.
+
+    ``to_stop_line_m`` is the front's distance to the slot's stop line (negative inside the
+    junction), ``junction_speed_mps`` the slot's junction limit ``v_j`` (``inf``: none). Inside the
+    junction the bound is ``min(v_max, v_j)``; before the line it is ``min(v_max, u)`` with
+    ``u = -h + sqrt(h^2 + v_j^2 + 2 b d - 2 h v)``, ``h = b dt / 2``: the largest ``v'`` from which
+    full braking still reaches ``v_j`` by the line after a step from ``v`` to ``v'`` (the module
+    docstring derives it). The one implementation of the bound: :func:`cav_core.observe.observe`
+    and :class:`cav_core.observe.SlotObserver` both call it, so their masks agree bit for bit.
+    """
+    if junction_speed_mps >= v_max_mps:
+        return v_max_mps
+    if to_stop_line_m < 0.0:
+        return junction_speed_mps
+    half = 0.5 * brake_mps2 * dt_s
+    radicand = (
+        half * half
+        + junction_speed_mps * junction_speed_mps
+        + 2.0 * brake_mps2 * to_stop_line_m
+        - 2.0 * half * speed_mps
+    )
+    root = -half + math.sqrt(radicand) if radicand > 0.0 else -half
+    return root if root < v_max_mps else v_max_mps
+
+
 def mask_row(
     occupied: bool,
     speed_mps: float,
@@ -63,22 +144,37 @@ def mask_row(
     v_max_mps: float,
     min_gap_m: float,
     stop_margin_m: float | None = None,
+    speed_bound_mps: float | None = None,
 ) -> list[int]:
     """Availability of the 7 actions of one agent as a plain list (1: available); the rule is
-    the module's. Plain Python on purpose: for one vehicle it is several times faster than
-    numpy's small-array overhead, and it runs for every slot on every step."""
+    the module's. ``speed_bound_mps`` is rule 6's bound on the speed after the step
+    (:func:`junction_speed_bound`; ``None``: ``v_max``, no junction limit binds). Plain Python on
+    purpose: for one vehicle it is several times faster than numpy's small-array overhead, and it
+    runs for every slot on every step."""
     if not occupied:
         return NOOP_ONLY_MASK
     if speed_mps != speed_mps or front_gap_m != front_gap_m:  # NaN
         raise ValueError(f"mask inputs must not be NaN (speed={speed_mps}, gap={front_gap_m})")
-    low, high = -_SPEED_TOLERANCE, v_max_mps + _SPEED_TOLERANCE
+    bounded = False
+    high = v_max_mps + _SPEED_TOLERANCE
+    if speed_bound_mps is not None:
+        if speed_bound_mps != speed_bound_mps:  # NaN
+            raise ValueError(f"mask inputs must not be NaN (speed bound={speed_bound_mps})")
+        if speed_bound_mps < v_max_mps:
+            bounded = True
+            high = speed_bound_mps + _SPEED_TOLERANCE
+    low = -_SPEED_TOLERANCE
     shielded = stop_margin_m is not None
     too_close = front_gap_m < min_gap_m
     row = []
-    for accel in ACCELERATIONS_MPS2:
+    for i, accel in enumerate(ACCELERATIONS_MPS2):
         after = speed_mps + accel * dt_s
         if accel < 0.0:
             ok = low <= after or (shielded and speed_mps > 0.0)
+            # Rule 6 on decelerations: the speed they end at (0 when clamped) must keep the bound
+            # too; full braking stays.
+            if ok and bounded and i != _FULL_BRAKE and (after if after > 0.0 else 0.0) > high:
+                ok = False
         else:
             ok = after <= high and not too_close
         row.append(1 if ok else 0)
@@ -98,11 +194,12 @@ def mask_row(
 
 
 class MaskTable:
-    """:func:`mask_row` of occupied slots under one spec, memoised on ``(speed, gap)``.
+    """:func:`mask_row` of occupied slots under one spec, memoised on ``(speed, gap, bound)``.
 
-    Why: the mask is a pure function of the speed and the sensed gap once the spec is fixed, and
-    the same pairs come back step after step (vehicles at rest or at the speed limit with nothing
-    ahead), so a dict lookup replaces most of the rule's work. The stored rows are the very lists
+    Why: the mask is a pure function of the speed, the sensed gap and rule 6's speed bound once
+    the spec is fixed, and the same triples come back step after step (vehicles at rest or at the
+    speed limit with nothing ahead; the bound is ``None`` or ``v_max`` away from a junction
+    limit), so a dict lookup replaces most of the rule's work. The stored rows are the very lists
     :func:`mask_row` returned (shared: never mutate them). Signed zeros need no care: the rule only
     compares and adds its inputs, so ``0.0`` and ``-0.0`` give the same row; NaN is never stored
     (:func:`mask_row` raises on it). The table is emptied when it reaches ``max_size`` entries.
@@ -117,15 +214,17 @@ class MaskTable:
         max_size: int = 1 << 16,
     ) -> None:
         self._args = (dt_s, v_max_mps, min_gap_m, stop_margin_m)
-        self._rows: dict[tuple[float, float], list[int]] = {}
+        self._rows: dict[tuple[float, float, float | None], list[int]] = {}
         self._max_size = max_size
 
-    def row(self, speed_mps: float, front_gap_m: float) -> list[int]:
-        """``mask_row(True, speed_mps, front_gap_m, *spec values)``."""
-        key = (speed_mps, front_gap_m)
+    def row(
+        self, speed_mps: float, front_gap_m: float, speed_bound_mps: float | None = None
+    ) -> list[int]:
+        """``mask_row(True, speed_mps, front_gap_m, *spec values, speed_bound_mps)``."""
+        key = (speed_mps, front_gap_m, speed_bound_mps)
         found = self._rows.get(key)
         if found is None:
-            found = mask_row(True, speed_mps, front_gap_m, *self._args)
+            found = mask_row(True, speed_mps, front_gap_m, *self._args, speed_bound_mps)
             if len(self._rows) >= self._max_size:
                 self._rows.clear()
             self._rows[key] = found
@@ -140,6 +239,7 @@ def action_masks(
     v_max_mps: float,
     min_gap_m: float,
     stop_margin_m: float | None = None,
+    speed_bounds_mps: Sequence[float | None] | None = None,
 ) -> np.ndarray:
     """Availability of the 7 actions for a batch of agents.
 
@@ -149,15 +249,20 @@ def action_masks(
         front_gaps_m: length ``n``, head-to-tail distance to the obstacle ahead (``inf``: none).
         stop_margin_m: the stopping rule's margin (rule 5); ``None`` turns rules 5 and the
             clamped decelerations of rule 2 off (the paper's mask alone).
+        speed_bounds_mps: length ``n``, rule 6's bound of each agent
+            (:func:`junction_speed_bound`; ``None``: no junction limit, for one or all agents).
 
     Returns:
         shape ``(n, N_ACTIONS)``, int8, 1 where the action is available.
 
     One :func:`mask_row` per agent.
     """
+    bounds = [None] * len(speeds_mps) if speed_bounds_mps is None else speed_bounds_mps
     rows = [
-        mask_row(present, speed, gap, dt_s, v_max_mps, min_gap_m, stop_margin_m)
-        for present, speed, gap in zip(occupied, speeds_mps, front_gaps_m, strict=True)
+        mask_row(present, speed, gap, dt_s, v_max_mps, min_gap_m, stop_margin_m, bound)
+        for present, speed, gap, bound in zip(
+            occupied, speeds_mps, front_gaps_m, bounds, strict=True
+        )
     ]
     return np.array(rows, dtype=np.int8).reshape(len(rows), len(ACCELERATIONS_MPS2))
 
@@ -170,6 +275,7 @@ def action_mask(
     v_max_mps: float,
     min_gap_m: float,
     stop_margin_m: float | None = None,
+    speed_bound_mps: float | None = None,
 ) -> np.ndarray:
     """Availability of the 7 actions for one agent, shape ``(N_ACTIONS,)``, int8."""
     return action_masks(
@@ -180,4 +286,5 @@ def action_mask(
         v_max_mps,
         min_gap_m,
         stop_margin_m,
+        [speed_bound_mps],
     )[0]

@@ -9,7 +9,10 @@ inputs, under the same :class:`~cav_core.spec.CavSpec`:
   the environment turns SUMO's angle into them with :func:`yaw_quaternion`, and the observation's
   cos/sin come from them with :func:`heading_unit`, exactly, on both sides;
 - the slot (which fixes the arm and the movement) and the junction entry offset of the scenario;
-- the forward range reading (``front_gap``, float32 as the message carries it), the mask's input.
+- the forward range reading (``front_gap``, float32 as the message carries it), the mask's input;
+- the slot's junction speed limit (:attr:`~cav_core.spec.CavSpec.junction_speed_mps`), which with
+  the distance to the stop line gives the mask's speed bound (rule 6 of :mod:`cav_core.masks`,
+  :func:`~cav_core.masks.junction_speed_bound`).
 
 The distance to the junction entry and the in-junction flag follow from the position: along the
 arm's axis the approach lane ends ``junction_entry_m`` from the centre (10.4 m here, read from the
@@ -25,8 +28,9 @@ from collections.abc import Sequence
 from typing import Protocol
 
 from cav_core.layout import ARM_DIRECTIONS, SLOTS
-from cav_core.masks import NOOP_ONLY_MASK, MaskTable, mask_row
+from cav_core.masks import NOOP_ONLY_MASK, MaskTable, junction_speed_bound, mask_row
 from cav_core.spec import CavSpec
+from cav_core.zones import MAX_WAIT_S
 from msgs_schema.junction import JunctionView
 from msgs_schema.observation import (
     OBS_DIM,
@@ -141,8 +145,15 @@ def observe(
         slot, reading.x_m, reading.y_m, reading.speed_mps, reading.qz, reading.qw,
         spec.junction_entry_m, spec.normalisation, gap,
     )
+    bound = junction_speed_bound(
+        reading.speed_mps,
+        stop_line_distance_m(slot, reading.x_m, reading.y_m, spec.junction_entry_m),
+        spec.junction_speed_of(slot),
+        spec.step_length_s,
+        spec.v_max_mps,
+    )
     mask = mask_row(True, reading.speed_mps, gap, spec.step_length_s, spec.v_max_mps,
-                    spec.mask_min_gap_m, spec.stop_margin_m)
+                    spec.mask_min_gap_m, spec.stop_margin_m, bound)
     return obs, mask
 
 
@@ -159,11 +170,12 @@ class SlotObserver:
     Why: the environment observes every slot on every step, and the calls, attribute look-ups and
     the float32 round trip of :func:`observe` cost several times its arithmetic. The arithmetic
     here is :func:`vehicle_observation`'s and :func:`stop_line_distance_m`'s, operation for
-    operation, so the results are bit-identical to :func:`observe` (``tests/test_env_fast.py``
-    checks it on random inputs); :func:`observe` stays the implementation the CAV nodes and the
-    bag reader call. Each slot also remembers its last inputs (bit for bit) and result: a vehicle
-    at rest or cruising with nothing ahead gets the very same tuple and list back, which lets the
-    environment reuse its arrays too.
+    operation, and the mask's speed bound is the same :func:`~cav_core.masks.junction_speed_bound`
+    of the same stop-line distance, so the results are bit-identical to :func:`observe`
+    (``tests/test_env_fast.py`` checks it on random inputs); :func:`observe` stays the
+    implementation the CAV nodes and the bag reader call. Each slot also remembers its last inputs
+    (bit for bit) and result: a vehicle at rest or cruising with nothing ahead gets the very same
+    tuple and list back, which lets the environment reuse its arrays too.
     """
 
     def __init__(self, spec: CavSpec) -> None:
@@ -176,6 +188,14 @@ class SlotObserver:
         self._axes = [ARM_DIRECTIONS[SLOTS[s].arm] for s in range(spec.n_slots)]
         self._through = [1.0 if SLOTS[s].movement == "through" else 0.0
                          for s in range(spec.n_slots)]
+        self._dt_s, self._v_max_mps = spec.step_length_s, spec.v_max_mps
+        self._limits: list[float | None] = [
+            limit if limit < spec.v_max_mps else None
+            for limit in map(spec.junction_speed_of, range(spec.n_slots))
+        ]
+        """Each slot's junction limit where rule 6 can bind (below ``v_max``), else ``None``: the
+        slot's bound is then ``v_max`` (what :func:`junction_speed_bound` returns) and its rows
+        share the memo's ``None`` entries."""
         self.masks = MaskTable(
             spec.step_length_s, spec.v_max_mps, spec.mask_min_gap_m, spec.stop_margin_m
         )
@@ -221,7 +241,11 @@ class SlotObserver:
             min(gap, scale) / scale,
             1.0,
         )
-        result = obs, self.masks.row(speed_mps, gap)
+        limit = self._limits[slot]
+        bound = None if limit is None else junction_speed_bound(
+            speed_mps, to_stop_line, limit, self._dt_s, self._v_max_mps
+        )
+        result = obs, self.masks.row(speed_mps, gap, bound)
         self._last[slot] = (key, result)
         return result
 
@@ -262,9 +286,11 @@ def v2x_entries(
             1.0 if junction.inside[other] else 0.0,
         ))
     rank = junction.rank[slot]
+    waits = junction.zone_wait_s
     out.extend((
         1.0 if junction.granted[slot] else 0.0,
         rank / n if rank >= 0 else 1.0,
         junction.clearing_conflicts[slot] / n,
+        waits[slot] / MAX_WAIT_S if waits else 0.0,
     ))
     return tuple(out)

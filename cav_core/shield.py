@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Collection, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from cav_core.layout import ARMS, SLOTS
 from cav_core.masks import MAX_BRAKE_MPS2, stopping_slack_m
@@ -85,7 +85,12 @@ class JunctionState:
     rank: list[int]
     """Place in the order of urgency among the approaching vehicles (0 first); -1 for the others."""
     clearing_conflicts: list[int]
-    """Released vehicles of movements that conflict with the slot's, still inside the junction."""
+    """Released vehicles of movements that conflict with the slot's, still inside the junction
+    (under the zone rule, :mod:`cav_core.zones`: earlier conflicting vehicles that have not yet
+    cleared their zone with it)."""
+    zone_wait_s: list[float] = field(default_factory=list)
+    """Zone rule only (empty under the box rule): rough time until the zone the slot vehicle
+    waits for clears (0: none; :attr:`cav_core.zones.ZoneDecision.wait_s`)."""
 
 
 def junction_state(

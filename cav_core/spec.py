@@ -3,7 +3,8 @@
 A :class:`CavSpec` is everything that turns a vehicle's own reading into its observation and its
 action mask: step length, top speed, the mask's minimum gap and stopping margin (``None`` when the
 safety shield is off), where the junction begins, the observation's normalisation and layout
-(with its version), the slot count and the range sensor's look-ahead. The environment builds it
+(with its version), the slot count, the range sensor's look-ahead and each slot's speed limit
+through the junction (rule 6 of :mod:`cav_core.masks`). The environment builds it
 from its configuration (:meth:`sim_bridge.env.IntersectionEnv.spec`); the bridge publishes it once
 per run on a latched topic; the recorder writes it into every bag; the CAV nodes check it against
 theirs; checkpoints carry it in their metadata; the bag reader decodes with the spec it finds.
@@ -72,6 +73,10 @@ class CavSpec:
     """Version of the observation's meaning; bumped whenever an entry changes meaning."""
     accelerations_mps2: tuple[float, ...] = ACCELERATIONS_MPS2
     """The action table (:mod:`msgs_schema.actions`)."""
+    junction_speed_mps: tuple[float, ...] = ()
+    """Per slot, the speed limit through the junction: the lowest speed of the slot's internal
+    lanes in the network (m/s; the mask's rule 6 caps the speed at it near and inside the
+    junction). ``()``: no junction limits (hand-built specs); otherwise one value per slot."""
 
     def __post_init__(self) -> None:
         for name in ("junction_entry_m", "step_length_s", "v_max_mps", "mask_min_gap_m",
@@ -92,6 +97,15 @@ class CavSpec:
             )
         if isinstance(self.n_slots, bool) or not isinstance(self.n_slots, int) or self.n_slots < 1:
             raise SpecError(f"spec field n_slots={self.n_slots!r} must be an int >= 1")
+        limits = self.junction_speed_mps
+        if not isinstance(limits, tuple) or (limits and (len(limits) != self.n_slots or any(
+            isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)
+            or v <= 0 for v in limits
+        ))):
+            raise SpecError(
+                f"spec field junction_speed_mps={limits!r} must be empty or "
+                f"{self.n_slots} (n_slots) finite numbers > 0"
+            )
         try:
             obs_mode_of(self.obs_fields, self.obs_version)
         except ValueError as exc:
@@ -122,6 +136,11 @@ class CavSpec:
     def normalisation(self) -> ObservationNormalisation:
         return ObservationNormalisation(self.position_scale_m, self.speed_scale_mps)
 
+    def junction_speed_of(self, slot: int) -> float:
+        """The junction speed limit of ``slot`` (m/s; ``inf`` when the spec carries none): rule 6
+        of :mod:`cav_core.masks` binds only where it is below ``v_max_mps``."""
+        return self.junction_speed_mps[slot] if self.junction_speed_mps else math.inf
+
     @property
     def obs_dim(self) -> int:
         return len(self.obs_fields)
@@ -150,7 +169,7 @@ class CavSpec:
         if unknown or missing:
             raise SpecError(f"{source}: unknown spec field(s) {unknown}, missing {missing}")
         kwargs = dict(values)
-        for name in ("obs_fields", "accelerations_mps2"):
+        for name in ("obs_fields", "accelerations_mps2", "junction_speed_mps"):
             if not isinstance(kwargs[name], (list, tuple)):
                 raise SpecError(f"{source}: spec field {name} must be a list")
             kwargs[name] = tuple(kwargs[name])

@@ -30,18 +30,21 @@ acting and exit with code 3; a description with another ``run_id`` than the node
 on the same ROS domain) makes it exit with code 4. Bad parameters exit with code 2. The node
 exits 0 when the bridge has gone (left the graph, or silent for ``bridge_timeout_s``).
 
-Parameters (``--ros-args -p name:=value``): ``slot`` (0..7), ``policy`` (sumo, random, keep,
-accelerate, untrained, default or a checkpoint folder), ``epsilon`` (exploration, network
-policies), ``sample`` (network policies draw from the masked softmax of their outputs, a PPO
-actor's stochastic policy, instead of the argmax), ``network_seed``, ``seed`` (the run's first
-episode seed), ``spec_json`` (empty: take
-the bridge's), ``run_id`` (empty: accept the first run seen), ``bridge_timeout_s`` and
+Parameters (``--ros-args -p name:=value``): ``slot`` (0..7), ``policy`` (one of
+:data:`cav_nodes.policies.POLICIES` or a checkpoint folder: ``sumo``, ``signal`` and
+``overpass-sumo``, where SUMO drives and the node sends the no-op; ``overpass``, the limit, the
+``accelerate`` rule at the conflict-free junction; ``random``, ``keep``, ``accelerate``,
+``untrained``, ``default``; a reference's junction type and driver are the run's configuration,
+which ``cav-launch`` sets from the policy), ``epsilon`` (exploration, network policies), ``sample``
+(network policies draw from the masked softmax of their outputs, a PPO actor's stochastic policy,
+instead of the argmax), ``network_seed``, ``seed`` (the run's first episode seed), ``spec_json``
+(empty: take the bridge's), ``run_id`` (empty: accept the first run seen), ``bridge_timeout_s`` and
 ``autostart`` (configure and activate on its own once it has a spec: the default when run alone;
 ``cav-launch`` passes ``false`` and drives the transitions itself), and the fault injector's
 ``impair_delay_ms``, ``impair_loss`` and ``impair_seed`` (off by default:
-:mod:`cav_core.impairment`; on, every state message the node receives and every command it
-sends crosses a seeded link that delays and loses them, and the node logs the link's counts as
-one ``impairment {json}`` line at exit, which ``cav-launch`` puts in the run's results).
+:mod:`cav_core.impairment`; on, every state message the node receives and every command it sends
+crosses a seeded link that delays and loses them, and the node logs the link's counts as one
+``impairment {json}`` line at exit, which ``cav-launch`` puts in the run's results).
 
 It spins rclpy's ``EventsExecutor``, as the bridge does: with ten processes on two cores, the
 default executor's bookkeeping on every spin held the lockstep loop to about half the rate of the

@@ -15,9 +15,14 @@ Policies:
   only action; this policy always takes it);
 - ``signal``: the same, at a traffic light running SUMO's actuated programme (what such a junction
   would otherwise have): the scenario's ``junction_type`` is ``traffic_light``;
-- ``overpass``: the same, at a junction where crossing vehicles do not interact, as if the
-  movements were grade-separated (``junction_type`` ``overpass``): the limit no junction control
-  can beat;
+- ``overpass-sumo``: the same, at a junction where crossing vehicles do not interact, as if the
+  movements were grade-separated (``junction_type`` ``overpass``: SUMO's ``unregulated`` node,
+  junction collision checks off): human-like driving with no conflicts;
+- ``overpass``: the limit, what CAVs could do with no conflicts at all: the slot vehicles drive the
+  ``accelerate`` rule (below) through that same junction. The environment sees no conflicting
+  movements there (the road side holds nobody), so only the mask's leader rules and the speed
+  limits hold a CAV back; it is the ceiling of the gap a policy closes
+  (:data:`experiments.compare.CEILING`), ``sumo`` its floor;
 - ``random``: uniform over the available actions;
 - ``keep``: the no-op (keep the speed) where the mask allows it, otherwise the mildest available
   deceleration (the mask forbids the no-op only near an obstacle: too close to the leader, or
@@ -59,8 +64,14 @@ from cav_nodes.checkpoint import load_checkpoint, read_checkpoint_spec
 from msgs_schema.actions import ACCELERATIONS_MPS2, NOOP_ACTION
 from msgs_schema.topics import N_SLOTS
 
-REFERENCE_POLICIES = ("sumo", "signal", "overpass")
-"""SUMO drives the slot vehicles, at the priority junction, a traffic light or an overpass."""
+SUMO_REFERENCES = ("sumo", "signal", "overpass-sumo")
+"""SUMO drives the slot vehicles (``cav_driver="sumo"``), at the priority junction, a traffic light
+or an overpass."""
+LIMIT_POLICY = "overpass"
+"""The true limit: ``accelerate`` driving the slot vehicles through an overpass, where no movement
+conflicts with another (``cav_driver="policy"``)."""
+REFERENCE_POLICIES = (*SUMO_REFERENCES, LIMIT_POLICY)
+"""The references a policy is judged against: the SUMO-driven ones and the limit."""
 BASELINE_POLICIES = (*REFERENCE_POLICIES, "random", "keep", "accelerate")
 POLICIES = (*BASELINE_POLICIES, "untrained", "default")
 DEFAULT_POLICY_DIR = Path(__file__).resolve().parents[1] / "policies" / "qmix-150"
@@ -143,8 +154,22 @@ class SignalPolicy(SumoPolicy):
     scenario_overrides: ClassVar[dict[str, object]] = {"junction_type": "traffic_light"}
 
 
-class OverpassPolicy(SumoPolicy):
-    """SUMO drives the slot vehicles through a junction where crossing ones do not interact."""
+class OverpassSumoPolicy(SumoPolicy):
+    """SUMO drives the slot vehicles through a junction where crossing ones do not interact: the
+    human-driven counterpart of :class:`OverpassPolicy`."""
+
+    name = "overpass-sumo"
+    scenario_overrides: ClassVar[dict[str, object]] = {"junction_type": "overpass"}
+
+
+class OverpassPolicy(AcceleratePolicy):
+    """The limit: the ``accelerate`` rule drives the slot vehicles through a junction where
+    crossing ones do not interact (``junction_type`` ``overpass``).
+
+    With no conflicting movements the road side holds nobody, so the strongest action the mask
+    allows (the leader rules, the junction's speed limits) is as fast as a CAV can go: no
+    junction control, however clever, can let the same traffic through faster. The same rule as
+    ``accelerate`` (its choices and preferences), only the junction differs."""
 
     name = "overpass"
     scenario_overrides: ClassVar[dict[str, object]] = {"junction_type": "overpass"}
@@ -260,6 +285,7 @@ def load_checkpoint_network(folder: Path, spec: CavSpec | None) -> AgentNetwork:
 _NAMED_POLICIES: dict[str, type[KeepPolicy] | type[RandomPolicy]] = {
     "sumo": SumoPolicy,
     "signal": SignalPolicy,
+    "overpass-sumo": OverpassSumoPolicy,
     "overpass": OverpassPolicy,
     "random": RandomPolicy,
     "keep": KeepPolicy,

@@ -4,9 +4,12 @@ For each density and protocol (:data:`experiments.evaluate.PROTOCOLS`: ``cold``,
 ``continuous:SECONDS``) every policy runs the same episodes (seeds ``S .. S+N-1``). The table gives
 each metric's mean and 95 % confidence interval over the episodes, the paired difference of
 average speed against the best rule (``sumo``, ``signal``, ``accelerate``: episode by episode, so
-the traffic's own variance cancels) and the share of the ``sumo``-to-``overpass`` gap each policy
-closes (0: no better than the priority junction; 1: as fast as crossing traffic that never
-interacts). Writes ``results.json`` (per cell: config, mean, ci95, per-episode records without the
+the traffic's own variance cancels) and the share of the gap from ``sumo`` (SUMO's drivers at
+the priority junction) to the limit ``overpass`` (the ``accelerate`` rule driving the CAVs through
+a junction where no movement conflicts with another: what CAVs could do with no conflicts at
+all) that each policy closes: 0, no better than the priority junction; 1, the limit. Every other
+policy is an ordinary row, ``overpass-sumo`` (SUMO's drivers at that conflict-free junction)
+included. Writes ``results.json`` (per cell: config, mean, ci95, per-episode records without the
 time series), ``table.md`` and ``speed.png`` (average speed with its interval, per cell).
 
 ``--add LABEL=FILE`` puts a run made elsewhere beside them (the JSON of ``cav-launch`` or
@@ -32,8 +35,13 @@ from typing import Any
 import torch
 
 from cav_core.seeds import REPORT_FIRST, check_evaluation_seeds
-from cav_nodes.policies import TeamPolicy, policy_needs
-from experiments.evaluate import PROTOCOLS, protocol_overrides, unshielded_load_spec
+from cav_nodes.policies import LIMIT_POLICY, REFERENCE_POLICIES, TeamPolicy, policy_needs
+from experiments.evaluate import (
+    PROTOCOLS,
+    protocol_overrides,
+    stale_reason,
+    unshielded_load_spec,
+)
 from sim_bridge.config import EnvConfig, configure_env, parse_number_list, parse_overrides
 from sim_bridge.env import spec_for
 from sim_bridge.scenario import generate
@@ -43,8 +51,11 @@ from training.rollout import run_episodes
 
 RULES = ("sumo", "signal", "accelerate")
 """The rule-based references a learned policy must beat."""
-FLOOR, CEILING = "sumo", "overpass"
-"""The gap a policy closes runs from the priority junction to the overpass."""
+FLOOR, CEILING = "sumo", LIMIT_POLICY
+"""The gap a policy closes runs from SUMO's drivers at the priority junction to the limit:
+``accelerate`` through an overpass, where no movement conflicts with another."""
+GAP_COLUMN = "share of the sumo-to-limit gap"
+"""Title of the table's gap-share column."""
 TABLE_KEYS = (
     ("avg_speed_mps", "speed m/s"),
     ("mean_delay_s", "delay s"),
@@ -107,7 +118,8 @@ def summarise(records: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
 
 def compare_cells(cells: dict[str, dict[str, Any]]) -> None:
     """Add to every cell of one density and protocol its paired speed difference against the
-    best rule of that density and protocol, and its share of the sumo-to-overpass gap."""
+    best rule of that density and protocol, and its share of the gap from ``sumo`` to the limit
+    (``overpass``): 0 at ``sumo``, 1 at the limit (both must be among the cells)."""
     def speeds(policy: str) -> list[float]:
         return [r["avg_speed_mps"] for r in cells[policy]["episodes"]]
 
@@ -134,14 +146,20 @@ def display_name(policy: str) -> str:
 
 
 def markdown_table(results: dict[str, Any]) -> str:
-    """One Markdown table per density and protocol: ``mean ± ci95`` per metric."""
+    """One Markdown table per density and protocol: ``mean ± ci95`` per metric, the paired speed
+    difference against the best rule and each row's share of the gap from ``sumo`` to the limit
+    (``overpass``: 0.00 at ``sumo``, 1.00 at the limit; ``–`` where either is missing)."""
     lines = [f"Seeds {results['seeds'][0]}..{results['seeds'][1]} "
              f"({results['episodes']} episodes per cell, the same for every policy); "
-             "mean ± 95 % confidence interval.", ""]
+             "mean ± 95 % confidence interval. The last column is the share of the average-speed "
+             f"gap from `{FLOOR}` (SUMO's drivers at the priority junction) to the limit "
+             f"`{CEILING}` (the `accelerate` rule through a junction where no movement "
+             "conflicts with another) that a row closes: 0 at "
+             f"`{FLOOR}`, 1 at the limit.", ""]
     for group in results["groups"]:
         lines.append(f"### {group['density']:g} veh/h/lane, {group['protocol']}")
         lines.append("")
-        header = ["policy", *[h for _, h in TABLE_KEYS], "vs best rule (m/s)", "gap closed"]
+        header = ["policy", *[h for _, h in TABLE_KEYS], "vs best rule (m/s)", GAP_COLUMN]
         lines.append("| " + " | ".join(header) + " |")
         lines.append("|" + " --- |" * len(header))
         for policy, cell in group["cells"].items():
@@ -158,7 +176,7 @@ def markdown_table(results: dict[str, Any]) -> str:
             else:
                 row.append("best rule" if cell.get("best_rule") else "–")
             share = cell.get("gap_share")
-            row.append(f"{share:.0%}" if share is not None and math.isfinite(share) else "–")
+            row.append(f"{share:.2f}" if share is not None and math.isfinite(share) else "–")
             lines.append("| " + " | ".join(row) + " |")
         lines.append("")
     return "\n".join(lines)
@@ -178,7 +196,8 @@ def plot_speeds(results: dict[str, Any], path: Path) -> Path:
         means = [group["cells"][n]["mean"]["avg_speed_mps"] for n in names]
         errors = [group["cells"][n]["ci95"]["avg_speed_mps"] for n in names]
         ax.bar([display_name(n) for n in names], means, yerr=errors, capsize=4,
-               color=["tab:red" if n not in (*RULES, CEILING) else "tab:gray" for n in names])
+               color=["tab:red" if n not in (*RULES, *REFERENCE_POLICIES) else "tab:gray"
+                      for n in names])
         ax.set_title(f"{group['density']:g} veh/h/lane, {group['protocol']}")
         ax.set_ylabel("average speed (m/s)")
         ax.tick_params(axis="x", rotation=45)
@@ -246,8 +265,10 @@ def reusable_cells(
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="cav-compare", description=__doc__.splitlines()[0])
-    parser.add_argument("--policies", default="default,accelerate,signal,sumo,overpass",
-                        help="comma-separated policy names or checkpoint folders")
+    parser.add_argument("--policies",
+                        default="default,accelerate,signal,sumo,overpass-sumo,overpass",
+                        help="comma-separated policy names or checkpoint folders; the gap "
+                             f"share needs {FLOOR} and {CEILING} (the limit) among them")
     parser.add_argument("--densities", default="150,300", help="comma-separated veh/h/lane")
     parser.add_argument("--protocols", default="warm",
                         help="comma-separated: cold, warm, continuous:SECONDS (default warm)")
@@ -261,7 +282,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         help="environment config overrides for every cell (repeatable)")
     parser.add_argument("--reuse", type=Path, default=None, metavar="RESULTS_JSON",
                         help="take the cells an earlier run of the same seeds and --set already "
-                             "measured from its results.json; run only the others")
+                             "measured from its results.json; run only the others (and a "
+                             "cell measured with another driver or junction than its policy "
+                             "now runs with)")
     parser.add_argument("--add", action="append", default=[], metavar="LABEL=FILE",
                         help="a stored cav-launch/cav-eval JSON as row LABEL (repeatable)")
     return parser.parse_args(argv)
@@ -298,6 +321,15 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         for key, (config, records) in reused.items():
             if key[0] in policies and key[1] in densities and key[2] in protocols:
+                try:
+                    stale = stale_reason(key[0], config)
+                except ValueError as exc:
+                    print(f"cav-compare: {exc}", file=sys.stderr)
+                    return 2
+                if stale is not None:
+                    print(f"not reusing {key[0]} {key[1]:g} {key[2]} from {args.reuse}: "
+                          f"{stale}", file=sys.stderr)
+                    continue
                 configs[key] = config
                 parts[key] = [(args.seed, records)]
                 print(f"reusing {key[0]} {key[1]:g} {key[2]} from {args.reuse}", file=sys.stderr)

@@ -160,6 +160,20 @@ def unshielded_load_spec(policy_name: str, spec: CavSpec) -> CavSpec:
     return dataclasses.replace(spec, stop_margin_m=trained.stop_margin_m)
 
 
+def stale_reason(policy: str, config: dict[str, Any]) -> str | None:
+    """Why a stored evaluation of ``policy`` (its nested ``config``, as :func:`build_report`
+    writes it) no longer measures that policy, or ``None``: a stored driver or a field the policy
+    fixes that differs from what it runs with now (an ``overpass`` run from before the limit
+    became policy-driven, say). Cached and reused results are checked with it."""
+    needs = policy_needs(policy)
+    wanted: dict[str, object] = {"cav_driver": needs.cav_driver, **needs.scenario_overrides}
+    for key, value in wanted.items():
+        stored = config.get(key, config.get("scenario", {}).get(key))
+        if stored != value:
+            return f"it ran with {key}={stored!r}, the policy now runs with {key}={value!r}"
+    return None
+
+
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="cav-eval", description=__doc__.splitlines()[0])
     parser.add_argument(

@@ -6,8 +6,12 @@ Every training run under ``--runs`` (a folder with ``config.json`` and ``checkpo
 checkpoint is evaluated on the same held-out episodes (``--episodes`` from ``--seed``, protocol
 ``--protocol``) twice: with the junction safety shield, and without it (``safety_shield=false``:
 the paper had no shield, so its collision column only compares with that one). The references
-(``overpass``, ``sumo``, ``signal``, ``accelerate``) run the same episodes once per density
-(``accelerate`` also without the shield; SUMO drives the other three, which have none).
+(``overpass``, ``overpass-sumo``, ``sumo``, ``signal``, ``accelerate``) run the same episodes once
+per density (the policy-driven ``accelerate`` and ``overpass`` also without the shield; SUMO drives
+the other three, which have none). Every row also gives its share of the average-speed gap from
+``sumo`` to the limit ``overpass`` (the ``accelerate`` rule through a junction where no movement
+conflicts with another: what CAVs could do with no conflicts at all), against the limit run the
+same way (with the shield, or without it).
 
 A cell's figure is the mean over its seeds of each run's mean over the episodes, with the 95 %
 confidence interval across seeds (Student's t; none with one seed); a reference's interval is
@@ -48,15 +52,15 @@ import numpy as np
 import torch
 
 from cav_core.seeds import REPORT_FIRST, check_evaluation_seeds
-from cav_nodes.policies import TeamPolicy, policy_needs
-from experiments.evaluate import PROTOCOLS, unshielded_load_spec
+from cav_nodes.policies import LIMIT_POLICY, TeamPolicy, policy_needs
+from experiments.evaluate import PROTOCOLS, stale_reason, unshielded_load_spec
 from experiments.impairment import add_arguments as add_impairment_arguments
 from experiments.impairment import main_impairment
 from sim_bridge.config import EnvConfig, configure_env, parse_number_list, parse_overrides
 from sim_bridge.env import IntersectionEnv, spec_for
 from sim_bridge.report import nanmean_rows, plot_run
 from sim_bridge.scenario import generate
-from sim_bridge.stats import mean_ci95
+from sim_bridge.stats import gap_share, mean_ci95
 from training.config import TrainConfig
 from training.registry import METHOD_NAMES
 from training.rollout import run_episodes
@@ -66,9 +70,13 @@ matplotlib.use("Agg")
 
 METHODS = METHOD_NAMES
 """Every training method of the registry (training.registry), in table order."""
-REFERENCES = ("overpass", "sumo", "signal", "accelerate")
-SHIELDED_REFERENCES = ("accelerate",)
-"""References the shield applies to (SUMO drives the others, which are the same either way)."""
+REFERENCES = ("overpass", "overpass-sumo", "sumo", "signal", "accelerate")
+SHIELDED_REFERENCES = ("overpass", "accelerate")
+"""References a policy drives, which the shield applies to: run with and without it (SUMO drives
+the others, which are the same either way)."""
+FLOOR, CEILING = "sumo", LIMIT_POLICY
+"""The gap a row's share is of: from SUMO's drivers at the priority junction to the limit."""
+GAP_HEADER = "share of the sumo-to-limit gap"
 METRICS = (
     ("avg_speed_mps", "speed m/s"),
     ("avg_fuel_ml_s", "fuel ml/s"),
@@ -178,11 +186,15 @@ def policy_digest(policy: str) -> str | None:
 
 
 def _cached(job: EvalJob) -> dict[str, Any] | None:
-    """The cached result of ``job`` if it was made with the policy as it is now."""
+    """The cached result of ``job`` if it was made with the policy as it is now: the same
+    weights, and the driver and junction the policy runs with now (a cached ``overpass`` from
+    before the limit became policy-driven is run again)."""
     if not job.cache.is_file():
         return None
     result: dict[str, Any] = json.loads(job.cache.read_text())
-    return result if result.get("policy_sha1") == policy_digest(job.policy) else None
+    if result.get("policy_sha1") != policy_digest(job.policy):
+        return None
+    return result if stale_reason(job.policy, result.get("config", {})) is None else None
 
 
 def _run_job(job: EvalJob, first_seed: int, episodes: int) -> dict[str, Any]:
@@ -307,7 +319,29 @@ def aggregate(runs: list[RunInfo], results: dict[Path, dict[str, Any]],
                     figures[key] = {"mean": mean, "ci95": half}
                 references.append({"policy": policy, "density": density, "shield": shield,
                                    "episodes": len(records), "figures": figures})
+    add_gap_shares(cells, references)
     return {"cells": cells, "references": references}
+
+
+def add_gap_shares(cells: list[dict[str, Any]], references: list[dict[str, Any]]) -> None:
+    """Give every cell and reference its ``gap_share``: the share of the average-speed gap from
+    ``sumo`` to the limit (``overpass``) of its density that its mean speed closes, the limit
+    run the same way (shield on or off); ``None`` where the gap is empty or a reference is
+    missing (JSON has no NaN)."""
+    speed = {(r["policy"], r["density"], r["shield"]): r["figures"]["avg_speed_mps"]["mean"]
+             for r in references}
+    for row in (*cells, *references):
+        key = (row["density"], row["shield"])
+        floor, ceiling = speed.get((FLOOR, *key)), speed.get((CEILING, *key))
+        share = (math.nan if floor is None or ceiling is None else
+                 gap_share(row["figures"]["avg_speed_mps"]["mean"], floor, ceiling))
+        row["gap_share"] = share if math.isfinite(share) else None
+
+
+def _share_text(row: dict[str, Any] | None) -> str:
+    """A row's gap share in a table (``-`` where it has none)."""
+    share = None if row is None else row.get("gap_share")
+    return "-" if share is None else f"{share:.2f}"
 
 
 def _budget(steps: list[int]) -> str:
@@ -324,13 +358,21 @@ def _cell_text(figure: dict[str, Any], key: str) -> str:
 
 
 def summary_table(summary: dict[str, Any], densities: list[float]) -> list[str]:
-    """One compact table of the headline figures: per density, speed with and without the
-    shield, and collisions and fuel without it (the paper's columns), each learned row over its
-    seeds."""
+    """One compact table of the headline figures: per density, speed with the shield and its
+    share of the sumo-to-limit gap, speed without the shield, and collisions and fuel without it
+    (the paper's columns), each learned row over its seeds."""
     columns = [(d, shield, key) for d in densities
-               for shield, key in ((True, "avg_speed_mps"), (False, "avg_speed_mps"),
-                                   (False, "collisions"), (False, "avg_fuel_ml_s"))]
-    names = {"avg_speed_mps": "speed", "collisions": "collisions/ep", "avg_fuel_ml_s": "fuel"}
+               for shield, key in ((True, "avg_speed_mps"), (True, "gap_share"),
+                                   (False, "avg_speed_mps"), (False, "collisions"),
+                                   (False, "avg_fuel_ml_s"))]
+    names = {"avg_speed_mps": "speed", "gap_share": GAP_HEADER, "collisions": "collisions/ep",
+             "avg_fuel_ml_s": "fuel"}
+
+    def text(row: dict[str, Any] | None, key: str) -> str:
+        if key == "gap_share":
+            return _share_text(row)
+        return _cell_text(row["figures"][key], key) if row else "-"
+
     header = "| policy | seeds | " + " | ".join(
         f"{d:g}: {names[k]}{'' if shield else ' (no shield)'}" for d, shield, k in columns) + " |"
     lines = ["## Summary", "", header, "|" + " --- |" * (2 + len(columns))]
@@ -347,7 +389,7 @@ def summary_table(summary: dict[str, Any], densities: list[float]) -> list[str]:
         values = []
         for density, shield, key in columns:
             row = find(summary["references"], density, shield, policy=policy)
-            values.append(_cell_text(row["figures"][key], key) if row else "-")
+            values.append(text(row, key))
         lines.append(f"| `{policy}` (reference) | - | " + " | ".join(values) + " |")
     learned = sorted({(c["variant"], c["obs"]) for c in summary["cells"]},
                      key=lambda k: (k[1], METHODS.index(k[0]) if k[0] in METHODS else 99))
@@ -355,7 +397,7 @@ def summary_table(summary: dict[str, Any], densities: list[float]) -> list[str]:
         values, seeds = [], set()
         for density, shield, key in columns:
             row = find(summary["cells"], density, shield, variant=variant, obs=obs)
-            values.append(_cell_text(row["figures"][key], key) if row else "-")
+            values.append(text(row, key))
             if row:
                 seeds.add(len(row["seeds"]))
         count = "/".join(str(n) for n in sorted(seeds))
@@ -381,12 +423,17 @@ def markdown(summary: dict[str, Any], densities: list[float], protocol: str, fir
         "training seeds of each run's mean over the episodes, ± the 95 % CI across seeds (no "
         "interval with one seed). A reference row: mean ± 95 % CI over the episodes. The "
         "budget column gives each run's environment steps. Quoted rows are the paper's own "
-        "numbers (no shield; its speed leaves out zero-speed stretches).",
+        "numbers (no shield; its speed leaves out zero-speed stretches). The "
+        f"{GAP_HEADER}: the share of the average-speed gap from `{FLOOR}` (SUMO's drivers at the "
+        f"priority junction) to the limit `{CEILING}` (the `accelerate` rule through a junction "
+        "where no movement conflicts with another) that a row's mean speed closes, 0 at "
+        f"`{FLOOR}` and 1 at the limit, run the same way (with the shield or without it).",
         "",
     ]
     lines += [*summary_table(summary, densities), ""]
-    header = "| policy | obs | seeds | budget | " + " | ".join(h for _, h in METRICS) + " |"
-    rule = "|" + " --- |" * (4 + len(METRICS))
+    header = ("| policy | obs | seeds | budget | " + " | ".join(h for _, h in METRICS)
+              + f" | {GAP_HEADER} |")
+    rule = "|" + " --- |" * (5 + len(METRICS))
     for density in densities:
         for shield in (True, False):
             lines += [f"## {density:g} veh/h/lane, {'with' if shield else 'without'} the "
@@ -394,19 +441,21 @@ def markdown(summary: dict[str, Any], densities: list[float], protocol: str, fir
             for ref in summary["references"]:
                 if ref["density"] == density and ref["shield"] == shield:
                     values = " | ".join(_cell_text(ref["figures"][k], k) for k, _ in METRICS)
-                    lines.append(f"| `{ref['policy']}` (reference) | - | - | - | {values} |")
+                    lines.append(f"| `{ref['policy']}` (reference) | - | - | - | {values} | "
+                                 f"{_share_text(ref)} |")
             for cell in summary["cells"]:
                 if cell["density"] == density and cell["shield"] == shield:
                     values = " | ".join(_cell_text(cell["figures"][k], k) for k, _ in METRICS)
                     lines.append(f"| `{cell['variant']}` | {cell['obs']} | "
                                  f"{len(cell['seeds'])} | {_budget(cell['budget_steps'])} | "
-                                 f"{values} |")
+                                 f"{values} | {_share_text(cell)} |")
             if not shield:
                 for row in PAPER_ROWS:
                     if row["density"] == density:
                         values = " | ".join(
                             f"{row[k]:g}" if k in row else "-" for k, _ in METRICS)
-                        lines.append(f"| {row['label']} (quoted) | paper | 3 | 1.5M | {values} |")
+                        lines.append(f"| {row['label']} (quoted) | paper | 3 | 1.5M | {values} "
+                                     "| - |")
             lines.append("")
     return "\n".join(lines)
 

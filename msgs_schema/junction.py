@@ -41,6 +41,8 @@ class JunctionView(Protocol):
     def rank(self) -> Sequence[int]: ...
     @property
     def clearing_conflicts(self) -> Sequence[int]: ...
+    @property
+    def zone_wait_s(self) -> Sequence[float]: ...
 
 
 @dataclass(frozen=True)
@@ -53,6 +55,9 @@ class JunctionReport:
     states: tuple[str, ...]
     rank: tuple[int, ...]
     clearing_conflicts: tuple[int, ...]
+    zone_wait_s: tuple[float, ...] = ()
+    """Zone rule only (empty otherwise): per slot, the rough time until the zone it waits for
+    clears (s)."""
     granted: tuple[bool, ...] = field(init=False)
     inside: tuple[bool, ...] = field(init=False)
     deferred: tuple[bool, ...] = field(init=False)
@@ -60,8 +65,13 @@ class JunctionReport:
 
     def __post_init__(self) -> None:
         n = len(self.states)
-        if not len(self.rank) == len(self.clearing_conflicts) == n:
-            raise ValueError("states, rank and clearing_conflicts must have one entry per slot")
+        if not len(self.rank) == len(self.clearing_conflicts) == n or len(
+            self.zone_wait_s
+        ) not in (0, n):
+            raise ValueError(
+                "states, rank, clearing_conflicts (and zone_wait_s if given) must have one entry "
+                "per slot"
+            )
         unknown = sorted({s for s in self.states if s not in JUNCTION_STATES})
         if unknown:
             raise ValueError(f"unknown junction state(s) {unknown}: expected {JUNCTION_STATES}")
@@ -108,6 +118,9 @@ def junction_values(
     ) == n:
         raise ValueError(f"the junction state must have one entry per slot ({n})")
     states = slot_states(occupied, junction, deferred)
+    waits = junction.zone_wait_s
+    if len(waits) not in (0, n):
+        raise ValueError(f"zone_wait_s must be empty or have one entry per slot ({n})")
     values: list[tuple[str, str]] = []
     for slot in range(n):
         values += [
@@ -115,6 +128,8 @@ def junction_values(
             (f"rank_{slot}", str(int(junction.rank[slot]))),
             (f"clearing_conflicts_{slot}", str(int(junction.clearing_conflicts[slot]))),
         ]
+        if waits:
+            values.append((f"zone_wait_{slot}", repr(float(waits[slot]))))
     return values
 
 
@@ -136,9 +151,12 @@ def decode_junction_values(
         states = tuple(table[f"state_{i}"] for i in range(n_slots))
         rank = tuple(int(table[f"rank_{i}"]) for i in range(n_slots))
         clearing = tuple(int(table[f"clearing_conflicts_{i}"]) for i in range(n_slots))
+        waits: tuple[float, ...] = ()
+        if "zone_wait_0" in table:
+            waits = tuple(float(table[f"zone_wait_{i}"]) for i in range(n_slots))
     except KeyError as exc:
         raise ValueError(f"junction status lacks field {exc}") from None
-    return JunctionReport(stamp_ns, states, rank, clearing)
+    return JunctionReport(stamp_ns, states, rank, clearing, waits)
 
 
 def decode_junction(msg: Any, n_slots: int = N_SLOTS) -> JunctionReport:

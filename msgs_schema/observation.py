@@ -85,20 +85,23 @@ V2X_PEER_FIELDS: tuple[str, ...] = ("present", "to_line", "speed", "granted", "i
 - V2I, from the road side's junction state (``/intersection/junction``): ``granted`` (1: the road
   side lets it enter now) and ``inside`` (1: it holds the junction: past its stop line, or left
   to SUMO because it was taken over committed; see :mod:`cav_core.takeover`)."""
-V2X_OWN_FIELDS: tuple[str, ...] = ("v2i_granted", "v2i_rank", "v2i_clearing")
-"""What the road side tells a CAV about itself: ``v2i_granted`` (1: it may enter now),
-``v2i_rank`` (its place in the road side's order of the approaching vehicles / 8: 0 first, 1 when
-it is not approaching) and ``v2i_clearing`` (released vehicles of movements that conflict with its
-own still inside the junction / 8: those no odometry topic reports any more)."""
+V2X_OWN_FIELDS: tuple[str, ...] = ("v2i_granted", "v2i_rank", "v2i_clearing", "v2i_zone_wait")
+"""What the road side tells a CAV about itself: ``v2i_granted`` (1: it may enter now, no zone
+held for it), ``v2i_rank`` (its place in the road side's order / 8: 0 first, 1 when it has none),
+``v2i_clearing`` (vehicles of conflicting movements still holding a zone it needs / 8: under the
+box rule, released ones still inside the junction) and ``v2i_zone_wait`` (under the zone rule,
+the rough time until the zone it waits for clears / :data:`cav_core.zones.MAX_WAIT_S`, 0 when it
+waits for none; always 0 under the box rule): what a CAV needs to time its arrival."""
 V2X_OBS_FIELDS: tuple[str, ...] = (
     *OBS_FIELDS,
     *(f"v2v_{k}_{name}" for k in range(1, 8) for name in V2X_PEER_FIELDS),
     *V2X_OWN_FIELDS,
 )
 """The ``v2x`` layout: the paper's 10 entries first (so the paper layout is its prefix), then 7
-peers of :data:`V2X_PEER_FIELDS`, then :data:`V2X_OWN_FIELDS`: 48 entries."""
-V2X_OBS_VERSION: int = 1
-"""Version of the ``v2x`` layout's meaning (the paper layout keeps :data:`OBS_VERSION`)."""
+peers of :data:`V2X_PEER_FIELDS`, then :data:`V2X_OWN_FIELDS`: 49 entries."""
+V2X_OBS_VERSION: int = 2
+"""Version of the ``v2x`` layout's meaning (the paper layout keeps :data:`OBS_VERSION`); 2: the
+zone road side, with ``v2i_zone_wait``."""
 OBS_LAYOUTS: dict[str, tuple[tuple[str, ...], int]] = {
     "paper": (OBS_FIELDS, OBS_VERSION),
     "v2x": (V2X_OBS_FIELDS, V2X_OBS_VERSION),

@@ -26,11 +26,13 @@ at the junction centre.
 ``/cav_<i>/front_gap`` — ``sensor_msgs/Range``
     ``header``: as the odometry of the same state, ``frame_id`` = the vehicle id (as above).
     ``range``: distance from the vehicle's front bumper to the obstacle ahead, m (float32, the
-    input of the action mask): its leader's rear, or, while the junction safety shield holds the
-    vehicle (:mod:`cav_core.shield`), its stop line if that is nearer. The bridge plays the
-    road-side unit that grants the junction; the CAV cannot tell the two apart and needs not: its
-    mask keeps it able to stop short of either. ``+inf`` when there is neither within
-    ``max_range`` (REP 117). With ``safety_shield=false`` it is the leader's rear only.
+    input of the action mask): its leader's rear, or, while the road side holds the vehicle, the
+    point it must stop short of if that is nearer: its stop line (the box rule,
+    :mod:`cav_core.shield`, and a held vehicle under the zone rule, :mod:`cav_core.zones`) or
+    the start of a conflict zone still held by another vehicle, which can lie inside the junction
+    (a vehicle following under the zone rule). The bridge plays the road-side unit; the CAV cannot
+    tell these apart and needs not: its mask keeps it able to stop short of any of them. ``+inf``
+    when there is none within ``max_range`` (REP 117). With ``safety_shield=false`` it is the leader's rear only.
     ``min_range`` 0, ``max_range`` the lookahead (100 m), ``field_of_view`` 0,
     ``radiation_type`` INFRARED (a stand-in for the CAV's forward range sensor).
 
@@ -73,9 +75,14 @@ observation mode read it (with every slot's ``odom``:
     and ``deferred`` (holds the junction too, but SUMO still drives it until the road side can
     take it over safely, :mod:`cav_core.takeover`: its CAV's only action is the no-op);
     ``rank_<i>`` (place in the road side's order of urgency among the approaching vehicles, 0
-    first; ``-1`` for the others); ``clearing_conflicts_<i>`` (released vehicles of movements
-    that conflict with slot ``i``'s still inside the junction, which no odometry reports any
-    more). Integers as decimal text.
+    first; ``-1`` for the others); ``clearing_conflicts_<i>`` (vehicles of movements that
+    conflict with slot ``i``'s still holding what it needs: under the box rule released ones
+    still inside the junction, which no odometry reports any more; under the zone rule,
+    :mod:`cav_core.zones`, those holding one of its zones); under the zone rule also
+    ``zone_wait_<i>`` (rough time in seconds until the zone it waits for clears, 0: none, as
+    Python's ``repr`` of a float). Integers as decimal text. Under the zone rule ``granted``
+    means no zone is held for it, ``inside`` that it is committed (past its hold point or unable
+    to stop before it); a vehicle allowed to follow a moving one up to a zone is ``held``.
 
 What a viewer draws (Foxglove, RViz; :mod:`msgs_schema.scene` holds the encoding's pure half):
 the bridge builds them only while somebody subscribes (the recorder by default, a Foxglove

@@ -19,13 +19,16 @@ from msgs_schema.observation import OBS_LAYOUTS
 from msgs_schema.topics import N_SLOTS
 
 JUNCTION_TYPES = ("priority", "right_before_left", "allway_stop", "traffic_light", "overpass")
+"""Junction types of the scenario: SUMO's unsignalised ones, an actuated signal and an overpass."""
 SUMO_NODE_TYPES = {"overpass": "unregulated"}
-SHIELDED_JUNCTION_TYPES = ("priority", "right_before_left", "allway_stop")
-"""Junction types a policy may drive at: they have SUMO's foe matrix (the shield's conflicts) and
-no signal; a CAV under speed mode 0 would run a red light or cross an overpass at grade."""
 """SUMO node type of a junction type where the names differ (the others are SUMO's own names)."""
+SHIELDED_JUNCTION_TYPES = ("priority", "right_before_left", "allway_stop")
+"""Unsignalised junction types with SUMO's foe matrix: the road side keeps their conflicting
+movements apart. A policy drives at these and at ``overpass`` (no movement conflicts with another
+there, so the road side holds nobody: the ``overpass`` limit), never at ``traffic_light``, where a
+CAV under speed mode 0 would run a red light (SUMO drives the ``signal`` reference)."""
 CAV_DRIVERS = ("policy", "sumo")
-CONFLICT_MODELS = ("geometry", "conservative")
+CONFLICT_MODELS = ("zones", "box", "conservative")
 OBS_MODES = tuple(OBS_LAYOUTS)
 
 
@@ -70,9 +73,10 @@ class ScenarioConfig:
     junction_type: str = "priority"
     """Junction type: SUMO's ``priority`` (east-west is the major road), ``right_before_left`` or
     ``allway_stop`` (none of them has a signal); ``traffic_light``: a signal running SUMO's
-    actuated programme (the ``signal`` reference); ``overpass``: an unregulated SUMO junction
-    without junction collision checks, where crossing vehicles do not interact, as if the
-    movements were grade-separated (the ``overpass`` reference, the limit)."""
+    actuated programme (the ``signal`` reference, SUMO-driven only); ``overpass``: an unregulated
+    SUMO junction without junction collision checks, where crossing vehicles do not interact, as
+    if the movements were grade-separated: the ``overpass`` limit (``accelerate`` driving the
+    CAVs, no movement in conflict with another) and the SUMO-driven ``overpass-sumo``."""
     vehicle_length_m: float = 5.0
     """Length of every vehicle, CAV or human."""
     idm_desired_speed_mps: float = 15.0
@@ -174,15 +178,19 @@ class EnvConfig:
     """Observation mode: ``paper``, the CAV's own 10 values; ``v2x``, plus the other slots' states
     (V2V, from their odometry) and the road side's junction state (V2I), 48 values
     (:mod:`msgs_schema.observation`)."""
-    conflict_model: str = "geometry"
-    """Which movements the shield keeps apart: ``geometry``, those whose paths through the
-    junction meet in the generated network (SUMO's foe matrix checked against the lanes' shapes,
-    :mod:`sim_bridge.conflicts`); ``conservative``, every pair from different arms except
-    opposite throughs (:data:`cav_core.shield.CONFLICTS`, the rule before; an ablation)."""
+    conflict_model: str = "zones"
+    """How the road side keeps conflicting movements apart: ``zones`` (default), vehicles of
+    conflicting movements share the junction and only their conflict zones (the stretches of
+    their paths where footprints can touch) are reserved, in an order of commitment
+    (:mod:`cav_core.zones`); ``box``, the whole junction is held for every movement that
+    conflicts with a vehicle inside it (:mod:`cav_core.shield`), with the conflicts read from the
+    junction's geometry (:mod:`sim_bridge.conflicts`); ``conservative``, the same box rule with
+    every pair from different arms except opposite throughs in conflict
+    (:data:`cav_core.shield.CONFLICTS`, an ablation)."""
     cav_driver: str = "policy"
     """``policy``: slot vehicles follow the actions given to ``step``; ``sumo``: SUMO drives them
-    like human vehicles and only the no-op is available (the ``sumo``, ``signal`` and ``overpass``
-    references)."""
+    like human vehicles and only the no-op is available (the ``sumo``, ``signal`` and
+    ``overpass-sumo`` references). A policy drives at every junction type but ``traffic_light``."""
 
     def __post_init__(self) -> None:
         _require(
@@ -227,12 +235,13 @@ class EnvConfig:
             self.cav_driver,
             f"must be one of {CAV_DRIVERS}",
         )
+        policy_junctions = (*SHIELDED_JUNCTION_TYPES, "overpass")
         _require(
-            self.cav_driver == "sumo" or self.scenario.junction_type in SHIELDED_JUNCTION_TYPES,
+            self.cav_driver == "sumo" or self.scenario.junction_type in policy_junctions,
             "junction_type",
             self.scenario.junction_type,
             f"a policy drives the CAVs only at an unsignalised junction "
-            f"({', '.join(SHIELDED_JUNCTION_TYPES)}); {self.scenario.junction_type!r} is a "
+            f"({', '.join(policy_junctions)}); {self.scenario.junction_type!r} is a "
             f"reference that SUMO drives (cav_driver=sumo)",
         )
 

@@ -24,23 +24,39 @@ import numpy as np
 
 from cav_core.fallback import fallback_action
 from cav_core.kinematics import next_speed
-from cav_core.layout import OUT_EDGES, SLOT_BY_LANE
-from cav_core.masks import NOOP_ONLY_MASK, mask_row
+from cav_core.layout import OUT_EDGES, SLOT_BY_LANE, SLOTS
+from cav_core.masks import MAX_BRAKE_MPS2, NOOP_ONLY_MASK, mask_row
 from cav_core.observe import SlotObserver, sumo_angle_quaternion, v2x_entries
 from cav_core.rewards import RewardWeights, team_reward
 from cav_core.shield import CONFLICTS, JunctionState, junction_state
 from cav_core.spec import CavSpec
 from cav_core.takeover import take_over
+from cav_core.zones import (
+    CANDIDATE,
+    FOLLOWER,
+    MAX_HOLD_S,
+    POLICY,
+    RELEASED,
+    SUMO,
+    Participant,
+    ZoneDecision,
+    ZoneTable,
+    cleared_all,
+    decide,
+    follower_speed_cap,
+)
 from msgs_schema.actions import ACCELERATIONS_MPS2, N_ACTIONS, NOOP_ACTION
 from msgs_schema.observation import ObservationNormalisation
 from msgs_schema.records import LOOKAHEAD_M, OdomReading
 from msgs_schema.topics import sensed_gap
 from sim_bridge.config import EnvConfig
-from sim_bridge.conflicts import junction_conflicts
+from sim_bridge.conflicts import junction_conflicts, junction_geometry
 from sim_bridge.metrics import EpisodeMetrics
 from sim_bridge.scenario import ScenarioFiles, generate
 from sim_bridge.sumo_sim import (
     ANGLE,
+    DEFAULT_SPEED_MODE,
+    FOLLOWING_SPEED_MODE,
     FUEL,
     ODOMETER,
     POSITION,
@@ -53,11 +69,19 @@ from sim_bridge.sumo_sim import (
 _NO_LEADER: tuple[str | None, float] = (None, math.inf)
 LEADER_LOOKAHEAD_M = LOOKAHEAD_M
 """How far ahead a CAV senses its leader (the range sensor's ``max_range``)."""
+FOLLOWER_MARGIN_M = 0.5
+"""How far short of its hold point a held follower must always be able to stop
+(:func:`cav_core.zones.follower_speed_cap`)."""
 
 
 def spec_for(config: EnvConfig, files: ScenarioFiles) -> CavSpec:
     """The :class:`CavSpec` of a configuration and its generated scenario: what every CAV of
-    that scenario must know (the one place it is built)."""
+    that scenario must know (the one place it is built). The junction speed limits are read from
+    the generated network (rule 6 of :mod:`cav_core.masks` keeps the CAVs to them)."""
+    # TODO: join the module-level sim_bridge.conflicts import (kept here so that this change
+    # touched spec_for alone while the rest of the module was being rewritten).
+    from sim_bridge.conflicts import junction_speed_limits
+
     return CavSpec(
         junction_entry_m=files.junction_entry_m,
         step_length_s=config.step_length_s,
@@ -69,6 +93,7 @@ def spec_for(config: EnvConfig, files: ScenarioFiles) -> CavSpec:
         lookahead_m=LEADER_LOOKAHEAD_M,
         n_slots=config.n_agents,
         **CavSpec.layout_fields(config.obs),
+        junction_speed_mps=junction_speed_limits(files.net),
     )
 
 
@@ -129,16 +154,52 @@ class IntersectionEnv:
         self._shielded = self._policy_driven and self.config.safety_shield
         """The junction shield holds slot vehicles at their stop lines."""
         self._v2x_policy = self._policy_driven and self.config.obs == "v2x"
-        self._conflicts: tuple[frozenset[int], ...] = (
-            junction_conflicts(
-                self.files.net, vehicle_length_m=self.config.scenario.vehicle_length_m
+        overpass = self.config.scenario.junction_type == "overpass"
+        length_m = self.config.scenario.vehicle_length_m
+        if overpass:
+            self._conflicts: tuple[frozenset[int], ...] = (frozenset(),) * self.n_agents
+        elif (self._shielded or self._v2x_policy) and self.config.conflict_model != "conservative":
+            self._conflicts = junction_conflicts(self.files.net, vehicle_length_m=length_m)
+        else:
+            self._conflicts = CONFLICTS
+        """The box rule's conflict table (``conflict_model``): read from the junction's geometry
+        in the generated network (:mod:`sim_bridge.conflicts`), or the conservative layout rule;
+        none at an overpass. Without the shield and V2X it is unused (and the network need not
+        have a foe matrix)."""
+        self._zone_table: ZoneTable | None = None
+        """The zone road side's table (:mod:`cav_core.zones`; ``None``: the box rule, or no road
+        side). An overpass has no conflicts: its table is empty."""
+        if self._shielded and (overpass or self.config.conflict_model == "zones"):
+            self._zone_table = (
+                ZoneTable.without_conflicts(self.n_agents, length_m)
+                if overpass
+                else ZoneTable(
+                    junction_geometry(self.files.net, vehicle_length_m=length_m).zones, length_m
+                )
             )
-            if (self._shielded or self._v2x_policy) and self.config.conflict_model == "geometry"
-            else CONFLICTS
+        self._approach_m: list[float] = []
+        """Length of each slot's incoming lane: where its arc coordinate is 0 (read at reset)."""
+        self._zone_order: tuple[str, ...] = ()
+        """The zone rule's order after the last step (its next ``previous_order``)."""
+        self._followers: list[tuple[str, int, float]] = []
+        """Vehicles behind a slot vehicle that the zone rule grants or holds: ``(vid, slot,
+        route position)``, those within :attr:`_follower_horizon_m` of their hold point or past
+        it."""
+        self._follower_horizon_m = (
+            self.config.scenario.speed_limit_mps ** 2 / (2.0 * MAX_BRAKE_MPS2)
+            + 2.0 * self.config.scenario.speed_limit_mps * self.config.step_length_s
+            + FOLLOWER_MARGIN_M
         )
-        """The shield's conflict table (``conflict_model``): read from the junction's geometry in
-        the generated network (:mod:`sim_bridge.conflicts`), or the conservative layout rule.
-        Without the shield it is unused (and the network need not have a foe matrix)."""
+        """Beyond this distance to its hold point a follower can stop there whatever its speed:
+        the rule need not consider it."""
+        self._capped: dict[str, float] = {}
+        """Held followers whose speed the zone rule caps -> the cap in force."""
+        self._following: set[str] = set()
+        """Followers switched to car-following only (no junction right of way)."""
+        self._held_steps: dict[str, int] = {}
+        """Participants held before their hold point -> for how many steps in a row."""
+        self.zone_decision: ZoneDecision | None = None
+        """The zone rule's decision after the last step (``None`` under the box rule)."""
         self.seed: int | None = None
         self.steps = 0
         self.done = True
@@ -204,6 +265,16 @@ class IntersectionEnv:
         self._ever_deferred = set()
         self._deferred_slots = []
         self._clearing = {}
+        self._zone_order = ()
+        self._followers = []
+        self._capped = {}
+        self._following = set()
+        self._held_steps = {}
+        self.zone_decision = None
+        if self._zone_table is not None and not self._approach_m:
+            self._approach_m = [
+                self._sim.lane_length(SLOTS[slot].in_lane) for slot in range(self.n_agents)
+            ]
         self.metrics = EpisodeMetrics(self.config.step_length_s, demand_veh_h=self._demand)
         # Time 0 -> first step: vehicles with depart=0 are inserted by SUMO's first step.
         for _ in range(1 + self.config.warmup_steps):
@@ -448,6 +519,7 @@ class IntersectionEnv:
         """Release slot vehicles that reached their exit edge; return how many vehicles crossed."""
         raw = self._sim.raw
         done = [vid for vid in self._controlled if vid not in raw or raw[vid][ROAD] in OUT_EDGES]
+        zones = self._zone_table is not None
         crossed = 0
         for vid in done:
             self._controlled.pop(vid, None)
@@ -456,9 +528,15 @@ class IntersectionEnv:
                 crossed += 1
                 self._clearing[vid] = SLOT_BY_LANE[self._sim.departed_lane[vid]]
                 self.metrics.time_loss_s[vid] = self._sim.time_loss(vid)
-                self._sim.release_control(
-                    vid, self._policy_driven, track_position=self._shielded or self._v2x_policy
-                )
+                if zones:
+                    self._sim.release_control(
+                        vid, self._policy_driven, speed_mode=FOLLOWING_SPEED_MODE
+                    )
+                else:
+                    self._sim.release_control(
+                        vid, self._policy_driven,
+                        track_position=self._shielded or self._v2x_policy,
+                    )
         return crossed
 
     def _assign_slots(self) -> None:
@@ -468,9 +546,11 @@ class IntersectionEnv:
         holders: list[str | None] = [None] * self.n_agents
         departed_lane = self._sim.departed_lane
         offsets = self._sim.route_offset_m
+        released = self._clearing
+        queued: list[tuple[str, int, float]] = []
         vid: str | None
         for vid, r in self._sim.raw.items():
-            if r[ROAD] in OUT_EDGES:
+            if r[ROAD] in OUT_EDGES or vid in released:
                 continue
             slot = SLOT_BY_LANE.get(departed_lane[vid])
             if slot is None:
@@ -479,6 +559,15 @@ class IntersectionEnv:
             if route_pos > best_pos[slot]:
                 best_pos[slot] = route_pos
                 holders[slot] = vid
+            if self._zone_table is not None:
+                queued.append((vid, slot, route_pos))
+        if self._zone_table is not None:
+            hold, approach = self._zone_table.hold_point_m, self._approach_m
+            horizon = self._follower_horizon_m
+            self._followers = [
+                (vid, slot, route_pos) for vid, slot, route_pos in queued
+                if vid != holders[slot] and hold[slot] - (route_pos - approach[slot]) < horizon
+            ]
         for vid in holders:
             if vid is not None and vid not in self._controlled:
                 # Under the shield the policy drives a vehicle only once it is taken over
@@ -534,7 +623,12 @@ class IntersectionEnv:
         gaps = self.obstacle_gaps_m = list(self.front_gaps_m)
         deferred: list[int] = []
         junction: JunctionState | None = None
-        if self._shielded or self._v2x:
+        if self._zone_table is not None:
+            junction, deferred = self._zone_road_side(sensed)
+            gaps = self.obstacle_gaps_m = [
+                min(leader, line) for leader, line in zip(gaps, junction.obstacles, strict=True)
+            ]
+        elif self._shielded or self._v2x:
             stop_lines = [
                 observer.stop_line_distance_m(slot, v[1], v[2]) if v is not None else math.inf
                 for slot, v in enumerate(sensed)
@@ -593,6 +687,123 @@ class IntersectionEnv:
         else:
             self._mask_rows = [NOOP_ONLY_MASK] * self.n_agents
             self._avail = self._noop_avail  # never written: get_* hand out copies
+
+    def _zone_road_side(
+        self, sensed: Sequence[tuple[str, float, float, float, float, float] | None]
+    ) -> tuple[JunctionState, list[int]]:
+        """The zone rule of :mod:`cav_core.zones` on the state after a step: takes vehicles
+        over, caps the followers, marks the slot vehicles to release at the next step and returns
+        the junction state (obstacles at zone entries) and the deferred slots.
+
+        Arc positions come from SUMO's odometer (route position minus the incoming lane's
+        length), for slot vehicles, released ones and followers alike."""
+        table = cast(ZoneTable, self._zone_table)
+        raw = self._sim.raw
+        offsets = self._sim.route_offset_m
+        approach = self._approach_m
+        driven = self._driven
+        participants: list[Participant] = []
+        for slot, v in enumerate(sensed):
+            if v is None:
+                continue
+            vid = v[0]
+            front = offsets[vid] + raw[vid][ODOMETER] - approach[slot]
+            participants.append(
+                Participant(vid, slot, front, v[5], POLICY if vid in driven else CANDIDATE)
+            )
+        for vid, slot in list(self._clearing.items()):
+            r = raw.get(vid)
+            front = offsets[vid] + r[ODOMETER] - approach[slot] if r is not None else 0.0
+            if r is None or cleared_all(table, slot, front):
+                del self._clearing[vid]
+                continue
+            participants.append(Participant(vid, slot, front, r[SPEED], RELEASED))
+        previous = set(self._zone_order)
+        hold = table.hold_point_m
+        for vid, slot, route_pos in self._followers:
+            front = route_pos - approach[slot]
+            # One past its hold point that the rule never had (a queue spilled into the junction
+            # before a warm start) is SUMO's to resolve.
+            driver = SUMO if front > hold[slot] and vid not in previous else FOLLOWER
+            participants.append(Participant(vid, slot, front, raw[vid][SPEED], driver))
+        dt = self.config.step_length_s
+        overdue = [vid for vid, steps in self._held_steps.items() if steps * dt >= MAX_HOLD_S]
+        decision = decide(participants, table, self._zone_order, overdue=overdue,
+                          v_max_mps=self.config.scenario.speed_limit_mps)
+        held_steps = {}
+        for p in participants:
+            if p.vid in decision.held:
+                held_steps[p.vid] = self._held_steps.get(p.vid, 0) + 1
+        self._held_steps = held_steps
+        self._zone_order = decision.order
+        self.zone_decision = decision
+        n = self.n_agents
+        obstacles = [math.inf] * n
+        granted = [False] * n
+        inside = [False] * n
+        rank = [-1] * n
+        waiting = [0] * n
+        wait_s = [0.0] * n
+        deferred: list[int] = []
+        slot_of = {v[0]: slot for slot, v in enumerate(sensed) if v is not None}
+        place = 0
+        for vid in decision.order:
+            found = slot_of.get(vid)
+            if found is None:
+                continue
+            rank[found] = place
+            place += 1
+        for p in participants:
+            if p.driver == RELEASED or p.vid not in slot_of:
+                continue
+            vid, slot = p.vid, p.slot
+            if vid in decision.taken_over:
+                self._sim.command_control(vid)
+                driven[vid] = None
+            if vid in decision.deferred:
+                if vid in self._following:  # SUMO drives it with its junction checks again
+                    self._sim.set_speed_mode(vid, DEFAULT_SPEED_MODE)
+                    self._following.discard(vid)
+                deferred.append(slot)
+                self._ever_deferred.add(vid)
+                inside[slot] = True
+                continue
+            obstacles[slot] = decision.obstacle_m[vid]
+            waiting[slot] = decision.waiting_for[vid]
+            wait_s[slot] = decision.wait_s.get(vid, 0.0)
+            inside[slot] = vid in decision.committed
+            granted[slot] = not inside[slot] and vid in decision.clear
+        deferred.sort()
+        self._cap_followers(table, decision)
+        junction = JunctionState(obstacles, granted, inside, rank, waiting, wait_s)
+        return junction, deferred
+
+    def _cap_followers(self, table: ZoneTable, decision: ZoneDecision) -> None:
+        """Apply the rule to the followers: a held one is capped so that it can always stop short
+        of its hold point (it then never reaches it ungranted); a granted one drives on behind
+        its leader with car-following only, so a lane's queue crosses as a platoon."""
+        raw = self._sim.raw
+        dt = self.config.step_length_s
+        capped, following = self._capped, self._following
+        for vid in [v for v in capped if v not in raw or v in self._controlled]:
+            del capped[vid]  # gone, or now a slot vehicle (its type, and cap, were replaced)
+        following.intersection_update(raw)
+        for vid, _, _ in self._followers:
+            obstacle = decision.obstacle_m.get(vid)
+            if obstacle is None:
+                continue  # SUMO's to resolve (it was inside before the rule saw it)
+            if vid not in following:
+                self._sim.set_speed_mode(vid, FOLLOWING_SPEED_MODE)
+                following.add(vid)
+            if obstacle == math.inf:  # granted: drive on behind its leader
+                if vid in capped:
+                    self._sim.cap_speed(vid, None)
+                    del capped[vid]
+                continue
+            cap = follower_speed_cap(obstacle, raw[vid][SPEED], dt, FOLLOWER_MARGIN_M)
+            if capped.get(vid) != cap:
+                self._sim.cap_speed(vid, cap)
+                capped[vid] = cap
 
     @property
     def readings(self) -> list[OdomReading | None]:

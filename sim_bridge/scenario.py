@@ -284,9 +284,14 @@ def sumo_options(step_length_s: float, junction_type: str = "priority") -> dict[
 
     - ballistic update: position advances by ``v*dt + a*dt^2/2``, the paper's kinematics;
     - junction collision checks on, detection at physical contact only (``mingap-factor 0``), and
-      collided vehicles removed from the road (``action remove``), counted once; off for the
-      ``overpass`` junction, whose crossing movements are on separate levels (every exit lane
-      is fed by exactly one incoming lane, so its vehicles meet nobody else on the junction);
+      collided vehicles removed from the road (``action remove``), counted once; junction checks
+      off for the ``overpass`` junction, whose crossing movements are taken to be on separate
+      levels (every exit lane is fed by exactly one incoming lane, so its vehicles meet nobody
+      else on the junction). Both overpass references run there: ``overpass``, the limit, where
+      the ``accelerate`` rule drives the slot vehicles (no movement conflicts with another, so
+      the road side holds nobody; the mask still keeps the left turns to their internal lanes'
+      speed), and ``overpass-sumo``, where SUMO drives them. Collisions on the lanes are still
+      detected;
     - no teleporting, so a vehicle never jumps out of its slot;
     - volumetric fuel, so ``getFuelConsumption`` is in ml/s.
     """

@@ -48,6 +48,11 @@ _CONTEXT_RANGE_M = 1000.0
 """Radius of the context subscription around the junction centre: the whole network."""
 DEFAULT_SPEED_MODE = 31
 """SUMO's default speed mode: every safety check on (used whenever SUMO drives a vehicle)."""
+FOLLOWING_SPEED_MODE = 0b100111
+"""Speed mode 39: safe speed to the leader, acceleration and deceleration bounds, but no
+right-of-way at the junction (bit 3 off, bit 5 "disregard right of way within intersections"
+on): how a vehicle released by the zone road side crosses (:mod:`cav_core.zones`, rule 4), which
+has no earlier conflicting vehicle left to yield to."""
 _owner: SumoSimulation | None = None
 _started = False
 
@@ -277,20 +282,41 @@ class SumoSimulation:
         after :meth:`take_control` without ``policy_driven``."""
         libsumo.vehicle.setSpeedMode(vid, 0)
 
-    def release_control(self, vid: str, policy_driven: bool, track_position: bool = False) -> None:
-        """Give ``vid`` back to SUMO's car-following with every safety check on.
+    def release_control(
+        self, vid: str, policy_driven: bool, track_position: bool = False,
+        speed_mode: int = DEFAULT_SPEED_MODE,
+    ) -> None:
+        """Give ``vid`` back to SUMO's car-following (``speed_mode``: every safety check on by
+        default).
 
         With ``track_position`` its position stays subscribed (in :attr:`tracked`) until
         :meth:`untrack`: the shield watches released vehicles clear the junction.
         """
         if policy_driven:
             libsumo.vehicle.setSpeed(vid, -1.0)
-            libsumo.vehicle.setSpeedMode(vid, DEFAULT_SPEED_MODE)
+            libsumo.vehicle.setSpeedMode(vid, speed_mode)
         self._commanded.pop(vid, None)
         if track_position:
             libsumo.vehicle.subscribe(vid, _CLEARING_VARS)
         else:
             libsumo.vehicle.unsubscribe(vid)
+
+    def cap_speed(self, vid: str, speed_mps: float | None) -> None:
+        """Keep SUMO-driven ``vid`` at or under ``speed_mps`` (its maximum speed; ``None``: its
+        type's own again). SUMO applies it within its deceleration bound."""
+        vehicle = libsumo.vehicle
+        if speed_mps is None:
+            vehicle.setMaxSpeed(vid, libsumo.vehicletype.getMaxSpeed(vehicle.getTypeID(vid)))
+        else:
+            vehicle.setMaxSpeed(vid, speed_mps)
+
+    def set_speed_mode(self, vid: str, speed_mode: int) -> None:
+        """SUMO's speed mode of a vehicle SUMO drives (which of its checks it applies)."""
+        libsumo.vehicle.setSpeedMode(vid, speed_mode)
+
+    def lane_length(self, lane_id: str) -> float:
+        """Length of a lane of the loaded network (m)."""
+        return libsumo.lane.getLength(lane_id)
 
     def untrack(self, vid: str) -> None:
         """Stop reading the position of released vehicle ``vid`` (it has cleared the junction)."""

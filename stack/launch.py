@@ -966,8 +966,10 @@ def validate(args: argparse.Namespace) -> CavSpec:
                                ("--run-dir", args.run_dir or DEFAULT_RUN_DIR, True)):
         if path is not None:
             check_writable(path, flag, folder)
-    # The policy's own needs (cav_driver; the junction of signal and overpass) go to the bridge
-    # and into the spec the CAV nodes check; a --set that contradicts them is refused.
+    # The policy's own needs (cav_driver; the junction of signal, overpass and overpass-sumo) go
+    # to the bridge and into the spec the CAV nodes check; a --set that contradicts them is
+    # refused. A policy-driven reference (overpass, the limit) runs its CAV nodes as accelerate
+    # does; a SUMO-driven one's nodes answer the no-op.
     # A checkpoint's own observation mode (obs) comes with it the same way.
     needs = policy_needs(args.policy)
     config = configure_env(

@@ -46,6 +46,26 @@ def test_cav_eval_writes_json_table_plot_and_sumo_outputs(tmp_path, capsys) -> N
         assert float(summary[-1].get("time")) == pytest.approx(20.0, abs=0.11)
 
 
+@pytest.mark.parametrize(("policy", "driver"), [("overpass", "policy"),
+                                               ("overpass-sumo", "sumo")])
+def test_cav_eval_runs_the_overpass_references(policy: str, driver: str, tmp_path,
+                                               capsys) -> None:
+    """``cav-eval --policy overpass``: the limit, accelerate's CAVs driven through the overpass
+    junction; ``overpass-sumo``: SUMO's drivers through the same junction."""
+    out = tmp_path / f"{policy}.json"
+    assert eval_main(["--policy", policy, "--density", "300", "--episodes", "1", "--seed", "40",
+                      "--set", "episode_steps=60", "--json", str(out)]) == 0
+    assert f"policy={policy} density=300" in capsys.readouterr().out
+    report = json.loads(out.read_text())
+    assert report["policy"] == policy
+    assert report["config"]["cav_driver"] == driver
+    assert report["config"]["scenario"]["junction_type"] == "overpass"
+    (episode,) = report["episodes"]
+    assert episode["collisions"] == 0 and episode["avg_speed_mps"] > 2.0
+    # Only a policy-driven run is shielded and has interventions to count.
+    assert ("interventions_per_vehicle" in episode) == (driver == "policy")
+
+
 def test_same_seeds_give_the_same_report(tmp_path) -> None:
     a, b = tmp_path / "a.json", tmp_path / "b.json"
     for path in (a, b):

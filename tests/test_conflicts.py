@@ -18,11 +18,6 @@ Three independent checks that movements declared compatible never touch:
 
 from __future__ import annotations
 
-import dataclasses
-import itertools
-import math
-import shutil
-import xml.etree.ElementTree as ET
 from collections.abc import Iterator
 
 import libsumo
@@ -41,10 +36,10 @@ from sim_bridge.conflicts import (
 from sim_bridge.scenario import HDV_TYPE, ScenarioFiles, generate
 from sim_bridge.sumo_sim import SumoSimulation
 from tests.test_shield import GEOMETRIC_CONFLICTS
+from tests.zone_helpers import drive_pair, warn_simulation
 
 pytestmark = pytest.mark.sumo
 
-Point = tuple[float, float]
 CROSS_ARM_PAIRS = [
     (a, b) for a in range(8) for b in range(a + 1, 8) if SLOTS[a].arm != SLOTS[b].arm
 ]
@@ -112,31 +107,8 @@ def test_a_junction_without_foe_matrix_raises_clearly(tmp_path) -> None:
 # ------------------------------------------------------------------------------ libsumo
 @pytest.fixture(scope="module")
 def sim(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SumoSimulation]:
-    """An empty road with the default scenario's junction and SUMO options, except that colliding
-    vehicles stay on the road (``collision.action warn``), so the footprint check sees them
-    overlap too. A copy of the scenario folder: the cached one is never edited."""
-    empty = generate(ScenarioConfig(density_veh_h_lane=0.0, initial_vehicles_per_lane=0))
-    folder = tmp_path_factory.mktemp("warn") / "scenario"
-    shutil.copytree(empty.folder, folder)
-    cfg = ET.parse(folder / empty.sumocfg.name)
-    (action,) = cfg.getroot().iter("collision.action")
-    assert action.get("value") == "remove"
-    action.set("value", "warn")
-    cfg.write(folder / empty.sumocfg.name)
-    copy = dataclasses.replace(
-        empty,
-        folder=folder,
-        sumocfg=folder / empty.sumocfg.name,
-        net=folder / empty.net.name,
-        routes=folder / empty.routes.name,
-        vtypes=folder / empty.vtypes.name,
-    )
-    simulation = SumoSimulation(copy, follower_min_gap_m=5.0, leader_lookahead_m=50.0)
-    simulation.start(seed=0)
-    try:
-        yield simulation
-    finally:
-        simulation.close()
+    """The empty default junction, collisions only warned (:func:`warn_simulation`)."""
+    yield from warn_simulation(tmp_path_factory)
 
 
 def internal_lanes_from_libsumo(slot: int) -> list[str]:
@@ -171,90 +143,6 @@ def test_sumo_runtime_agrees_and_compatible_centrelines_keep_clear(
         if b not in table[a]:
             distance = polyline_distance(shapes[a], shapes[b])
             assert distance >= width + 0.2, (a, b, distance)
-
-
-def footprint(x: float, y: float, angle_deg: float, length: float, width: float) -> list[Point]:
-    """A vehicle's rectangle from SUMO's front-bumper position and heading (0 = north,
-    clockwise), as a closed ring."""
-    a = math.radians(angle_deg)
-    hx, hy = math.sin(a), math.cos(a)  # heading
-    nx, ny = hy, -hx  # to the right
-    rx, ry = x - length * hx, y - length * hy
-    w = width / 2
-    ring = [
-        (x + w * nx, y + w * ny),
-        (x - w * nx, y - w * ny),
-        (rx - w * nx, ry - w * ny),
-        (rx + w * nx, ry + w * ny),
-    ]
-    return [*ring, ring[0]]
-
-
-def _inside(p: Point, ring: list[Point]) -> bool:
-    sides = [
-        (b[0] - a[0]) * (p[1] - a[1]) - (b[1] - a[1]) * (p[0] - a[0])
-        for a, b in itertools.pairwise(ring)
-    ]
-    return all(s >= 0 for s in sides) or all(s <= 0 for s in sides)
-
-
-def clearance(ring_a: list[Point], ring_b: list[Point]) -> float:
-    """Distance between two convex footprints, ``0`` if they touch or overlap."""
-    if any(_inside(p, ring_b) for p in ring_a) or any(_inside(p, ring_a) for p in ring_b):
-        return 0.0
-    return polyline_distance(ring_a, ring_b)
-
-
-_trial = 0
-
-
-def drive_pair(
-    sim: SumoSimulation, a: int, b: int, offset_m: float, speed_mps: float = 10.0,
-    width_m: float | None = None,
-) -> tuple[float, list[str]]:
-    """Drive one vehicle of slot ``a`` and one of slot ``b`` through the junction at a constant
-    speed with every SUMO check off, ``b`` starting ``offset_m`` further along its incoming lane;
-    return their smallest footprint clearance and the collisions SUMO reported."""
-    global _trial
-    _trial += 1
-    start_m = 65.0  # 35 m before the stop line: room for offsets and for SUMO's insertion checks
-    ids = {}
-    for slot, pos in ((a, start_m), (b, start_m + offset_m)):
-        s = SLOTS[slot]
-        ids[slot] = f"pair{_trial}_{slot}"
-        sim.add_vehicle(ids[slot], (s.in_edge, s.out_edge), s.lane_index, pos, speed_mps)
-    sim.step()
-    for vid in ids.values():
-        assert vid in sim.raw, f"{vid} was not inserted"
-        sim.hold_speed(vid, speed_mps)
-        if width_m is not None:
-            libsumo.vehicle.setWidth(vid, width_m)
-    vehicle = libsumo.vehicle
-    shape = {
-        vid: (vehicle.getLength(vid), vehicle.getWidth(vid)) for vid in ids.values()
-    }
-    clear_at = 10.4 + 5.0 + 0.5  # the junction's edge, plus a vehicle length, plus 0.5 m
-    smallest, collisions = math.inf, []
-    for _ in range(200):
-        collisions += [f"{c.collider}/{c.victim}/{c.kind}" for c in sim.step()]
-        alive = [vid for vid in ids.values() if vid in sim.raw]
-        if len(alive) == 2:
-            rings = [footprint(*vehicle.getPosition(v), vehicle.getAngle(v), *shape[v])
-                     for v in alive]
-            smallest = min(smallest, clearance(*rings))
-        done = all(
-            max(abs(c) for c in vehicle.getPosition(v)) > clear_at
-            and not vehicle.getRoadID(v).endswith("_in")
-            for v in alive
-        )
-        if done:
-            break
-    else:
-        raise AssertionError(f"slots {a} and {b} did not clear the junction")
-    for vid in ids.values():
-        if vid in sim.raw:
-            sim.remove(vid)
-    return smallest, collisions
 
 
 OFFSETS_M = [float(d) for d in range(-20, 21)]

@@ -16,7 +16,8 @@ from cav_nodes.policies import TeamPolicy
 from msgs_schema.actions import N_ACTIONS, NOOP_ACTION
 from msgs_schema.observation import OBS_DIM, OBS_FIELDS
 from sim_bridge import make_env
-from sim_bridge.sumo_sim import ROAD
+from sim_bridge.conflicts import junction_geometry
+from sim_bridge.sumo_sim import ODOMETER, ROAD
 
 pytestmark = pytest.mark.sumo
 IDX = {name: i for i, name in enumerate(OBS_FIELDS)}
@@ -223,12 +224,16 @@ def test_forced_rear_end_is_a_collision(make_pymarl_env) -> None:
     assert "cav" not in env.vehicle_ids and "stalled" not in env.vehicle_ids
 
 
+@pytest.mark.parametrize("model", ["zones", "box"])
 @pytest.mark.parametrize("policy", ["accelerate", "random"])
-def test_shield_resolves_the_forced_crossing(make_pymarl_env, policy) -> None:
-    """The same crossing as above with the shield on: ``a`` (the more urgent) is granted the
-    junction, ``b`` gets its stop line as obstacle and its mask keeps it able to stop short of it
-    until ``a`` has left the junction; nobody collides and both cross, ``a`` first."""
-    env = make_pymarl_env(density=0.0, initial_vehicles_per_lane=0, episode_steps=400)
+def test_shield_resolves_the_forced_crossing(make_pymarl_env, policy, model) -> None:
+    """The same crossing as above with the road side on: ``a`` (the more urgent) goes first and
+    ``b`` gets an obstacle its mask keeps it able to stop short of until ``a`` is out of the way;
+    nobody collides and both cross, ``a`` first. Under the box rule the obstacle is ``b``'s stop
+    line until ``a`` has left the junction; under the zone rule it is the stop line, or the start
+    of their shared zone while ``b`` follows ``a`` into the junction."""
+    env = make_pymarl_env(density=0.0, initial_vehicles_per_lane=0, episode_steps=400,
+                          conflict_model=model)
     env.reset(seed=0)
     env.sumo.add_vehicle("a", ("n_in", "s_out"), lane=0, pos_m=70.0, speed_mps=10.0)
     env.sumo.add_vehicle("b", ("w_in", "e_out"), lane=0, pos_m=70.0 - 9.6, speed_mps=10.0)
@@ -237,12 +242,17 @@ def test_shield_resolves_the_forced_crossing(make_pymarl_env, policy) -> None:
     team.reset(0)
     entered: dict[str, int] = {}
     held_b = False
+    zone_start = junction_geometry(env.files.net).zones[2][0][0]
     for step in range(399):
         gaps = env.obstacle_gaps_m
         if env.holders[2] == "b" and gaps[2] < math.inf:
             held_b = True
-            to_line = env.files.in_lane_length_m - env.slot_state(2).lane_pos_m
-            assert gaps[2] == pytest.approx(to_line)
+            if model == "box":
+                to_line = env.files.in_lane_length_m - env.slot_state(2).lane_pos_m
+                assert gaps[2] == pytest.approx(to_line)
+            else:  # the front's arc position along b's path, 0 at its stop line
+                front = env.sumo.route_offset_m["b"] + env.sumo.raw["b"][ODOMETER] - 100.0
+                assert gaps[2] in (pytest.approx(-front), pytest.approx(zone_start - front))
         for vid in ("a", "b"):
             if vid in env.sumo.raw and env.sumo.raw[vid][ROAD].startswith(":"):
                 entered.setdefault(vid, step)
@@ -250,7 +260,7 @@ def test_shield_resolves_the_forced_crossing(make_pymarl_env, policy) -> None:
         assert info["collisions"] == 0
         if env.holders[0] is None and env.holders[2] is None:
             break
-    assert held_b, "b must have been held at its stop line while a was granted"
+    assert held_b, "b must have been held while a was granted"
     assert entered["a"] < entered["b"]
     assert env.metrics.collisions == 0 and env.holders[0] is None and env.holders[2] is None
 

@@ -19,7 +19,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cav_core.fallback import fallback_action
-from cav_core.layout import OUT_EDGES
+from cav_core.layout import ARM_DIRECTIONS, OUT_EDGES, SLOTS
 from cav_core.masks import MaskTable, mask_row
 from cav_core.observe import (
     SlotObserver,
@@ -33,7 +33,14 @@ from cav_core.spec import CavSpec
 from msgs_schema.actions import ACCELERATIONS_MPS2
 from msgs_schema.records import OdomReading
 
-SPECS = [CavSpec(junction_entry_m=10.4), CavSpec(junction_entry_m=10.4, stop_margin_m=None)]
+LIMITS = (15.0, 9.26) * 4
+"""The default scenario's junction limits (left turns 9.26 m/s on their internal lanes)."""
+SPECS = [
+    CavSpec(junction_entry_m=10.4),
+    CavSpec(junction_entry_m=10.4, stop_margin_m=None),
+    CavSpec(junction_entry_m=10.4, junction_speed_mps=LIMITS),
+    CavSpec(junction_entry_m=10.4, stop_margin_m=None, junction_speed_mps=LIMITS),
+]
 coords = st.one_of(
     st.floats(-120.0, 120.0, allow_nan=False),
     st.sampled_from([0.0, -0.0, 10.4, -10.4, 100.0]),
@@ -49,6 +56,20 @@ gaps = st.one_of(
 angles = st.one_of(
     st.floats(-360.0, 720.0, allow_nan=False), st.sampled_from([0.0, 90.0, 180.0, 270.0])
 )
+near_line = st.tuples(
+    st.sampled_from([1, 3, 5, 7, 0, 2]),  # mostly left turns
+    st.one_of(st.floats(-25.0, 40.0, allow_nan=False), st.sampled_from([0.0, -0.0, 1e-12])),
+    st.floats(-6.0, 6.0, allow_nan=False),
+)
+"""``(slot, d, lateral)``: a front bumper ``d`` before the slot's stop line along its arm's axis
+(negative: inside the junction), ``lateral`` beside the axis."""
+
+
+def position(slot: int, to_line: float, lateral: float) -> tuple[float, float]:
+    """``(x, y)`` of a front bumper ``to_line`` before ``slot``'s stop line (entry 10.4 m)."""
+    dx, dy = ARM_DIRECTIONS[SLOTS[slot].arm]
+    along = 10.4 + to_line
+    return along * dx - lateral * dy, along * dy + lateral * dx
 
 
 def bits(values: tuple[float, ...]) -> bytes:
@@ -57,7 +78,7 @@ def bits(values: tuple[float, ...]) -> bytes:
 
 @settings(max_examples=400, deadline=None)
 @given(
-    st.integers(0, 1),
+    st.integers(0, len(SPECS) - 1),
     st.lists(st.tuples(st.integers(0, 7), coords, coords, angles, speeds, gaps), min_size=1,
              max_size=6),
 )
@@ -78,14 +99,53 @@ def test_slot_observer_is_observe_bit_for_bit(spec_index, calls) -> None:
             assert as_f32 == np.float32(expected[0]).tobytes()
 
 
+@settings(max_examples=400, deadline=None)
+@given(
+    st.integers(0, len(SPECS) - 1),
+    st.lists(st.tuples(near_line, angles, speeds, gaps), min_size=1, max_size=6),
+)
+def test_slot_observer_is_observe_near_and_inside_the_junction(spec_index, calls) -> None:
+    """The same equivalence where rule 6 of the mask binds: left turners (and throughs beside
+    them) within 40 m of their stop line and inside the junction, at any speed."""
+    spec = SPECS[spec_index]
+    fast = SlotObserver(spec)
+    for _ in range(2):
+        for (slot, to_line, lateral), angle, speed, gap in calls:
+            x, y = position(slot, to_line, lateral)
+            qz, qw = sumo_angle_quaternion(angle)
+            expected = observe(spec, slot, OdomReading(0, "v", x, y, qz, qw, speed), gap)
+            got = fast.observe(slot, x, y, qz, qw, speed, gap)
+            assert bits(got[0]) == bits(expected[0])
+            assert got[1] == expected[1]
+
+
+def test_slot_observer_masks_differ_where_the_limit_binds() -> None:
+    """The near-line equivalence is not vacuous: with the limits, a left turner at 14 m/s 10 m
+    before its line (and at 12 m/s inside) has a different mask than without them, and the
+    observer gives it."""
+    plain, limited = SlotObserver(SPECS[0]), SlotObserver(SPECS[2])
+    for to_line, speed in ((10.0, 14.0), (-3.0, 12.0)):
+        x, y = position(1, to_line, 1.6)
+        with_limit = limited.observe(1, x, y, 0.0, 1.0, speed, math.inf)[1]
+        assert with_limit != plain.observe(1, x, y, 0.0, 1.0, speed, math.inf)[1]
+        assert with_limit == observe(SPECS[2], 1, OdomReading(0, "v", x, y, 0.0, 1.0, speed),
+                                     math.inf)[1]
+
+
+bounds = st.one_of(st.none(), st.floats(-2.0, 16.0, allow_nan=False),
+                   st.sampled_from([9.26, 15.0, -1.75]))
+
+
 @settings(max_examples=300, deadline=None)
-@given(st.integers(0, 1), st.lists(st.tuples(speeds, gaps), min_size=1, max_size=8))
-def test_mask_table_is_mask_row(spec_index, pairs) -> None:
+@given(st.integers(0, 1), st.lists(st.tuples(speeds, gaps, bounds), min_size=1, max_size=8))
+def test_mask_table_is_mask_row(spec_index, triples) -> None:
     spec = SPECS[spec_index]
     args = (spec.step_length_s, spec.v_max_mps, spec.mask_min_gap_m, spec.stop_margin_m)
     table = MaskTable(*args, max_size=3)  # small: the clearing path runs too
-    for speed, gap in pairs + pairs:
-        assert table.row(speed, gap) == mask_row(True, speed, gap, *args)
+    for speed, gap, bound in triples + triples:
+        assert table.row(speed, gap, bound) == mask_row(True, speed, gap, *args, bound)
+    # the bound is part of the key: the same (speed, gap) under two bounds gives two rows
+    assert table.row(12.0, math.inf, 9.26) != table.row(12.0, math.inf, None)
 
 
 def test_mask_table_refuses_nan() -> None:
@@ -94,6 +154,8 @@ def test_mask_table_refuses_nan() -> None:
         table.row(math.nan, 10.0)
     with pytest.raises(ValueError):
         table.row(3.0, math.nan)
+    with pytest.raises(ValueError):
+        table.row(3.0, 10.0, math.nan)
 
 
 # ---------------------------------------------------------------------------------- SUMO episodes

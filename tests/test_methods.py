@@ -46,9 +46,37 @@ def test_the_method_table_of_a_tiny_grid(tmp_path: Path, capsys) -> None:
             assert cell["figures"][key]["mean"] == pytest.approx(np.mean(per_run))
             assert cell["figures"][key]["ci95"] == pytest.approx(ci95(per_run))
     references = {(r["policy"], r["shield"]) for r in document["references"]}
-    assert references == {(p, s) for p in ("overpass", "sumo", "signal", "accelerate")
+    assert references == {(p, s) for p in ("overpass", "overpass-sumo", "sumo", "signal",
+                                           "accelerate")
                           for s in (True, False)}
+    # The policy-driven references (the limit, accelerate) ran with and without the shield,
+    # the SUMO-driven ones once; the limit is accelerate at the overpass, SUMO drives the other.
+    cached = sorted(p.name for p in (out / "refs").iterdir())
+    for policy in ("overpass", "accelerate"):
+        assert sum(n.startswith(f"{policy}-d150-") for n in cached) == 2, cached
+    for policy in ("overpass-sumo", "sumo", "signal"):
+        assert sum(n.startswith(f"{policy}-d150-") for n in cached) == 1, cached
+    [limit] = (out / "refs").glob("overpass-d150-*-shield.json")
+    limit_config = json.loads(limit.read_text())["config"]
+    assert limit_config["cav_driver"] == "policy"
+    assert limit_config["scenario"]["junction_type"] == "overpass"
+    # Every row's share of the sumo-to-limit gap: 0 at sumo, 1 at the limit run the same way.
+    refs = {(r["policy"], r["shield"]): r for r in document["references"]}
+    for shield in (True, False):
+        floor = refs[("sumo", shield)]["figures"]["avg_speed_mps"]["mean"]
+        ceiling = refs[("overpass", shield)]["figures"]["avg_speed_mps"]["mean"]
+        assert refs[("sumo", shield)]["gap_share"] == pytest.approx(0.0)
+        assert refs[("overpass", shield)]["gap_share"] == pytest.approx(1.0)
+        for row in [r for (_, s), r in refs.items() if s == shield] + [
+                c for c in document["cells"] if c["shield"] == shield]:
+            share = (row["figures"]["avg_speed_mps"]["mean"] - floor) / (ceiling - floor)
+            assert row["gap_share"] == pytest.approx(share)
     table = (out / "methods.md").read_text()
+    assert table.count("| share of the sumo-to-limit gap |") == 2  # with and without the shield
+    assert "150: share of the sumo-to-limit gap" in table.split("## Summary")[1]
+    limit_rows = [line for line in table.splitlines()
+                  if line.startswith("| `overpass` (reference) | - | - | - |")]
+    assert len(limit_rows) == 2 and all(line.endswith("| 1.00 |") for line in limit_rows)
     assert "| `mappo` | paper | 2 | 0.4k (paper 1.5M) |" in table
     assert "paper: PPO (quoted)" in table and "without the safety shield" in table
     summary_rows = table.split("## Summary")[1].split("\n## ")[0]

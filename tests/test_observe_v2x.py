@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -10,6 +11,7 @@ import pytest
 from cav_core.observe import v2x_entries
 from cav_core.shield import CONFLICTS, JunctionState, junction_state
 from cav_core.spec import CavSpec, SpecError
+from cav_core.zones import MAX_WAIT_S
 from cav_nodes.policies import TeamPolicy
 from msgs_schema.observation import (
     OBS_FIELDS,
@@ -26,13 +28,15 @@ SPEC = CavSpec(junction_entry_m=10.4, **CavSpec.layout_fields("v2x"))
 
 
 def test_layouts_are_versioned_and_the_paper_layout_is_the_prefix() -> None:
-    assert len(V2X_OBS_FIELDS) == 48 and V2X_OBS_FIELDS[:10] == OBS_FIELDS
+    assert len(V2X_OBS_FIELDS) == 49 and V2X_OBS_FIELDS[:10] == OBS_FIELDS
     assert obs_mode_of(OBS_FIELDS, OBS_VERSION) == "paper"
     assert obs_mode_of(V2X_OBS_FIELDS, V2X_OBS_VERSION) == "v2x"
-    assert SPEC.obs_mode == "v2x" and SPEC.obs_dim == 48
+    assert SPEC.obs_mode == "v2x" and SPEC.obs_dim == 49
     assert CavSpec.from_json(SPEC.to_json()) == SPEC
     with pytest.raises(SpecError, match="unknown observation layout"):
-        CavSpec(junction_entry_m=10.4, obs_fields=V2X_OBS_FIELDS, obs_version=OBS_VERSION)
+        CavSpec(junction_entry_m=10.4, obs_fields=V2X_OBS_FIELDS, obs_version=V2X_OBS_VERSION + 1)
+    with pytest.raises(SpecError, match="unknown observation layout"):  # the 48-entry layout
+        CavSpec(junction_entry_m=10.4, obs_fields=V2X_OBS_FIELDS[:-1], obs_version=1)
     with pytest.raises(SpecError, match="unknown observation mode"):
         CavSpec.layout_fields("telepathy")
 
@@ -52,7 +56,7 @@ def test_v2x_entries_follow_the_layout() -> None:
         clearing_conflicts=[2, 0, 0, 0, 0, 0, 0, 0],
     )
     entries = v2x_entries(SPEC, 0, peers, junction)
-    assert len(entries) == 38
+    assert len(entries) == 39
     names = V2X_OBS_FIELDS[10:]
     value = dict(zip(names, entries, strict=True))
     assert value["v2v_2_present"] == 1.0  # slot 2 is two slots on
@@ -64,6 +68,10 @@ def test_v2x_entries_follow_the_layout() -> None:
     assert value["v2v_1_present"] == 0.0 and value["v2v_1_speed"] == 0.0
     assert value["v2i_granted"] == 0.0 and value["v2i_rank"] == pytest.approx(1 / 8)
     assert value["v2i_clearing"] == pytest.approx(2 / 8)
+    assert value["v2i_zone_wait"] == 0.0  # the box rule knows no zone waits
+    zoned = dataclasses.replace(junction, zone_wait_s=[2.5] + [0.0] * 7)
+    value = dict(zip(names, v2x_entries(SPEC, 0, peers, zoned), strict=True))
+    assert value["v2i_zone_wait"] == pytest.approx(2.5 / MAX_WAIT_S)
 
 
 def test_junction_state_reports_the_shields_decisions() -> None:
@@ -95,11 +103,11 @@ def test_environment_v2x_rows_extend_the_paper_rows_bit_for_bit() -> None:
     env = IntersectionEnv(EnvConfig.from_kwargs(density=300, warmup_steps=100, obs="v2x"))
     try:
         env.reset(seed=901)
-        assert env.get_obs_size() == 48 and env.get_state().shape == (8 * 48,)
+        assert env.get_obs_size() == 49 and env.get_state().shape == (8 * 49,)
         seen_peer = False
         for step in range(40):
             obs = np.array(env.get_obs())
-            assert obs.shape == (8, 48)
+            assert obs.shape == (8, 49)
             assert np.array_equal(obs[:, :10], rows[step])
             readings = env.readings
             for slot, reading in enumerate(readings):
@@ -129,14 +137,14 @@ def test_a_v2x_checkpoint_brings_its_observation_mode(tmp_path) -> None:
 
     config = EnvConfig.from_kwargs(obs="v2x")
     spec = spec_for(config, generate(config.scenario))
-    folder = save_checkpoint(tmp_path / "v2x", untrained_network(0, AgentNetConfig(obs_dim=48)),
+    folder = save_checkpoint(tmp_path / "v2x", untrained_network(0, AgentNetConfig(obs_dim=49)),
                              None, variant="qmix", steps=1, seed=0, spec=spec)
     needs = policy_needs(str(folder))
     assert needs.scenario_overrides == {"obs": "v2x"}
     assert configure_env(EnvConfig(), needs).obs == "v2x"
     with pytest.raises(ValueError, match="obs='paper' contradicts"):
         configure_env(EnvConfig(), needs, {"obs": "paper"})
-    assert load_checkpoint(folder, spec=spec).agent.config.obs_dim == 48
+    assert load_checkpoint(folder, spec=spec).agent.config.obs_dim == 49
     paper = spec_for(EnvConfig(), generate(EnvConfig().scenario))
     with pytest.raises(CheckpointError, match="obs=v2x, the scenario has obs=paper"):
         load_checkpoint(folder, spec=paper)

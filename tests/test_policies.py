@@ -14,7 +14,7 @@ from cav_nodes.agent_net import (
     untrained_network,
 )
 from cav_nodes.policies import NetworkPolicy, RandomPolicy, TeamPolicy, make_agent_policy
-from msgs_schema.actions import NOOP_ACTION
+from msgs_schema.actions import N_ACTIONS, NOOP_ACTION
 
 ALL = np.ones(7, dtype=np.int8)
 
@@ -118,3 +118,39 @@ def test_accelerate_takes_the_strongest_available_acceleration() -> None:
     assert policy.act(obs, np.array([1, 1, 0, 1, 1, 1, 1], np.int8), "v/0") == 1  # +2.5
     assert policy.act(obs, np.array([0, 0, 0, 0, 1, 1, 1], np.int8), "v/0") == 4  # -1.5
     assert policy.act(obs, np.array([0, 0, 0, 1, 0, 0, 0], np.int8), "v/0") == 3
+
+
+def test_the_overpass_limit_drives_the_accelerate_rule() -> None:
+    """``overpass`` (the limit) is the ``accelerate`` rule, policy-driven, at an overpass junction:
+    the same choice and the same preference under every mask, slot by slot."""
+    rng = np.random.default_rng(3)
+    masks = [ALL, np.array([0, 0, 0, 1, 0, 0, 0], np.int8)]
+    masks += [m for m in (rng.integers(0, 2, N_ACTIONS).astype(np.int8) for _ in range(200))
+              if m.any()]
+    obs = np.zeros(10, np.float32)
+    for slot in (0, 5):
+        limit = make_agent_policy("overpass", slot)
+        rule = make_agent_policy("accelerate", slot)
+        assert limit.cav_driver == "policy" and rule.cav_driver == "policy"
+        assert limit.scenario_overrides == {"junction_type": "overpass"}
+        assert rule.scenario_overrides == {}
+        limit.reset(7)
+        rule.reset(7)
+        for mask in masks:
+            assert limit.act(obs, mask, "v/0") == rule.act(obs, mask, "v/0")
+            assert limit.preferred(mask) == rule.preferred(mask)
+    team = TeamPolicy.build("overpass")
+    assert team.name == "overpass" and team.cav_driver == "policy"
+    assert team.act([obs] * 8, [ALL] * 8, ["v/0"] * 8) == [2] * 8  # +3.5 m/s2 everywhere
+
+
+def test_overpass_sumo_leaves_the_driving_to_sumo() -> None:
+    """``overpass-sumo``: SUMO drives at the same junction, the agent takes the no-op (the only
+    action of a SUMO-driven slot)."""
+    team = TeamPolicy.build("overpass-sumo")
+    assert team.name == "overpass-sumo" and team.cav_driver == "sumo"
+    assert team.scenario_overrides == {"junction_type": "overpass"}
+    noop_only = np.array([0, 0, 0, 1, 0, 0, 0], np.int8)
+    assert team.act([np.zeros(10)] * 8, [noop_only] * 8, ["v/0"] * 8) == [NOOP_ACTION] * 8
+    with pytest.raises(ValueError, match="sample applies to network policies"):
+        make_agent_policy("overpass", 0, sample=True)

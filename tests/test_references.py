@@ -1,12 +1,16 @@
-"""The reference policies ``signal`` (an actuated traffic light) and ``overpass`` (crossing
-vehicles do not interact), beside ``sumo`` (the priority junction): their scenarios, what the
-policies ask of the environment, and short real episodes."""
+"""The reference policies beside ``sumo`` (SUMO's drivers at the priority junction): ``signal``
+(an actuated traffic light), ``overpass-sumo`` (SUMO's drivers where crossing vehicles do not
+interact) and ``overpass``, the limit (the ``accelerate`` rule through that same junction): their
+scenarios, what the policies ask of the environment, short real episodes, and the comparison
+table's share of the sumo-to-limit gap."""
 
 from __future__ import annotations
 
 import itertools
+import json
 import subprocess
 import xml.etree.ElementTree as ET
+from pathlib import Path
 
 import libsumo
 import pytest
@@ -14,14 +18,30 @@ import pytest
 from cav_core.layout import SLOT_BY_LANE, SLOTS
 from cav_nodes.policies import (
     BASELINE_POLICIES,
+    LIMIT_POLICY,
     POLICIES,
     REFERENCE_POLICIES,
+    SUMO_REFERENCES,
     TeamPolicy,
     policy_class,
 )
-from sim_bridge.config import EnvConfig, ScenarioConfig, configure_env, parse_overrides
+from sim_bridge.config import (
+    JUNCTION_TYPES,
+    EnvConfig,
+    ScenarioConfig,
+    configure_env,
+    parse_overrides,
+)
 from sim_bridge.env import IntersectionEnv
 from sim_bridge.scenario import generate, sumo_binary
+from tests.ros_helpers import (
+    PATIENT,
+    fresh_domain_id,
+    launch_argv,
+    process_group,
+    replay_in_process,
+    ros_env,
+)
 from training.rollout import run_episodes
 
 SEEDS = 900
@@ -40,21 +60,41 @@ def _junction(net_path):
 
 # ------------------------------------------------------------------ no SUMO
 def test_reference_names_and_what_they_ask_of_the_environment() -> None:
-    assert REFERENCE_POLICIES == ("sumo", "signal", "overpass")
-    for name in ("sumo", "signal", "overpass", "random", "keep", "accelerate", "untrained",
-                 "default"):
+    assert SUMO_REFERENCES == ("sumo", "signal", "overpass-sumo")
+    assert LIMIT_POLICY == "overpass"
+    assert REFERENCE_POLICIES == ("sumo", "signal", "overpass-sumo", "overpass")
+    for name in ("sumo", "signal", "overpass-sumo", "overpass", "random", "keep", "accelerate",
+                 "untrained", "default"):
         assert name in POLICIES
     assert set(REFERENCE_POLICIES) <= set(BASELINE_POLICIES)
     expected = {"sumo": {}, "signal": {"junction_type": "traffic_light"},
+                "overpass-sumo": {"junction_type": "overpass"},
                 "overpass": {"junction_type": "overpass"}, "random": {}, "keep": {},
                 "accelerate": {}, "untrained": {}}
     for name, overrides in expected.items():
         team = TeamPolicy.build(name)
         assert team.name.startswith(name)
         assert team.scenario_overrides == overrides
-        assert team.cav_driver == ("sumo" if name in REFERENCE_POLICIES else "policy")
+        # SUMO drives its references; the limit is driven by its policy, like accelerate.
+        assert team.cav_driver == ("sumo" if name in SUMO_REFERENCES else "policy")
         assert policy_class(name).scenario_overrides == overrides
         assert policy_class(name).cav_driver == team.cav_driver
+
+
+def test_a_policy_drives_at_an_overpass_but_never_at_a_signal() -> None:
+    """``EnvConfig`` lets a policy drive at every junction type but ``traffic_light`` (a CAV
+    under speed mode 0 would run the red light); SUMO may drive at every one."""
+    for junction in JUNCTION_TYPES:
+        assert EnvConfig.from_kwargs(junction_type=junction, cav_driver="sumo")
+        if junction == "traffic_light":
+            with pytest.raises(ValueError, match=r"junction_type='traffic_light' is invalid: "
+                                                 r"a policy drives the CAVs only at"):
+                EnvConfig.from_kwargs(junction_type=junction)
+        else:
+            config = EnvConfig.from_kwargs(junction_type=junction)
+            assert config.cav_driver == "policy" and config.scenario.junction_type == junction
+    with pytest.raises(ValueError, match=r"allway_stop, overpass\); 'traffic_light' is a "):
+        EnvConfig.from_kwargs(junction_type="traffic_light", cav_driver="policy")
 
 
 def test_configure_env_applies_the_policy_and_refuses_a_contradiction() -> None:
@@ -63,7 +103,12 @@ def test_configure_env_applies_the_policy_and_refuses_a_contradiction() -> None:
     assert signal.cav_driver == "sumo" and signal.scenario.junction_type == "traffic_light"
     assert signal.scenario.density_veh_h_lane == 300 and signal.warmup_steps == 5
     overpass = configure_env(base, policy_class("overpass"))
-    assert overpass.scenario.junction_type == "overpass"
+    assert overpass.cav_driver == "policy" and overpass.scenario.junction_type == "overpass"
+    assert overpass.warmup_steps == 5
+    overpass_sumo = configure_env(base, policy_class("overpass-sumo"))
+    assert overpass_sumo.cav_driver == "sumo"
+    assert overpass_sumo.scenario.junction_type == "overpass"
+    assert overpass_sumo.scenario == overpass.scenario  # one junction, two drivers
     keep = configure_env(EnvConfig(cav_driver="sumo"), TeamPolicy.build("keep"))
     assert keep == EnvConfig()  # the policy's own driver replaces a config's
     # Agreeing settings pass, contradicting ones raise naming the field and the policy.
@@ -71,7 +116,7 @@ def test_configure_env_applies_the_policy_and_refuses_a_contradiction() -> None:
     assert configure_env(EnvConfig.from_kwargs(cav_driver="sumo", **requested),
                          policy_class("signal"), requested) == configure_env(
         EnvConfig(), policy_class("signal"))
-    # A policy may not drive the CAVs at a signal or an overpass: SUMO drives the references.
+    # A policy may not drive the CAVs at a signal: SUMO drives that reference.
     with pytest.raises(ValueError, match="only at an unsignalised junction"):
         EnvConfig.from_kwargs(**requested)
     requested = parse_overrides(["junction_type=priority"])  # the default, but set explicitly
@@ -80,8 +125,15 @@ def test_configure_env_applies_the_policy_and_refuses_a_contradiction() -> None:
     with pytest.raises(ValueError, match="junction_type='allway_stop' contradicts"):
         configure_env(EnvConfig.from_kwargs(junction_type="allway_stop"),
                       TeamPolicy.build("overpass"))
-    with pytest.raises(ValueError, match="cav_driver='policy' contradicts policy 'overpass'"):
-        configure_env(EnvConfig(), policy_class("overpass"), {"cav_driver": "policy"})
+    with pytest.raises(ValueError,
+                       match="cav_driver='policy' contradicts policy 'overpass-sumo'"):
+        configure_env(EnvConfig(), policy_class("overpass-sumo"), {"cav_driver": "policy"})
+    with pytest.raises(ValueError, match="cav_driver='sumo' contradicts policy 'overpass'"):
+        configure_env(EnvConfig(), policy_class("overpass"), {"cav_driver": "sumo"})
+    requested = parse_overrides(["junction_type=overpass"])  # agrees with both overpasses
+    for name in ("overpass", "overpass-sumo"):
+        assert configure_env(EnvConfig.from_kwargs(**requested), policy_class(name),
+                             requested) == configure_env(EnvConfig(), policy_class(name))
     # The other policies leave the junction alone, whatever it is.
     allway = EnvConfig.from_kwargs(junction_type="allway_stop")
     assert configure_env(allway, policy_class("sumo")).scenario.junction_type == "allway_stop"
@@ -159,19 +211,29 @@ def _mean_speed(records: list[dict]) -> float:
 
 
 @pytest.mark.sumo
-def test_reference_episodes_are_collision_free_and_the_overpass_is_fastest() -> None:
-    records = {name: _episodes(name, 3, density=300) for name in REFERENCE_POLICIES}
+def test_reference_episodes_are_collision_free_and_the_limit_is_fastest() -> None:
+    names = (*REFERENCE_POLICIES, "accelerate")
+    records = {name: _episodes(name, 3, density=300) for name in names}
     for name, recs in records.items():
         assert sum(r["collisions"] for r in recs) == 0, name
         assert all(2.0 < r["avg_speed_mps"] <= 15.0 for r in recs), (name, recs)
-    assert _mean_speed(records["overpass"]) >= _mean_speed(records["sumo"])
-    # Seed by seed, too: the same arrivals, and nobody waits for a crossing vehicle.
-    for fast, slow in zip(records["overpass"], records["sumo"], strict=True):
+    # SUMO's drivers at the overpass beat them at the priority junction, seed by seed too: the
+    # same arrivals, and nobody waits for a crossing vehicle.
+    assert _mean_speed(records["overpass-sumo"]) >= _mean_speed(records["sumo"])
+    for fast, slow in zip(records["overpass-sumo"], records["sumo"], strict=True):
         assert fast["avg_speed_mps"] >= slow["avg_speed_mps"] - 0.05
+    # The limit: accelerate with no conflicts at all is as fast as every reference.
+    for name in names:
+        assert _mean_speed(records[LIMIT_POLICY]) >= _mean_speed(records[name]) - 1e-9, name
+    # The road side holds nobody at the overpass: the shield intervenes less than at the
+    # priority junction, where accelerate is held at the stop lines.
+    def interventions(name: str) -> float:
+        return sum(r["interventions_per_vehicle"] for r in records[name]) / 3
+    assert interventions(LIMIT_POLICY) < interventions("accelerate")
 
 
 @pytest.mark.sumo
-@pytest.mark.parametrize("name", ["signal", "overpass"])
+@pytest.mark.parametrize("name", ["signal", "overpass-sumo", "overpass"])
 def test_reference_warm_start(name: str) -> None:
     (record,) = _episodes(name, 1, density=300, warmup_steps=300)
     assert record["collisions"] == 0
@@ -179,8 +241,13 @@ def test_reference_warm_start(name: str) -> None:
 
 
 @pytest.mark.sumo
-def test_the_environment_starts_sumo_with_the_scenarios_junction_checks() -> None:
-    env = IntersectionEnv(configure_env(EnvConfig(), policy_class("overpass")))
+@pytest.mark.parametrize(("name", "driver"), [("overpass-sumo", "sumo"), ("overpass", "policy")])
+def test_the_environment_starts_sumo_with_the_scenarios_junction_checks(
+    name: str, driver: str
+) -> None:
+    config = configure_env(EnvConfig(), policy_class(name))
+    assert config.cav_driver == driver
+    env = IntersectionEnv(config)
     try:
         env.reset(seed=SEEDS)
         assert libsumo.simulation.getOption("collision.check-junctions") == "false"
@@ -190,15 +257,111 @@ def test_the_environment_starts_sumo_with_the_scenarios_junction_checks() -> Non
 
 
 @pytest.mark.sumo
-def test_launcher_applies_the_same_policy_needs() -> None:
-    """``cav-launch`` gives the bridge the reference's driver and junction (no process starts)."""
-    from stack.launch import parse_args, validate
+def test_launcher_applies_the_same_policy_needs(tmp_path: Path) -> None:
+    """``cav-launch`` gives the bridge the reference's driver and junction, and the CAV nodes the
+    policy (no process starts): the limit runs its CAV nodes, as accelerate does."""
+    from stack.launch import build_children, parse_args, validate
 
-    args = parse_args(["--policy", "overpass", "--set", "warmup_steps=3"])
-    validate(args)
-    assert args.overrides == {"warmup_steps": 3, "junction_type": "overpass"}
-    assert policy_class(args.policy).cav_driver == "sumo"
-    assert args.files.folder == generate(ScenarioConfig(junction_type="overpass")).folder
+    for name, driver in (("overpass", "policy"), ("overpass-sumo", "sumo")):
+        args = parse_args(["--policy", name, "--set", "warmup_steps=3"])
+        spec = validate(args)
+        assert args.overrides == {"warmup_steps": 3, "junction_type": "overpass"}
+        assert policy_class(args.policy).cav_driver == driver
+        assert args.files.folder == generate(ScenarioConfig(junction_type="overpass")).folder
+        children = build_children(args, tmp_path / name, spec, "run-under-test")
+        nodes = [c for c in children if c.name.startswith("cav_")]
+        assert len(nodes) == 8
+        assert all(f"policy:='{name}'" in c.argv for c in nodes)
+        (bridge,) = [c for c in children if c.name == "bridge"]
+        assert f"cav_driver:='{driver}'" in bridge.argv
+        assert "config_json:='{\"warmup_steps\": 3, \"junction_type\": \"overpass\"}'" in (
+            bridge.argv)
     args = parse_args(["--policy", "signal", "--set", "junction_type=priority"])
     with pytest.raises(ValueError, match="contradicts policy 'signal'"):
         validate(args)
+    args = parse_args(["--policy", "overpass", "--set", "cav_driver=sumo"])
+    with pytest.raises(ValueError, match="cav_driver='sumo' contradicts policy 'overpass'"):
+        validate(args)
+
+
+@pytest.mark.ros
+@pytest.mark.sumo
+def test_cav_launch_drives_the_limit_as_cav_eval_does(tmp_path: Path) -> None:
+    """``cav-launch --policy overpass``: the CAV nodes drive accelerate's choices through the
+    overpass, step for step what the same policy does in process."""
+    out, run_dir, domain = tmp_path / "out.json", tmp_path / "run", fresh_domain_id()
+    argv = launch_argv(*PATIENT, "--episodes", "1", "--seed", str(SEEDS), "--density", "300",
+                       "--policy", "overpass", "--set", "episode_steps=60", "--json", str(out),
+                       "--run-dir", str(run_dir), "--domain-id", str(domain))
+    with process_group(argv, ros_env(domain)) as proc:
+        assert proc.wait(timeout=300) == 0
+    report = json.loads(out.read_text())
+    assert report["status"] == "complete"
+    assert report["config"]["cav_driver"] == "policy"
+    assert report["config"]["scenario"]["junction_type"] == "overpass"
+    assert all(e["fallback_steps"] == 0 for e in report["episodes"])
+    team = TeamPolicy.build("overpass")
+    env = IntersectionEnv(configure_env(
+        EnvConfig.from_kwargs(density=300, episode_steps=60), team))
+    try:
+        replay_in_process(report, env, team)
+    finally:
+        env.close()
+
+
+# ------------------------------------------------------------------ the comparison table
+@pytest.mark.sumo
+def test_compare_reports_the_share_of_the_sumo_to_limit_gap(tmp_path: Path, capsys) -> None:
+    """``cav-compare``: every row's share of the gap from ``sumo`` to the limit, 0 at ``sumo`` and
+    1 at ``overpass``; ``overpass-sumo`` is an ordinary row; a reused ``overpass`` cell measured
+    SUMO-driven (before the limit was policy-driven) is run again."""
+    from experiments import compare
+
+    assert (compare.FLOOR, compare.CEILING) == ("sumo", "overpass")
+    out = tmp_path / "cmp"
+    policies = "accelerate,sumo,overpass-sumo,overpass"
+    common = ["--densities", "300", "--protocols", "cold", "--episodes", "2", "--seed", "900",
+              "--workers", "2", "--set", "episode_steps=60"]
+    assert compare.main(["--policies", policies, *common, "--out", str(out)]) == 0
+    cells = json.loads((out / "results.json").read_text())["groups"][0]["cells"]
+    assert list(cells) == policies.split(",")
+    assert cells["overpass"]["config"]["cav_driver"] == "policy"
+    assert cells["overpass-sumo"]["config"]["cav_driver"] == "sumo"
+    for name in ("overpass", "overpass-sumo"):
+        assert cells[name]["config"]["scenario"]["junction_type"] == "overpass"
+    speeds = {p: c["mean"]["avg_speed_mps"] for p, c in cells.items()}
+    assert cells["sumo"]["gap_share"] == pytest.approx(0.0)
+    assert cells["overpass"]["gap_share"] == pytest.approx(1.0)
+    for name in ("accelerate", "overpass-sumo"):
+        share = (speeds[name] - speeds["sumo"]) / (speeds["overpass"] - speeds["sumo"])
+        assert cells[name]["gap_share"] == pytest.approx(share)
+    # overpass-sumo is no rule: an ordinary row, paired against the best rule like any other.
+    best = max(("accelerate", "sumo"), key=lambda p: speeds[p])
+    assert cells[best].get("best_rule") is True
+    assert cells["overpass-sumo"]["vs_best_rule"]["rule"] == best
+    assert "best_rule" not in cells["overpass-sumo"]
+    table = (out / "table.md").read_text()
+    header = next(line for line in table.splitlines() if line.startswith("| policy |"))
+    assert header.endswith("| share of the sumo-to-limit gap |")
+    rows = {line.split(" | ")[0].strip("| "): line for line in table.splitlines()
+            if line.startswith("| ") and not line.startswith(("| policy", "| ---"))}
+    assert set(rows) == set(policies.split(","))
+    assert rows["overpass"].endswith("| 1.00 |") and rows["sumo"].endswith("| 0.00 |")
+    assert rows["overpass-sumo"].endswith(f"| {cells['overpass-sumo']['gap_share']:.2f} |")
+
+    # An overpass cell of an older results.json (SUMO-driven) is not taken as the limit.
+    stored = json.loads((out / "results.json").read_text())
+    stored["groups"][0]["cells"]["overpass"]["config"]["cav_driver"] = "sumo"
+    old = tmp_path / "old.json"
+    old.write_text(json.dumps(stored))
+    capsys.readouterr()
+    again = tmp_path / "again"
+    assert compare.main(["--policies", "sumo,overpass", *common, "--reuse", str(old),
+                         "--out", str(again)]) == 0
+    err = capsys.readouterr().err
+    assert "reusing sumo 300 cold" in err
+    assert "not reusing overpass 300 cold" in err and "cav_driver='sumo'" in err
+    reran = json.loads((again / "results.json").read_text())["groups"][0]["cells"]
+    assert reran["overpass"]["config"]["cav_driver"] == "policy"
+    assert reran["overpass"]["episodes"] == cells["overpass"]["episodes"]
+    assert reran["overpass"]["gap_share"] == pytest.approx(1.0)

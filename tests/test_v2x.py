@@ -150,10 +150,10 @@ def test_observe_agent_needs_the_peers_and_the_junction_in_v2x_only() -> None:
         observe_agent(V2X_SPEC, 0, reading, math.inf)
     readings: list[OdomReading | None] = [reading] + [None] * (N - 1)
     v2x, v2x_mask = observe_agent(V2X_SPEC, 0, reading, math.inf, readings, junction)
-    assert len(v2x) == 48 and v2x[:10] == obs and v2x_mask == mask
-    assert v2x[-3:] == (1.0, 0.0, 0.0)  # granted, first in the order, nothing clearing
+    assert len(v2x) == 49 and v2x[:10] == obs and v2x_mask == mask
+    assert v2x[-4:] == (1.0, 0.0, 0.0, 0.0)  # granted, first in order, nothing held, no wait
     empty, empty_mask = observe_agent(V2X_SPEC, 1, None, math.inf, readings, junction)
-    assert empty == (0.0,) * 48 and empty_mask == [1 if a == 3 else 0 for a in range(7)]
+    assert empty == (0.0,) * 49 and empty_mask == [1 if a == 3 else 0 for a in range(7)]
 
 
 def test_untrained_network_follows_the_specs_layout() -> None:
@@ -164,7 +164,7 @@ def test_untrained_network_follows_the_specs_layout() -> None:
                            for spec in (PAPER_SPEC, V2X_SPEC, None))
     assert isinstance(paper, NetworkPolicy) and isinstance(v2x, NetworkPolicy)
     assert isinstance(default, NetworkPolicy)
-    assert paper.network.config.obs_dim == 10 and v2x.network.config.obs_dim == 48
+    assert paper.network.config.obs_dim == 10 and v2x.network.config.obs_dim == 49
     assert all(torch.equal(a, b) for a, b in zip(default.network.parameters(),
                                                  paper.network.parameters(), strict=True))
 
@@ -180,8 +180,12 @@ def _published(env) -> tuple[list[OdomReading | None], list[float], JunctionRepo
 
 
 @pytest.mark.sumo
-@pytest.mark.parametrize("obs_mode", ["v2x", "paper"])
-def test_observe_agent_of_the_published_state_equals_the_environments_rows(obs_mode) -> None:
+@pytest.mark.parametrize(
+    ("obs_mode", "model"), [("v2x", "zones"), ("paper", "zones"), ("v2x", "box"), ("paper", "box")]
+)
+def test_observe_agent_of_the_published_state_equals_the_environments_rows(
+    obs_mode: str, model: str
+) -> None:
     """A warm start with slots SUMO still drives: from what the bridge publishes (readings, front
     gaps, the junction state through its encoder and decoder), :func:`observe_agent` gives the
     environment's observation rows and masks bit for bit, every step, in both modes."""
@@ -189,7 +193,7 @@ def test_observe_agent_of_the_published_state_equals_the_environments_rows(obs_m
     from sim_bridge.env import IntersectionEnv
 
     env = IntersectionEnv(EnvConfig.from_kwargs(warmup_steps=100, episode_steps=40,
-                                                obs=obs_mode))
+                                                obs=obs_mode, conflict_model=model))
     try:
         team = TeamPolicy.build("accelerate")
         env.reset(seed=31)
@@ -206,7 +210,8 @@ def test_observe_agent_of_the_published_state_equals_the_environments_rows(obs_m
             _, terminated, info = env.step(team.act(env.get_obs(), env.get_avail_actions(),
                                                     env.holders))
             done = terminated or info["truncated"]
-        assert deferred_seen  # the seed exercises the no-op-only mask of a SUMO-driven slot
+        # Under the box rule the seed exercises the no-op-only mask of a SUMO-driven slot.
+        assert deferred_seen or model == "zones"
     finally:
         env.close()
 
@@ -254,15 +259,18 @@ def test_a_cav_node_subscribes_to_what_its_mode_needs(monkeypatch, mode: str) ->
 # ------------------------------------------------------------------------ the stack
 @pytest.mark.ros
 @pytest.mark.sumo
-@pytest.mark.parametrize("obs_mode", ["v2x", "paper"])
+@pytest.mark.parametrize(
+    ("obs_mode", "model"), [("v2x", "zones"), ("paper", "zones"), ("paper", "box")]
+)
 def test_lockstep_stack_equals_the_environment_and_its_bag_decodes(
-    tmp_path: Path, obs_mode: str
+    tmp_path: Path, obs_mode: str, model: str
 ) -> None:
-    """Warm-started so the junction is busy and some slots are still SUMO's: with
-    ``--set obs=v2x`` every CAV node reads all slots' odometry and the junction state, with
-    ``obs=paper`` its own topics and its deferred flag; in both modes the stack's records, the
+    """Warm-started so the junction is busy: with ``--set obs=v2x`` every CAV node reads all
+    slots' odometry and the junction state, with ``obs=paper`` its own topics and its deferred
+    flag; under the zone rule (the default) and the box rule alike, the stack's records, the
     recorded bag's observations and masks and the applied actions equal the in-process run's of
-    the same (untrained, layout-sized) network bit for bit."""
+    the same (untrained, layout-sized) network bit for bit. Under the box rule some slots are
+    still SUMO's on this seed (the no-op-only mask travels through the junction state)."""
     from bags.decode import read_bag
     from sim_bridge.config import EnvConfig
     from sim_bridge.env import IntersectionEnv
@@ -277,7 +285,8 @@ def test_lockstep_stack_equals_the_environment_and_its_bag_decodes(
 
     bag, out, run_dir = tmp_path / "bag", tmp_path / "out.json", tmp_path / "run"
     domain = fresh_domain_id()
-    overrides = {"obs": obs_mode, "episode_steps": 40, "warmup_steps": 100}
+    overrides = {"obs": obs_mode, "episode_steps": 40, "warmup_steps": 100,
+                 "conflict_model": model}
     sets = [arg for k, v in overrides.items() for arg in ("--set", f"{k}={v}")]
     argv = launch_argv(*PATIENT, "--episodes", "2", "--seed", "31", "--policy", "untrained", *sets,
                        "--record", str(bag), "--json", str(out), "--run-dir", str(run_dir),
@@ -295,7 +304,7 @@ def test_lockstep_stack_equals_the_environment_and_its_bag_decodes(
             report, env, TeamPolicy.build("untrained", spec=env.spec))
     finally:
         env.close()
-    width = 48 if obs_mode == "v2x" else 10
+    width = 49 if obs_mode == "v2x" else 10
     assert reference[0].obs.shape == (41, N, width)
     if obs_mode == "v2x":
         assert reference[0].obs[:, :, 10:].any()  # the V2X entries say something
@@ -315,6 +324,9 @@ def test_lockstep_stack_equals_the_environment_and_its_bag_decodes(
         junction = [decode_junction(TYPESTORE.deserialize_cdr(raw, c.msgtype))
                     for c, _, raw in reader.messages(connections=connections)]
     assert len(junction) == 2 * 41
-    assert any(any(r.deferred) for r in junction)  # slots SUMO drove: the no-op-only mask
+    if model == "box":
+        assert any(any(r.deferred) for r in junction)  # slots SUMO drove: the no-op-only mask
+    else:
+        assert any(any(w > 0 for w in r.zone_wait_s) for r in junction)  # zone waits published
     assert any(any(r.granted) for r in junction) and any(
         s == "held" for r in junction for s in r.states)
