@@ -32,7 +32,8 @@ at the junction centre.
     the start of a conflict zone still held by another vehicle, which can lie inside the junction
     (a vehicle following under the zone rule). The bridge plays the road-side unit; the CAV cannot
     tell these apart and needs not: its mask keeps it able to stop short of any of them. ``+inf``
-    when there is none within ``max_range`` (REP 117). With ``safety_shield=false`` it is the leader's rear only.
+    when there is none within ``max_range`` (REP 117). With ``safety_shield=false`` it is the
+    leader's rear only.
     ``min_range`` 0, ``max_range`` the lookahead (100 m), ``field_of_view`` 0,
     ``radiation_type`` INFRARED (a stand-in for the CAV's forward range sensor).
 
