@@ -21,9 +21,9 @@ road side could not take them over safely yet, and candidates for being taken ov
 the road side can only cap their speed); and the vehicles released to SUMO at their exit edge
 that have not yet cleared their zones. A participant is *committed* if it is past its hold point
 or can no longer stop before it (full braking ``b``, the action table's strongest deceleration,
-leaves less than :data:`COMMIT_TOLERANCE_M` of slack); anything SUMO drives on its own counts as
-committed. A participant is *moving* if it is committed and no zone holds it (rule 2): it only
-ever waits for its leader.
+leaves less than :data:`cav_core.takeover.COMMIT_TOLERANCE_M` of slack); anything SUMO drives on
+its own counts as committed. A participant is *moving* if it is committed and no zone holds it
+(rule 2): it only ever waits for its leader.
 
 Rule, each step:
 
@@ -106,15 +106,12 @@ import math
 from collections.abc import Collection, Sequence
 from dataclasses import dataclass, field
 
-from cav_core.masks import MAX_BRAKE_MPS2
+from cav_core.masks import MAX_BRAKE_MPS2, stopping_slack_m
+from cav_core.takeover import COMMIT_TOLERANCE_M
 from msgs_schema.actions import ACCELERATIONS_MPS2
 
 MAX_ACCEL_MPS2 = max(ACCELERATIONS_MPS2)
 """The action table's strongest acceleration (m/s^2)."""
-
-COMMIT_TOLERANCE_M = 0.01
-"""Stopping slack under which a moving vehicle counts as unable to stop (m): above the at most
-``b dt^2 / 8`` = 4.4 mm the mask's full braking loses on the step that brings it to rest."""
 
 POLICY, CANDIDATE, FOLLOWER, SUMO, RELEASED = (
     "policy", "candidate", "follower", "sumo", "released"
@@ -251,11 +248,6 @@ MAX_WAIT_S = 10.0
 """Cap of :attr:`ZoneDecision.wait_s`."""
 
 
-def stopping_slack(distance_m: float, speed_mps: float, brake_mps2: float) -> float:
-    """How far short of a point ``distance_m`` ahead full braking stops the vehicle (m)."""
-    return distance_m - speed_mps * speed_mps / (2.0 * brake_mps2)
-
-
 def decide(
     participants: Sequence[Participant],
     table: ZoneTable,
@@ -290,7 +282,7 @@ def decide(
             raise ValueError(f"participant {p.vid!r}: NaN position or speed")
 
     def slack(p: Participant) -> float:
-        return stopping_slack(hold[p.slot] - p.front_m, p.speed_mps, brake_mps2)
+        return stopping_slack_m(hold[p.slot] - p.front_m, p.speed_mps, brake_mps2)
 
     def is_committed(p: Participant) -> bool:
         if p.driver == SUMO or p.driver == RELEASED:
@@ -329,7 +321,7 @@ def decide(
                 if not uncleared(q, p.slot):
                     continue
                 start = zones[p.slot][q.slot][0]  # type: ignore[index]
-                if stopping_slack(start - p.front_m, p.speed_mps, brake_mps2) < (
+                if stopping_slack_m(start - p.front_m, p.speed_mps, brake_mps2) < (
                     COMMIT_TOLERANCE_M
                 ):
                     safe = False
@@ -357,7 +349,6 @@ def decide(
     wait: dict[str, float] = {}
     waiting_for: dict[str, int] = {}
     clear: set[str] = set()
-    moving: set[str] = set()
     held: set[str] = set()
     active: list[Participant] = []
     for k, p in enumerate(placed):
@@ -379,8 +370,6 @@ def decide(
         if not holders:
             obstacle[p.vid] = math.inf
             clear.add(p.vid)
-            if inside:
-                moving.add(p.vid)
             active.append(p)
             continue
         if inside:
@@ -390,7 +379,10 @@ def decide(
             start, holder = min(ahead, key=lambda e: e[0]) if ahead else (math.inf, None)
             obstacle[p.vid] = start - p.front_m
             active.append(p)
-        elif all(q.vid in moving or q.driver == RELEASED for _, q in holders) and (
+        elif all(
+            (q.vid in clear and q.vid in committed_ids) or q.driver == RELEASED
+            for _, q in holders
+        ) and (
             max(_remaining(q, p.slot) / max(q.speed_mps, 1.0) for _, q in holders)
             <= time_to_cover(min(start for start, _ in holders) - p.front_m, p.speed_mps,
                              v_max_mps=v_max_mps) + FOLLOW_LEAD_S

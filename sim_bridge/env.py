@@ -192,6 +192,8 @@ class IntersectionEnv:
         )
         """Beyond this distance to its hold point a follower can stop there whatever its speed:
         the rule need not consider it."""
+        self._holder_route_m: list[float] = []
+        """Route position of each slot's vehicle (zone rule; set with the slots)."""
         self._capped: dict[str, float] = {}
         """Held followers whose speed the zone rule caps -> the cap in force."""
         self._following: set[str] = set()
@@ -568,6 +570,7 @@ class IntersectionEnv:
                 (vid, slot, route_pos) for vid, slot, route_pos in queued
                 if vid != holders[slot] and hold[slot] - (route_pos - approach[slot]) < horizon
             ]
+            self._holder_route_m = best_pos
         for vid in holders:
             if vid is not None and vid not in self._controlled:
                 # Under the shield the policy drives a vehicle only once it is taken over
@@ -703,11 +706,12 @@ class IntersectionEnv:
         approach = self._approach_m
         driven = self._driven
         participants: list[Participant] = []
+        holder_route = self._holder_route_m
         for slot, v in enumerate(sensed):
             if v is None:
                 continue
             vid = v[0]
-            front = offsets[vid] + raw[vid][ODOMETER] - approach[slot]
+            front = holder_route[slot] - approach[slot]
             participants.append(
                 Participant(vid, slot, front, v[5], POLICY if vid in driven else CANDIDATE)
             )
