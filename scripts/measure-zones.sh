@@ -27,6 +27,11 @@ done
   --add "accelerate, box rule=$OUT/box/accelerate_300.json" \
   --add "default, box rule=$OUT/box/default_150.json" \
   --add "default, box rule=$OUT/box/default_300.json"
+# What any road side could reach from the warm start's state (no conflicts after the warm-up).
+for density in 150 300; do
+  "$BIN/python" scripts/warm-state-bound.py --density "$density" --episodes 100 --seed "$SEED" \
+    --json "$OUT/bound/warm_${density}.json" 2> /dev/null
+done
 # One hour of continuous traffic at 300 veh/h/lane, three seeds.
 box_eval accelerate 300 3 "$OUT/box/hour_accelerate_300.json" --duration 3600
 "$BIN/cav-compare" --policies accelerate,random,default,sumo,overpass --densities 300 \
