@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from bags.errors import BagError
 from cav_core.spec import CavSpec, RunDescription, SpecError
 from cav_core.v2x import observe_agent
 from msgs_schema import topics
@@ -52,10 +53,6 @@ from sim_bridge.scenario import generate
 log = logging.getLogger(__name__)
 CONTRACT_TOPICS = frozenset(spec.name for spec in topics.contract_topics())
 """What an episode decodes from (a bag's viewer topics are skipped)."""
-
-
-class BagError(RuntimeError):
-    """A bag that cannot be decoded; the message names it and says why."""
 
 
 @dataclass

@@ -13,6 +13,7 @@ actors) and how many collectors the learner can feed; its last line reads ``rati
 from __future__ import annotations
 
 import argparse
+import shlex
 from pathlib import Path
 
 
@@ -34,6 +35,14 @@ def main(argv: list[str] | None = None) -> int:
     train.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
                        help="collectors as Ray actors (local Ray, or the cluster at ADDRESS)")
     train.add_argument("--keep", type=Path, help="keep the measured run's folder here")
+    train.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"),
+                       help="where the learner runs (cav-train --device)")
+    train.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
+                       help="stop the measured run here if it has not finished (Ctrl-C's "
+                            "resumable stop) and project from where it got")
+    train.add_argument("--train-args", default="", metavar="FLAGS",
+                       help="more cav-train flags for the measured run, one string (e.g. "
+                            "\"--batch-size 64 --episodes-per-update 2\": another recipe)")
     collect = sub.add_parser("collect", help="collection scaling over collector counts")
     collect.add_argument("--workers", default="1,2", help="comma-separated collector counts")
     collect.add_argument("--episodes", type=int, default=6, help="episodes per collector")
@@ -65,7 +74,8 @@ def main(argv: list[str] | None = None) -> int:
         from bench.train import main_train  # (see above)
 
         main_train(steps=args.steps, budget=args.budget, workers=args.workers, ray=args.ray,
-                   keep=args.keep)
+                   keep=args.keep, device=args.device, extra=tuple(shlex.split(args.train_args)),
+                   time_limit_s=args.time_limit)
     elif args.which == "collect":
         from bench.train import main_collect  # (see above)
 

@@ -16,6 +16,8 @@ line reads ``projected_minutes=<float>``.
 from __future__ import annotations
 
 import csv
+import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -29,14 +31,16 @@ from cav_nodes.policies import NetworkTeam
 from sim_bridge.config import EnvConfig
 from sim_bridge.env import IntersectionEnv
 from training.collect import CollectorSpec, Job, export_weights, make_pool
+from training.device import device_name, resolve_device
 from training.learner import time_updates
 from training.replay import collate
 from training.rollout import collect_episode
 
 
-def learner_rates(episodes: int = 4, batch_size: int = 64, updates: int = 3) -> dict[str, float]:
+def learner_rates(episodes: int = 4, batch_size: int = 64, updates: int = 3,
+                  device: torch.device | str = "cpu") -> dict[str, float]:
     """Updates/s of the learner's fused recurrence and of the ``GRUCell`` loop on one batch of
-    ``batch_size`` real episodes (1 thread)."""
+    ``batch_size`` real episodes (1 thread), the learner on ``device``."""
     torch.set_num_threads(1)
     env = IntersectionEnv(EnvConfig())
     try:
@@ -45,7 +49,7 @@ def learner_rates(episodes: int = 4, batch_size: int = 64, updates: int = 3) -> 
     finally:
         env.close()
     batch = collate([collected[i % len(collected)] for i in range(batch_size)])
-    return time_updates(batch, updates)
+    return time_updates(batch, updates, device=device)
 
 
 def _train_rows(metrics: Path) -> list[tuple[float, float]]:
@@ -59,41 +63,68 @@ def _train_rows(metrics: Path) -> list[tuple[float, float]]:
 
 
 def timed_run(steps: int, workers: int, out: Path, ray: str | None = None,
-              extra: tuple[str, ...] = ()) -> dict[str, float]:
+              extra: tuple[str, ...] = (), time_limit_s: float | None = None
+              ) -> dict[str, float]:
     """Run ``cav-train --steps steps`` in a subprocess; wall time, end-to-end and second-half
-    rates (steps/s)."""
+    rates (steps/s), and ``stopped`` (1.0 if ``time_limit_s`` ran out first: the run was then
+    stopped as Ctrl-C stops it, with a resumable state, and measured as far as it got)."""
     argv = [sys.executable, "-m", "training.train", "--steps", str(steps), "--workers",
             str(workers), "--out", str(out), "--overwrite", *extra]
     if ray is not None:
         argv += ["--ray", *([ray] if ray else [])]
     start = time.perf_counter()
-    subprocess.run(argv, check=True)
+    proc = subprocess.Popen(argv)
+    stopped = False
+    try:
+        proc.wait(timeout=time_limit_s)
+    except subprocess.TimeoutExpired:
+        stopped = True
+        proc.send_signal(signal.SIGINT)  # the trainer saves its state and exits with 130
+        proc.wait(timeout=600)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
     wall_s = time.perf_counter() - start
+    if proc.returncode != (130 if stopped else 0):
+        raise subprocess.CalledProcessError(proc.returncode, argv)
     rows = _train_rows(out / "metrics.csv")
     total_steps = rows[-1][1]
     mid = next(r for r in rows if r[1] >= total_steps / 2)
     late_rate = (rows[-1][1] - mid[1]) / max(rows[-1][0] - mid[0], 1e-9)
     return {"wall_s": wall_s, "steps": total_steps, "rate": total_steps / wall_s,
-            "late_rate": late_rate}
+            "late_rate": late_rate, "stopped": float(stopped)}
 
 
 def main_train(steps: int = 100_000, budget: int = 1_500_000, workers: int = 2,
-               ray: str | None = None, keep: Path | None = None) -> float:
-    """Print the learner's rates, the measured run and the projection; return the projection."""
-    rates = learner_rates()
+               ray: str | None = None, keep: Path | None = None, device: str = "auto",
+               extra: tuple[str, ...] = (), time_limit_s: float | None = None) -> float:
+    """Print the device, the learner's rates, the measured run and the projection; return the
+    projection. ``device`` is ``cav-train --device``; ``extra`` more ``cav-train`` flags;
+    ``time_limit_s`` stops the measured run there if it has not finished (the projection then
+    starts from where it got)."""
+    where_learner = resolve_device(device)
+    print(f"device: {device_name(where_learner)} (--device {device}); collectors on the CPU, "
+          f"{os.cpu_count()} cores", flush=True)
+    rates = learner_rates(device=where_learner)
     print(f"learner (qmix, batch 64 x 200 steps, 1 thread, same batch, interleaved): fused "
           f"{rates['fused_updates_per_s']:.2f} updates/s, GRUCell loop "
           f"{rates['reference_updates_per_s']:.2f} updates/s (x{rates['speedup']:.2f})",
           flush=True)
     with tempfile.TemporaryDirectory() as tmp:
         out = keep if keep is not None else Path(tmp) / "run"
-        run = timed_run(steps, workers, out, ray)
+        run = timed_run(steps, workers, out, ray, extra=("--device", device, *extra),
+                        time_limit_s=time_limit_s)
     remaining = max(0.0, budget - run["steps"])
     projected_s = run["wall_s"] + remaining / run["late_rate"]
     where = "local processes" if ray is None else f"Ray actors ({ray or 'local Ray'})"
-    print(f"cav-train --steps {steps:,} with its evaluations, {workers} collectors as {where}: "
+    flags = " ".join(extra)
+    print(f"cav-train --steps {steps:,} {flags + ' ' if flags else ''}with its evaluations, "
+          f"{workers} collectors as {where}, learner on {device_name(where_learner)}: "
           f"{run['wall_s']:.1f} s wall, {run['rate']:,.0f} steps/s end to end, "
-          f"{run['late_rate']:,.0f} steps/s over its second half")
+          f"{run['late_rate']:,.0f} steps/s over its second half"
+          + (f" (stopped at the {time_limit_s:.0f} s limit after {run['steps']:,.0f} steps)"
+             if run["stopped"] else ""))
     print(f"budget {budget:,} steps: {run['wall_s']:.0f} s measured + "
           f"{remaining:,.0f} steps at {run['late_rate']:,.0f} steps/s")
     print(f"projected_minutes={projected_s / 60:.1f}")

@@ -58,8 +58,8 @@ class AgentNetwork(nn.Module):
         self.fc_out = nn.Linear(c.hidden_dim, c.n_actions)
 
     def initial_hidden(self, batch: int = 1) -> torch.Tensor:
-        """Zero hidden state, shape ``(batch, hidden_dim)``."""
-        return torch.zeros(batch, self.config.hidden_dim)
+        """Zero hidden state, shape ``(batch, hidden_dim)``, on the network's device."""
+        return torch.zeros(batch, self.config.hidden_dim, device=self.fc_in.weight.device)
 
     def forward(
         self, inputs: torch.Tensor, hidden: torch.Tensor
@@ -88,13 +88,13 @@ def build_inputs(
     Returns:
         ``(batch, input_dim)`` float32.
     """
-    batch = obs.shape[0]
-    action_one_hot = torch.zeros(batch, config.n_actions)
+    batch, device = obs.shape[0], obs.device
+    action_one_hot = torch.zeros(batch, config.n_actions, device=device)
     has_last = last_action >= 0
     if has_last.any():
         action_one_hot[has_last, last_action[has_last]] = 1.0
-    id_one_hot = torch.zeros(batch, config.n_agents)
-    id_one_hot[torch.arange(batch), agent_id] = 1.0
+    id_one_hot = torch.zeros(batch, config.n_agents, device=device)
+    id_one_hot[torch.arange(batch, device=device), agent_id] = 1.0
     return torch.cat([obs.float(), action_one_hot, id_one_hot], dim=-1)
 
 

@@ -97,10 +97,11 @@ def save_checkpoint(
         raise ValueError("save_checkpoint needs the scenario's spec or its normalisation")
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    tensors = {f"agent.{k}": v.detach().contiguous() for k, v in agent.state_dict().items()}
+    # CPU copies: a checkpoint is the same file whichever device trained it.
+    tensors = {f"agent.{k}": v.detach().cpu().contiguous() for k, v in agent.state_dict().items()}
     if mixer is not None:
         tensors.update(
-            {f"mixer.{k}": v.detach().contiguous() for k, v in mixer.state_dict().items()}
+            {f"mixer.{k}": v.detach().cpu().contiguous() for k, v in mixer.state_dict().items()}
         )
     meta: dict[str, Any] = {
         "format": FORMAT,

@@ -53,6 +53,8 @@ import torch
 
 from cav_core.seeds import REPORT_FIRST, check_evaluation_seeds
 from cav_nodes.policies import LIMIT_POLICY, TeamPolicy, policy_needs
+from experiments.curves import add_arguments as add_curves_arguments
+from experiments.curves import main_curves
 from experiments.evaluate import PROTOCOLS, stale_reason, unshielded_load_spec
 from experiments.impairment import add_arguments as add_impairment_arguments
 from experiments.impairment import main_impairment
@@ -648,11 +650,14 @@ def train_grid(runs_dir: Path, variants: list[str], densities: list[float], obs_
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
         prog="cav-report", description="Reports: the method table over methods, densities, "
-        "observation modes and training seeds (methods), and real-time runs under delay and "
-        "loss (impairment).")
+        "observation modes and training seeds (methods), runs side by side (curves), and "
+        "real-time runs under delay and loss (impairment).")
     sub = parser.add_subparsers(dest="report", required=True)
     add_impairment_arguments(sub.add_parser(
         "impairment", help="real-time runs over delay and loss settings (experiments.impairment)"))
+    add_curves_arguments(sub.add_parser(
+        "curves", help="runs side by side: learning curves, wall time, final checkpoints on "
+                       "held-out seeds (experiments.curves)"))
     methods = sub.add_parser("methods", help="the method table over seeds (see the module doc)")
     methods.add_argument("--runs", type=Path, required=True, help="folder of training runs")
     methods.add_argument("--out", type=Path, required=True)
@@ -681,6 +686,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     if args.report == "impairment":
         return main_impairment(args)
+    if args.report == "curves":
+        return main_curves(args)
     try:
         if args.episodes < 1 or args.workers < 1 or args.steps < 1:
             raise ValueError("--episodes, --workers and --steps must be >= 1")

@@ -20,6 +20,7 @@ from dataclasses import MISSING, dataclass, field, fields
 from typing import Any
 
 from sim_bridge.config import EnvConfig, parse_overrides
+from training.device import DEVICES
 from training.registry import POLICY, method
 
 JOBS_AHEAD = 2
@@ -62,8 +63,8 @@ class TrainConfig:
     collect_ahead: int | None = field(default=None, metadata={"metavar": "EPISODES"})
     """Episodes the collectors may run beyond what the updates have consumed (value methods):
     the policy lag, and what keeps collectors busy while the learner updates (default: 2 per
-    collector, so a new run's default follows --workers). Recorded with the run: a resumed run
-    keeps it whatever --workers it is given."""
+    collector, so a new run's default follows --workers, and at least --episodes-per-update).
+    Recorded with the run: a resumed run keeps it whatever --workers it is given."""
     batch_size: int = 64
     """Episodes per update (value methods)."""
     buffer_episodes: int = 5000
@@ -95,6 +96,11 @@ class TrainConfig:
     """Replace an existing --out run folder."""
     epsilon: float | None = None
     """Fixed exploration instead of the annealing schedule (e.g. for collect-and-train rounds)."""
+    device: str = "auto"
+    """Where the learner runs: auto (cuda where PyTorch sees a GPU, else cpu), cpu or cuda. The
+    collectors always run on the CPU cores; checkpoints are the same files on every device.
+    Recorded in the run's config.json with the device it resolved to; a resumed run may change
+    it."""
     learner: dict[str, Any] = field(default_factory=dict, metadata={
         "flag": "--learner-set", "metavar": "NAME=VALUE"})
     """Learner recipe override, repeatable: a field of the method's config (e.g.
@@ -137,10 +143,12 @@ class TrainConfig:
         if self.epsilon_anneal_steps < 1:
             raise ValueError(f"--epsilon-anneal-steps {self.epsilon_anneal_steps} must be >= 1")
         if self.collect_ahead is None:
-            self.collect_ahead = JOBS_AHEAD * self.workers
+            self.collect_ahead = max(JOBS_AHEAD * self.workers, self.episodes_per_update)
         if self.collect_ahead < self.episodes_per_update:
             raise ValueError(f"--collect-ahead {self.collect_ahead} must be at least "
                              f"--episodes-per-update {self.episodes_per_update}")
+        if self.device not in DEVICES:
+            raise ValueError(f"--device {self.device!r} must be one of {DEVICES}")
         if self.resume and self.warm_start:
             raise ValueError("--resume continues a run, --warm-start begins a new one: give one")
         EnvConfig.from_kwargs(density=self.density, **self.env)  # unknown or bad --set values
@@ -187,8 +195,9 @@ def epsilon_at(config: TrainConfig, steps: int) -> float:
 
 
 # ---------------------------------------------------------------------- the command line
-RESUMABLE_CHANGES = frozenset({"resume", "workers", "ray"})
-"""Fields a resumed run may take from the command line (they do not change what it computes)."""
+RESUMABLE_CHANGES = frozenset({"resume", "workers", "ray", "device"})
+"""Fields a resumed run may take from the command line (they do not change what it computes;
+the device changes only rounding)."""
 
 
 def field_docs(cls: type) -> dict[str, str]:

@@ -32,6 +32,7 @@ import torch
 from torch import nn
 
 from cav_nodes.agent_net import AgentNetConfig, AgentNetwork, build_inputs
+from training.device import synchronise
 from training.mixers import QMixer, VDNMixer
 from training.recurrence import Workspace, unroll_agent
 from training.replay import Batch
@@ -116,7 +117,7 @@ class UnrollInputs:
         b, steps, n, _ = batch.obs.shape
         obs = batch.obs.transpose(0, 1).reshape(steps * b * n, -1)  # time-major rows
         last = batch.last_actions.transpose(0, 1).reshape(-1)  # (T+1 * B * n,)
-        ids = torch.arange(n).repeat(steps * b)
+        ids = torch.arange(n, device=obs.device).repeat(steps * b)
         features = build_inputs(obs, last, ids, config).view(steps, b * n, -1)
         keep = (last >= 0).float().view(steps, b * n, 1)
         return cls(features=features, keep=keep, batch=b)
@@ -127,11 +128,16 @@ class Learner:
 
     ``fused`` picks the GRU unroll: the fused recurrence (:mod:`training.recurrence`, default)
     or the reference cell loop (:meth:`agent_qs_cell_loop`); both compute the same maths.
+    ``device`` is where the networks, the optimiser and every update's tensors live
+    (:mod:`training.device`); the weights are initialised on the CPU from ``seed`` first, so
+    every device starts from the same numbers, and batches are moved there once per update.
     """
 
     def __init__(self, config: LearnerConfig, agent_config: AgentNetConfig | None = None,
-                 seed: int = 0, fused: bool = True) -> None:
+                 seed: int = 0, fused: bool = True,
+                 device: torch.device | str = "cpu") -> None:
         torch.manual_seed(seed)
+        self.device = torch.device(device)
         self.config = config
         self.fused = fused
         self._workspace = Workspace()  # the fused unroll's buffers, reused across updates
@@ -150,6 +156,9 @@ class Learner:
             init_weights(self.agent)
             if self.mixer is not None:
                 init_weights(self.mixer)
+        self.agent.to(self.device)
+        if self.mixer is not None:
+            self.mixer.to(self.device)
         self.target_agent = copy.deepcopy(self.agent)
         self.target_mixer = copy.deepcopy(self.mixer)
         params = list(self.agent.parameters()) + (
@@ -174,6 +183,7 @@ class Learner:
         Uses the fused unroll (:func:`training.recurrence.reset_gru`) unless the learner was
         built with ``fused=False``, in which case it steps the cell (:meth:`agent_qs_cell_loop`).
         """
+        batch = batch.to(self.device)
         if not self.fused:
             return self.agent_qs_cell_loop(network, batch)
         return self._fused_qs(network, UnrollInputs.of(batch, network.config))
@@ -189,7 +199,7 @@ class Learner:
         ``(B, T+1, n, n_actions)``. Kept to test the fused path against (same maths)."""
         b, steps, n, _ = batch.obs.shape
         c = network.config
-        ids = torch.arange(n).repeat(b * steps)
+        ids = torch.arange(n, device=batch.obs.device).repeat(b * steps)
         last = batch.last_actions.reshape(-1)
         inputs = build_inputs(batch.obs.reshape(b * steps * n, -1), last, ids, c)
         # The layers before and after the recurrence run on all steps at once; only the GRU
@@ -222,6 +232,7 @@ class Learner:
         reports: ``q_taken``, ``targets`` and the transition weights ``filled``, ``(B, T)``
         (``(B*n, T)`` for IQL)."""
         cfg = self.config
+        batch = batch.to(self.device)
         if self.fused:
             inputs = UnrollInputs.of(batch, self.agent.config)
             qs = self._fused_qs(self.agent, inputs)  # (B, T+1, n, A)
@@ -317,13 +328,15 @@ class Learner:
             self.target_mixer.load_state_dict(self.mixer.state_dict())
 
 
-def time_updates(batch: Batch, updates: int = 3) -> dict[str, float]:
+def time_updates(batch: Batch, updates: int = 3,
+                 device: torch.device | str = "cpu") -> dict[str, float]:
     """Updates/s of the fused unroll and of the reference cell loop on the same ``batch``.
 
-    Two ``qmix`` learners from one seed, one per path, each warmed up by one update, then
-    ``updates`` updates each, alternating fused and reference so that a machine whose speed
-    drifts slows both alike. Runs on one thread, as the trainer's learner does (the previous
-    thread count is restored). Returns ``fused_updates_per_s``, ``reference_updates_per_s``,
+    Two ``qmix`` learners from one seed on ``device``, one per path, each warmed up by one
+    update, then ``updates`` updates each, alternating fused and reference so that a machine
+    whose speed drifts slows both alike (each timing waits for the device's queued work). Runs
+    on one thread, as the trainer's learner does (the previous thread count is restored).
+    Returns ``fused_updates_per_s``, ``reference_updates_per_s``,
     ``speedup`` (fused over reference) and the mean seconds per update of each path
     (``fused_s``, ``reference_s``).
     """
@@ -332,15 +345,18 @@ def time_updates(batch: Batch, updates: int = 3) -> dict[str, float]:
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        learners = {"fused": Learner(LearnerConfig(), fused=True),
-                    "reference": Learner(LearnerConfig(), fused=False)}
+        learners = {"fused": Learner(LearnerConfig(), fused=True, device=device),
+                    "reference": Learner(LearnerConfig(), fused=False, device=device)}
+        batch = batch.to(torch.device(device))
         spent = dict.fromkeys(learners, 0.0)
         for learner in learners.values():
             learner.update(batch)  # warm-up: buffers, allocator, lazy initialisation
         for _ in range(updates):
             for name, learner in learners.items():
+                synchronise(learner.device)
                 start = time.perf_counter()
                 learner.update(batch)
+                synchronise(learner.device)
                 spent[name] += time.perf_counter() - start
     finally:
         torch.set_num_threads(threads)

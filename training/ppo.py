@@ -150,7 +150,7 @@ def gae(
                          f" got {tuple(values.shape)}")
     runs, horizon = rewards.shape
     advantages = torch.zeros_like(rewards)
-    following = torch.zeros(runs, dtype=rewards.dtype)  # A_{t+1}, 0 past the last real step
+    following = torch.zeros(runs, dtype=rewards.dtype, device=rewards.device)  # A_{t+1}
     for t in reversed(range(horizon)):
         alive = 1.0 - terminated[:, t]
         delta = rewards[:, t] + gamma * alive * values[:, t + 1] - values[:, t]
@@ -284,7 +284,7 @@ class Critic(nn.Module):
         b, steps, n, o = obs.shape
         if self.central:
             return self.body(obs.reshape(b, steps, n * o)).squeeze(-1)
-        ids = torch.eye(n, dtype=obs.dtype).expand(b, steps, n, n)
+        ids = torch.eye(n, dtype=obs.dtype, device=obs.device).expand(b, steps, n, n)
         return self.body(torch.cat([obs, ids], dim=-1)).squeeze(-1)
 
 
@@ -334,15 +334,21 @@ class PPOLearner:
 
     ``mixer`` is the critic under the name the trainer and checkpoints use for the learner's
     centralised half (``mixer.*`` tensors); the variant in the checkpoint's metadata says which.
+    ``device`` is where the networks, the optimiser and the rollouts' tensors live
+    (:mod:`training.device`): initialised on the CPU from ``seed``, then moved; the minibatch
+    order is drawn on the CPU, so it is the same on every device.
     """
 
     def __init__(self, config: PPOConfig, agent_config: AgentNetConfig | None = None,
-                 seed: int = 0) -> None:
+                 seed: int = 0, device: torch.device | str = "cpu") -> None:
         torch.manual_seed(seed)
         self.config = config
+        self.device = torch.device(device)
         self.agent = AgentNetwork(agent_config)
         self.critic = Critic(config, self.agent.config)
         init_ppo(self.agent, self.critic)
+        self.agent.to(self.device)
+        self.critic.to(self.device)
         self.params = list(self.agent.parameters()) + list(self.critic.parameters())
         self.optimizer = torch.optim.Adam(self.params, lr=config.lr, eps=1e-5)
         total = config.total_rollouts
@@ -385,8 +391,9 @@ class PPOLearner:
 
     # ---------------------------------------------------------------- forward passes
     def logits(self, batch: Batch) -> torch.Tensor:
-        """The actor's logits of every state, ``(B, T+1, n, A)`` (the fused GRU unroll)."""
-        inputs = UnrollInputs.of(batch, self.agent.config)
+        """The actor's logits of every state, ``(B, T+1, n, A)`` (the fused GRU unroll), on the
+        learner's device."""
+        inputs = UnrollInputs.of(batch.to(self.device), self.agent.config)
         steps, rows = inputs.keep.shape[:2]
         out = unroll_agent(self.agent, inputs.features, inputs.keep, self._workspace)
         return out.view(steps, inputs.batch, rows // inputs.batch, -1).transpose(0, 1)
@@ -402,6 +409,7 @@ class PPOLearner:
     def greedy_actions(self, batch: Batch) -> torch.Tensor:
         """The argmax of the masked logits of every state, ``(B, T+1, n)``: the CAV nodes'
         greedy choice."""
+        batch = batch.to(self.device)
         return self.logits(batch).masked_fill(batch.avail == 0, float("-inf")).argmax(dim=-1)
 
     # ---------------------------------------------------------------- one rollout
@@ -411,7 +419,7 @@ class PPOLearner:
         values, GAE advantages and (normalised) targets; the value statistics take this
         rollout's returns first."""
         cfg = self.config
-        batch = collate(episodes)
+        batch = collate(episodes).to(self.device)
         old_log_probs, _ = self.taken_log_probs(batch)
         raw = self.critic(batch.obs)  # (B, T+1) or (B, T+1, n), normalised units
         values = self.critic.norm.denormalise(raw) if cfg.value_norm else raw

@@ -15,6 +15,8 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, fields
 from typing import Any
 
+import torch
+
 from cav_nodes.agent_net import AgentNetConfig
 from training.learner import Learner, LearnerConfig
 from training.ppo import PPOConfig, PPOLearner
@@ -29,8 +31,8 @@ class Family:
 
     name: str
     config_class: type[LearnerConfig] | type[PPOConfig]
-    build: Callable[[Any, AgentNetConfig, int], LearnerLike]
-    """``build(config, agent_config, seed)``."""
+    build: Callable[..., LearnerLike]
+    """``build(config, agent_config, seed, device=device)``."""
     on_policy: bool
     """Trained by collecting and then learning on exactly those episodes (PPO), not from a
     replay while collectors run (the value methods)."""
@@ -60,8 +62,10 @@ class Method:
             raise ValueError(f"unknown {self.name} setting(s) {unknown}; known: {sorted(known)}")
         return self.family.config_class(variant=self.name, **{**self.recipe, **overrides})
 
-    def build(self, config: ConfigLike, agent_config: AgentNetConfig, seed: int) -> LearnerLike:
-        return self.family.build(config, agent_config, seed)
+    def build(self, config: ConfigLike, agent_config: AgentNetConfig, seed: int,
+              device: torch.device | str = "cpu") -> LearnerLike:
+        """The method's learner, initialised from ``seed`` and placed on ``device``."""
+        return self.family.build(config, agent_config, seed, device=device)
 
 
 METHODS: dict[str, Method] = {m.name: m for m in (

@@ -21,7 +21,7 @@ field            shape                  meaning
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -45,6 +45,14 @@ class Batch:
     @property
     def size(self) -> int:
         return int(self.obs.shape[0])
+
+    def to(self, device: torch.device) -> Batch:
+        """The batch on ``device``: every field moved once (itself where it is there already, so a
+        CPU learner's batch is not copied)."""
+        if self.obs.device == device:
+            return self
+        return Batch(**{f.name: getattr(self, f.name).to(device, non_blocking=True)
+                        for f in fields(self)})
 
 
 def last_actions_of(episode: Episode) -> np.ndarray:

@@ -29,10 +29,8 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-import matplotlib
 import numpy as np
 import torch
-from torch.utils.tensorboard import SummaryWriter
 
 from cav_core.spec import CavSpec
 from cav_nodes.agent_net import AgentNetConfig, AgentNetwork
@@ -40,6 +38,7 @@ from cav_nodes.checkpoint import Checkpoint, save_checkpoint
 from msgs_schema.episode import Episode
 from sim_bridge.config import EnvConfig
 from training.config import TrainConfig
+from training.device import device_name, resolve_device
 from training.registry import ConfigLike, LearnerLike, method
 from training.replay import EpisodeReplay
 from training.state import (
@@ -51,8 +50,6 @@ from training.state import (
     save_state,
     write_replay_chunk,
 )
-
-matplotlib.use("Agg")
 
 Snapshot = tuple[AgentNetwork, Any]
 """A frozen copy of the agent network and the mixer or critic (``None`` for IQL)."""
@@ -138,8 +135,10 @@ class Run:
         self.episode_steps = env_config.episode_steps
         self.learner_config: ConfigLike = self.method.config(
             **config.learner_overrides(self.episode_steps))
+        self.device = resolve_device(config.device)
         self.learner: LearnerLike = self.method.build(
-            self.learner_config, AgentNetConfig(obs_dim=spec.obs_dim), config.seed)
+            self.learner_config, AgentNetConfig(obs_dim=spec.obs_dim), config.seed,
+            device=self.device)
         if warm is not None:
             self.learner.agent.load_state_dict(warm.agent.state_dict())
             if warm.mixer_state and self.learner.mixer is not None:
@@ -158,12 +157,13 @@ class Run:
             self._restore(state)
             metrics_rows = int(state["metrics_rows"])
         (self.out / "config.json").write_text(json.dumps(
-            {"train": asdict(config), "learner": self.learner_config.as_dict(),
-             "env": env_config.as_dict(), "spec": spec.as_dict()}, indent=1))
+            {"train": asdict(config), "device": device_name(self.device),
+             "learner": self.learner_config.as_dict(), "env": env_config.as_dict(),
+             "spec": spec.as_dict()}, indent=1))
         self.metrics_rows = metrics_rows
         self._open_metrics(metrics_rows, resumed=state is not None)
         purge = int(state["env_steps"]) + 1 if state is not None else None
-        self.tb = SummaryWriter(str(self.out / "tb"), purge_step=purge)
+        self.tb = tensorboard_writer(self.out / "tb", purge)
         self.started = time.monotonic()
         self._last_state_save = self.started
 
@@ -343,9 +343,42 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
+class _NoTensorBoard:
+    """The writer where TensorBoard is not installed (a lean training install, e.g. a GPU
+    machine without the full stack): ``metrics.csv`` holds every figure anyway."""
+
+    def add_scalar(self, tag: str, value: float, step: int) -> None:
+        del tag, value, step
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def tensorboard_writer(folder: Path, purge_step: int | None) -> Any:
+    """TensorBoard's ``SummaryWriter`` on ``folder`` (``purge_step``: drop events at or after it,
+    a resumed run's), or a writer that writes nothing, with a note, if TensorBoard is missing."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        print("[train] TensorBoard is not installed: no tb/ events (metrics.csv has every "
+              "figure)", file=sys.stderr)
+        return _NoTensorBoard()
+    return SummaryWriter(str(folder), purge_step=purge_step)
+
+
 def plot_learning_curve(csv_path: Path, png_path: Path, title: str) -> Path | None:
     """PNG of a run: episode reward and collisions against environment steps (a moving mean
-    over 50 episodes) with the greedy evaluations marked."""
+    over 50 episodes) with the greedy evaluations marked; ``None`` (with a note) where
+    matplotlib is not installed."""
+    try:
+        import matplotlib
+    except ImportError:
+        print(f"[train] matplotlib is not installed: no {png_path.name}", file=sys.stderr)
+        return None
+    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     rows = list(csv.DictReader(csv_path.open()))

@@ -34,8 +34,8 @@ def q_lambda_targets(
     _check(rewards, terminated, filled, next_values)
     batch, horizon = rewards.shape
     targets = torch.zeros_like(rewards)
-    following = torch.zeros(batch, dtype=rewards.dtype)  # G_{t+1}
-    has_following = torch.zeros(batch, dtype=torch.bool)  # is t+1 a real transition?
+    following = torch.zeros(batch, dtype=rewards.dtype, device=rewards.device)  # G_{t+1}
+    has_following = torch.zeros(batch, dtype=torch.bool, device=rewards.device)  # t+1 real?
     for t in reversed(range(horizon)):
         real = filled[:, t] > 0
         bootstrap = (1.0 - terminated[:, t]) * next_values[:, t]

@@ -34,7 +34,7 @@ from typing import Any
 
 import torch
 
-from bags.decode import BagError, read_bags
+from bags.errors import BagError
 from cav_core.seeds import SELECTION_FIRST, stream_of, training_seed
 from cav_core.spec import CavSpec
 from cav_nodes.checkpoint import Checkpoint, load_checkpoint
@@ -390,6 +390,8 @@ def load_bags(config: TrainConfig) -> tuple[list[Episode], CavSpec, EnvConfig]:
     configuration they were recorded with (a bag without one is decoded with the command line's,
     with a warning). Episodes on the selection or report seeds are refused: training on them
     would spoil the checkpoint choice or the held-out figures."""
+    from bags.decode import read_bags  # here: rosbags is needed for bags only
+
     contents = read_bags(Path(config.bags), strict=config.strict,
                          overrides={"density": config.density, **config.env})
     contents = [c for c in contents if c.episodes]
