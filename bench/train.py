@@ -10,7 +10,11 @@ then runs ``cav-train --steps STEPS`` in a subprocess with its evaluations (ever
 (``wall_s`` per row) it takes the rate of the run's second half, which excludes the start-up
 (process spawn, imports, SUMO start) and the first, fully random episodes, and projects
 ``budget`` steps as the measured run's wall time plus the remaining steps at that rate. The last
-line reads ``projected_minutes=<float>``.
+line reads ``projected_minutes=<float>``; the first names the device the learner ran on
+(``--device``, as ``cav-train``'s). ``--time-limit SECONDS`` stops the measured run there the way
+Ctrl-C stops a run (a resumable state) and projects from where it got: how ``scripts/gpu-check.sh``
+measures a machine in a fixed time. ``--train-args`` passes more ``cav-train`` flags (another
+recipe).
 """
 
 from __future__ import annotations

@@ -93,16 +93,31 @@ def test_a_learner_placed_on_the_cpu_is_the_learner_of_before(recipe: str) -> No
 
 
 @pytest.mark.sumo
-def test_a_run_records_the_device_it_trained_on(tmp_path: Path) -> None:
-    out = tmp_path / "run"
-    argv = ["--steps", "320", "--workers", "1", "--batch-size", "2", "--eval-every", "0",
-            "--eval-episodes", "1", "--seed", "1", "--set", "episode_steps=40",
-            "--device", "cpu", "--out", str(out)]
-    assert train_main(argv) == 0
-    config = json.loads((out / "config.json").read_text())
+def test_a_run_records_its_device_and_cpu_is_the_run_without_the_flag(tmp_path: Path) -> None:
+    """``--device cpu`` and no flag at all (``auto``, the CPU on a machine without CUDA) give
+    the same run: the same weights and the same figures, row for row."""
+    argv = ["--steps", "320", "--workers", "1", "--batch-size", "2", "--eval-every", "4",
+            "--eval-episodes", "1", "--seed", "1", "--set", "episode_steps=40"]
+    cpu, plain = tmp_path / "cpu", tmp_path / "plain"
+    assert train_main([*argv, "--device", "cpu", "--out", str(cpu)]) == 0
+    config = json.loads((cpu / "config.json").read_text())
     assert config["train"]["device"] == "cpu" and config["device"] == "cpu"
-    checkpoint = load_checkpoint(out / "checkpoints" / "last")
+    checkpoint = load_checkpoint(cpu / "checkpoints" / "last")
     assert all(t.device.type == "cpu" for t in checkpoint.agent.state_dict().values())
+    if CUDA:
+        return  # there ``auto`` is the GPU: the CUDA tests below compare it
+    assert train_main([*argv, "--out", str(plain)]) == 0
+    assert json.loads((plain / "config.json").read_text())["device"] == "cpu"
+    for name in ("best", "last"):
+        left = load_checkpoint(cpu / "checkpoints" / name).agent.state_dict()
+        right = load_checkpoint(plain / "checkpoints" / name).agent.state_dict()
+        assert all(left[k].equal(right[k]) for k in left), name
+
+    def figures(run: Path) -> list[list[str]]:
+        lines = (run / "metrics.csv").read_text().splitlines()
+        return sorted(line.split(",")[:-1] for line in lines)  # wall_s aside
+
+    assert figures(cpu) == figures(plain)
 
 
 # ------------------------------------------------------------------ where CUDA is available
