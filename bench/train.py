@@ -35,16 +35,19 @@ from cav_nodes.policies import NetworkTeam
 from sim_bridge.config import EnvConfig
 from sim_bridge.env import IntersectionEnv
 from training.collect import CollectorSpec, Job, export_weights, make_pool
+from training.config import TrainConfig
 from training.device import device_name, resolve_device
 from training.learner import time_updates
 from training.replay import collate
 from training.rollout import collect_episode
 
 
-def learner_rates(episodes: int = 4, batch_size: int = 64, updates: int = 3,
+def learner_rates(episodes: int = 4, batch_size: int | None = None, updates: int = 3,
                   device: torch.device | str = "cpu") -> dict[str, float]:
     """Updates/s of the learner's fused recurrence and of the ``GRUCell`` loop on one batch of
-    ``batch_size`` real episodes (1 thread), the learner on ``device``."""
+    ``batch_size`` real episodes (default: the trainer's default batch; 1 thread), the learner
+    on ``device``."""
+    batch_size = batch_size if batch_size is not None else TrainConfig().batch_size
     torch.set_num_threads(1)
     env = IntersectionEnv(EnvConfig())
     try:
@@ -111,7 +114,8 @@ def main_train(steps: int = 100_000, budget: int = 1_500_000, workers: int = 2,
     print(f"device: {device_name(where_learner)} (--device {device}); collectors on the CPU, "
           f"{os.cpu_count()} cores", flush=True)
     rates = learner_rates(device=where_learner)
-    print(f"learner (qmix, batch 64 x 200 steps, 1 thread, same batch, interleaved): fused "
+    print(f"learner (qmix, batch {TrainConfig().batch_size} x 200 steps, 1 thread, same batch, "
+          f"interleaved): fused "
           f"{rates['fused_updates_per_s']:.2f} updates/s, GRUCell loop "
           f"{rates['reference_updates_per_s']:.2f} updates/s (x{rates['speedup']:.2f})",
           flush=True)
@@ -172,10 +176,11 @@ def main_collect(workers: list[int], episodes_each: int = 6, ray: str | None = N
         print(f"{n} collector(s) as {where}: {rate:,.0f} env steps/s "
               f"(x{rate / base:.2f} one collector's)")
     update_rate = learner_rates(updates=2)["fused_updates_per_s"]
-    absorbed = update_rate * 2 * 200  # the recipe: one update per 2 episodes of 200 steps
+    per_update = TrainConfig().episodes_per_update
+    absorbed = update_rate * per_update * 200  # the recipe: one update per K episodes of 200
     print(f"learner: {update_rate:.2f} updates/s absorbs {absorbed:,.0f} env steps/s at the "
-          f"recipe's 2 episodes per update: about {absorbed / base:.1f} collectors' worth; more "
-          "collectors than that wait for the learner")
+          f"recipe's {per_update} episodes per update: about {absorbed / base:.1f} collectors' "
+          "worth; more collectors than that wait for the learner")
     ratio = rates[workers[-1]] / rates[workers[0]]
     print(f"ratio={ratio:.2f}")
     return ratio

@@ -63,7 +63,7 @@ from sim_bridge.env import IntersectionEnv, spec_for
 from sim_bridge.report import nanmean_rows, plot_run
 from sim_bridge.scenario import generate
 from sim_bridge.stats import gap_share, mean_ci95
-from training.config import TrainConfig
+from training.config import PAPER_TRAINER_RECIPE, TrainConfig
 from training.registry import METHOD_NAMES
 from training.rollout import run_episodes
 from training.train import train
@@ -607,11 +607,13 @@ def run_name(variant: str, obs: str, density: float, seed: int) -> str:
 
 def grid_config(out: Path, variant: str, density: float, obs: str, seed: int, steps: int,
                 workers: int, settings: dict[str, Any], ray: str | None) -> TrainConfig:
-    """The :class:`TrainConfig` of one run of the grid: evaluations every 50 episodes on 5
+    """The :class:`TrainConfig` of one run of the grid: the paper's replay recipe
+    (:data:`~training.config.PAPER_TRAINER_RECIPE`), evaluations every 50 episodes on 5
     selection seeds, exploration of the value methods annealed over a third of a short budget
     (the paper's 100,000 steps otherwise), the evaluation's scenario (``settings``)."""
     return TrainConfig(variant=variant, density=density, seed=seed, steps=steps,
                        workers=workers, eval_every_episodes=50, eval_episodes=5,
+                       **PAPER_TRAINER_RECIPE,
                        epsilon_anneal_steps=min(100_000, max(1, steps // 3)), out=str(out),
                        overwrite=True, env={**settings, "obs": obs}, ray=ray)
 

@@ -7,8 +7,8 @@
 #                                         Python $PYVER, default 3.12) and gpu-check/scenarios
 #                                         (the scenario files, generated here: the GPU machine
 #                                         has no netconvert); about 60 MB, under gpu-check/
-#   scripts/gpu-check.sh run [SECONDS]    there, with gpu-check/ carried: a venv over the
-#                                         system's PyTorch with those wheels, the CUDA equality
+#   scripts/gpu-check.sh run [SECONDS]    there, with gpu-check/ carried: the system's
+#                                         PyTorch with those wheels it lacks, the CUDA equality
 #                                         tests (tests/test_device.py), then one real training
 #                                         run of the 1.5 M-step budget with a collector per
 #                                         core but one, stopped at SECONDS (default 360) if it
@@ -33,7 +33,7 @@ pinned() {  # the version of each wheel the project's own venv has (what the tes
 
 prepare() {
   local pyver=${PYVER:-3.12}
-  rm -rf "$HERE/wheels" "$HERE/scenarios"
+  rm -rf "$HERE"  # only what the GPU machine needs: it is carried whole
   mkdir -p "$HERE/wheels" "$HERE/scenarios"
   # --no-deps: libsumo would pull SUMO's data package (16 MB) that training never reads.
   .venv/bin/pip download -q --no-deps --only-binary=:all: --python-version "$pyver" \
@@ -58,25 +58,27 @@ run() {
     "$py" -c "import torch; print('torch', torch.__version__, 'cuda', torch.version.cuda, \
 'available', torch.cuda.is_available(), torch.cuda.get_device_name(0) \
 if torch.cuda.is_available() else '')"
-    rm -rf "$HERE/venv"
-    "$py" -m venv --system-site-packages "$HERE/venv"
-    local venv_py=$HERE/venv/bin/python wanted=() name
+    # No venv and no pip needed: each wheel the system lacks is unpacked into $HERE/site (these
+    # wheels have no install-time steps), which goes on PYTHONPATH behind the repository.
+    local site=$HERE/site wanted=() name wheel
+    rm -rf "$site"
+    mkdir -p "$site"
     for name in "${WHEELS[@]}"; do
       # What the system already has stays (its numpy is the one its PyTorch was built with).
-      "$venv_py" -c "import importlib.metadata as m; m.version('$name')" 2>/dev/null \
-        || wanted+=("$name")
+      "$py" -c "import importlib.metadata as m; m.version('$name')" 2>/dev/null && continue
+      wanted+=("$name")
+      wheel=$(ls "$HERE/wheels/${name//-/_}"-*.whl)
+      "$py" -m zipfile -e "$wheel" "$site"
     done
-    echo "== installing from $HERE/wheels: ${wanted[*]:-nothing}"
-    if ((${#wanted[@]})); then
-      "$venv_py" -m pip install -q --no-index --no-deps --find-links "$HERE/wheels" "${wanted[@]}"
-    fi
-    export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH} CAV_SCENARIO_CACHE=$PWD/$HERE/scenarios
+    echo "== unpacked from $HERE/wheels: ${wanted[*]:-nothing}"
+    export PYTHONPATH=$PWD:$PWD/$site${PYTHONPATH:+:$PYTHONPATH}
+    export CAV_SCENARIO_CACHE=$PWD/$HERE/scenarios
     # libsumo runs without SUMO's data package (not carried: training never reads it).
     export PYTHONWARNINGS="ignore:SUMO_HOME is not set"
     echo "== the device tests (CPU against CUDA where there is one)"
-    "$venv_py" -m pytest -q -p no:cacheprovider tests/test_device.py -m "not sumo" || true
+    "$py" -m pytest -q -p no:cacheprovider tests/test_device.py -m "not sumo" || true
     echo "== training: 1.5 M-step budget, $(($(nproc) - 1)) collectors, learner on $device"
-    "$venv_py" -m bench.cli train --device "$device" --workers $(($(nproc) - 1)) \
+    "$py" -m bench.cli train --device "$device" --workers $(($(nproc) - 1)) \
       --steps 1500000 --time-limit "$limit" --keep "$HERE/run"
   } 2>&1 | tee "$log"
 }

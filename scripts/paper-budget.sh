@@ -5,6 +5,7 @@
 # table on 100 held-out cold episodes, without the shield (the paper's setting) and with it.
 # Each run resumes where it stopped (run this again after any interruption); a finished run is
 # left as it is. About 60 minutes per QMIX run and 40 for MAPPO on 2 cores, one after another.
+# The runs' configurations, metrics, curves and final checkpoints are copied to OUT/runs/.
 # Usage: scripts/paper-budget.sh [RUNS] [OUT]   (default runs/paper, results/paper-budget)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -38,3 +39,11 @@ for variant in qmix qmix-original mappo; do
 done
 "$BIN/cav-report" methods --runs "$RUNS" --out "$OUT" --protocol cold --densities 150 \
   --episodes 100
+# What is committed of each run: its configuration, figures, curve and final checkpoints.
+for variant in qmix qmix-original mappo; do
+  run=$RUNS/$variant-d150-s0
+  keep=$OUT/runs/$variant-d150-s0
+  mkdir -p "$keep/checkpoints"
+  cp "$run/config.json" "$run/metrics.csv" "$run/learning_curve.png" "$keep/"
+  cp -r "$run/checkpoints/best" "$run/checkpoints/last" "$keep/checkpoints/"
+done

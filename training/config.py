@@ -28,6 +28,9 @@ JOBS_AHEAD = 2
 LR_DECAYS_OVER_BUDGET = 509
 """0.991 ** 509 = 1 %: the learning rate's decay period is set so the budget spans this many."""
 SOURCES = ("sim", "bags")
+PAPER_TRAINER_RECIPE: dict[str, int] = {"batch_size": 64, "episodes_per_update": 2}
+"""The paper's replay recipe (batch 64 episodes, one update per 2 episodes: the project's default
+before the cheaper one): what the paper's reproduction and the method table train with."""
 
 
 @dataclass
@@ -65,8 +68,10 @@ class TrainConfig:
     the policy lag, and what keeps collectors busy while the learner updates (default: 2 per
     collector, so a new run's default follows --workers, and at least --episodes-per-update).
     Recorded with the run: a resumed run keeps it whatever --workers it is given."""
-    batch_size: int = 64
-    """Episodes per update (value methods)."""
+    batch_size: int = 16
+    """Episodes per update (value methods). The paper's recipe has 64 (PAPER_TRAINER_RECIPE):
+    16 costs a quarter of its learner time per update, with the same updates and schedules, and
+    learns as well (docs/training.md, "The recipe")."""
     buffer_episodes: int = 5000
     """Replay capacity in episodes (value methods)."""
     epsilon_start: float = 1.0
