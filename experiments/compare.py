@@ -39,8 +39,8 @@ from cav_nodes.policies import LIMIT_POLICY, REFERENCE_POLICIES, TeamPolicy, pol
 from experiments.evaluate import (
     PROTOCOLS,
     protocol_overrides,
+    shield_load_spec,
     stale_reason,
-    unshielded_load_spec,
 )
 from sim_bridge.config import EnvConfig, configure_env, parse_number_list, parse_overrides
 from sim_bridge.env import spec_for
@@ -97,7 +97,7 @@ def run_cell(
                                    **{k: v for k, v in merged.items() if k != "cav_driver"})
     config = configure_env(config, kind, overrides)
     spec = spec_for(config, generate(config.scenario))
-    team = TeamPolicy.build(policy, spec=unshielded_load_spec(policy, spec))
+    team = TeamPolicy.build(policy, spec=shield_load_spec(policy, spec))
     records = run_episodes(team, count, first_seed, config)
     for record in records:
         record.pop("speed_series", None)

@@ -145,18 +145,21 @@ def protocol_overrides(
     return out
 
 
-def unshielded_load_spec(policy_name: str, spec: CavSpec) -> CavSpec:
+def shield_load_spec(policy_name: str, spec: CavSpec) -> CavSpec:
     """The spec to load a checkpoint with: ``spec``, except that a network trained under the
     shield may be run without it (``--set safety_shield=false``: what the network alone has
-    learnt, the shield's own contribution taken away). Its only difference is then the mask's
-    stopping margin, which the network never reads; every other field must still match."""
+    learnt, the shield's own contribution taken away), and one trained without it (the paper's
+    setting) may be run under it (what the shield adds to it). The two specs then differ only in
+    the mask's stopping margin, which the network never reads; every other field must still
+    match."""
     folder = Path(resolve_policy(policy_name))
-    if spec.shielded or not folder.is_dir():
+    if not folder.is_dir():
         return spec
     trained = read_checkpoint_spec(folder)
-    if trained is None or not trained.shielded:
+    if trained is None or trained.shielded == spec.shielded:
         return spec
-    print(f"cav-eval: running {folder} (trained under the shield) without it", file=sys.stderr)
+    print(f"cav-eval: running {folder} (trained {'under' if trained.shielded else 'without'} "
+          f"the shield) {'without' if trained.shielded else 'under'} it", file=sys.stderr)
     return dataclasses.replace(spec, stop_margin_m=trained.stop_margin_m)
 
 
@@ -233,7 +236,7 @@ def main(argv: list[str] | None = None) -> int:
         spec = spec_for(config, generate(config.scenario, step_length_s=config.step_length_s))
         policy = TeamPolicy.build(
             args.policy, epsilon=args.epsilon, network_seed=args.network_seed,
-            spec=unshielded_load_spec(args.policy, spec),
+            spec=shield_load_spec(args.policy, spec),
         )
     except ValueError as exc:  # CheckpointError and SpecError included: the file and the field
         print(f"cav-eval: {exc}", file=sys.stderr)

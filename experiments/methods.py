@@ -55,7 +55,7 @@ from cav_core.seeds import REPORT_FIRST, check_evaluation_seeds
 from cav_nodes.policies import LIMIT_POLICY, TeamPolicy, policy_needs
 from experiments.curves import add_arguments as add_curves_arguments
 from experiments.curves import main_curves
-from experiments.evaluate import PROTOCOLS, stale_reason, unshielded_load_spec
+from experiments.evaluate import PROTOCOLS, shield_load_spec, stale_reason
 from experiments.impairment import add_arguments as add_impairment_arguments
 from experiments.impairment import main_impairment
 from sim_bridge.config import EnvConfig, configure_env, parse_number_list, parse_overrides
@@ -161,7 +161,7 @@ def evaluate_policy(policy: str, density: float, overrides: dict[str, Any], firs
                                    **{k: v for k, v in overrides.items() if k != "cav_driver"})
     config = configure_env(config, needs, overrides)
     spec = spec_for(config, generate(config.scenario))
-    team = TeamPolicy.build(policy, spec=unshielded_load_spec(policy, spec))
+    team = TeamPolicy.build(policy, spec=shield_load_spec(policy, spec))
     records = run_episodes(team, episodes, first_seed, config)
     series = {key: [None if math.isnan(v) else float(v) for v in
                     nanmean_rows([r.pop(key) for r in records])]
