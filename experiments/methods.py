@@ -575,7 +575,7 @@ def plot_snapshot(checkpoint: Path, density: float, obs: str, protocol: str, see
                                    **{**protocol_overrides_of(protocol), **(extra or {})})
     env = IntersectionEnv(config)
     try:
-        team = TeamPolicy.build(str(checkpoint), spec=env.spec)
+        team = TeamPolicy.build(str(checkpoint), spec=shield_load_spec(str(checkpoint), env.spec))
         env.reset(seed=seed)
         team.reset(seed)
         snapshot: list[dict[str, Any]] = []
