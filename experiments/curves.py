@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from cav_core.seeds import check_evaluation_seeds
+from experiments.evaluate import evaluate_policy
 from sim_bridge.config import parse_overrides
 from sim_bridge.stats import mean_ci95
 
@@ -158,8 +159,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main_curves(args: argparse.Namespace) -> int:
     """Run the report; 2 with a message on bad input."""
-    from experiments.methods import evaluate_policy  # the evaluation the method table runs
-
     try:
         check_evaluation_seeds(args.seed, args.episodes, report=True)
         extra = parse_overrides(args.set)

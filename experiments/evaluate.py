@@ -46,6 +46,7 @@ from sim_bridge.report import (
     ci95_record,
     format_table,
     mean_record,
+    nanmean_rows,
     plot_series,
 )
 from sim_bridge.scenario import generate
@@ -161,6 +162,24 @@ def shield_load_spec(policy_name: str, spec: CavSpec) -> CavSpec:
     print(f"cav-eval: running {folder} (trained {'under' if trained.shielded else 'without'} "
           f"the shield) {'without' if trained.shielded else 'under'} it", file=sys.stderr)
     return dataclasses.replace(spec, stop_margin_m=trained.stop_margin_m)
+
+
+def evaluate_policy(policy: str, density: float, overrides: dict[str, Any], first_seed: int,
+                    episodes: int) -> dict[str, Any]:
+    """``episodes`` greedy episodes of ``policy`` (a name or a checkpoint folder): per-episode
+    records without their series, and the mean speed and fuel series over the episodes."""
+    torch.set_num_threads(1)
+    needs = policy_needs(policy)
+    config = EnvConfig.from_kwargs(density=density, cav_driver=needs.cav_driver,
+                                   **{k: v for k, v in overrides.items() if k != "cav_driver"})
+    config = configure_env(config, needs, overrides)
+    spec = spec_for(config, generate(config.scenario))
+    team = TeamPolicy.build(policy, spec=shield_load_spec(policy, spec))
+    records = run_episodes(team, episodes, first_seed, config)
+    series = {key: [None if math.isnan(v) else float(v) for v in
+                    nanmean_rows([r.pop(key) for r in records])]
+              for key in ("speed_series", "fuel_series")}
+    return {"policy": policy, "config": config.as_dict(), "episodes": records, **series}
 
 
 def stale_reason(policy: str, config: dict[str, Any]) -> str | None:

@@ -49,23 +49,20 @@ from typing import Any
 
 import matplotlib
 import numpy as np
-import torch
 
 from cav_core.seeds import REPORT_FIRST, check_evaluation_seeds
-from cav_nodes.policies import LIMIT_POLICY, TeamPolicy, policy_needs
+from cav_nodes.policies import LIMIT_POLICY, TeamPolicy
 from experiments.curves import add_arguments as add_curves_arguments
 from experiments.curves import main_curves
-from experiments.evaluate import PROTOCOLS, shield_load_spec, stale_reason
+from experiments.evaluate import PROTOCOLS, evaluate_policy, shield_load_spec, stale_reason
 from experiments.impairment import add_arguments as add_impairment_arguments
 from experiments.impairment import main_impairment
-from sim_bridge.config import EnvConfig, configure_env, parse_number_list, parse_overrides
-from sim_bridge.env import IntersectionEnv, spec_for
+from sim_bridge.config import EnvConfig, parse_number_list, parse_overrides
+from sim_bridge.env import IntersectionEnv
 from sim_bridge.report import nanmean_rows, plot_run
-from sim_bridge.scenario import generate
 from sim_bridge.stats import gap_share, mean_ci95
 from training.config import PAPER_TRAINER_RECIPE, TrainConfig
 from training.registry import METHOD_NAMES
-from training.rollout import run_episodes
 from training.train import train
 
 matplotlib.use("Agg")
@@ -151,24 +148,6 @@ def discover_runs(runs_dir: Path) -> tuple[list[RunInfo], list[RunInfo]]:
 
 
 # ---------------------------------------------------------------------- evaluation
-def evaluate_policy(policy: str, density: float, overrides: dict[str, Any], first_seed: int,
-                    episodes: int) -> dict[str, Any]:
-    """``episodes`` greedy episodes of ``policy`` (a name or a checkpoint folder): per-episode
-    records without their series, and the mean speed and fuel series over the episodes."""
-    torch.set_num_threads(1)
-    needs = policy_needs(policy)
-    config = EnvConfig.from_kwargs(density=density, cav_driver=needs.cav_driver,
-                                   **{k: v for k, v in overrides.items() if k != "cav_driver"})
-    config = configure_env(config, needs, overrides)
-    spec = spec_for(config, generate(config.scenario))
-    team = TeamPolicy.build(policy, spec=shield_load_spec(policy, spec))
-    records = run_episodes(team, episodes, first_seed, config)
-    series = {key: [None if math.isnan(v) else float(v) for v in
-                    nanmean_rows([r.pop(key) for r in records])]
-              for key in ("speed_series", "fuel_series")}
-    return {"policy": policy, "config": config.as_dict(), "episodes": records, **series}
-
-
 @dataclass(frozen=True)
 class EvalJob:
     """One evaluation: a policy, a density, with or without the shield, cached at ``cache``."""
@@ -613,7 +592,8 @@ def grid_config(out: Path, variant: str, density: float, obs: str, seed: int, st
     (the paper's 100,000 steps otherwise), the evaluation's scenario (``settings``)."""
     return TrainConfig(variant=variant, density=density, seed=seed, steps=steps,
                        workers=workers, eval_every_episodes=50, eval_episodes=5,
-                       **PAPER_TRAINER_RECIPE,
+                       batch_size=PAPER_TRAINER_RECIPE["batch_size"],
+                       episodes_per_update=PAPER_TRAINER_RECIPE["episodes_per_update"],
                        epsilon_anneal_steps=min(100_000, max(1, steps // 3)), out=str(out),
                        overwrite=True, env={**settings, "obs": obs}, ray=ray)
 
