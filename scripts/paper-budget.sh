@@ -24,6 +24,12 @@ EOF
 mkdir -p "$RUNS"
 for variant in qmix qmix-original mappo; do
   run=$RUNS/$variant-d150-s0
+  if ! finished "$run" && finished "$OUT/runs/$variant-d150-s0"; then
+    # A run finished in an earlier session: its committed copy (config, metrics, checkpoints)
+    # is all the method table needs.
+    rm -rf "$run"
+    cp -r "$OUT/runs/$variant-d150-s0" "$run"
+  fi
   if finished "$run"; then
     echo "$run: finished"
     continue
@@ -43,6 +49,7 @@ done
 for variant in qmix qmix-original mappo; do
   run=$RUNS/$variant-d150-s0
   keep=$OUT/runs/$variant-d150-s0
+  [ "$(realpath "$run")" = "$(realpath -m "$keep")" ] && continue
   mkdir -p "$keep/checkpoints"
   cp "$run/config.json" "$run/metrics.csv" "$run/learning_curve.png" "$keep/"
   cp -r "$run/checkpoints/best" "$run/checkpoints/last" "$keep/checkpoints/"
