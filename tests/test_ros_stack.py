@@ -120,7 +120,7 @@ def test_killed_cav_node_is_covered_by_the_fallback_and_respawned(tmp_path: Path
     assert report["fallback_steps"] == episode["fallback_steps"]
     # Covered from the next step, then rejoined before the episode's end (killed at step 40 or
     # later). How soon it rejoins is the respawn's start-up time, which is the machine's: a fresh
-    # CI clone's cold imports took 156 steps once, a warm machine about 40.
+    # CI clone's cold imports once took 156 steps.
     assert 1 <= episode["fallback_steps"] < 200 - 40
     assert episode["late_commands"] == episode["fallback_steps"]
     log = (run_dir / "logs" / "cav_2.log").read_text()
