@@ -84,7 +84,7 @@ def summarise(label: str, run: Path, rows: list[dict[str, str]]) -> dict[str, An
         "final_eval_speed": float(final["eval_speed"]) if final else None,
         "final_eval_reward": float(final["eval_reward"]) if final else None,
         "final_eval_seeds": final.get("eval_seeds"),
-        "env": train.get("env", {}),
+        "env": train.get("env", {}), "density": float(train["density"]),
     }
 
 
@@ -181,11 +181,9 @@ def main_curves(args: argparse.Namespace) -> int:
     summaries = []
     for label, run, rows in runs:
         summary = summarise(label, run, rows)
-        config = json.loads((run / "config.json").read_text())
         overrides = {**summary["env"], **extra}
-        result = evaluate_policy(str(run / "checkpoints" / "last"),
-                                 float(config["train"]["density"]), overrides, args.seed,
-                                 args.episodes)
+        result = evaluate_policy(str(run / "checkpoints" / "last"), summary["density"],
+                                 overrides, args.seed, args.episodes)
         records = result["episodes"]
         summary["held_out"] = {key: mean_ci95([float(r[key]) for r in records])
                                for key in ("avg_speed_mps", "collisions", "episode_reward")}
