@@ -30,6 +30,10 @@ Policies:
 - ``accelerate``: the strongest available acceleration (else the no-op, else the mildest
   deceleration): the greedy rule "as fast as the mask allows", a hand-written reference for what
   a policy can gain under the safety shield;
+- ``glide`` and ``yield``: hand-written rules that read the ``v2x`` observation
+  (:mod:`cav_nodes.rules`): arrive as the held zone clears instead of stopping at the line, and
+  let a conflicting platoon through first; they show what the action space allows beyond
+  ``accelerate``;
 - ``untrained``: the QMIX agent network with seeded, untrained weights, greedy (or epsilon-greedy)
   over available actions;
 - a checkpoint folder (:mod:`cav_nodes.checkpoint`): the trained agent network, the same way.
@@ -61,6 +65,7 @@ from cav_nodes.agent_net import (
     untrained_network,
 )
 from cav_nodes.checkpoint import load_checkpoint, read_checkpoint_spec
+from cav_nodes.rules import RULES, RulePolicy
 from msgs_schema.actions import ACCELERATIONS_MPS2, NOOP_ACTION
 from msgs_schema.topics import N_SLOTS
 
@@ -72,7 +77,9 @@ LIMIT_POLICY = "overpass"
 conflicts with another (``cav_driver="policy"``)."""
 REFERENCE_POLICIES = (*SUMO_REFERENCES, LIMIT_POLICY)
 """The references a policy is judged against: the SUMO-driven ones and the limit."""
-BASELINE_POLICIES = (*REFERENCE_POLICIES, "random", "keep", "accelerate")
+RULE_POLICIES = ("accelerate", *RULES)
+"""The hand-written rules a learned policy must at least equal."""
+BASELINE_POLICIES = (*REFERENCE_POLICIES, "random", "keep", *RULE_POLICIES)
 POLICIES = (*BASELINE_POLICIES, "untrained", "default")
 DEFAULT_POLICY_DIR = Path(__file__).resolve().parents[1] / "policies" / "qmix-150"
 """The shipped policy (``--policy default`` everywhere): QMIX trained at 150 veh/h/lane."""
@@ -282,7 +289,7 @@ def load_checkpoint_network(folder: Path, spec: CavSpec | None) -> AgentNetwork:
     return load_checkpoint(folder, spec=spec).agent
 
 
-_NAMED_POLICIES: dict[str, type[KeepPolicy] | type[RandomPolicy]] = {
+_NAMED_POLICIES: dict[str, type[KeepPolicy] | type[RandomPolicy] | type[RulePolicy]] = {
     "sumo": SumoPolicy,
     "signal": SignalPolicy,
     "overpass-sumo": OverpassSumoPolicy,
@@ -290,6 +297,7 @@ _NAMED_POLICIES: dict[str, type[KeepPolicy] | type[RandomPolicy]] = {
     "random": RandomPolicy,
     "keep": KeepPolicy,
     "accelerate": AcceleratePolicy,
+    **RULES,
 }
 
 
@@ -319,7 +327,7 @@ def policy_needs(name: str) -> PolicyNeeds:
 
 def policy_class(
     name: str,
-) -> type[KeepPolicy] | type[RandomPolicy] | type[NetworkPolicy]:
+) -> type[KeepPolicy] | type[RandomPolicy] | type[RulePolicy] | type[NetworkPolicy]:
     """The class :func:`make_agent_policy` builds for ``name``, without building it (nothing is
     loaded): its ``cav_driver`` and ``scenario_overrides`` are what the environment needs.
     ``ValueError`` for an unknown name."""
@@ -350,6 +358,8 @@ def make_agent_policy(
     name = resolve_policy(name)
     if sample and name in _NAMED_POLICIES:
         raise ValueError(f"sample applies to network policies, not to {name!r}")
+    if name in RULES:
+        return RULES[name](slot, spec)
     if name in _NAMED_POLICIES:
         return _NAMED_POLICIES[name](slot)
     if name == "untrained":  # sized for the spec's observation layout (paper: the default)

@@ -15,6 +15,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+from cav_core.rewards import REWARDS
 from msgs_schema.observation import OBS_LAYOUTS
 from msgs_schema.topics import N_SLOTS
 
@@ -172,6 +173,9 @@ class EnvConfig:
     """alpha_2, weight of the normalised speed."""
     alpha_collision: float = 5.0
     """alpha_3, weight of the collision penalty."""
+    reward: str = "paper"
+    """Reward (:mod:`cav_core.rewards`): ``paper``, the paper's, over the 8 slot vehicles;
+    ``team``, over every vehicle on the road (humans included), for the coordination runs."""
     terminate_on_collision: bool = False
     """End the episode (termination) at the first collision instead of going on."""
     obs: str = "paper"
@@ -223,6 +227,7 @@ class EnvConfig:
             f"must be {N_SLOTS} (one per incoming lane)",
         )
         _require(self.obs in OBS_MODES, "obs", self.obs, f"must be one of {OBS_MODES}")
+        _require(self.reward in REWARDS, "reward", self.reward, f"must be one of {REWARDS}")
         _require(
             self.conflict_model in CONFLICT_MODELS,
             "conflict_model",

@@ -27,7 +27,7 @@ from cav_core.kinematics import next_speed
 from cav_core.layout import OUT_EDGES, SLOT_BY_LANE, SLOTS
 from cav_core.masks import MAX_BRAKE_MPS2, NOOP_ONLY_MASK, mask_row
 from cav_core.observe import SlotObserver, sumo_angle_quaternion, v2x_entries
-from cav_core.rewards import RewardWeights, team_reward
+from cav_core.rewards import RewardWeights, road_reward, team_reward
 from cav_core.shield import CONFLICTS, JunctionState, junction_state
 from cav_core.spec import CavSpec
 from cav_core.takeover import take_over
@@ -130,6 +130,8 @@ class IntersectionEnv:
             v_min_mps=self.config.v_min_mps,
             v_max_mps=self.config.scenario.speed_limit_mps,
         )
+        self._road_reward = self.config.reward == "team"
+        """The ``team`` reward over every vehicle on the road (:func:`road_reward`)."""
         self.files: ScenarioFiles = generate(
             self.config.scenario, scenario_dir, self.config.step_length_s
         )
@@ -356,13 +358,18 @@ class IntersectionEnv:
             if vid is not None
         ]
         collided_slots = [slot for slot, vid in enumerate(acting) if vid in collided]
-        reward = team_reward(
-            speeds_after,
-            [vid in collided for vid in acting if vid is not None],
-            [True] * len(speeds_after),
-            self.reward_weights,
-        )
         on_road = raw.values()
+        if self._road_reward:
+            reward = road_reward(
+                [r[SPEED] for r in on_road], len(collided), self.n_agents, self.reward_weights
+            )
+        else:
+            reward = team_reward(
+                speeds_after,
+                [vid in collided for vid in acting if vid is not None],
+                [True] * len(speeds_after),
+                self.reward_weights,
+            )
         self.metrics.add_step(
             [r[SPEED] for r in on_road],
             [r[FUEL] for r in on_road],

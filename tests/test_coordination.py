@@ -1,0 +1,140 @@
+"""Issue 23's pieces: the team reward over every vehicle, and the rules that read the V2X state."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cav_core.rewards import RewardWeights, road_reward
+from cav_core.spec import CavSpec
+from cav_nodes.policies import TeamPolicy, policy_needs
+from cav_nodes.rules import GlidePolicy, YieldPolicy, action_towards, gentlest_action
+from msgs_schema.actions import ACCELERATIONS_MPS2, N_ACTIONS, NOOP_ACTION
+from sim_bridge.config import EnvConfig
+
+W = RewardWeights()
+
+
+def test_road_reward_hand_computation() -> None:
+    # 4 vehicles: 15 m/s (+1), 0 m/s (-0.5), 7.5 m/s (+0.5), 1.5 m/s (0.1 - 0.5); one collided.
+    speeds = [15.0, 0.0, 7.5, 1.5]
+    expected = 8 * (1.0 - 0.5 + 0.5 + 0.1 - 0.5) / 4 - 5.0
+    assert road_reward(speeds, 1, 8, W) == pytest.approx(expected)
+
+
+def test_road_reward_is_a_mean_not_a_sum() -> None:
+    """Twice the traffic at the same speeds scores the same: the scale does not grow with the
+    number of vehicles on the road, and an empty road scores only its collisions."""
+    assert road_reward([9.0, 3.0] * 10, 0, 8, W) == pytest.approx(road_reward([9.0, 3.0], 0, 8, W))
+    assert road_reward([], 0, 8, W) == 0.0
+    assert road_reward([], 2, 8, W) == pytest.approx(-10.0)
+    assert road_reward([15.0] * 30, 0, 8, W) == pytest.approx(8.0)  # the paper's best step
+    with pytest.raises(ValueError):
+        road_reward([1.0], -1, 8, W)
+
+
+def test_reward_choice_is_validated() -> None:
+    assert EnvConfig().reward == "paper"
+    assert EnvConfig.from_kwargs(reward="team").reward == "team"
+    with pytest.raises(ValueError, match="reward"):
+        EnvConfig.from_kwargs(reward="speed")
+
+
+@pytest.mark.sumo
+def test_team_reward_sums_to_the_reported_average_speed(make_pymarl_env) -> None:
+    """Without the low-speed term and collisions, an episode's team reward is exactly
+    ``N * alpha2 / v_max`` times the sum of the per-step mean speeds of all vehicles, which is the
+    reported average speed times the steps: the reward ranks episodes as the metric does."""
+    env = make_pymarl_env(density=300, warmup_steps=100, reward="team", alpha_low_speed=0.0,
+                          episode_steps=60)
+    env.reset(seed=7)
+    total, done = 0.0, False
+    while not done:
+        masks = env.get_avail_actions()
+        actions = [max(np.flatnonzero(m), key=lambda i: ACCELERATIONS_MPS2[i]) for m in masks]
+        reward, terminated, info = env.step(actions)
+        assert info["collisions"] == 0
+        total += reward
+        done = terminated or info["truncated"]
+    record = info["episode"]
+    speeds = np.asarray(env.metrics.speed_series)
+    assert not np.isnan(speeds).any()
+    assert total == pytest.approx(8 * speeds.sum() / 15.0, rel=1e-9)
+    assert total == pytest.approx(8 * record["avg_speed_mps"] * record["steps"] / 15.0, rel=1e-9)
+    assert record["episode_reward"] == pytest.approx(total)
+
+
+# ------------------------------------------------------------------ rules
+def _v2x_spec() -> CavSpec:
+    return CavSpec(junction_entry_m=20.0, **CavSpec.layout_fields("v2x"))
+
+
+def _obs(spec: CavSpec, **values: float) -> np.ndarray:
+    index = {name: i for i, name in enumerate(spec.obs_fields)}
+    obs = np.zeros(spec.obs_dim, dtype=np.float32)
+    obs[index["occupied"]] = 1.0
+    obs[index["obstacle_gap"]] = 1.0
+    obs[index["dist_to_entry"]] = 0.5
+    for name, value in values.items():
+        obs[index[name]] = value
+    return obs
+
+
+ALL = np.ones(N_ACTIONS, dtype=np.int8)
+
+
+def test_glide_accelerates_when_nothing_holds_it() -> None:
+    spec = _v2x_spec()
+    rule = GlidePolicy(0, spec)
+    strongest = int(np.argmax(ACCELERATIONS_MPS2))
+    assert rule.act(_obs(spec, speed=0.5, v2i_granted=1.0), ALL, "cav") == strongest
+    assert rule.act(_obs(spec, speed=0.5), ALL, "cav") == strongest  # no wait announced
+    assert rule.act(_obs(spec), ALL, None) == NOOP_ACTION
+
+
+def test_glide_aims_to_arrive_as_the_zone_clears() -> None:
+    """Held 42 m short of its obstacle with 4 s announced: its target is (42 - 2) / 4 = 10 m/s,
+    so at 12 m/s it brakes towards 10, at 6 m/s it speeds up, at 10 m/s it keeps the speed."""
+    spec = _v2x_spec()
+    rule = GlidePolicy(0, spec)
+    held = {"obstacle_gap": 0.42, "v2i_zone_wait": 0.4}
+    for speed, sign in ((12.0, -1), (6.0, 1), (10.0, 0)):
+        action = rule.act(_obs(spec, speed=speed / 15.0, **held), ALL, "cav")
+        assert np.sign(ACCELERATIONS_MPS2[action]) == sign
+        assert action == action_towards(speed, 10.0, ALL, spec)
+
+
+def test_rules_keep_to_the_mask() -> None:
+    spec = _v2x_spec()
+    rng = np.random.default_rng(0)
+    for rule in (GlidePolicy(3, spec), YieldPolicy(3, spec)):
+        for _ in range(500):
+            obs = rng.uniform(0.0, 1.0, spec.obs_dim).astype(np.float32)
+            mask = (rng.uniform(size=N_ACTIONS) < 0.5).astype(np.int8)
+            mask[rng.integers(N_ACTIONS)] = 1
+            assert mask[rule.act(obs, mask, "cav")] == 1
+
+
+def test_yield_does_not_accelerate_while_a_conflicting_vehicle_is_inside() -> None:
+    spec = _v2x_spec()
+    index = {name: i for i, name in enumerate(spec.obs_fields)}
+    rule = YieldPolicy(0, spec)
+    free = _obs(spec, speed=0.3, v2i_granted=1.0)
+    assert ACCELERATIONS_MPS2[rule.act(free, ALL, "cav")] > 0
+    # Slot 0 (the layout's rule) conflicts with slot 0 + k for some k: make that peer inside.
+    from cav_core.shield import CONFLICTS
+
+    k = next(k for k in range(1, 8) if k % 8 in CONFLICTS[0])
+    base = index[f"v2v_{k}_present"]
+    busy = free.copy()
+    busy[base] = 1.0
+    busy[index[f"v2v_{k}_inside"]] = 1.0
+    assert rule.act(busy, ALL, "cav") == gentlest_action(ALL) == NOOP_ACTION
+
+
+def test_rules_need_the_v2x_observation() -> None:
+    assert policy_needs("glide").scenario_overrides == {"obs": "v2x"}
+    with pytest.raises(ValueError, match="v2x"):
+        GlidePolicy(0, CavSpec(junction_entry_m=20.0))
+    with pytest.raises(ValueError, match="spec"):
+        TeamPolicy.build("yield")
