@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
+import torch
 
 from cav_core.rewards import RewardWeights, road_reward
 from cav_core.spec import CavSpec
@@ -138,3 +141,70 @@ def test_rules_need_the_v2x_observation() -> None:
         GlidePolicy(0, CavSpec(junction_entry_m=20.0))
     with pytest.raises(ValueError, match="spec"):
         TeamPolicy.build("yield")
+
+
+# ------------------------------------------------------------------ the start from a rule
+def test_clone_seeds_are_training_seeds_apart_from_the_runs_own() -> None:
+    from cav_core.seeds import TRAINING, training_seed
+    from training.imitate import clone_seed
+
+    seeds = [clone_seed(0, k) for k in range(200)]
+    assert all(TRAINING.contains(s) for s in seeds) and len(set(seeds)) == 200
+    assert not set(seeds) & {training_seed(0, k) for k in range(20_000)}
+    assert clone_seed(1, 0) != clone_seed(0, 0)
+
+
+@pytest.mark.sumo
+def test_cloned_network_takes_the_rules_actions_on_held_out_episodes() -> None:
+    """After the fit (8 demonstration episodes, 150 steps), the agent network's masked greedy
+    choice is ``accelerate``'s in at least 99 % of the decisions of 8 episodes it never saw."""
+    from cav_nodes.agent_net import AgentNetConfig
+    from sim_bridge.env import IntersectionEnv
+    from training.imitate import agreement, demonstrations, start_from_rule
+    from training.learner import Learner, LearnerConfig
+
+    config = EnvConfig.from_kwargs(density=150, reward="team")
+    env = IntersectionEnv(config)
+    spec = env.spec
+    env.close()
+    learner = Learner(LearnerConfig(), AgentNetConfig(obs_dim=spec.obs_dim), seed=0)
+    held_out = demonstrations("accelerate", config, list(range(900, 904)))  # development seeds
+    before = agreement(learner, held_out, spec)
+    report = start_from_rule(learner, "accelerate", config, spec, run_seed=0, episodes=8,
+                             updates=150)
+    assert not set(report.fit_seeds) & set(report.check_seeds)
+    assert report.agreement_check >= 0.99
+    assert agreement(learner, held_out, spec) >= 0.99 > before
+    # The mixer was fitted too (its TD loss is finite) and the targets equal the online nets.
+    assert np.isfinite(report.td_loss)
+    for a, b in zip(learner.agent.state_dict().values(),
+                    learner.target_agent.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+
+
+@pytest.mark.sumo
+def test_cav_train_init_from_records_the_start_and_resumes_without_refitting(tmp_path) -> None:
+    from training.train import main as train_main
+
+    out = tmp_path / "run"
+    args = ["--steps", "800", "--workers", "1", "--batch-size", "2", "--eval-every", "0",
+            "--eval-episodes", "1", "--init-from", "accelerate", "--init-episodes", "2",
+            "--init-updates", "3", "--set", "reward=team", "--out", str(out)]
+    assert train_main(args) == 0
+    init = json.loads((out / "init.json").read_text())
+    assert init["rule"] == "accelerate" and init["updates"] == 3 and len(init["fit_seeds"]) == 2
+    assert (out / "checkpoints" / "init" / "model.safetensors").exists()
+    config = json.loads((out / "config.json").read_text())
+    assert config["train"]["init_from"] == "accelerate" and config["env"]["reward"] == "team"
+    stamp = (out / "init.json").stat().st_mtime_ns
+    assert train_main(["--resume", str(out)]) == 0
+    assert (out / "init.json").stat().st_mtime_ns == stamp
+
+
+def test_init_from_is_refused_where_it_does_not_apply() -> None:
+    from training.config import TrainConfig
+
+    with pytest.raises(ValueError, match="init-from"):
+        TrainConfig(init_from="overpass")
+    with pytest.raises(ValueError, match="on policy"):
+        TrainConfig(variant="mappo", init_from="accelerate")

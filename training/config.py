@@ -97,6 +97,14 @@ class TrainConfig:
     warm_start: str = ""
     """Start a new run from the weights of this checkpoint folder (agent, and mixer or critic
     when the method has one): a new run, with fresh counters and schedules."""
+    init_from: str = field(default="", metadata={"metavar": "RULE"})
+    """Start a new run from a rule (accelerate, glide, yield or keep; value methods): fit the
+    agent network and the mixer to the rule's episodes before RL, so the run begins where the
+    rule is (:mod:`training.imitate`; the run folder's init.json records it)."""
+    init_episodes: int = field(default=64, metadata={"metavar": "EPISODES"})
+    """Demonstration episodes of --init-from's rule."""
+    init_updates: int = field(default=400, metadata={"metavar": "STEPS"})
+    """Fit steps of --init-from (16 episodes each)."""
     overwrite: bool = False
     """Replace an existing --out run folder."""
     epsilon: float | None = None
@@ -154,6 +162,20 @@ class TrainConfig:
                              f"--episodes-per-update {self.episodes_per_update}")
         if self.device not in DEVICES:
             raise ValueError(f"--device {self.device!r} must be one of {DEVICES}")
+        if self.init_from:
+            from training.imitate import INIT_RULES
+
+            if self.init_from not in INIT_RULES:
+                raise ValueError(f"--init-from {self.init_from!r} must be one of {INIT_RULES}")
+            if spec.family is POLICY:
+                raise ValueError(f"--init-from starts a value method from a rule; --variant "
+                                 f"{self.variant} learns on policy (not built for it)")
+            if self.warm_start or self.source == "bags":
+                raise ValueError("--init-from begins a new in-process run: not with "
+                                 "--warm-start or --source bags")
+        if self.init_episodes < 1 or self.init_updates < 0:
+            raise ValueError(f"--init-episodes {self.init_episodes} must be >= 1 and "
+                             f"--init-updates {self.init_updates} >= 0")
         if self.resume and self.warm_start:
             raise ValueError("--resume continues a run, --warm-start begins a new one: give one")
         EnvConfig.from_kwargs(density=self.density, **self.env)  # unknown or bad --set values

@@ -230,7 +230,7 @@ class Learner:
     def loss(self, batch: Batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """The TD loss of ``batch`` (a scalar with its graph) and the tensors the update
         reports: ``q_taken``, ``targets`` and the transition weights ``filled``, ``(B, T)``
-        (``(B*n, T)`` for IQL)."""
+        (``(B*n, T)`` for IQL), and the agent network's Q-values ``qs``, ``(B, T+1, n, A)``."""
         cfg = self.config
         batch = batch.to(self.device)
         if self.fused:
@@ -272,7 +272,7 @@ class Learner:
                                        cfg.td_lambda)
         error = (q_taken - targets.detach()) * filled_
         loss = (error**2).sum() / filled_.sum().clamp(min=1.0)
-        return loss, {"q_taken": q_taken, "targets": targets, "filled": filled_}
+        return loss, {"q_taken": q_taken, "targets": targets, "filled": filled_, "qs": qs}
 
     def update(self, batch: Batch) -> dict[str, float]:
         """One gradient step on ``batch`` (and the schedules: learning rate, target copies)."""

@@ -27,7 +27,7 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 from types import FrameType
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -39,6 +39,7 @@ from msgs_schema.episode import Episode
 from sim_bridge.config import EnvConfig
 from training.config import TrainConfig
 from training.device import device_name, resolve_device
+from training.learner import Learner
 from training.registry import ConfigLike, LearnerLike, method
 from training.replay import EpisodeReplay
 from training.state import (
@@ -144,6 +145,9 @@ class Run:
             if warm.mixer_state and self.learner.mixer is not None:
                 self.learner.mixer.load_state_dict(warm.mixer_state)
             self.learner.sync_targets()
+        self.init_report: dict[str, Any] | None = None
+        if config.init_from and state is None:
+            self.init_report = self._start_from_rule()
         self.replay = EpisodeReplay(config.buffer_episodes, seed=config.seed)
         self.stop = stop or StopRequested()
         self.best: tuple[float, float] | None = None
@@ -166,6 +170,27 @@ class Run:
         self.tb = tensorboard_writer(self.out / "tb", purge)
         self.started = time.monotonic()
         self._last_state_save = self.started
+
+    def _start_from_rule(self) -> dict[str, Any]:
+        """``--init-from``: fit the learner to the rule (:mod:`training.imitate`), write
+        ``init.json`` and ``checkpoints/init``."""
+        from training.imitate import start_from_rule
+
+        config = self.config
+        print(f"[train] starting from the rule {config.init_from}: {config.init_episodes} "
+              f"demonstration episodes, {config.init_updates} fit steps", file=sys.stderr,
+              flush=True)
+        started = time.monotonic()
+        report = start_from_rule(
+            cast(Learner, self.learner), config.init_from, self.env_config, self.spec,
+            config.seed, config.init_episodes, config.init_updates).as_dict()
+        report["wall_s"] = time.monotonic() - started
+        (self.out / "init.json").write_text(json.dumps(report, indent=1))
+        self.save("init", 0, extra={"init_from": config.init_from})
+        print(f"[train] the network takes the rule's action in "
+              f"{100 * report['agreement_check']:.2f} % of held-out decisions "
+              f"({report['wall_s']:.0f} s)", file=sys.stderr, flush=True)
+        return report
 
     # ------------------------------------------------------------ logs
     def _open_metrics(self, keep_rows: int, resumed: bool) -> None:

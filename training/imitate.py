@@ -1,0 +1,172 @@
+"""A start from a rule (``cav-train --init-from RULE``): the run begins where the rule is.
+
+Why: learning from nothing ends near the greedy rule and below it (measured: at 30 k steps the
+PPO actors are still nearly uniform; QMIX at 480-600 k steps stays under ``accelerate``). Starting
+from the rule, as jump-start RL (Uchendu et al., ICML 2023) and DQfD (Hester et al., AAAI 2018)
+do, every run begins at first-come-first-served and only has to find what beats it.
+
+What it does, before the first RL episode of a new run (a resumed run already holds the result):
+
+1. **Demonstrations.** The rule drives ``init_episodes`` episodes of the run's own scenario
+   (its density, warm-up, road side, observation and reward), seeded by :func:`clone_seed` on the
+   training stream (apart from the RL episodes' seeds, and never an evaluation seed); a further
+   :data:`CHECK_EPISODES` episodes are kept out of the fit to measure the agreement on.
+2. **The fit** (value methods), ``init_updates`` steps of Adam (its own optimiser: the run's
+   optimiser, learning-rate schedule and update count start fresh afterwards) on batches of those
+   episodes, of DQfD's loss: the method's own TD loss (the agent network and the mixer: the mixer
+   learns the rule's returns, so the values RL starts from are the rule's) plus
+   :data:`MARGIN_WEIGHT` times its large-margin term on the agent network,
+
+   ``J_E = mean over decisions of [ max_a (Q_i(a) + m [a != a_E]) - Q_i(a_E) ]``
+
+   over available actions ``a`` (``a_E`` the rule's action, ``m`` = :data:`MARGIN`), which is
+   zero exactly when the rule's action is the greedy one by at least ``m``. The target networks
+   are copied every :data:`TARGET_EVERY` steps and at the end.
+3. **The check.** The share of the held-out episodes' decisions (occupied slots) where the
+   network's masked greedy action is the rule's: written to ``init.json`` in the run folder with
+   the rule, the seeds and the losses, and the starting weights to ``checkpoints/init``.
+
+Only the value methods take a start from a rule here: for ``mappo`` the actor would also need
+its entropy kept (a cloned actor is nearly deterministic, and PPO explores only through it), which
+is not built; the trainer refuses the combination.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from cav_core.seeds import TRAINING
+from cav_core.spec import CavSpec
+from cav_nodes.policies import RULE_POLICIES, TeamPolicy
+from msgs_schema.episode import Episode
+from sim_bridge.config import EnvConfig
+from sim_bridge.env import IntersectionEnv
+from training.learner import Learner
+from training.replay import Batch, collate
+from training.rollout import collect_episode
+
+INIT_RULES = (*RULE_POLICIES, "keep")
+"""The rules a run can start from."""
+MARGIN = 1.0
+"""DQfD's margin ``m``: how far above every other available action the rule's keeps its value."""
+TARGET_EVERY = 50
+"""Fit steps between two copies of the target networks."""
+CHECK_EPISODES = 8
+"""Demonstration episodes kept out of the fit, to measure the agreement on."""
+BATCH_EPISODES = 16
+"""Episodes per fit step."""
+LR = 2e-3
+"""The fit's Adam learning rate."""
+MARGIN_WEIGHT = 10.0
+"""Weight of the margin term against the TD loss (DQfD's lambda_2)."""
+
+
+def clone_seed(run_seed: int, episode: int) -> int:
+    """The seed of demonstration episode ``episode`` of run ``run_seed``: a hash into the
+    training stream, in another namespace than :func:`cav_core.seeds.training_seed`."""
+    if run_seed < 0 or episode < 0:
+        raise ValueError(f"run seed {run_seed} and episode {episode} must be >= 0")
+    digest = hashlib.blake2b(f"clone:{run_seed}:{episode}".encode(), digest_size=8).digest()
+    return TRAINING.first + int.from_bytes(digest, "big") % TRAINING.size
+
+
+def demonstrations(rule: str, env_config: EnvConfig, seeds: list[int]) -> list[Episode]:
+    """Episodes of ``rule`` driving every slot of ``env_config``'s scenario, one per seed."""
+    env = IntersectionEnv(env_config)
+    try:
+        team = TeamPolicy.build(rule, spec=env.spec)
+        return [collect_episode(env, team, seed) for seed in seeds]
+    finally:
+        env.close()
+
+
+def decisions_of(batch: Batch, spec: CavSpec) -> torch.Tensor:
+    """Where the rule decided, ``(B, T, n)`` bool: occupied slots of transitions the learner
+    trains on (``filled``). The observation's ``occupied`` entry marks them."""
+    occupied = batch.obs[:, :-1, :, spec.obs_fields.index("occupied")] > 0.5
+    return occupied & (batch.filled > 0).unsqueeze(-1)
+
+
+def margin_loss(qs: torch.Tensor, batch: Batch, decided: torch.Tensor) -> torch.Tensor:
+    """DQfD's large-margin term (module docstring) over the ``decided`` entries; ``qs`` the agent
+    network's ``(B, T+1, n, A)``."""
+    q = qs[:, :-1]  # (B, T, n, A)
+    taken = batch.actions.unsqueeze(-1)  # (B, T, n, 1)
+    margins = torch.full_like(q, MARGIN).scatter(-1, taken, 0.0)
+    available = batch.avail[:, :-1] > 0
+    best = (q + margins).masked_fill(~available, float("-inf")).max(dim=-1).values  # (B, T, n)
+    gap = best - q.gather(-1, taken).squeeze(-1)
+    weight = decided.float()
+    return (gap * weight).sum() / weight.sum().clamp(min=1.0)
+
+
+@torch.no_grad()
+def agreement(learner: Learner, episodes: list[Episode], spec: CavSpec) -> float:
+    """Share of the decisions of ``episodes`` where the agent network's masked greedy action is
+    the one taken in them (the rule's); the GRU is unrolled as the CAV node runs it."""
+    batch = collate(episodes).to(learner.device)
+    qs = learner.agent_qs(learner.agent, batch)[:, :-1]  # (B, T, n, A)
+    greedy = qs.masked_fill(batch.avail[:, :-1] == 0, float("-inf")).argmax(dim=-1)
+    decided = decisions_of(batch, spec)
+    same = (greedy == batch.actions) & decided
+    return float(same.sum()) / max(1, int(decided.sum()))
+
+
+@dataclass(frozen=True)
+class InitReport:
+    """What ``init.json`` records of a start from a rule."""
+
+    rule: str
+    fit_seeds: list[int]
+    check_seeds: list[int]
+    updates: int
+    agreement_fit: float
+    agreement_check: float
+    td_loss: float
+    margin_loss: float
+
+    def as_dict(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+def start_from_rule(learner: Learner, rule: str, env_config: EnvConfig, spec: CavSpec,
+                    run_seed: int, episodes: int, updates: int) -> InitReport:
+    """Fit ``learner`` (agent network and mixer) to ``rule`` on its demonstrations (module
+    docstring) and return what happened; the learner's own optimiser and schedule are left as
+    they are, its targets are synchronised."""
+    if rule not in INIT_RULES:
+        raise ValueError(f"--init-from {rule!r}: expected one of {INIT_RULES}")
+    if episodes < 1 or updates < 0:
+        raise ValueError(f"--init-episodes {episodes} must be >= 1, --init-updates {updates} >= 0")
+    fit_seeds = [clone_seed(run_seed, k) for k in range(episodes)]
+    check_seeds = [clone_seed(run_seed, episodes + k) for k in range(CHECK_EPISODES)]
+    fit = demonstrations(rule, env_config, fit_seeds)
+    check = demonstrations(rule, env_config, check_seeds)
+    params = list(learner.agent.parameters()) + (
+        list(learner.mixer.parameters()) if learner.mixer is not None else [])
+    optimiser = torch.optim.Adam(params, lr=LR)
+    rng = np.random.default_rng([run_seed, 23])
+    td_value = margin_value = float("nan")
+    for step in range(updates):
+        chosen = rng.choice(len(fit), size=min(BATCH_EPISODES, len(fit)), replace=False)
+        batch = collate([fit[i] for i in chosen]).to(learner.device)
+        td, parts = learner.loss(batch)
+        margin = margin_loss(parts["qs"], batch, decisions_of(batch, spec))
+        optimiser.zero_grad()
+        (td + MARGIN_WEIGHT * margin).backward()
+        torch.nn.utils.clip_grad_norm_(params, learner.config.grad_clip)
+        optimiser.step()
+        td_value, margin_value = float(td.detach()), float(margin.detach())
+        if (step + 1) % TARGET_EVERY == 0:
+            learner.sync_targets()
+    learner.sync_targets()
+    return InitReport(
+        rule=rule, fit_seeds=fit_seeds, check_seeds=check_seeds, updates=updates,
+        agreement_fit=agreement(learner, fit, spec),
+        agreement_check=agreement(learner, check, spec), td_loss=td_value, margin_loss=margin_value,
+    )
