@@ -62,7 +62,7 @@ BATCH_EPISODES = 16
 """Episodes per fit step."""
 LR = 2e-3
 """The fit's Adam learning rate."""
-MARGIN_WEIGHT = 10.0
+MARGIN_WEIGHT = 30.0
 """Weight of the margin term against the TD loss (DQfD's lambda_2)."""
 
 

@@ -338,6 +338,8 @@ class OverlappedLoop:
         """Until the budget is collected, learned from and evaluated; ``False`` if a stop was
         asked for (the resumable state is then saved)."""
         run = self.run
+        if self.cfg.init_from and run.stored == 0 and self.next_tag == 0:
+            self._start_evaluation()  # the rule's clone is the first candidate for best
         self._release()
         while run.stored < self.next_index:
             if run.stop.requested:
