@@ -46,6 +46,7 @@ contradicts them), :func:`policy_class` finds the class of a policy name without
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -81,17 +82,46 @@ RULE_POLICIES = ("accelerate", *RULES)
 """The hand-written rules a learned policy must at least equal."""
 BASELINE_POLICIES = (*REFERENCE_POLICIES, "random", "keep", *RULE_POLICIES)
 POLICIES = (*BASELINE_POLICIES, "untrained", "default")
-DEFAULT_POLICY_DIR = Path(__file__).resolve().parents[1] / "policies" / "qmix-150"
-"""The shipped policy (``--policy default`` everywhere): QMIX trained at 150 veh/h/lane."""
+POLICIES_DIR = Path(__file__).resolve().parents[1] / "policies"
+"""The shipped policies, one folder each, and ``defaults.json``."""
+DEFAULT_POLICY_DIR = POLICIES_DIR / "qmix-150"
+"""The shipped policy of 150 veh/h/lane (and of any density ``defaults.json`` does not name a
+nearer one for): QMIX trained at 150 veh/h/lane."""
+DEFAULTS_FILE = POLICIES_DIR / "defaults.json"
+"""``{"<density>": "<folder under policies/>", ...}``: the shipped policy trained for each
+density (``--policy default`` takes the one of the nearest density)."""
 
 
-def resolve_policy(name: str) -> str:
-    """``default`` -> the shipped checkpoint's folder; other names unchanged."""
+def default_policies() -> dict[float, Path]:
+    """Density (veh/h/lane) -> shipped checkpoint folder, from :data:`DEFAULTS_FILE` (150 ->
+    :data:`DEFAULT_POLICY_DIR` where the file is missing)."""
+    if not DEFAULTS_FILE.is_file():
+        return {150.0: DEFAULT_POLICY_DIR}
+    try:
+        table = json.loads(DEFAULTS_FILE.read_text())
+        return {float(density): POLICIES_DIR / str(folder) for density, folder in table.items()}
+    except (ValueError, AttributeError) as exc:
+        raise ValueError(f"{DEFAULTS_FILE}: not a table of density -> folder ({exc})") from None
+
+
+def default_policy_dir(density: float | None = None) -> Path:
+    """The shipped policy trained for the density nearest ``density`` (ties: the lower
+    density); ``None``: the one of 150 veh/h/lane, or the nearest to it."""
+    table = default_policies()
+    wanted = 150.0 if density is None else float(density)
+    nearest = min(table, key=lambda d: (abs(d - wanted), d))
+    return table[nearest]
+
+
+def resolve_policy(name: str, density: float | None = None) -> str:
+    """``default`` -> the folder of the shipped checkpoint trained for the density nearest
+    ``density`` (:func:`default_policy_dir`); other names unchanged."""
     if name != "default":
         return name
-    if not (DEFAULT_POLICY_DIR / "meta.json").exists():
-        raise ValueError(f"the default policy is not shipped here ({DEFAULT_POLICY_DIR} missing)")
-    return str(DEFAULT_POLICY_DIR)
+    folder = default_policy_dir(density)
+    if not (folder / "meta.json").exists():
+        raise ValueError(f"the default policy is not shipped here ({folder} missing)")
+    return str(folder)
 
 
 class AgentPolicy(Protocol):

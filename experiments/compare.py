@@ -35,7 +35,13 @@ from typing import Any
 import torch
 
 from cav_core.seeds import REPORT_FIRST, check_evaluation_seeds
-from cav_nodes.policies import LIMIT_POLICY, REFERENCE_POLICIES, TeamPolicy, policy_needs
+from cav_nodes.policies import (
+    LIMIT_POLICY,
+    REFERENCE_POLICIES,
+    TeamPolicy,
+    policy_needs,
+    resolve_policy,
+)
 from experiments.evaluate import (
     PROTOCOLS,
     protocol_overrides,
@@ -92,6 +98,7 @@ def run_cell(
     torch.set_num_threads(1)
     protocol_set, duration = protocol_settings(protocol)
     merged = protocol_overrides({**protocol_set, **overrides}, duration)
+    policy = resolve_policy(policy, density)  # default: the shipped policy of this density
     kind = policy_needs(policy)
     config = EnvConfig.from_kwargs(density=density, cav_driver=kind.cav_driver,
                                    **{k: v for k, v in merged.items() if k != "cav_driver"})

@@ -169,6 +169,7 @@ def evaluate_policy(policy: str, density: float, overrides: dict[str, Any], firs
     """``episodes`` greedy episodes of ``policy`` (a name or a checkpoint folder): per-episode
     records without their series, and the mean speed and fuel series over the episodes."""
     torch.set_num_threads(1)
+    policy = resolve_policy(policy, density)
     needs = policy_needs(policy)
     config = EnvConfig.from_kwargs(density=density, cav_driver=needs.cav_driver,
                                    **{k: v for k, v in overrides.items() if k != "cav_driver"})
@@ -187,7 +188,8 @@ def stale_reason(policy: str, config: dict[str, Any]) -> str | None:
     writes it) no longer measures that policy, or ``None``: a stored driver or a field the policy
     fixes that differs from what it runs with now (an ``overpass`` run from before the limit
     became policy-driven, say). Cached and reused results are checked with it."""
-    needs = policy_needs(policy)
+    density = config.get("scenario", {}).get("density_veh_h_lane")
+    needs = policy_needs(resolve_policy(policy, density))
     wanted: dict[str, object] = {"cav_driver": needs.cav_driver, **needs.scenario_overrides}
     for key, value in wanted.items():
         stored = config.get(key, config.get("scenario", {}).get(key))
@@ -246,6 +248,7 @@ def main(argv: list[str] | None = None) -> int:
             check_ray_address(args.ray)
         requested = parse_overrides(args.set)
         overrides = protocol_overrides(requested, args.duration)
+        args.policy = resolve_policy(args.policy, args.density)  # default: the density's own
         needs = policy_needs(args.policy)
         config = EnvConfig.from_kwargs(
             density=args.density, cav_driver=needs.cav_driver,

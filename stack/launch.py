@@ -953,7 +953,7 @@ def validate(args: argparse.Namespace) -> CavSpec:
     if args.foxglove is not None:
         check_port_free(args.foxglove_host, args.foxglove, "--foxglove")
     args.overrides = parse_overrides(args.set)
-    args.policy = resolve_policy(args.policy)
+    args.policy = resolve_policy(args.policy, args.density)
     if args.policy not in POLICIES and not Path(args.policy).is_dir():
         raise ValueError(
             f"unknown policy {args.policy!r}: expected one of {POLICIES} or a checkpoint"

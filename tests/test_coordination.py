@@ -208,3 +208,33 @@ def test_init_from_is_refused_where_it_does_not_apply() -> None:
         TrainConfig(init_from="overpass")
     with pytest.raises(ValueError, match="on policy"):
         TrainConfig(variant="mappo", init_from="accelerate")
+
+
+def test_default_policy_is_the_one_of_the_nearest_density(tmp_path, monkeypatch) -> None:
+    from cav_nodes import policies
+
+    for name in ("p150", "p300"):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "meta.json").write_text("{}")
+    (tmp_path / "defaults.json").write_text(json.dumps({"150": "p150", "300": "p300"}))
+    monkeypatch.setattr(policies, "POLICIES_DIR", tmp_path)
+    monkeypatch.setattr(policies, "DEFAULTS_FILE", tmp_path / "defaults.json")
+    pick = {d: policies.resolve_policy("default", d) for d in (0, 150, 200, 225, 260, 300, 900)}
+    assert pick == {0: str(tmp_path / "p150"), 150: str(tmp_path / "p150"),
+                    200: str(tmp_path / "p150"), 225: str(tmp_path / "p150"),
+                    260: str(tmp_path / "p300"), 300: str(tmp_path / "p300"),
+                    900: str(tmp_path / "p300")}
+    assert policies.resolve_policy("default") == str(tmp_path / "p150")
+    assert policies.resolve_policy("accelerate", 300) == "accelerate"
+    (tmp_path / "defaults.json").write_text("[1, 2]")
+    with pytest.raises(ValueError, match="defaults.json"):
+        policies.resolve_policy("default", 300)
+
+
+def test_shipped_defaults_name_shipped_checkpoints() -> None:
+    from cav_nodes.policies import default_policies
+
+    table = default_policies()
+    assert 150.0 in table
+    for folder in table.values():
+        assert (folder / "meta.json").is_file() and (folder / "model.safetensors").is_file()
