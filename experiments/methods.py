@@ -52,6 +52,7 @@ import numpy as np
 
 from cav_core.seeds import REPORT_FIRST, check_evaluation_seeds
 from cav_nodes.policies import LIMIT_POLICY, TeamPolicy
+from experiments.coordination import add_coordination_arguments, main_coordination
 from experiments.curves import add_arguments as add_curves_arguments
 from experiments.curves import main_curves
 from experiments.evaluate import PROTOCOLS, evaluate_policy, shield_load_spec, stale_reason
@@ -640,6 +641,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     add_curves_arguments(sub.add_parser(
         "curves", help="runs side by side: learning curves, wall time, final checkpoints on "
                        "held-out seeds (experiments.curves)"))
+    add_coordination_arguments(sub.add_parser(
+        "coordination", help="learned policies across training seeds against the rules, and "
+                             "issue 23's bars (experiments.coordination)"))
     methods = sub.add_parser("methods", help="the method table over seeds (see the module doc)")
     methods.add_argument("--runs", type=Path, required=True, help="folder of training runs")
     methods.add_argument("--out", type=Path, required=True)
@@ -670,6 +674,8 @@ def main(argv: list[str] | None = None) -> int:
         return main_impairment(args)
     if args.report == "curves":
         return main_curves(args)
+    if args.report == "coordination":
+        return main_coordination(args)
     try:
         if args.episodes < 1 or args.workers < 1 or args.steps < 1:
             raise ValueError("--episodes, --workers and --steps must be >= 1")

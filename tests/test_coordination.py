@@ -227,7 +227,7 @@ def test_default_policy_is_the_one_of_the_nearest_density(tmp_path, monkeypatch)
     assert policies.resolve_policy("default") == str(tmp_path / "p150")
     assert policies.resolve_policy("accelerate", 300) == "accelerate"
     (tmp_path / "defaults.json").write_text("[1, 2]")
-    with pytest.raises(ValueError, match="defaults.json"):
+    with pytest.raises(ValueError, match=r"defaults\.json"):
         policies.resolve_policy("default", 300)
 
 
@@ -238,3 +238,42 @@ def test_shipped_defaults_name_shipped_checkpoints() -> None:
     assert 150.0 in table
     for folder in table.values():
         assert (folder / "meta.json").is_file() and (folder / "model.safetensors").is_file()
+
+
+# ------------------------------------------------------------------ the across-seed report
+def _cell(speeds: list[float], delays: list[float], collisions: float = 0.0) -> dict:
+    from experiments.compare import summarise
+
+    episodes = [{"seed": 2_000_000 + k, "avg_speed_mps": v, "mean_delay_s": d,
+                 "collisions": collisions}
+                for k, (v, d) in enumerate(zip(speeds, delays, strict=True))]
+    return {**summarise(episodes), "episodes": episodes}
+
+
+def test_coordination_report_judges_the_bars_per_density() -> None:
+    from experiments.coordination import summarise_group
+
+    base = [8.0, 7.0, 9.0, 8.5]
+    delay = [10.0, 11.0, 9.0, 10.0]
+    cells = {"accelerate": _cell(base, delay), "sumo": _cell([5.0] * 4, [15.0] * 4),
+             "glide": _cell([v - 0.2 for v in base], delay),
+             "qmix s0": _cell([v * 1.12 for v in base], [d - 1 for d in delay]),
+             "qmix s1": _cell([v * 1.02 for v in base], delay),
+             "qmix s2": _cell([v - 0.5 for v in base], delay)}
+    at300 = summarise_group({"density": 300, "protocol": "warm", "cells": cells}, "qmix", 0)
+    assert at300["best_rule"] == "accelerate" and list(at300["seeds"]) == [0, 1, 2]
+    assert at300["seeds"][0]["ratio_to_best_rule"] == pytest.approx(1.12)
+    assert at300["bars"]["speed"]["met"] and at300["bars"]["delay"]["met"]
+    assert not at300["bars"]["every_seed_at_least_accelerate"]["met"]  # seed 2 is 0.5 below
+    assert at300["across_seeds"]["n"] == 3
+    assert at300["across_seeds"]["mean"] == pytest.approx(
+        np.mean([np.mean(base) * 1.12, np.mean(base) * 1.02, np.mean(base) - 0.5]))
+    shipped1 = summarise_group({"density": 300, "protocol": "warm", "cells": cells}, "qmix", 1)
+    assert not shipped1["bars"]["speed"]["met"]  # 2 % is not 10 %
+    at150 = summarise_group({"density": 150, "protocol": "warm", "cells": cells}, "qmix", 1)
+    assert at150["bars"]["speed"]["met"] and at150["bars"]["delay"]["met"]
+    crashed = dict(cells, **{"qmix s1": _cell(base, delay, collisions=1.0)})
+    assert not summarise_group({"density": 150, "protocol": "warm", "cells": crashed}, "qmix",
+                               1)["bars"]["collision_free"]["met"]
+    with pytest.raises(ValueError, match="no 'ppo s<K>' rows"):
+        summarise_group({"density": 150, "protocol": "warm", "cells": cells}, "ppo", None)
