@@ -64,7 +64,7 @@ def action_towards(speed_mps: float, target_mps: float, mask: np.ndarray, spec: 
         after = next_speed(speed_mps, ACCELERATIONS_MPS2[i], spec.step_length_s, spec.v_max_mps)
         return abs(after - target_mps), -ACCELERATIONS_MPS2[i]
 
-    return int(min(np.flatnonzero(mask), key=key))
+    return min((int(i) for i in np.flatnonzero(mask)), key=key)
 
 
 class _V2xReader:
@@ -117,7 +117,7 @@ class RulePolicy:
     """A rule of this module for one slot (the :class:`cav_nodes.policies.AgentPolicy`
     protocol); it needs the ``v2x`` observation, which ``scenario_overrides`` asks for."""
 
-    name: ClassVar[str] = "rule"
+    name = "rule"
     cav_driver = "policy"
     scenario_overrides: ClassVar[dict[str, object]] = {"obs": "v2x"}
 
@@ -148,7 +148,7 @@ class RulePolicy:
 class GlidePolicy(RulePolicy):
     """``glide``: arrive as the zone clears (module docstring)."""
 
-    name: ClassVar[str] = "glide"
+    name = "glide"
 
     def choose(self, obs: np.ndarray, mask: np.ndarray) -> int:
         return glide_action(obs, mask, self.spec, self._reader)
@@ -157,7 +157,7 @@ class GlidePolicy(RulePolicy):
 class YieldPolicy(RulePolicy):
     """``yield``: ``glide``, and let a conflicting platoon through first (module docstring)."""
 
-    name: ClassVar[str] = "yield"
+    name = "yield"
 
     def choose(self, obs: np.ndarray, mask: np.ndarray) -> int:
         reader = self._reader

@@ -17,8 +17,8 @@ shift 2 2>/dev/null || shift $#
 BIN=.venv/bin
 BUDGET=${BUDGET:-1500000}
 NAMES=("$@")
-[ ${#NAMES[@]} -gt 0 ] || NAMES=(qmix-d300-s0 qmix-d150-s0 qmix-d300-s1 qmix-d300-s2
-                                 qmix-d150-s1 qmix-d150-s2)
+[ ${#NAMES[@]} -gt 0 ] || NAMES=(qmix-d300-s0 qmix-d150-s0 qmix-d300-s1 qmix-d150-s1
+                                 qmix-d300-s2 qmix-d150-s2)
 finished() {  # run folder -> true once its last checkpoint holds the whole budget
   "$BIN/python" - "$1" "$BUDGET" <<'PY'
 import json, sys

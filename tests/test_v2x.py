@@ -260,17 +260,20 @@ def test_a_cav_node_subscribes_to_what_its_mode_needs(monkeypatch, mode: str) ->
 @pytest.mark.ros
 @pytest.mark.sumo
 @pytest.mark.parametrize(
-    ("obs_mode", "model"), [("v2x", "zones"), ("paper", "zones"), ("paper", "box")]
+    ("obs_mode", "model", "policy"),
+    [("v2x", "zones", "untrained"), ("paper", "zones", "untrained"),
+     ("paper", "box", "untrained"), ("v2x", "zones", "glide")],
 )
 def test_lockstep_stack_equals_the_environment_and_its_bag_decodes(
-    tmp_path: Path, obs_mode: str, model: str
+    tmp_path: Path, obs_mode: str, model: str, policy: str
 ) -> None:
     """Warm-started so the junction is busy: with ``--set obs=v2x`` every CAV node reads all
     slots' odometry and the junction state, with ``obs=paper`` its own topics and its deferred
     flag; under the zone rule (the default) and the box rule alike, the stack's records, the
     recorded bag's observations and masks and the applied actions equal the in-process run's of
-    the same (untrained, layout-sized) network bit for bit. Under the box rule some slots are
-    still SUMO's on this seed (the no-op-only mask travels through the junction state)."""
+    the same (untrained, layout-sized) network bit for bit, and so do the ``glide`` rule's, which
+    reads the V2X entries. Under the box rule some slots are still SUMO's on this seed (the
+    no-op-only mask travels through the junction state)."""
     from bags.decode import read_bag
     from sim_bridge.config import EnvConfig
     from sim_bridge.env import IntersectionEnv
@@ -288,7 +291,7 @@ def test_lockstep_stack_equals_the_environment_and_its_bag_decodes(
     overrides = {"obs": obs_mode, "episode_steps": 40, "warmup_steps": 100,
                  "conflict_model": model}
     sets = [arg for k, v in overrides.items() for arg in ("--set", f"{k}={v}")]
-    argv = launch_argv(*PATIENT, "--episodes", "2", "--seed", "31", "--policy", "untrained", *sets,
+    argv = launch_argv(*PATIENT, "--episodes", "2", "--seed", "31", "--policy", policy, *sets,
                        "--record", str(bag), "--json", str(out), "--run-dir", str(run_dir),
                        "--domain-id", str(domain))
     with process_group(argv, ros_env(domain)) as proc:
@@ -301,7 +304,7 @@ def test_lockstep_stack_equals_the_environment_and_its_bag_decodes(
     env = IntersectionEnv(EnvConfig.from_kwargs(**overrides))
     try:
         reference = replay_in_process(
-            report, env, TeamPolicy.build("untrained", spec=env.spec))
+            report, env, TeamPolicy.build(policy, spec=env.spec))
     finally:
         env.close()
     width = 49 if obs_mode == "v2x" else 10
