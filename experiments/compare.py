@@ -147,6 +147,36 @@ def compare_cells(cells: dict[str, dict[str, Any]]) -> None:
             )
 
 
+def verdict(group: dict[str, Any], label: str) -> str:
+    """One line that says who wins a group (one density and protocol): row ``label`` against the
+    best rule, by the paired speed difference's 95 % CI, and the limit beside it."""
+    cells = group["cells"]
+    if label not in cells:
+        raise ValueError(f"no row {label!r} at {group['density']:g} ({group['protocol']})")
+    row = cells[label]
+    speed = row["mean"]["avg_speed_mps"]
+    head = f"{group['density']:g} veh/h/lane, {group['protocol']}: {label} {speed:.2f} m/s"
+    versus = row.get("vs_best_rule")
+    if versus is None:
+        return f"{head}: it is the best rule"
+    diff, half = versus["speed_diff_mps"], versus["ci95"]
+    rule = versus["rule"]
+    if diff - half > 0:
+        outcome = f"faster than the best rule, {rule}"
+    elif diff + half < 0:
+        outcome = f"slower than the best rule, {rule}"
+    else:
+        outcome = f"no difference from the best rule, {rule}, within the CI"
+    line = (f"{head}, {outcome} ({cells[rule]['mean']['avg_speed_mps']:.2f} m/s; paired "
+            f"difference {diff:+.2f} ± {half:.2f})")
+    if CEILING in cells:
+        line += f"; the limit {cells[CEILING]['mean']['avg_speed_mps']:.2f}"
+    episodes = len(row["episodes"])
+    if episodes < 30:
+        line += f". {episodes} episodes: a demonstration, not a result"
+    return line
+
+
 def display_name(policy: str) -> str:
     """A policy's name in tables and plots: a checkpoint folder by its last component."""
     return Path(policy).name if "/" in policy else policy
@@ -294,6 +324,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                              "now runs with)")
     parser.add_argument("--add", action="append", default=[], metavar="LABEL=FILE",
                         help="a stored cav-launch/cav-eval JSON as row LABEL (repeatable)")
+    parser.add_argument("--verdict", default="", metavar="LABEL",
+                        help="after the table, say per group whether row LABEL beats the best "
+                             "rule (by the paired difference's CI)")
     return parser.parse_args(argv)
 
 
@@ -387,6 +420,13 @@ def main(argv: list[str] | None = None) -> int:
     (args.out / "table.md").write_text(table + "\n")
     plot_speeds(results, args.out / "speed.png")
     print(table)
+    if args.verdict:
+        try:
+            for group in groups:
+                print(verdict(group, args.verdict))
+        except ValueError as exc:
+            print(f"cav-compare: --verdict: {exc}", file=sys.stderr)
+            return 2
     print(f"wrote {args.out}/results.json, table.md, speed.png", file=sys.stderr)
     return 0
 

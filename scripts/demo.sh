@@ -30,6 +30,6 @@ echo "open out/demo/bag-$stamp in Foxglove (Open local file: its .mcap) with the
 echo
 .venv/bin/cav-compare --policies sumo,signal,accelerate,overpass --densities 150 \
   --protocols warm --episodes "$episodes" --seed 2000000 --add "ros-$policy=out/demo/ros_stack.json" \
-  --out out/demo/compare 2>/dev/null
+  --verdict "ros-$policy" --out out/demo/compare 2>/dev/null
 echo
 .venv/bin/cav-scenario --out out/demo/scenario

@@ -277,3 +277,28 @@ def test_coordination_report_judges_the_bars_per_density() -> None:
                                1)["bars"]["collision_free"]["met"]
     with pytest.raises(ValueError, match="no 'ppo s<K>' rows"):
         summarise_group({"density": 150, "protocol": "warm", "cells": cells}, "ppo", None)
+
+
+def test_verdict_says_who_wins_by_the_paired_ci() -> None:
+    from experiments.compare import compare_cells, verdict
+
+    base = [8.0, 7.0, 9.0, 8.5] * 10
+    delay = [10.0] * 40
+    cells = {"accelerate": _cell(base, delay), "sumo": _cell([5.0] * 40, delay),
+             "overpass": _cell([12.0] * 40, delay),
+             "fast": _cell([v + 0.5 for v in base], delay),
+             "same": _cell([v + (0.01 if k % 2 else -0.01) for k, v in enumerate(base)], delay),
+             "slow": _cell([v - 0.5 for v in base[:4]] * 10, delay)}
+    compare_cells(cells)
+    group = {"density": 300, "protocol": "warm", "cells": cells}
+    assert "faster than the best rule, accelerate" in verdict(group, "fast")
+    assert "no difference from the best rule" in verdict(group, "same")
+    assert "slower than the best rule" in verdict(group, "slow")
+    assert "the limit 12.00" in verdict(group, "fast")
+    assert verdict(group, "accelerate").endswith("it is the best rule")
+    short = {"density": 150, "protocol": "warm", "cells": {
+        "accelerate": _cell(base[:3], delay[:3]), "ros": _cell(base[:3], delay[:3])}}
+    compare_cells(short["cells"])
+    assert "a demonstration, not a result" in verdict(short, "ros")
+    with pytest.raises(ValueError, match="no row"):
+        verdict(group, "nobody")
