@@ -135,9 +135,12 @@ def markdown(summaries: list[dict[str, Any]], prefix: str) -> str:
                 f"{row['vs_best_rule'][0]:+.2f} ± {row['vs_best_rule'][1]:.2f} | "
                 f"{row['ratio_to_best_rule']:.3f} |")
         across = s["across_seeds"]
-        lines += ["", f"Across the {across['n']} seeds: {across['mean']:.2f} ± "
-                      f"{across['ci95']:.2f} m/s (95 % CI over seeds).", "",
-                  "| bar | met |", "| --- | --- |"]
+        if across["n"] > 1:
+            spread = (f"Across the {across['n']} seeds: {across['mean']:.2f} ± "
+                      f"{across['ci95']:.2f} m/s (95 % CI over seeds).")
+        else:
+            spread = "One training seed: no interval across seeds."
+        lines += ["", spread, "", "| bar | met |", "| --- | --- |"]
         for bar in s["bars"].values():
             lines.append(f"| {bar['rule']} | {'yes' if bar['met'] else '**no**'} |")
         lines.append("")

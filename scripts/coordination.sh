@@ -3,12 +3,18 @@
 # vehicle (reward=team), the V2X observation, warm-started episodes (30 s of traffic first), a
 # start from the accelerate rule (--init-from, low exploration after it), the full 1.5 M-step
 # budget, at 300 and 150 veh/h/lane, seeds 0-2; in the order the results need them most.
+# Ablations (one change each against qmix-d300-s0, same seed): noinit-d300-s0 (no start from the
+# rule, exploration from 1.0), paperreward-d300-s0 (reward=paper), paperobs-d300-s0 (obs=paper).
+# They run the first ABLATION_STEPS (default 400 k) of a full-budget run: the learning-rate
+# schedule is the full budget's (lr_decay_period 7), so they compare step for step with the
+# main run's curve.
 # Each run resumes where it stopped (run this again after any interruption); a finished run is
 # left as it is, and one finished in an earlier session is taken from its committed copy.
 # What is committed of each run (config, metrics, init.json, curve, best and last checkpoints)
-# is copied to OUT/runs/. About 16-20 minutes a run on 2 cores.
+# is copied to OUT/runs/. About 25-40 minutes a main run on 2 cores (warm episodes simulate
+# 500 steps for the 200 they record).
 # Usage: scripts/coordination.sh [RUNS] [OUT] [NAMES...]
-#   (default runs/coordination, results/coordination, every run; a name is qmix-d<D>-s<K>)
+#   (default runs/coordination, results/coordination, the six main runs)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 RUNS=${1:-runs/coordination}
@@ -16,11 +22,12 @@ OUT=${2:-results/coordination}
 shift 2 2>/dev/null || shift $#
 BIN=.venv/bin
 BUDGET=${BUDGET:-1500000}
+ABLATION_STEPS=${ABLATION_STEPS:-400000}
 NAMES=("$@")
 [ ${#NAMES[@]} -gt 0 ] || NAMES=(qmix-d300-s0 qmix-d150-s0 qmix-d300-s1 qmix-d150-s1
                                  qmix-d300-s2 qmix-d150-s2)
-finished() {  # run folder -> true once its last checkpoint holds the whole budget
-  "$BIN/python" - "$1" "$BUDGET" <<'PY'
+finished() {  # run folder, steps -> true once its last checkpoint holds that many steps
+  "$BIN/python" - "$1" "$2" <<'PY'
 import json, sys
 from pathlib import Path
 meta = Path(sys.argv[1]) / "checkpoints" / "last" / "meta.json"
@@ -31,27 +38,40 @@ mkdir -p "$RUNS"
 for name in "${NAMES[@]}"; do
   run=$RUNS/$name
   keep=$OUT/runs/$name
-  density=${name#qmix-d}; density=${density%%-*}
+  density=${name#*-d}; density=${density%%-*}
   seed=${name##*-s}
-  if ! finished "$run" && finished "$keep"; then
+  steps=$BUDGET
+  env=(--set reward=team --set obs=v2x --set warmup_steps=300)
+  start=(--init-from accelerate --epsilon-start 0.2)
+  case "$name" in
+    qmix-d*) ;;
+    noinit-*) start=() ;;
+    paperreward-*) env=(--set reward=paper --set obs=v2x --set warmup_steps=300) ;;
+    paperobs-*) env=(--set reward=team --set obs=paper --set warmup_steps=300) ;;
+    *) echo "unknown run name $name" >&2; exit 2 ;;
+  esac
+  case "$name" in qmix-d*) schedule=() ;; *) steps=$ABLATION_STEPS
+    schedule=(--learner-set lr_decay_period=7) ;; esac
+  if ! finished "$run" "$steps" && finished "$keep" "$steps"; then
     rm -rf "$run"
     cp -r "$keep" "$run"
   fi
-  if ! finished "$run"; then
+  if ! finished "$run" "$steps"; then
     if [ -f "$run/state/state.json" ]; then
       "$BIN/cav-train" --resume "$run"
     else
-      "$BIN/cav-train" --variant qmix --density "$density" --steps "$BUDGET" --seed "$seed" \
-        --set reward=team --set obs=v2x --set warmup_steps=300 \
-        --init-from accelerate --epsilon-start 0.2 --eval-episodes 30 \
-        --out "$run" --overwrite
+      "$BIN/cav-train" --variant qmix --density "$density" --steps "$steps" --seed "$seed" \
+        "${env[@]}" "${start[@]}" "${schedule[@]}" --eval-episodes 30 --out "$run" --overwrite
     fi
   fi
   echo "$run: finished"
   if [ "$(realpath "$run")" != "$(realpath -m "$keep")" ]; then
     mkdir -p "$keep/checkpoints"
-    cp "$run/config.json" "$run/metrics.csv" "$run/learning_curve.png" "$run/init.json" "$keep/"
-    cp -r "$run/checkpoints/best" "$run/checkpoints/last" "$run/checkpoints/init" \
-      "$keep/checkpoints/"
+    cp "$run/config.json" "$run/metrics.csv" "$run/learning_curve.png" "$keep/"
+    cp -r "$run/checkpoints/best" "$run/checkpoints/last" "$keep/checkpoints/"
+    if [ -f "$run/init.json" ]; then
+      cp "$run/init.json" "$keep/"
+      cp -r "$run/checkpoints/init" "$keep/checkpoints/"
+    fi
   fi
 done

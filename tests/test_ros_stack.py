@@ -458,12 +458,14 @@ def test_a_node_that_cannot_configure_fails_the_launch_before_the_first_step(
     """The launcher's own check is bypassed (the checkpoint breaks after it), so the CAV nodes
     meet the broken checkpoint in ``configure``: the launch fails naming the node and the file,
     and the bridge never steps."""
+    from cav_nodes.policies import DEFAULT_POLICY_DIR
     from stack.launch import parse_args, run_stack, validate
 
     run_dir = tmp_path / "run"
     domain = fresh_domain_id()
-    args = parse_args(["--episodes", "1", "--policy", "default", "--domain-id", str(domain),
-                       "--run-dir", str(run_dir)])
+    # The checkpoint the broken one is copied from, so that the launcher's check passes.
+    args = parse_args(["--episodes", "1", "--policy", str(DEFAULT_POLICY_DIR), "--domain-id",
+                       str(domain), "--run-dir", str(run_dir)])
     spec = validate(args)
     args.policy = str(_broken_checkpoint(tmp_path / "ckpt"))
     os_environ = dict(__import__("os").environ)
