@@ -163,6 +163,8 @@ class TrainConfig:
         if self.device not in DEVICES:
             raise ValueError(f"--device {self.device!r} must be one of {DEVICES}")
         if self.init_from:
+            # Here, not at the top: training.imitate loads libsumo (sim_bridge.env), which a
+            # configuration must not need.
             from training.imitate import INIT_RULES
 
             if self.init_from not in INIT_RULES:

@@ -174,6 +174,8 @@ class Run:
     def _start_from_rule(self) -> dict[str, Any]:
         """``--init-from``: fit the learner to the rule (:mod:`training.imitate`), write
         ``init.json`` and ``checkpoints/init``."""
+        # Here, not at the top: only a run that starts from a rule drives SUMO in the trainer's
+        # own process (training.imitate loads libsumo).
         from training.imitate import start_from_rule
 
         config = self.config
