@@ -484,8 +484,12 @@ def test_a_node_that_cannot_configure_fails_the_launch_before_the_first_step(
 
 def test_a_cav_node_refuses_a_checkpoint_trained_for_another_spec(tmp_path: Path) -> None:
     """A CAV node alone, told the scenario runs without the shield, refuses the shipped policy
-    (trained with it) in ``configure``, naming the field, and exits non-zero."""
-    config = EnvConfig.from_kwargs(safety_shield=False)
+    (trained with it) in ``configure``, naming the field, and exits non-zero. The scenario is
+    otherwise the policy's own (its observation mode), so the shield is the one difference."""
+    from cav_nodes.policies import policy_needs
+
+    config = EnvConfig.from_kwargs(safety_shield=False,
+                                   **policy_needs("default").scenario_overrides)
     spec = spec_for(config, generate(config.scenario))
     domain = fresh_domain_id()
     argv = [sys.executable, "-m", "cav_nodes.cav_node", "--ros-args", "-p", "slot:=3",
