@@ -173,7 +173,8 @@ def verdict(group: dict[str, Any], label: str) -> str:
         line += f"; the limit {cells[CEILING]['mean']['avg_speed_mps']:.2f}"
     episodes = len(row["episodes"])
     if episodes < 30:
-        line += f". {episodes} episodes: a demonstration, not a result"
+        plural = "s" if episodes != 1 else ""
+        line += f". {episodes} episode{plural}: a demonstration, not a result"
     return line
 
 
