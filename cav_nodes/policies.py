@@ -66,8 +66,8 @@ from cav_nodes.agent_net import (
     untrained_network,
 )
 from cav_nodes.checkpoint import load_checkpoint, read_checkpoint_spec
-from cav_nodes.rules import RULES, RulePolicy
-from msgs_schema.actions import ACCELERATIONS_MPS2, NOOP_ACTION
+from cav_nodes.rules import RULES, RulePolicy, strongest_action
+from msgs_schema.actions import NOOP_ACTION
 from msgs_schema.topics import N_SLOTS
 
 SUMO_REFERENCES = ("sumo", "signal", "overpass-sumo")
@@ -174,7 +174,7 @@ class AcceleratePolicy(KeepPolicy):
     name = "accelerate"
 
     def act(self, obs: np.ndarray, mask: np.ndarray, vehicle_id: str | None) -> int:
-        return int(max(np.flatnonzero(mask), key=lambda i: ACCELERATIONS_MPS2[i]))
+        return strongest_action(mask)
 
 
 class SumoPolicy(KeepPolicy):

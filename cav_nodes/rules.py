@@ -16,10 +16,10 @@ safe) and choose only among its actions:
 - ``yield`` (*let a conflicting platoon through first*): ``glide``, and in addition, while it is
   still before its stop line and a vehicle of a conflicting movement is already inside the
   junction or granted and nearer its own line, it does not accelerate (the no-op, or the mildest
-  deceleration the mask leaves): the road side's order among vehicles that can still stop goes by
-  stopping slack, so keeping its speed lets the other lane's vehicles (and the human queue behind
-  them, which the road side grants as a platoon) cross first, instead of reaching the line first
-  and holding them.
+  deceleration the mask leaves: :func:`cav_core.fallback.fallback_action`): the road side's
+  order among vehicles that can still stop goes by stopping slack, so keeping its speed lets the
+  other lane's vehicles (and the human queue behind them, which the road side grants as a
+  platoon) cross first, instead of reaching the line first and holding them.
 
 The conflicting movements are the layout rule's (:data:`cav_core.shield.CONFLICTS`), read
 relative to the agent's slot as the ``v2x`` peers are. Pure functions of the observation and the
@@ -32,6 +32,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from cav_core.fallback import fallback_action
 from cav_core.kinematics import next_speed
 from cav_core.shield import CONFLICTS
 from cav_core.spec import CavSpec
@@ -46,15 +47,6 @@ GLIDE_MARGIN_M = 2.0
 def strongest_action(mask: np.ndarray) -> int:
     """The available action with the highest acceleration: the ``accelerate`` rule."""
     return int(max(np.flatnonzero(mask), key=lambda i: ACCELERATIONS_MPS2[i]))
-
-
-def gentlest_action(mask: np.ndarray) -> int:
-    """The no-op where available, else the available action closest to zero acceleration (the
-    stronger one on a tie): what "do not accelerate" means under the mask."""
-    if mask[NOOP_ACTION]:
-        return NOOP_ACTION
-    return int(min(np.flatnonzero(mask), key=lambda i: (abs(ACCELERATIONS_MPS2[i]),
-                                                        -ACCELERATIONS_MPS2[i])))
 
 
 def action_towards(speed_mps: float, target_mps: float, mask: np.ndarray, spec: CavSpec) -> int:
@@ -161,12 +153,11 @@ class YieldPolicy(RulePolicy):
 
     def choose(self, obs: np.ndarray, mask: np.ndarray) -> int:
         reader = self._reader
+        glide = glide_action(obs, mask, self.spec, reader)
         before_line = obs[reader.inside] < 0.5 and obs[reader.to_entry] > 0.0
         if before_line and conflicting_platoon_first(obs, self.slot, reader):
-            glide = glide_action(obs, mask, self.spec, reader)
-            keep = gentlest_action(mask)
-            return min(glide, keep, key=lambda i: ACCELERATIONS_MPS2[i])
-        return glide_action(obs, mask, self.spec, reader)
+            return min(glide, fallback_action(mask), key=lambda i: ACCELERATIONS_MPS2[i])
+        return glide
 
 
 RULES: dict[str, type[RulePolicy]] = {"glide": GlidePolicy, "yield": YieldPolicy}

@@ -359,10 +359,9 @@ class IntersectionEnv:
         ]
         collided_slots = [slot for slot, vid in enumerate(acting) if vid in collided]
         on_road = raw.values()
+        road_speeds = [r[SPEED] for r in on_road]
         if self._road_reward:
-            reward = road_reward(
-                [r[SPEED] for r in on_road], len(collided), self.n_agents, self.reward_weights
-            )
+            reward = road_reward(road_speeds, len(collided), self.n_agents, self.reward_weights)
         else:
             reward = team_reward(
                 speeds_after,
@@ -371,7 +370,7 @@ class IntersectionEnv:
                 self.reward_weights,
             )
         self.metrics.add_step(
-            [r[SPEED] for r in on_road],
+            road_speeds,
             [r[FUEL] for r in on_road],
             [sensed[5] for sensed in self._sensed if sensed is not None],
             pairs,

@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 import torch
 
+from cav_core.fallback import fallback_action
 from cav_core.rewards import RewardWeights, road_reward
 from cav_core.spec import CavSpec
 from cav_nodes.policies import TeamPolicy, policy_needs
-from cav_nodes.rules import GlidePolicy, YieldPolicy, action_towards, gentlest_action
+from cav_nodes.rules import GlidePolicy, YieldPolicy, action_towards
 from msgs_schema.actions import ACCELERATIONS_MPS2, N_ACTIONS, NOOP_ACTION
 from sim_bridge.config import EnvConfig
 
@@ -132,7 +133,7 @@ def test_yield_does_not_accelerate_while_a_conflicting_vehicle_is_inside() -> No
     busy = free.copy()
     busy[base] = 1.0
     busy[index[f"v2v_{k}_inside"]] = 1.0
-    assert rule.act(busy, ALL, "cav") == gentlest_action(ALL) == NOOP_ACTION
+    assert rule.act(busy, ALL, "cav") == fallback_action(ALL) == NOOP_ACTION
 
 
 def test_rules_need_the_v2x_observation() -> None:

@@ -145,9 +145,8 @@ class Run:
             if warm.mixer_state and self.learner.mixer is not None:
                 self.learner.mixer.load_state_dict(warm.mixer_state)
             self.learner.sync_targets()
-        self.init_report: dict[str, Any] | None = None
         if config.init_from and state is None:
-            self.init_report = self._start_from_rule()
+            self._start_from_rule()
         self.replay = EpisodeReplay(config.buffer_episodes, seed=config.seed)
         self.stop = stop or StopRequested()
         self.best: tuple[float, float] | None = None
@@ -171,7 +170,7 @@ class Run:
         self.started = time.monotonic()
         self._last_state_save = self.started
 
-    def _start_from_rule(self) -> dict[str, Any]:
+    def _start_from_rule(self) -> None:
         """``--init-from``: fit the learner to the rule (:mod:`training.imitate`), write
         ``init.json`` and ``checkpoints/init``."""
         # Here, not at the top: only a run that starts from a rule drives SUMO in the trainer's
@@ -192,7 +191,6 @@ class Run:
         print(f"[train] the network takes the rule's action in "
               f"{100 * report['agreement_check']:.2f} % of held-out decisions "
               f"({report['wall_s']:.0f} s)", file=sys.stderr, flush=True)
-        return report
 
     # ------------------------------------------------------------ logs
     def _open_metrics(self, keep_rows: int, resumed: bool) -> None:
