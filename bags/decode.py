@@ -46,8 +46,8 @@ from msgs_schema.episode import Episode
 from msgs_schema.junction import decode_junction
 from msgs_schema.records import StepStatus, decode_front_gap, decode_odometry, decode_step_status
 from sim_bridge.bags import read_messages
+from sim_bridge.cav_spec import spec_for
 from sim_bridge.config import EnvConfig
-from sim_bridge.env import spec_for
 from sim_bridge.scenario import generate
 
 log = logging.getLogger(__name__)

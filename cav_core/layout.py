@@ -25,6 +25,10 @@ from dataclasses import dataclass
 
 from msgs_schema.topics import N_SLOTS
 
+DEFAULT_DENSITY_VEH_H_LANE = 150.0
+"""The default demand of every incoming lane, vehicles per hour (the paper's 150): the one
+constant every command's ``--density`` default and the scenario's default read."""
+
 ARMS: tuple[str, ...] = ("n", "w", "s", "e")
 """Arm names, counter-clockwise from north."""
 ARM_DIRECTIONS: dict[str, tuple[float, float]] = {

@@ -73,6 +73,12 @@ class CavSpec:
     """Version of the observation's meaning; bumped whenever an entry changes meaning."""
     accelerations_mps2: tuple[float, ...] = ACCELERATIONS_MPS2
     """The action table (:mod:`msgs_schema.actions`)."""
+    road_side: str = ""
+    """The road side the CAVs run under (``sim_bridge.config.ROAD_SIDES``; ``none``: the paper's
+    setting). The network never reads it; it tells a bag's or a checkpoint's reader what the
+    vehicles' decisions were made under. Left empty (a hand-built spec), or in a spec written
+    before the field existed, it reads as ``none`` without the stopping rule and ``zones`` with
+    it."""
     junction_speed_mps: tuple[float, ...] = ()
     """Per slot, the speed limit through the junction: the lowest speed of the slot's internal
     lanes in the network (m/s; the mask's rule 6 caps the speed at it near and inside the
@@ -95,6 +101,10 @@ class CavSpec:
             raise SpecError(
                 f"spec field stop_margin_m={self.stop_margin_m!r} must be a number > 0 or null"
             )
+        if self.road_side == "":
+            object.__setattr__(self, "road_side", "none" if self.stop_margin_m is None else "zones")
+        if not isinstance(self.road_side, str):
+            raise SpecError(f"spec field road_side={self.road_side!r} must be a road side's name")
         if isinstance(self.n_slots, bool) or not isinstance(self.n_slots, int) or self.n_slots < 1:
             raise SpecError(f"spec field n_slots={self.n_slots!r} must be an int >= 1")
         limits = self.junction_speed_mps
@@ -164,6 +174,8 @@ class CavSpec:
         if not isinstance(values, dict):
             raise SpecError(f"{source}: a spec must be a JSON object, got {type(values).__name__}")
         names = [f.name for f in dataclasses.fields(cls)]
+        if "road_side" not in values:  # written before the field: derived from the margin
+            values = {**values, "road_side": ""}
         unknown = sorted(set(values) - set(names))
         missing = sorted(set(names) - set(values))
         if unknown or missing:
@@ -183,12 +195,13 @@ class CavSpec:
         return cls.from_dict(_load_json(text, source), source)
 
     # ------------------------------------------------------------------ comparison
-    def differences(self, other: CavSpec) -> list[str]:
-        """``field: mine != theirs`` for every field that differs (empty: the same spec)."""
+    def differences(self, other: CavSpec, ignore: tuple[str, ...] = ()) -> list[str]:
+        """``field: mine != theirs`` for every field that differs (empty: the same spec), but
+        those named in ``ignore``."""
         return [
             f"{f.name}: {getattr(self, f.name)!r} != {getattr(other, f.name)!r}"
             for f in dataclasses.fields(self)
-            if getattr(self, f.name) != getattr(other, f.name)
+            if f.name not in ignore and getattr(self, f.name) != getattr(other, f.name)
         ]
 
     def require_equal(self, other: CavSpec, mine: str, theirs: str) -> None:

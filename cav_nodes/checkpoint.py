@@ -297,7 +297,9 @@ def load_checkpoint(
         raise CheckpointError(f"{folder} does not fit ({meta_path}): " + "; ".join(problems))
 
     if spec is not None and stored is not None:
-        differing = [d.split(":")[0] for d in stored.differences(spec)]
+        # The road side is provenance: a network trained under one rule runs under another
+        # (without one, or under one when trained without, is the stopping margin's business).
+        differing = [d.split(":")[0] for d in stored.differences(spec, ignore=("road_side",))]
         if {"obs_fields", "obs_version"} & set(differing):
             raise CheckpointError(
                 f"{folder} was trained with the observation obs={stored.obs_mode}, the scenario "

@@ -4,9 +4,10 @@ traffic at the real junction, then no conflicts at all.
 
 Why: the warm protocol hands the road side the queues that SUMO's priority junction built during
 the warm-up, and the ``overpass`` limit starts without them (its warm-up has no conflicts either).
-This diagnostic separates the two losses. The warm-up runs at the real junction, exactly as in
-``cav-eval --set warmup_steps=300``; from step 0 on the zone table is emptied (the road side holds
-nobody) and SUMO's junction collision check is off, so the slot vehicles drive ``accelerate``
+This diagnostic separates the two losses. The warm-up runs at the real junction with SUMO's
+drivers, as in ``cav-eval --set warmup_steps=300 --set warmup_driver=sumo``; from step 0 on the
+road side is ``free`` (the zone road side with an empty table: it holds nobody) and SUMO's
+junction collision check is off, so the slot vehicles drive ``accelerate``
 through each other (collisions on the lanes are still detected). It is a bound, not a policy: the
 scenario is generated into its own cache folder (``--cache``), never the one the project uses.
 
@@ -25,7 +26,6 @@ from pathlib import Path
 import numpy as np
 
 import sim_bridge.scenario as scenario
-from cav_core.zones import ZoneTable
 from cav_nodes.policies import AcceleratePolicy
 from sim_bridge.config import EnvConfig
 from sim_bridge.env import IntersectionEnv
@@ -54,12 +54,9 @@ def main() -> int:
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
     _no_junction_collisions(args.cache)
-    config = EnvConfig.from_kwargs(density=args.density, warmup_steps=args.warmup_steps)
+    config = EnvConfig.from_kwargs(density=args.density, warmup_steps=args.warmup_steps,
+                                   warmup_driver="sumo", road_side="free")
     env = IntersectionEnv(config)
-    table = env._zone_table
-    if table is None:
-        raise SystemExit("the default configuration has no zone road side")
-    env._zone_table = ZoneTable.without_conflicts(table.n_slots, table.vehicle_length_m)
     rule = AcceleratePolicy(0)
     speeds, crossed, collisions = [], [], 0
     try:

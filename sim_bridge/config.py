@@ -11,10 +11,12 @@ import dataclasses
 import hashlib
 import json
 import math
+import sys
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+from cav_core.layout import DEFAULT_DENSITY_VEH_H_LANE
 from cav_core.rewards import REWARDS
 from msgs_schema.observation import OBS_LAYOUTS
 from msgs_schema.topics import N_SLOTS
@@ -29,7 +31,11 @@ movements apart. A policy drives at these and at ``overpass`` (no movement confl
 there, so the road side holds nobody: the ``overpass`` limit), never at ``traffic_light``, where a
 CAV under speed mode 0 would run a red light (SUMO drives the ``signal`` reference)."""
 CAV_DRIVERS = ("policy", "sumo")
-CONFLICT_MODELS = ("zones", "box", "conservative")
+ROAD_SIDES = ("zones", "box", "conservative", "none", "free")
+"""Values of ``road_side`` (:mod:`sim_bridge.road_side` has one class per rule)."""
+WARMUP_DRIVERS = ("policy", "sumo")
+DEPRECATED_NAMES = ("safety_shield", "conflict_model")
+"""Settings replaced by ``road_side``; still accepted for one release (a notice says so)."""
 OBS_MODES = tuple(OBS_LAYOUTS)
 
 
@@ -56,6 +62,29 @@ def _non_negative(name: str, value: float) -> None:
     )
 
 
+_TYPE_RULES: dict[str, tuple[tuple[type, ...], str]] = {
+    "float": ((int, float), "a number"),
+    "int": ((int,), "an integer"),
+    "bool": ((bool,), "true or false"),
+    "str": ((str,), "a string"),
+}
+
+
+def _check_types(instance: object) -> None:
+    """Every field of a config dataclass has its annotated type (``float``: any real number;
+    ``bool`` is no number here, and no string is a number): a ``--set`` value of the wrong type
+    is refused naming the field before anything starts."""
+    for f in dataclasses.fields(instance):  # type: ignore[arg-type]
+        rule = _TYPE_RULES.get(str(f.type))
+        if rule is None:
+            continue
+        value = getattr(instance, f.name)
+        allowed, described = rule
+        wrong_bool = isinstance(value, bool) and bool not in allowed
+        _require(isinstance(value, allowed) and not wrong_bool, f.name, value,
+                 f"must be {described}")
+
+
 @dataclass(frozen=True)
 class ScenarioConfig:
     """What the SUMO files describe: geometry, traffic demand and the human drivers' model.
@@ -63,7 +92,7 @@ class ScenarioConfig:
     The scenario files depend on these fields only, so equal configs share one generated folder.
     """
 
-    density_veh_h_lane: float = 150.0
+    density_veh_h_lane: float = DEFAULT_DENSITY_VEH_H_LANE
     """Mean demand of every incoming lane, vehicles per hour (Poisson arrivals)."""
     arm_length_m: float = 100.0
     """Length of each incoming and outgoing lane, from the junction edge to the arm's end."""
@@ -101,6 +130,7 @@ class ScenarioConfig:
     """How long the flows run; episodes longer than this see the road empty out."""
 
     def __post_init__(self) -> None:
+        _check_types(self)
         for name in (
             "arm_length_m",
             "lane_width_m",
@@ -155,13 +185,9 @@ class EnvConfig:
     mask_min_gap_m: float = 5.0
     """Minimum head-to-tail distance of the action mask: closer than this to its leader, a CAV may
     only decelerate. The paper gives no value; we take the IDM minimum gap s_0."""
-    safety_shield: bool = True
-    """Junction safety shield (:mod:`cav_core.shield`): the road side grants the junction to
-    non-conflicting vehicles and the mask's stopping rule keeps every other one able to stop short
-    of its stop line (and of its leader). ``false``: the paper's mask alone."""
     stop_margin_m: float = 1.0
     """Margin of the mask's stopping rule: full braking must stop a CAV at least this far short of
-    its obstacle (leader's rear, or a held stop line). Used only with ``safety_shield``."""
+    its obstacle (leader's rear, or a held stop line). Used by every road side but ``none``."""
     collision_gap_m: float = 0.2
     """Paper's collision criterion: head-to-tail distance to the leader below this is a collision
     ("safe relative distance at intersection", 0.2 m)."""
@@ -182,15 +208,26 @@ class EnvConfig:
     """Observation mode: ``paper``, the CAV's own 10 values; ``v2x``, plus the other slots' states
     (V2V, from their odometry) and the road side's junction state (V2I), 48 values
     (:mod:`msgs_schema.observation`)."""
-    conflict_model: str = "zones"
-    """How the road side keeps conflicting movements apart: ``zones`` (default), vehicles of
-    conflicting movements share the junction and only their conflict zones (the stretches of
-    their paths where footprints can touch) are reserved, in an order of commitment
-    (:mod:`cav_core.zones`); ``box``, the whole junction is held for every movement that
-    conflicts with a vehicle inside it (:mod:`cav_core.shield`), with the conflicts read from the
-    junction's geometry (:mod:`sim_bridge.conflicts`); ``conservative``, the same box rule with
-    every pair from different arms except opposite throughs in conflict
-    (:data:`cav_core.shield.CONFLICTS`, an ablation)."""
+    road_side: str = "zones"
+    """The road side that keeps conflicting movements apart (:mod:`sim_bridge.road_side`):
+    ``zones`` (default), vehicles of conflicting movements share the junction and only their
+    conflict zones (the stretches of their paths where footprints can touch) are reserved, in an
+    order of commitment (:mod:`cav_core.zones`); ``box``, the whole junction is held for every
+    movement that conflicts with a vehicle inside it (:mod:`cav_core.shield`), with the conflicts
+    read from the junction's geometry (:mod:`sim_bridge.conflicts`); ``conservative``, the same
+    box rule with every pair from different arms except opposite throughs in conflict
+    (:data:`cav_core.shield.CONFLICTS`, an ablation); ``none``, the paper's setting: no road
+    side, the paper's masks only; ``free``, the zone road side with an empty conflict table: it
+    holds nobody, so conflicting vehicles drive through each other (a bound for diagnostics, not
+    a safe road side). With ``cav_driver=sumo`` SUMO's own junction decides, whatever this says."""
+    warmup_driver: str = "policy"
+    """Who drives the ``warmup_steps`` before step 0: ``policy`` (default), the policy being
+    measured under the road side being measured (without one for ``road_side=none``), so the
+    episode starts from traffic that the road side itself built; ``sumo``, SUMO's drivers at its
+    priority junction (the earlier protocol, which left the road side SUMO's backlog: about 9
+    vehicles queued at rest at 300 veh/h/lane). The references that SUMO drives
+    (``cav_driver=sumo``) warm up with SUMO's drivers either way. The warm-up's steps are
+    simulated but neither scored nor stored."""
     cav_driver: str = "policy"
     """``policy``: slot vehicles follow the actions given to ``step``; ``sumo``: SUMO drives them
     like human vehicles and only the no-op is available (the ``sumo``, ``signal`` and
@@ -200,6 +237,7 @@ class EnvConfig:
         _require(
             isinstance(self.scenario, ScenarioConfig), "scenario", self.scenario, "ScenarioConfig"
         )
+        _check_types(self)
         for name in ("step_length_s", "v_min_mps", "mask_min_gap_m", "stop_margin_m"):
             _positive(name, getattr(self, name))
         for name in ("collision_gap_m", "alpha_low_speed", "alpha_speed", "alpha_collision"):
@@ -217,22 +255,18 @@ class EnvConfig:
             "must be an int >= 0",
         )
         _require(
-            isinstance(self.safety_shield, bool),
-            "safety_shield",
-            self.safety_shield,
-            "must be true or false",
-        )
-        _require(
             self.n_agents == N_SLOTS, "n_agents", self.n_agents,
             f"must be {N_SLOTS} (one per incoming lane)",
         )
         _require(self.obs in OBS_MODES, "obs", self.obs, f"must be one of {OBS_MODES}")
         _require(self.reward in REWARDS, "reward", self.reward, f"must be one of {REWARDS}")
         _require(
-            self.conflict_model in CONFLICT_MODELS,
-            "conflict_model",
-            self.conflict_model,
-            f"must be one of {CONFLICT_MODELS}",
+            self.road_side in ROAD_SIDES, "road_side", self.road_side,
+            f"must be one of {ROAD_SIDES}",
+        )
+        _require(
+            self.warmup_driver in WARMUP_DRIVERS, "warmup_driver", self.warmup_driver,
+            f"must be one of {WARMUP_DRIVERS}",
         )
         _require(
             self.cav_driver in CAV_DRIVERS,
@@ -254,11 +288,13 @@ class EnvConfig:
     def from_kwargs(cls, **kwargs: Any) -> EnvConfig:
         """Build a config from flat keyword arguments (scenario and env fields mixed).
 
-        ``density`` is accepted as the short name of ``density_veh_h_lane``. Unknown names raise
-        ``ValueError`` listing them.
+        ``density`` is accepted as the short name of ``density_veh_h_lane``; the deprecated
+        ``safety_shield`` and ``conflict_model`` are mapped to ``road_side`` with a one-line notice
+        (:func:`map_deprecated`). Unknown names raise ``ValueError`` listing them.
         """
         if "density" in kwargs:
             kwargs["density_veh_h_lane"] = kwargs.pop("density")
+        kwargs = map_deprecated(kwargs)
         scenario_names = {f.name for f in dataclasses.fields(ScenarioConfig)}
         env_names = {f.name for f in dataclasses.fields(cls)} - {"scenario"}
         unknown = sorted(set(kwargs) - scenario_names - env_names)
@@ -267,14 +303,63 @@ class EnvConfig:
         scenario = ScenarioConfig(**{k: v for k, v in kwargs.items() if k in scenario_names})
         return cls(scenario=scenario, **{k: v for k, v in kwargs.items() if k in env_names})
 
+    @classmethod
+    def from_recorded(cls, flat: Mapping[str, Any]) -> EnvConfig:
+        """The config a bag or a run recorded (flat, as :meth:`RunDescription.flat_config` gives
+        it), from this version or an earlier one: the deprecated names are mapped silently, and
+        a recording made before ``warmup_driver`` existed had SUMO drive its warm-up."""
+        values = dict(flat)
+        if "warmup_driver" not in values and "road_side" not in values:
+            values["warmup_driver"] = "sumo"
+        return cls.from_kwargs(**map_deprecated(values, notice=False))
+
+    @property
+    def shielded(self) -> bool:
+        """Whether a road side keeps the CAVs apart (every ``road_side`` but ``none``): the
+        mask's stopping rule is on and the fallback takes an action of the mask."""
+        return self.road_side != "none"
+
     @property
     def mask_stop_margin_m(self) -> float | None:
-        """The mask's stopping-rule margin, ``None`` when the shield is off."""
-        return self.stop_margin_m if self.safety_shield else None
+        """The mask's stopping-rule margin, ``None`` without a road side."""
+        return self.stop_margin_m if self.shielded else None
 
     def as_dict(self) -> dict[str, Any]:
         """Nested plain-dict form, for logs and JSON."""
         return dataclasses.asdict(self)
+
+
+_noticed: set[str] = set()
+"""Deprecation notices already printed by this process (each is printed once)."""
+
+
+def map_deprecated(values: Mapping[str, Any], notice: bool = True) -> dict[str, Any]:
+    """``values`` with the deprecated ``safety_shield`` / ``conflict_model`` replaced by the
+    ``road_side`` they meant: ``safety_shield=false`` is ``none``; otherwise ``conflict_model``
+    (``zones`` unless given) names the rule. With ``notice``, prints one line to stderr per
+    deprecated name (once per process). ``ValueError`` for a bad old value, or for an old name
+    given together with ``road_side``."""
+    out = dict(values)
+    legacy = {name: out.pop(name) for name in DEPRECATED_NAMES if name in out}
+    if not legacy:
+        return out
+    if "road_side" in out:
+        raise ValueError(f"config value(s) {', '.join(legacy)} and road_side both given: "
+                         f"{', '.join(legacy)} {'is' if len(legacy) == 1 else 'are'} the "
+                         f"deprecated form of road_side; give road_side alone")
+    shield = legacy.get("safety_shield", True)
+    model = legacy.get("conflict_model", "zones")
+    _require(isinstance(shield, bool), "safety_shield", shield, "must be true or false")
+    _require(model in ("zones", "box", "conservative"), "conflict_model", model,
+             "must be one of ('zones', 'box', 'conservative')")
+    out["road_side"] = model if shield else "none"
+    if notice:
+        for name, value in legacy.items():
+            if name not in _noticed:
+                _noticed.add(name)
+                print(f"notice: {name}={json.dumps(value)} is deprecated and will be removed: "
+                      f"use road_side={out['road_side']}", file=sys.stderr)
+    return out
 
 
 class DrivesEnv(Protocol):

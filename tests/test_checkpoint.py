@@ -166,4 +166,4 @@ def test_the_shipped_policy_fits_the_default_scenario_and_only_with_the_shield()
     assert loaded.spec == default
     with pytest.raises(CheckpointError,
                        match=r"stop_margin_m=1\.0, the scenario has stop_margin_m=None"):
-        load_checkpoint(DEFAULT_POLICY_DIR, spec=_default_scenario_spec(safety_shield=False))
+        load_checkpoint(DEFAULT_POLICY_DIR, spec=_default_scenario_spec(road_side="none"))

@@ -58,7 +58,8 @@ def test_team_reward_sums_to_the_reported_average_speed(make_pymarl_env) -> None
         actions = [max(np.flatnonzero(m), key=lambda i: ACCELERATIONS_MPS2[i]) for m in masks]
         reward, terminated, info = env.step(actions)
         assert info["collisions"] == 0
-        total += reward
+        if not info["warmup"]:  # the warm-up is driven, not scored
+            total += reward
         done = terminated or info["truncated"]
     record = info["episode"]
     speeds = np.asarray(env.metrics.speed_series)

@@ -177,7 +177,7 @@ def test_forced_crossing_conflict_is_a_junction_collision(make_pymarl_env, tmp_p
     +-10.4, so the conflict point is 15.2 m into the junction for ``a`` and 5.6 m for ``b``.
     """
     env = make_pymarl_env(
-        density=0.0, initial_vehicles_per_lane=0, safety_shield=False, sumo_output_dir=tmp_path
+        density=0.0, initial_vehicles_per_lane=0, road_side="none", sumo_output_dir=tmp_path
     )
     env.reset(seed=0)
     assert env.holders == [None] * 8
@@ -207,7 +207,7 @@ def test_forced_rear_end_is_a_collision(make_pymarl_env) -> None:
     """Without the safety shield, a CAV keeping 12 m/s towards a vehicle stalled at the junction
     exit hits it: the paper's mask forces braking only within 5 m, too late, and the paper's
     0.2 m criterion (or SUMO) fires."""
-    env = make_pymarl_env(density=0.0, initial_vehicles_per_lane=0, safety_shield=False)
+    env = make_pymarl_env(density=0.0, initial_vehicles_per_lane=0, road_side="none")
     env.reset(seed=0)
     env.sumo.add_vehicle("cav", ("n_in", "s_out"), lane=0, pos_m=80.0, speed_mps=12.0)
     env.sumo.add_vehicle("stalled", ("s_out",), lane=0, pos_m=5.3, speed_mps=0.0)
@@ -233,7 +233,7 @@ def test_shield_resolves_the_forced_crossing(make_pymarl_env, policy, model) -> 
     line until ``a`` has left the junction; under the zone rule it is the stop line, or the start
     of their shared zone while ``b`` follows ``a`` into the junction."""
     env = make_pymarl_env(density=0.0, initial_vehicles_per_lane=0, episode_steps=400,
-                          conflict_model=model)
+                          road_side=model)
     env.reset(seed=0)
     env.sumo.add_vehicle("a", ("n_in", "s_out"), lane=0, pos_m=70.0, speed_mps=10.0)
     env.sumo.add_vehicle("b", ("w_in", "e_out"), lane=0, pos_m=70.0 - 9.6, speed_mps=10.0)
@@ -288,7 +288,7 @@ def test_shielded_random_traffic_is_collision_free(make_pymarl_env) -> None:
     collisions, where the same actions without it crash."""
     totals = {}
     for shield in (True, False):
-        env = make_pymarl_env(safety_shield=shield)
+        env = make_pymarl_env(road_side="zones" if shield else "none")
         team = TeamPolicy.build("random")
         episodes = [run_episode(env, team, seed)[2] for seed in range(5000, 5008)]
         totals[shield] = sum(episode["collisions"] for episode in episodes)

@@ -216,7 +216,8 @@ def reference_step_check(env) -> None:
      (True, "sumo", "keep")],
 )
 def test_env_equals_reference_path(make_pymarl_env, shield, driver, policy) -> None:
-    env = make_pymarl_env(density=300, safety_shield=shield, cav_driver=driver, episode_steps=120)
+    env = make_pymarl_env(density=300, road_side="zones" if shield else "none",
+                          cav_driver=driver, episode_steps=120)
     for seed in (0, 1):
         rng = np.random.default_rng(seed)
         env.reset(seed=seed)

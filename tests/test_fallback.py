@@ -164,7 +164,7 @@ SCHEMES = {
 def test_random_fallback_steps_cause_no_collision(make_pymarl_env, scheme, density) -> None:
     probability, length = SCHEMES[scheme]
     env = make_pymarl_env(density=density)
-    assert env.config.safety_shield
+    assert env.config.shielded
     run = drive(env, range(1000, 1000 + EPISODES), bursts(probability, length), rng_seed=density)
     assert run.collisions == 0, f"collisions (seed, step, collided, fallback): {run.events}"
     # The fallback was exercised, at the intended rate, in the situations that matter.

@@ -131,8 +131,8 @@ def test_a_v2x_checkpoint_brings_its_observation_mode(tmp_path) -> None:
     from cav_nodes.agent_net import AgentNetConfig, untrained_network
     from cav_nodes.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
     from cav_nodes.policies import policy_needs
+    from sim_bridge.cav_spec import spec_for
     from sim_bridge.config import configure_env
-    from sim_bridge.env import spec_for
     from sim_bridge.scenario import generate
 
     config = EnvConfig.from_kwargs(obs="v2x")
@@ -155,9 +155,9 @@ def test_a_v2x_checkpoint_brings_its_observation_mode(tmp_path) -> None:
 
 @pytest.mark.sumo
 def test_v2x_without_the_shield_keeps_the_junction_state_as_advice() -> None:
-    """``obs=v2x, safety_shield=false``: the road side still reports its decisions (the V2I
+    """``obs=v2x, road_side=none``: the road side still reports its decisions (the V2I
     entries), but nothing holds a vehicle: every obstacle is the leader alone."""
-    config = EnvConfig.from_kwargs(obs="v2x", safety_shield=False, warmup_steps=300,
+    config = EnvConfig.from_kwargs(obs="v2x", road_side="none", warmup_steps=300,
                                    density=300, episode_steps=120)
     env = IntersectionEnv(config)
     try:

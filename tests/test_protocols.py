@@ -125,35 +125,35 @@ def test_compare_command_table(tmp_path: Path) -> None:
 
 @pytest.mark.sumo
 def test_a_shielded_network_runs_without_the_shield_on_request(tmp_path: Path) -> None:
-    """``--set safety_shield=false`` shows what the network alone has learnt: the checkpoint
-    trained under the shield loads (its only difference is the mask's margin) and drives."""
+    """``--set road_side=none`` shows what the network alone has learnt: the checkpoint
+    trained under the road side loads (its only difference is the mask's margin) and drives."""
     out = tmp_path / "unshielded.json"
     assert eval_main(["--policy", "default", "--episodes", "1", "--seed", "900", "--set",
-                      "safety_shield=false", "--set", "episode_steps=60",
+                      "road_side=none", "--set", "episode_steps=60",
                       "--json", str(out)]) == 0
     report = json.loads(out.read_text())
-    assert report["config"]["safety_shield"] is False
+    assert report["config"]["road_side"] == "none"
     assert "interventions_per_vehicle" not in report["episodes"][0]
 
 
 @pytest.mark.sumo
 def test_a_network_trained_without_the_shield_runs_under_it(tmp_path: Path) -> None:
     """The paper's setting the other way round: a checkpoint trained with
-    ``safety_shield=false`` loads under the shield (again only the mask's margin differs) and
+    ``road_side=none`` loads under the road side (again only the mask's margin differs) and
     the shield keeps it collision-free; any other difference is still refused."""
     from training.train import main as train_main
 
     run = tmp_path / "run"
     assert train_main(["--steps", "160", "--workers", "1", "--batch-size", "2",
                        "--eval-every", "0", "--eval-episodes", "1", "--set",
-                       "safety_shield=false", "--set", "episode_steps=40",
+                       "road_side=none", "--set", "episode_steps=40",
                        "--out", str(run)]) == 0
     checkpoint = str(run / "checkpoints" / "last")
     out = tmp_path / "shielded.json"
     assert eval_main(["--policy", checkpoint, "--episodes", "2", "--seed", "900", "--set",
                       "episode_steps=60", "--json", str(out)]) == 0
     report = json.loads(out.read_text())
-    assert report["config"]["safety_shield"] is True
+    assert report["config"]["road_side"] == "zones"
     assert sum(e["collisions"] for e in report["episodes"]) == 0
     assert eval_main(["--policy", checkpoint, "--episodes", "1", "--seed", "900", "--set",
                       "obs=v2x"]) == 2  # another observation is another network

@@ -25,8 +25,9 @@ from cav_core.impairment import Impairment
 from cav_nodes.policies import TeamPolicy
 from msgs_schema import topics
 from sim_bridge.bags import recover_bag
+from sim_bridge.cav_spec import spec_for
 from sim_bridge.config import EnvConfig
-from sim_bridge.env import IntersectionEnv, spec_for
+from sim_bridge.env import IntersectionEnv
 from sim_bridge.scenario import generate
 from stack.launch import build_children
 from tests.ros_helpers import (

@@ -31,7 +31,8 @@ def strongest_available(mask: np.ndarray) -> int:
 
 @pytest.mark.parametrize("shield", [True, False], ids=["shield", "no-shield"])
 def test_slot_vehicles_keep_the_internal_lanes_speed_limits(make_pymarl_env, shield) -> None:
-    env = make_pymarl_env(density=150, episode_steps=300, safety_shield=shield)
+    env = make_pymarl_env(density=150, episode_steps=300,
+                          road_side="zones" if shield else "none")
     limits = env.spec.junction_speed_mps
     assert len(limits) == env.n_agents
     for slot, info in enumerate(SLOTS):

@@ -89,14 +89,15 @@ def test_taking_over_never_pairs_two_committed_conflicting_vehicles(
 
 
 # ------------------------------------------------------------------ on real libsumo
-# This module is the box rule's take-over (``conflict_model=box``); the zone rule checks take-overs
+# This module is the box rule's take-over (``road_side=box``); the zone rule checks take-overs
 # zone by zone (cav_core.zones, rule 3; tests/test_zones.py, tests/test_zone_road_side.py).
 @pytest.mark.sumo
 def test_warm_starts_that_crashed_the_shield_are_collision_free() -> None:
     """Seeds whose warm starts crashed before the rule (900-959 at 300 veh/h/lane, ``random``:
     907, 910, 920): SUMO keeps the committed conflicting vehicles until it is safe, and nothing
     collides. The rule bites: on 907 it left vehicles to SUMO for a while."""
-    config = EnvConfig.from_kwargs(density=300, warmup_steps=300, conflict_model="box")
+    config = EnvConfig.from_kwargs(density=300, warmup_steps=300, warmup_driver="sumo",
+                                   road_side="box")
     records = run_episodes(TeamPolicy.build("random"), 1, 907, config)
     records += run_episodes(TeamPolicy.build("random"), 1, 910, config)
     records += run_episodes(TeamPolicy.build("accelerate"), 1, 920, config)
@@ -106,8 +107,8 @@ def test_warm_starts_that_crashed_the_shield_are_collision_free() -> None:
 
 @pytest.mark.sumo
 def test_a_deferred_slot_offers_only_the_no_op_and_is_driven_by_sumo() -> None:
-    env = IntersectionEnv(EnvConfig.from_kwargs(density=300, warmup_steps=300,
-                                                conflict_model="box"))
+    env = IntersectionEnv(EnvConfig.from_kwargs(density=300, warmup_steps=300, warmup_driver="sumo",
+                                                road_side="box"))
     try:
         env.reset(seed=907)
         deferred = [s for s in range(8) if env.holders[s] and s not in env.policy_slots()]
@@ -134,7 +135,8 @@ def test_congested_continuous_traffic_stays_collision_free() -> None:
     ``random`` (the queue grows, vehicles take their slots at every speed): no collision, and
     the road side did leave vehicles to SUMO on the way (the rule was exercised)."""
     config = EnvConfig.from_kwargs(density=300, warmup_steps=300, episode_steps=6000,
-                                   conflict_model="box")
+                                   warmup_driver="sumo",
+                                   road_side="box")
     record = run_episodes(TeamPolicy.build("random"), 1, 907, config)[0]
     assert record["collisions"] == 0
     assert record["deferred_vehicles"] >= 1

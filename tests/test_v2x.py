@@ -192,8 +192,9 @@ def test_observe_agent_of_the_published_state_equals_the_environments_rows(
     from sim_bridge.config import EnvConfig
     from sim_bridge.env import IntersectionEnv
 
-    env = IntersectionEnv(EnvConfig.from_kwargs(warmup_steps=100, episode_steps=40,
-                                                obs=obs_mode, conflict_model=model))
+    env = IntersectionEnv(EnvConfig.from_kwargs(warmup_steps=100, warmup_driver="sumo",
+                                                episode_steps=40,
+                                                obs=obs_mode, road_side=model))
     try:
         team = TeamPolicy.build("accelerate")
         env.reset(seed=31)
@@ -289,7 +290,7 @@ def test_lockstep_stack_equals_the_environment_and_its_bag_decodes(
     bag, out, run_dir = tmp_path / "bag", tmp_path / "out.json", tmp_path / "run"
     domain = fresh_domain_id()
     overrides = {"obs": obs_mode, "episode_steps": 40, "warmup_steps": 100,
-                 "conflict_model": model}
+                 "warmup_driver": "sumo", "road_side": model}
     sets = [arg for k, v in overrides.items() for arg in ("--set", f"{k}={v}")]
     argv = launch_argv(*PATIENT, "--episodes", "2", "--seed", "31", "--policy", policy, *sets,
                        "--record", str(bag), "--json", str(out), "--run-dir", str(run_dir),

@@ -10,6 +10,7 @@ import pytest
 from msgs_schema.actions import ACCELERATIONS_MPS2
 from sim_bridge.config import EnvConfig
 from sim_bridge.env import IntersectionEnv
+from sim_bridge.road_side import ZoneRoadSide
 from sim_bridge.sumo_sim import ODOMETER, SPEED
 
 
@@ -20,14 +21,15 @@ def greedy(masks: list[np.ndarray]) -> list[int]:
 def shared_box_pairs(env: IntersectionEnv) -> int:
     """Pairs of participants of conflicting movements that are both past their stop lines and not
     yet clear of every zone: what the box rule never allows."""
-    table = env._zone_table
-    assert table is not None and env.zone_decision is not None
-    raw, offsets, approach = env._sim.raw, env._sim.route_offset_m, env._approach_m
+    side = env.road_side
+    assert isinstance(side, ZoneRoadSide) and env.zone_decision is not None
+    table = side.table
+    raw, offsets, approach = env.sumo.raw, env.sumo.route_offset_m, side.approach_m
     inside = []
     for slot, vid in enumerate(env.holders):
         if vid is not None:
             inside.append((slot, offsets[vid] + raw[vid][ODOMETER] - approach[slot]))
-    for vid, slot in env._clearing.items():
+    for vid, slot in side.clearing.items():
         if vid in raw:
             inside.append((slot, offsets[vid] + raw[vid][ODOMETER] - approach[slot]))
     inside = [(slot, u) for slot, u in inside if u > 0.0]
@@ -88,7 +90,7 @@ def test_congested_continuous_traffic_keeps_being_served() -> None:
 
 def test_box_rule_stays_selectable_and_holds_at_the_stop_line() -> None:
     env = IntersectionEnv(EnvConfig.from_kwargs(density=300.0, warmup_steps=300,
-                                                conflict_model="box"))
+                                                road_side="box"))
     try:
         env.reset(seed=7200)
         held = 0

@@ -21,10 +21,20 @@ from sim_bridge.config import EnvConfig
 from sim_bridge.env import IntersectionEnv
 
 
-def collect_episode(env: IntersectionEnv, policy: TeamPolicy | NetworkTeam, seed: int) -> Episode:
-    """One episode of ``policy`` on ``env`` seeded with ``seed``, as the episode schema."""
+def start_episode(env: IntersectionEnv, policy: TeamPolicy | NetworkTeam, seed: int) -> None:
+    """Reset ``env`` and ``policy`` on ``seed`` and drive the warm-up (``warmup_driver=policy``):
+    the policy acts, its recurrent state carries on into the episode, and none of the warm-up's
+    steps is returned, scored or stored. On return the state is the episode's step 0."""
     env.reset(seed=seed)
     policy.reset(seed)
+    while env.warming_up:
+        env.step(policy.act(env.get_obs(), env.get_avail_actions(), env.holders))
+
+
+def collect_episode(env: IntersectionEnv, policy: TeamPolicy | NetworkTeam, seed: int) -> Episode:
+    """One episode of ``policy`` on ``env`` seeded with ``seed``, as the episode schema (from
+    step 0: the warm-up is not part of it)."""
+    start_episode(env, policy, seed)
     obs, avail, vehicles = [np.stack(env.get_obs())], [np.stack(env.get_avail_actions())], []
     vehicles.append(list(env.holders))
     actions, fallback, rewards, collisions = [], [], [], []
@@ -66,7 +76,8 @@ def run_episodes(
     """Run ``episodes`` episodes of ``policy`` and return one record per episode.
 
     Each record holds ``seed``, the metrics of :mod:`sim_bridge.metrics` and the per-step
-    ``speed_series`` and ``fuel_series`` (``None`` where the road was empty). With the shield on
+    ``speed_series`` and ``fuel_series`` (``None`` where the road was empty), from step 0 (the
+    warm-up is driven but not recorded). Under a road side
     and a policy that has preferences (a network, a rule; not ``random``), also the shield's
     interventions: ``interventions_per_vehicle`` (decisions where the action the policy would
     have taken under the paper's mask alone, :meth:`IntersectionEnv.paper_masks`, was not the
@@ -76,13 +87,12 @@ def run_episodes(
     if episodes < 1:
         raise ValueError(f"episodes={episodes} must be >= 1")
     env = IntersectionEnv(config, sumo_output_dir=sumo_output_dir)
-    count_interventions = config.safety_shield and config.cav_driver == "policy"
+    count_interventions = config.shielded and config.cav_driver == "policy"
     records = []
     try:
         for k in range(episodes):
             episode_seed = seed + k
-            env.reset(seed=episode_seed)
-            policy.reset(episode_seed)
+            start_episode(env, policy, episode_seed)
             done = False
             overridden = decided = 0
             driven: set[str] = set()
