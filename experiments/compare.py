@@ -13,8 +13,11 @@ included. Writes ``results.json`` (per cell: config, mean, ci95, per-episode rec
 time series), ``table.md`` and ``speed.png`` (average speed with its interval, per cell).
 
 ``--add LABEL=FILE`` puts a run made elsewhere beside them (the JSON of ``cav-launch`` or
-``cav-eval``: the ROS stack, say), as the row ``LABEL`` of the cell whose density and protocol its
-configuration has; its episodes must be the cell's seeds.
+``cav-eval``: the ROS stack, say), as the row ``LABEL`` of every cell that runs its density and
+protocol (its :data:`PROTOCOL_FIELDS`: episode and warm-up steps, step length, demand), whatever
+the protocol is called: a ``cav-eval --set episode_steps=50`` run joins ``--protocols cold --set
+episode_steps=50``. Its episodes must be the cells' seeds. A run that no cell runs, one of other
+seeds and a label that is already a row are refused before any cell runs, naming what differs.
 
 Cells run in ``--workers`` spawned processes (libsumo holds one simulation per process); every
 episode depends on its seed only, so the records are those of serial runs.
@@ -28,30 +31,25 @@ import math
 import multiprocessing as mp
 import sys
 import time
+from collections.abc import Mapping
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 
 from cav_core.seeds import REPORT_FIRST, check_evaluation_seeds
-from cav_nodes.policies import (
-    LIMIT_POLICY,
-    REFERENCE_POLICIES,
-    TeamPolicy,
-    policy_needs,
-    resolve_policy,
-)
+from cav_nodes.policies import LIMIT_POLICY, REFERENCE_POLICIES
 from experiments.evaluate import (
+    CONTINUOUS_WARMUP_STEPS,
     PROTOCOLS,
     protocol_overrides,
-    shield_load_spec,
     stale_reason,
 )
-from sim_bridge.config import EnvConfig, configure_env, parse_number_list, parse_overrides
-from sim_bridge.env import spec_for
-from sim_bridge.scenario import generate
+from sim_bridge.config import EnvConfig, parse_number_list, parse_overrides
 from sim_bridge.stats import gap_share, mean_ci95, paired_difference
+from stack.run_setup import set_up_run
 from training.collect import seed_blocks
 from training.rollout import run_episodes
 
@@ -98,18 +96,12 @@ def run_cell(
     torch.set_num_threads(1)
     protocol_set, duration = protocol_settings(protocol)
     merged = protocol_overrides({**protocol_set, **overrides}, duration)
-    policy = resolve_policy(policy, density)  # default: the shipped policy of this density
-    kind = policy_needs(policy)
-    config = EnvConfig.from_kwargs(density=density, cav_driver=kind.cav_driver,
-                                   **{k: v for k, v in merged.items() if k != "cav_driver"})
-    config = configure_env(config, kind, overrides)
-    spec = spec_for(config, generate(config.scenario))
-    team = TeamPolicy.build(policy, spec=shield_load_spec(policy, spec))
-    records = run_episodes(team, count, first_seed, config)
+    run = set_up_run(policy, density, merged, overrides)  # default: this density's own policy
+    records = run_episodes(run.team, count, first_seed, run.config)
     for record in records:
         record.pop("speed_series", None)
         record.pop("fuel_series", None)
-    return config.as_dict(), records
+    return run.config.as_dict(), records
 
 
 def summarise(records: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
@@ -247,38 +239,159 @@ def plot_speeds(results: dict[str, Any], path: Path) -> Path:
     return path
 
 
-def protocol_of(config: dict[str, Any]) -> str:
-    """The protocol name a run's nested config corresponds to (``cold``, ``warm`` or
-    ``continuous:SECONDS``)."""
-    steps, warmup = config["episode_steps"], config["warmup_steps"]
-    if steps == 200:
+PROTOCOL_FIELDS = ("episode_steps", "warmup_steps", "step_length_s", "demand_duration_s",
+                   "warmup_driver")
+"""The configuration fields that make a protocol: a run made elsewhere (``--add``) joins the
+cells of its density whose values of these are its own, whatever their protocol is called."""
+
+
+def _flat(config: Mapping[str, Any]) -> dict[str, Any]:
+    """A nested config (as :meth:`EnvConfig.as_dict` gives it) with the scenario's fields lifted
+    to the top level, over the defaults (a file from before a field existed ran with its
+    default)."""
+    defaults = EnvConfig().as_dict()
+    if config and "warmup_driver" not in config and "road_side" not in config:
+        defaults["warmup_driver"] = "sumo"  # written before the setting: SUMO drove its warm-up
+    return {**defaults, **defaults["scenario"], **config, **config.get("scenario", {})}
+
+
+def protocol_key(density: float, values: Mapping[str, Any]) -> tuple[float | str, ...]:
+    """What two runs must share to be in one cell: the density and :data:`PROTOCOL_FIELDS` of
+    flat config ``values`` (rounded: a demand computed as ``(steps + 1) * dt`` compares
+    equal)."""
+    return (round(float(density), 6), *(
+        values[name] if isinstance(values[name], str) else round(float(values[name]), 6)
+        for name in PROTOCOL_FIELDS))
+
+
+def cell_values(protocol: str, overrides: Mapping[str, Any]) -> dict[str, Any]:
+    """The flat config values of :data:`PROTOCOL_FIELDS` a cell of ``protocol`` runs with
+    ``--set`` values ``overrides`` (what :func:`run_cell` builds, without building it)."""
+    protocol_set, duration = protocol_settings(protocol)
+    merged = protocol_overrides({**protocol_set, **overrides}, duration)
+    return {name: value for name, value in {**_flat({}), **merged}.items()
+            if name in PROTOCOL_FIELDS}
+
+
+def describe_steps(values: Mapping[str, Any]) -> str:
+    """``50 steps after 0 warm-up steps`` (with the step length and the demand's duration where
+    they are not the defaults) of flat config ``values``."""
+    defaults = _flat({})
+    text = f"{values['episode_steps']} steps after {values['warmup_steps']} warm-up steps"
+    if values["warmup_steps"]:
+        text += f" driven by {values['warmup_driver']}"
+    if values["step_length_s"] != defaults["step_length_s"]:
+        text += f" of {values['step_length_s']:g} s"
+    if values["demand_duration_s"] != defaults["demand_duration_s"]:
+        text += f", demand for {values['demand_duration_s']:g} s"
+    return text
+
+
+def protocol_of(config: Mapping[str, Any]) -> str:
+    """The protocol a run's nested config ran, as ``--protocols`` names it (``cold``, ``warm``
+    or ``continuous:SECONDS``, the latter with ``warmup_steps=K`` where the warm-up is not the
+    continuous protocol's own), and its steps: ``cold (200 steps after 0 warm-up steps)``."""
+    values = _flat(config)
+    steps, warmup = values["episode_steps"], values["warmup_steps"]
+    detail = f"({describe_steps(values)})"
+    if steps == EnvConfig().episode_steps:
         for name, overrides in PROTOCOLS.items():
             if overrides["warmup_steps"] == warmup:
-                return name
-    return f"continuous:{steps * config['step_length_s']:g}"
+                return f"{name} {detail}"
+    name = f"continuous:{steps * values['step_length_s']:g}"
+    if warmup != CONTINUOUS_WARMUP_STEPS:
+        name += f" with warmup_steps={warmup}"
+    return f"{name} {detail}"
 
 
-def load_added_run(label_and_path: str) -> tuple[str, float, str, list[dict[str, Any]],
-                                                    dict[str, Any]]:
-    """``LABEL=FILE`` -> ``(label, density, protocol, records, config)`` of a stored run."""
+@dataclass(frozen=True)
+class AddedRun:
+    """A run made elsewhere (``--add LABEL=FILE``): the label of its row, its file, its finished
+    episodes' records (without their time series) and its nested config."""
+
+    label: str
+    path: Path
+    records: list[dict[str, Any]]
+    config: dict[str, Any]
+
+    @property
+    def density(self) -> float:
+        return float(self.config["scenario"]["density_veh_h_lane"])
+
+    @property
+    def key(self) -> tuple[float | str, ...]:
+        """Its :func:`protocol_key`."""
+        return protocol_key(self.density, _flat(self.config))
+
+
+def load_added_run(label_and_path: str) -> AddedRun:
+    """``LABEL=FILE`` -> the stored run (``ValueError`` for anything but a cav-eval/cav-launch
+    JSON with a finished episode)."""
     label, sep, path = label_and_path.partition("=")
     if not sep or not label or not path:
         raise ValueError(f"--add {label_and_path!r} is not LABEL=FILE")
     try:
         report = json.loads(Path(path).read_text())
-        config = report["config"]
-        records = [r for r in report["episodes"] if "avg_speed_mps" in r]
-        density = float(config["scenario"]["density_veh_h_lane"])
-    except (OSError, json.JSONDecodeError, KeyError, TypeError) as exc:
+        run = AddedRun(label, Path(path),
+                       [r for r in report["episodes"] if "avg_speed_mps" in r], report["config"])
+        _ = run.key  # the fields a cell is found by must be there
+    except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError, AttributeError) as exc:
         raise ValueError(
             f"--add {label}: {path} is not a cav-eval/cav-launch JSON ({exc})"
         ) from None
-    if not records:
+    if not run.records:
         raise ValueError(f"--add {label}: {path} holds no finished episode")
-    for record in records:
+    for record in run.records:
         record.pop("speed_series", None)
         record.pop("fuel_series", None)
-    return label, density, protocol_of(config), records, config
+    return run
+
+
+def _seed_span(seeds: list[int]) -> str:
+    """``900..901`` for consecutive seeds, else the list."""
+    if seeds and seeds == list(range(seeds[0], seeds[0] + len(seeds))):
+        return f"{seeds[0]}..{seeds[-1]}"
+    return str(seeds)
+
+
+def place_added_runs(
+    added: list[AddedRun], densities: list[float], protocols: list[str],
+    overrides: Mapping[str, Any], policies: list[str], seed: int, episodes: int,
+) -> dict[tuple[float, str], list[AddedRun]]:
+    """The cells ``(density, protocol)`` each run made elsewhere joins: every cell of this run
+    (``densities`` x ``protocols`` under ``--set`` ``overrides``) that runs its density and
+    protocol (:func:`protocol_key`), whatever the protocol is called. Checked before any cell
+    runs: a run that no cell runs (naming its protocol and the run's), one of other seeds than
+    the cells' (``seed`` .. ``seed + episodes - 1``) and a label that is a policy of the run or
+    given twice raise ``ValueError``."""
+    cells = {(d, pr): cell_values(pr, overrides) for d in densities for pr in protocols}
+    expected = list(range(seed, seed + episodes))
+    placed: dict[tuple[float, str], list[AddedRun]] = {}
+    labels: set[str] = set()
+    for run in added:
+        if run.label in policies:
+            raise ValueError(f"--add {run.label}: row {run.label} is a policy of this run; give "
+                             "the added run another label")
+        if run.label in labels:
+            raise ValueError(f"--add {run.label}: row {run.label} is added twice")
+        labels.add(run.label)
+        where = [cell for cell, values in cells.items()
+                 if protocol_key(cell[0], values) == run.key]
+        if not where:
+            ran = "; ".join(f"{d:g} veh/h/lane {pr} ({describe_steps(values)})"
+                            for (d, pr), values in cells.items())
+            raise ValueError(
+                f"--add {run.label}: {run.path} ran {protocol_of(run.config)} at "
+                f"{run.density:g} veh/h/lane, which no cell of this run runs ({ran}): its "
+                "episodes are not the cells'; run a cell that matches it (--densities, "
+                "--protocols, --set) or leave it out")
+        seeds = [int(r.get("seed", -1)) for r in run.records]
+        if seeds != expected:
+            raise ValueError(f"--add {run.label}: {run.path}: its seeds {_seed_span(seeds)} are "
+                             f"not the cells' {_seed_span(expected)} (--seed, --episodes)")
+        for cell in where:
+            placed.setdefault(cell, []).append(run)
+    return placed
 
 
 def reusable_cells(
@@ -301,34 +414,50 @@ def reusable_cells(
             for group in groups for policy, cell in group["cells"].items()}
 
 
-def parse_args(argv: list[str] | None) -> argparse.Namespace:
+def build_parser() -> argparse.ArgumentParser:
+    """The command line of ``cav-compare``."""
     parser = argparse.ArgumentParser(prog="cav-compare", description=__doc__.splitlines()[0])
     parser.add_argument("--policies",
                         default="default,accelerate,signal,sumo,overpass-sumo,overpass",
                         help="comma-separated policy names or checkpoint folders; the gap "
-                             f"share needs {FLOOR} and {CEILING} (the limit) among them")
-    parser.add_argument("--densities", default="150,300", help="comma-separated veh/h/lane")
+                             f"share needs {FLOOR} and {CEILING} (the limit) among them "
+                             "(default: %(default)s)")
+    parser.add_argument("--densities", default="150,300",
+                        help="comma-separated veh/h/lane (default: %(default)s)")
     parser.add_argument("--protocols", default="warm",
-                        help="comma-separated: cold, warm, continuous:SECONDS (default warm)")
-    parser.add_argument("--episodes", type=int, default=100)
+                        help="comma-separated: cold, warm, continuous:SECONDS (default: "
+                             "%(default)s)")
+    parser.add_argument("--episodes", type=int, default=100,
+                        help="episodes per cell, the same seeds for every policy (default: "
+                             "%(default)s)")
     parser.add_argument("--seed", type=int, default=REPORT_FIRST,
-                        help=f"first seed (default {REPORT_FIRST:,}, the first held-out seed; "
+                        help=f"first seed (default: {REPORT_FIRST:,}, the first held-out seed; "
                              "see cav_core.seeds)")
-    parser.add_argument("--workers", type=int, default=2, help="parallel processes")
-    parser.add_argument("--out", type=Path, default=Path("runs/compare"))
+    parser.add_argument("--workers", type=int, default=2,
+                        help="parallel processes (default: %(default)s)")
+    parser.add_argument("--out", type=Path, default=Path("runs/compare"),
+                        help="folder for results.json, table.md and speed.png (default: "
+                             "%(default)s)")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                        help="environment config overrides for every cell (repeatable)")
+                        help="environment config overrides for every cell (repeatable; "
+                             "default: none)")
     parser.add_argument("--reuse", type=Path, default=None, metavar="RESULTS_JSON",
                         help="take the cells an earlier run of the same seeds and --set already "
                              "measured from its results.json; run only the others (and a "
                              "cell measured with another driver or junction than its policy "
                              "now runs with)")
     parser.add_argument("--add", action="append", default=[], metavar="LABEL=FILE",
-                        help="a stored cav-launch/cav-eval JSON as row LABEL (repeatable)")
+                        help="a stored cav-launch/cav-eval JSON as row LABEL of the cells that "
+                             "run its density and protocol, on their seeds; refused if no cell "
+                             "does (repeatable; default: none)")
     parser.add_argument("--verdict", default="", metavar="LABEL",
                         help="after the table, say per group whether row LABEL beats the best "
-                             "rule (by the paired difference's CI)")
-    return parser.parse_args(argv)
+                             "rule (by the paired difference's CI; default: none)")
+    return parser
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    return build_parser().parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -345,6 +474,12 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError("--episodes and --workers must be >= 1, and at least one policy "
                              "given")
         stream = check_evaluation_seeds(args.seed, args.episodes)
+    except ValueError as exc:
+        print(f"cav-compare: {exc}", file=sys.stderr)
+        return 2
+    try:  # the runs made elsewhere: where each goes, before any cell runs
+        placed = place_added_runs(added, densities, protocols, overrides, policies, args.seed,
+                                  args.episodes)
     except ValueError as exc:
         print(f"cav-compare: {exc}", file=sys.stderr)
         return 2
@@ -401,16 +536,9 @@ def main(argv: list[str] | None = None) -> int:
                            for r in part]
                 cells[p] = {"config": configs[(p, d, pr)], **summarise(records),
                             "episodes": records}
-            for label, density, protocol, records, config in added:
-                if density != d or protocol != pr:
-                    continue
-                seeds = [r["seed"] for r in records]
-                expected = [r["seed"] for r in next(iter(cells.values()))["episodes"]]
-                if seeds != expected:
-                    print(f"cav-compare: --add {label}: its seeds {seeds} are not the cell's "
-                          f"{expected}", file=sys.stderr)
-                    return 2
-                cells[label] = {"config": config, **summarise(records), "episodes": records}
+            for run in placed.get((d, pr), []):
+                cells[run.label] = {"config": run.config, **summarise(run.records),
+                                    "episodes": run.records}
             compare_cells(cells)
             groups.append({"density": d, "protocol": pr, "cells": cells})
     results = {"seeds": [args.seed, args.seed + args.episodes - 1], "episodes": args.episodes,

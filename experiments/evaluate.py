@@ -25,7 +25,6 @@ an existing cluster) with the same records as one serial run.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import sys
@@ -34,12 +33,11 @@ from typing import Any
 
 import torch
 
+from cav_core.layout import DEFAULT_DENSITY_VEH_H_LANE
 from cav_core.seeds import REPORT_FIRST, check_evaluation_seeds, stream_of
 from cav_core.spec import CavSpec
-from cav_nodes.checkpoint import read_checkpoint_spec
 from cav_nodes.policies import POLICIES, TeamPolicy, policy_needs, resolve_policy
-from sim_bridge.config import EnvConfig, configure_env, parse_overrides
-from sim_bridge.env import spec_for
+from sim_bridge.config import EnvConfig, parse_overrides
 from sim_bridge.metrics import METRIC_KEYS
 from sim_bridge.report import (
     check_writable,
@@ -49,7 +47,8 @@ from sim_bridge.report import (
     nanmean_rows,
     plot_series,
 )
-from sim_bridge.scenario import generate
+from stack.run_setup import set_up_run
+from stack.run_setup import shield_load_spec as shield_load_spec  # re-exported (methods.py)
 from training.collect import check_ray_address, init_ray, seed_blocks
 from training.rollout import run_episodes
 
@@ -146,41 +145,17 @@ def protocol_overrides(
     return out
 
 
-def shield_load_spec(policy_name: str, spec: CavSpec) -> CavSpec:
-    """The spec to load a checkpoint with: ``spec``, except that a network trained under the
-    shield may be run without it (``--set safety_shield=false``: what the network alone has
-    learnt, the shield's own contribution taken away), and one trained without it (the paper's
-    setting) may be run under it (what the shield adds to it). The two specs then differ only in
-    the mask's stopping margin, which the network never reads; every other field must still
-    match."""
-    folder = Path(resolve_policy(policy_name))
-    if not folder.is_dir():
-        return spec
-    trained = read_checkpoint_spec(folder)
-    if trained is None or trained.shielded == spec.shielded:
-        return spec
-    print(f"cav-eval: running {folder} (trained {'under' if trained.shielded else 'without'} "
-          f"the shield) {'without' if trained.shielded else 'under'} it", file=sys.stderr)
-    return dataclasses.replace(spec, stop_margin_m=trained.stop_margin_m)
-
-
 def evaluate_policy(policy: str, density: float, overrides: dict[str, Any], first_seed: int,
                     episodes: int) -> dict[str, Any]:
     """``episodes`` greedy episodes of ``policy`` (a name or a checkpoint folder): per-episode
     records without their series, and the mean speed and fuel series over the episodes."""
     torch.set_num_threads(1)
-    policy = resolve_policy(policy, density)
-    needs = policy_needs(policy)
-    config = EnvConfig.from_kwargs(density=density, cav_driver=needs.cav_driver,
-                                   **{k: v for k, v in overrides.items() if k != "cav_driver"})
-    config = configure_env(config, needs, overrides)
-    spec = spec_for(config, generate(config.scenario))
-    team = TeamPolicy.build(policy, spec=shield_load_spec(policy, spec))
-    records = run_episodes(team, episodes, first_seed, config)
+    run = set_up_run(policy, density, overrides)
+    records = run_episodes(run.team, episodes, first_seed, run.config)
     series = {key: [None if math.isnan(v) else float(v) for v in
                     nanmean_rows([r.pop(key) for r in records])]
               for key in ("speed_series", "fuel_series")}
-    return {"policy": policy, "config": config.as_dict(), "episodes": records, **series}
+    return {"policy": run.policy, "config": run.config.as_dict(), "episodes": records, **series}
 
 
 def stale_reason(policy: str, config: dict[str, Any]) -> str | None:
@@ -198,37 +173,53 @@ def stale_reason(policy: str, config: dict[str, Any]) -> str | None:
     return None
 
 
-def parse_args(argv: list[str] | None) -> argparse.Namespace:
+def build_parser() -> argparse.ArgumentParser:
+    """The command line of ``cav-eval``."""
     parser = argparse.ArgumentParser(prog="cav-eval", description=__doc__.splitlines()[0])
     parser.add_argument(
-        "--policy", default="keep", help=f"one of {', '.join(POLICIES)}"
+        "--policy", default="keep",
+        help=f"one of {', '.join(POLICIES)}, or a checkpoint folder (default: %(default)s)"
     )
-    parser.add_argument("--epsilon", type=float, default=0.0, help="exploration (network policies)")
-    parser.add_argument("--network-seed", type=int, default=0, help="weights of 'untrained'")
-    parser.add_argument("--density", type=float, default=150.0, help="veh/h/lane (default 150)")
-    parser.add_argument("--episodes", type=int, default=5)
+    parser.add_argument("--epsilon", type=float, default=0.0,
+                        help="exploration (network policies; default: %(default)g)")
+    parser.add_argument("--network-seed", type=int, default=0,
+                        help="weights of 'untrained' (default: %(default)s)")
+    parser.add_argument("--density", type=float, default=DEFAULT_DENSITY_VEH_H_LANE,
+                        help="veh/h/lane (default: %(default)g)")
+    parser.add_argument("--episodes", type=int, default=5,
+                        help="episodes, seeds --seed onwards (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=REPORT_FIRST,
                         help="seed of the first episode (default: the first held-out seed, "
                              f"{REPORT_FIRST:,}; see cav_core.seeds)")
     parser.add_argument("--duration", type=float, default=None, metavar="SECONDS",
                         help="continuous protocol: SECONDS of traffic per episode after a "
-                             f"{CONTINUOUS_WARMUP_STEPS // 10} s warm-up (see the module doc)")
-    parser.add_argument("--sumo-output", type=Path, help="folder for SUMO's XML outputs")
-    parser.add_argument("--json", type=Path, help="write the per-episode records and mean here")
-    parser.add_argument("--plot", type=Path, help="write a PNG of speed and fuel over time here")
+                             f"{CONTINUOUS_WARMUP_STEPS // 10} s warm-up (see the module doc; "
+                             "default: none, the episodic protocol)")
+    parser.add_argument("--sumo-output", type=Path,
+                        help="folder for SUMO's XML outputs (default: none written)")
+    parser.add_argument("--json", type=Path,
+                        help="write the per-episode records and mean here (default: none)")
+    parser.add_argument("--plot", type=Path,
+                        help="write a PNG of speed and fuel over time here (default: none)")
     parser.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
                         help="fan the episodes out over Ray tasks: on a local Ray instance, or "
-                             "on the cluster at ADDRESS (HEAD:6379 or auto)")
+                             "on the cluster at ADDRESS (HEAD:6379 or auto; default: no Ray, "
+                             "one process)")
     parser.add_argument("--workers", type=int, default=2,
-                        help="parallel Ray tasks with --ray (default 2)")
+                        help="parallel Ray tasks with --ray (default: %(default)s)")
     parser.add_argument(
         "--set",
         action="append",
         default=[],
         metavar="NAME=VALUE",
-        help="any other environment config field (repeatable), e.g. --set episode_steps=400",
+        help="any other environment config field (repeatable; default: none), e.g. --set "
+             "episode_steps=400",
     )
-    return parser.parse_args(argv)
+    return parser
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    return build_parser().parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -248,21 +239,14 @@ def main(argv: list[str] | None = None) -> int:
             check_ray_address(args.ray)
         requested = parse_overrides(args.set)
         overrides = protocol_overrides(requested, args.duration)
-        args.policy = resolve_policy(args.policy, args.density)  # default: the density's own
-        needs = policy_needs(args.policy)
-        config = EnvConfig.from_kwargs(
-            density=args.density, cav_driver=needs.cav_driver,
-            **{k: v for k, v in overrides.items() if k != "cav_driver"},
-        )
-        config = configure_env(config, needs, requested)
-        spec = spec_for(config, generate(config.scenario, step_length_s=config.step_length_s))
-        policy = TeamPolicy.build(
-            args.policy, epsilon=args.epsilon, network_seed=args.network_seed,
-            spec=shield_load_spec(args.policy, spec),
-        )
+        run = set_up_run(args.policy, args.density, overrides, requested,
+                         epsilon=args.epsilon, network_seed=args.network_seed)
     except ValueError as exc:  # CheckpointError and SpecError included: the file and the field
         print(f"cav-eval: {exc}", file=sys.stderr)
         return 2
+    args.policy, config, policy = run.policy, run.config, run.team  # default: the density's own
+    if run.choice is not None:
+        print(f"cav-eval: {run.choice}", file=sys.stderr)
     print(
         f"evaluating policy '{policy.name}' at {args.density:g} veh/h/lane, "
         f"{args.episodes} episodes from seed {args.seed} ({stream} seeds"
@@ -275,8 +259,8 @@ def main(argv: list[str] | None = None) -> int:
         )
     else:
         records = run_episodes_on_ray(
-            args.policy, args.epsilon, args.network_seed, spec, args.episodes, args.seed, config,
-            args.workers, args.ray, args.sumo_output,
+            args.policy, args.epsilon, args.network_seed, run.load_spec, args.episodes,
+            args.seed, config, args.workers, args.ray, args.sumo_output,
         )
     print(format_table(records, title=f"policy={policy.name} density={args.density:g}"))
     report = build_report(policy.name, config, records)

@@ -3,24 +3,29 @@
 Agents are ``cav_0`` ... ``cav_7`` (agent ``cav_i`` is slot ``i``); all of them are live for the
 whole episode, an empty slot being an agent whose observation is zero and whose only available
 action is the no-op. Each observation is a dict, PettingZoo's convention for action masking:
-``{"observation": float32[10], "action_mask": int8[7]}``. Rewards are the team reward, given to
-every agent. At the step limit every agent is truncated (not terminated) and ``agents`` empties.
+``{"observation": float32[obs_dim], "action_mask": int8[n_actions]}``, both sizes those of the
+environment's spec (``obs_dim`` 10 for ``obs=paper``, 49 for ``obs=v2x``:
+:data:`msgs_schema.observation.OBS_LAYOUTS`; 7 actions). :meth:`state` is the global state,
+``float32[n_agents * obs_dim]``, described by :attr:`IntersectionParallelEnv.state_space`.
+Rewards are the team reward, given to every agent. At the step limit every agent is truncated
+(not terminated) and ``agents`` empties.
 
 The pymarl-style environment is reachable as :attr:`IntersectionParallelEnv.pymarl`.
 """
 
 from __future__ import annotations
 
-import functools
 from typing import Any, ClassVar
 
 import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from msgs_schema.actions import N_ACTIONS
-from msgs_schema.observation import OBS_DIM
 from sim_bridge.env import IntersectionEnv
+
+OBS_BOUND = 1.5
+"""Bound of every observation entry in the spaces: the layouts keep their entries in [-1, 1]
+(a speed may pass its limit a little), :mod:`msgs_schema.observation`."""
 
 
 def agent_name(slot: int) -> str:
@@ -38,19 +43,28 @@ class IntersectionParallelEnv(ParallelEnv):
         self.possible_agents = [agent_name(i) for i in range(env.n_agents)]
         self.agents: list[str] = []
         self._next_seed: int | None = None
+        obs_dim, n_actions = env.spec.obs_dim, env.spec.n_actions  # the spec's layout
+        # One space object per agent, built once, as the API asks.
+        self.observation_spaces: dict[str, spaces.Space] = {
+            name: spaces.Dict({
+                "observation": spaces.Box(-OBS_BOUND, OBS_BOUND, shape=(obs_dim,),
+                                          dtype=np.float32),
+                "action_mask": spaces.Box(0, 1, shape=(n_actions,), dtype=np.int8),
+            })
+            for name in self.possible_agents
+        }
+        self.action_spaces: dict[str, spaces.Space] = {
+            name: spaces.Discrete(n_actions) for name in self.possible_agents
+        }
+        self.state_space = spaces.Box(-OBS_BOUND, OBS_BOUND, shape=(env.get_state_size(),),
+                                      dtype=np.float32)
+        """The space of :meth:`state`: every slot's observation, concatenated."""
 
-    @functools.cache  # noqa: B019 - one space object per agent, as the API asks
     def observation_space(self, agent: str) -> spaces.Space:
-        return spaces.Dict(
-            {
-                "observation": spaces.Box(-1.5, 1.5, shape=(OBS_DIM,), dtype=np.float32),
-                "action_mask": spaces.Box(0, 1, shape=(N_ACTIONS,), dtype=np.int8),
-            }
-        )
+        return self.observation_spaces[agent]
 
-    @functools.cache  # noqa: B019
     def action_space(self, agent: str) -> spaces.Space:
-        return spaces.Discrete(N_ACTIONS)
+        return self.action_spaces[agent]
 
     def _observations(self) -> dict[str, dict[str, np.ndarray]]:
         obs, masks = self.pymarl.get_obs(), self.pymarl.get_avail_actions()
@@ -60,9 +74,13 @@ class IntersectionParallelEnv(ParallelEnv):
         }
 
     def _infos(self) -> dict[str, dict[str, Any]]:
+        """Per agent: its vehicle, whether it has one, and ``warmup`` (the state is part of a
+        policy-driven warm-up: the next step is driven but not scored, ``warmup_driver``)."""
         holders = self.pymarl.holders
+        warming_up = self.pymarl.warming_up
         return {
-            name: {"vehicle_id": holders[i], "occupied": holders[i] is not None}
+            name: {"vehicle_id": holders[i], "occupied": holders[i] is not None,
+                   "warmup": warming_up}
             for i, name in enumerate(self.possible_agents)
         }
 
@@ -99,7 +117,7 @@ class IntersectionParallelEnv(ParallelEnv):
         return observations, rewards, terminations, truncations, infos
 
     def state(self) -> np.ndarray:
-        """Global state, shape ``(n_agents * OBS_DIM,)``."""
+        """Global state, shape ``(n_agents * obs_dim,)`` (:attr:`state_space`)."""
         return self.pymarl.get_state()
 
     def close(self) -> None:

@@ -4,9 +4,17 @@ Before anything starts it checks every flag (``--episodes >= 1``, ``--seed >= 0`
 ``--deadline > 0``, ``--epsilon`` in [0, 1], a domain id DDS allows, every output path --
 ``--json``, ``--plot``, ``--record`` (a folder that does not exist yet), ``--sumo-output``,
 ``--run-dir`` -- creatable where it points, :func:`sim_bridge.report.check_writable`) and builds
-the scenario's
-:class:`~cav_core.spec.CavSpec`; a checkpoint policy is loaded and checked against it, so a bad or
-mismatched checkpoint fails here, naming the file and the field, not in ten processes.
+the run as ``cav-eval`` does (:func:`stack.run_setup.set_up_run`: configuration, the scenario's
+:class:`~cav_core.spec.CavSpec`, the team); a checkpoint policy is loaded and checked against
+the spec, so a bad or mismatched checkpoint fails here, naming the file and the field, not in
+ten processes. ``--policy default`` is the shipped checkpoint of the nearest density (a density
+midway between two takes the lower one's); the launcher says at start which one and why.
+
+Its seeds follow :mod:`cav_core.seeds`: like ``cav-eval`` and ``cav-compare`` it refuses seeds
+that meet the training stream, unless ``--training-collection`` says the run records training
+data (``cav-round``'s collect step, which records its bags with the stack on
+:func:`~cav_core.seeds.training_seed` seeds); such a run must then record (``--record``) and
+stay on training seeds. At start it says which stream its seeds are on.
 
 Then it starts the recorder (with ``--record``), one CAV node per slot and the SUMO bridge, in a
 ROS domain of the run's own with ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless the user chose
@@ -65,20 +73,19 @@ from pathlib import Path
 from typing import IO, Any
 
 from cav_core.impairment import Impairment
+from cav_core.layout import DEFAULT_DENSITY_VEH_H_LANE
+from cav_core.seeds import MAX_SEED, TRAINING, SeedError, check_evaluation_seeds
 from cav_core.spec import CavSpec
 from cav_nodes.policies import (
     BASELINE_POLICIES,
     POLICIES,
     policy_class,
-    policy_needs,
     resolve_policy,
 )
 from msgs_schema.topics import N_SLOTS, QOS_ENV, QOS_RELIABILITIES
-from sim_bridge.config import EnvConfig, configure_env, parse_overrides
-from sim_bridge.env import spec_for
+from sim_bridge.config import parse_overrides
 from sim_bridge.metrics import METRIC_KEYS
 from sim_bridge.report import check_writable, ci95_record, format_table, mean_record, plot_run
-from sim_bridge.scenario import generate
 from stack.netns import (
     HostPair,
     HostsError,
@@ -87,6 +94,7 @@ from stack.netns import (
     enter,
     remove_orphans,
 )
+from stack.run_setup import set_up_run
 from viz import FOXGLOVE_PORT
 
 ROS_EXTRA_KEYS = ("fallback_steps", "late_commands", "invalid_commands")
@@ -817,41 +825,73 @@ def _clean_orphans_quietly() -> None:
              "--clean-namespaces` as root)")
 
 
-def parse_args(argv: list[str] | None) -> argparse.Namespace:
+def build_parser() -> argparse.ArgumentParser:
+    """The ``cav-launch`` command line: every option with a help line and its default."""
     parser = argparse.ArgumentParser(prog="cav-launch", description=__doc__.splitlines()[0])
-    parser.add_argument("--episodes", type=int, default=3)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--density", type=float, default=150.0)
-    parser.add_argument("--policy", default="keep", help=f"one of {', '.join(POLICIES)}")
-    parser.add_argument("--epsilon", type=float, default=0.0)
+    parser.add_argument("--episodes", type=int, default=3,
+                        help="episodes to run (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="seed of the first episode; episode k runs seed S + k (default: "
+                             "%(default)s, a development seed). Seeds that meet the training "
+                             "stream are refused unless --training-collection says the run "
+                             "records training data (see cav_core.seeds)")
+    parser.add_argument("--training-collection", action="store_true",
+                        help="this run records episodes to train on (cav-round's collect step): "
+                             "--seed must then be a training-stream seed "
+                             "(cav_core.seeds.training_seed) and --record is needed; without "
+                             "it, training seeds are refused, as cav-eval and cav-compare do")
+    parser.add_argument("--density", type=float, default=DEFAULT_DENSITY_VEH_H_LANE,
+                        help="demand per incoming lane, veh/h/lane (default: %(default)s)")
+    parser.add_argument("--policy", default="keep",
+                        help=f"one of {', '.join(POLICIES)}, or a checkpoint folder; 'default' "
+                             "is the shipped checkpoint trained for the density nearest "
+                             "--density (policies/defaults.json; midway between two, e.g. 225 "
+                             "between 150 and 300, the lower density's), named at start "
+                             "(default: %(default)s)")
+    parser.add_argument("--epsilon", type=float, default=0.0,
+                        help="network policies: share of uniformly random available actions "
+                             "(epsilon-greedy exploration; default: %(default)s)")
     parser.add_argument("--sample", action="store_true",
                         help="network policies draw from the masked softmax of their outputs "
                              "(a PPO actor's stochastic policy) instead of the argmax")
-    parser.add_argument("--network-seed", type=int, default=0)
+    parser.add_argument("--network-seed", type=int, default=0,
+                        help="seed of the weights of 'untrained' (default: %(default)s)")
     parser.add_argument("--record", type=Path, help="record a rosbag2 bag into this new folder")
-    parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
+                        help="lockstep: the bridge steps as soon as every CAV has answered; "
+                             "realtime: one step per step length of wall time "
+                             "(default: %(default)s)")
     parser.add_argument("--domain-id", type=int, help="ROS_DOMAIN_ID (default: derived)")
     parser.add_argument("--deadline", type=float, default=1.0,
-                        help="lockstep: seconds to wait for commands before the fallback")
+                        help="lockstep: seconds to wait for commands before the fallback "
+                             "(default: %(default)s)")
     parser.add_argument("--restart", action="store_true",
                         help="respawn CAV nodes that die (the default; kept for old scripts)")
     parser.add_argument("--no-restart", action="store_true",
                         help="stop the run when a CAV node dies instead of respawning it")
-    parser.add_argument("--json", type=Path)
-    parser.add_argument("--plot", type=Path)
-    parser.add_argument("--sumo-output", type=Path)
+    parser.add_argument("--json", type=Path,
+                        help="write the run's episodes, mean and 95 %% CI, status and failures "
+                             "as JSON here")
+    parser.add_argument("--plot", type=Path,
+                        help="write a PNG of speed and fuel over time and a top-down snapshot "
+                             "here")
+    parser.add_argument("--sumo-output", type=Path,
+                        help="folder for SUMO's XML outputs (tripinfo, collisions, summary)")
     parser.add_argument("--run-dir", type=Path, default=None,
                         help=f"logs and bridge results (default: {DEFAULT_RUN_DIR}/<time>)")
     parser.add_argument("--clean-namespaces", action="store_true",
                         help="only remove the network namespaces of --split-hosts launchers "
                              "that are gone (killed before their clean-up), print them, exit")
-    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE")
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                        help="any environment config field (sim_bridge/config.py), repeatable, "
+                             "e.g. --set warmup_steps=300 (default: none)")
     parser.add_argument("--foxglove", type=int, nargs="?", const=FOXGLOVE_PORT,
                         metavar="PORT",
                         help="stream the run to Foxglove over WebSocket (port "
                              f"{FOXGLOVE_PORT} if none given)")
     parser.add_argument("--foxglove-host", default="127.0.0.1",
-                        help="address the Foxglove server binds to (default: localhost only)")
+                        help="address the Foxglove server binds to (default: %(default)s, "
+                             "localhost only)")
     parser.add_argument("--impair", metavar="DELAY_MS:LOSS",
                         help="the CAV nodes' fault injector: mean one-way delay (ms) and share "
                              "of messages lost, both directions (e.g. 20:0.2); seeded by --seed")
@@ -864,11 +904,15 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                              "reliable QoS can repair them); seeded by --seed")
     parser.add_argument("--qos", choices=QOS_RELIABILITIES, default="reliable",
                         help="reliability of the per-state topics (states, commands, viewer "
-                             "topics) in every process of the run (default: reliable)")
+                             "topics) in every process of the run (default: %(default)s)")
     parser.add_argument("--no-markers", action="store_true",
                         help="record the contract topics only (lean training bags: no road, "
                              "vehicle markers, poses or metrics)")
-    return parser.parse_args(argv)
+    return parser
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    return build_parser().parse_args(argv)
 
 
 def check_port_free(host: str, port: int, flag: str) -> None:
@@ -916,6 +960,7 @@ def validate(args: argparse.Namespace) -> CavSpec:
         raise ValueError(f"--episodes {args.episodes} must be >= 1")
     if args.seed < 0:
         raise ValueError(f"--seed {args.seed} must be >= 0")
+    args.seed_stream = check_launch_seeds(args)
     if not args.deadline > 0:
         raise ValueError(f"--deadline {args.deadline} must be > 0 seconds")
     if not 0.0 <= args.epsilon <= 1.0:
@@ -953,10 +998,10 @@ def validate(args: argparse.Namespace) -> CavSpec:
     if args.foxglove is not None:
         check_port_free(args.foxglove_host, args.foxglove, "--foxglove")
     args.overrides = parse_overrides(args.set)
-    args.policy = resolve_policy(args.policy, args.density)
-    if args.policy not in POLICIES and not Path(args.policy).is_dir():
+    resolved = resolve_policy(args.policy, args.density)
+    if resolved not in POLICIES and not Path(resolved).is_dir():
         raise ValueError(
-            f"unknown policy {args.policy!r}: expected one of {POLICIES} or a checkpoint"
+            f"unknown policy {resolved!r}: expected one of {POLICIES} or a checkpoint"
         )
     if args.record is not None and args.record.exists():
         raise ValueError(f"--record {args.record} exists already; bags are never overwritten")
@@ -966,27 +1011,52 @@ def validate(args: argparse.Namespace) -> CavSpec:
                                ("--run-dir", args.run_dir or DEFAULT_RUN_DIR, True)):
         if path is not None:
             check_writable(path, flag, folder)
-    # The policy's own needs (cav_driver; the junction of signal, overpass and overpass-sumo) go
-    # to the bridge and into the spec the CAV nodes check; a --set that contradicts them is
-    # refused. A policy-driven reference (overpass, the limit) runs its CAV nodes as accelerate
-    # does; a SUMO-driven one's nodes answer the no-op.
-    # A checkpoint's own observation mode (obs) comes with it the same way.
-    needs = policy_needs(args.policy)
-    config = configure_env(
-        EnvConfig.from_kwargs(density=args.density, **args.overrides), needs, args.overrides
-    )
+    # The run's set-up, as cav-eval builds it: the policy's own needs (cav_driver; the junction
+    # of signal, overpass and overpass-sumo; a checkpoint's observation mode) go to the bridge
+    # and into the spec the CAV nodes check, and a --set that contradicts them is refused. A
+    # policy-driven reference (overpass, the limit) runs its CAV nodes as accelerate does; a
+    # SUMO-driven one's nodes answer the no-op. A checkpoint is loaded and checked here, not
+    # in 8 node processes.
+    run = set_up_run(args.policy, args.density, args.overrides, epsilon=args.epsilon,
+                     network_seed=args.network_seed, sample=args.sample, prog=None)
+    if run.load_spec != run.spec:  # the nodes load a checkpoint with the scenario's spec
+        raise ValueError(
+            f"--policy {run.policy} was trained for another spec than this scenario's "
+            f"({'; '.join(run.load_spec.differences(run.spec))}, trained != scenario): the CAV "
+            "nodes run a checkpoint only under its own spec (cav-eval can run it with the "
+            "shield swapped)"
+        )
+    args.choice = run.choice
     args.overrides = {
-        k: v for k, v in {**args.overrides, **needs.scenario_overrides}.items()
+        k: v for k, v in {**args.overrides, **run.needs.scenario_overrides}.items()
         if k != "cav_driver"
     }
-    args.files = generate(config.scenario, step_length_s=config.step_length_s)
-    spec = spec_for(config, args.files)
-    if Path(args.policy).is_dir():
-        from cav_nodes.checkpoint import load_checkpoint  # torch: only for a checkpoint
+    args.files = run.files
+    args.policy = str(Path(run.policy).resolve()) if Path(run.policy).is_dir() else run.policy
+    return run.spec
 
-        load_checkpoint(Path(args.policy), spec=spec)  # fail here, not in 8 node processes
-        args.policy = str(Path(args.policy).resolve())
-    return spec
+
+def check_launch_seeds(args: argparse.Namespace) -> str:
+    """The stream of the run's seeds (:mod:`cav_core.seeds`); ``ValueError`` naming ``--seed``
+    for seeds the run may not use. A run is an evaluation unless ``--training-collection`` says
+    it records training data, and then its seeds must be training seeds: ``cav-round``'s collect
+    step records its bags with the stack on seeds of the training stream
+    (:func:`~cav_core.seeds.training_seed`), and no other run may touch them, so that no
+    evaluation ever meets a training episode's traffic."""
+    if not args.training_collection:
+        try:
+            return check_evaluation_seeds(args.seed, args.episodes)
+        except SeedError as exc:
+            raise SeedError(f"{exc} (a run that records training data, as cav-round's collect "
+                            "step does, says so with --training-collection)") from None
+    if args.record is None:
+        raise ValueError("--training-collection records training data: give --record too")
+    last = args.seed + args.episodes - 1
+    if not TRAINING.contains(args.seed) or last > MAX_SEED:
+        raise SeedError(f"--seed {args.seed}: a training collection runs on the "
+                        f"{TRAINING.describe()} (cav_core.seeds.training_seed), not on "
+                        f"{args.seed:,}-{last:,}")
+    return TRAINING.name
 
 
 def write_report(args: argparse.Namespace, result: LaunchResult) -> None:
@@ -1035,6 +1105,12 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as exc:
         print(f"cav-launch: --run-dir {run_dir}: {exc.strerror or exc}", file=sys.stderr)
         return 2
+    if args.choice is not None:  # which shipped checkpoint, and why (as cav-eval says it)
+        _say(args.choice)
+    held = {"report": ", held out", "training": ", a training collection"}
+    _say(f"policy {args.policy} at {args.density:g} veh/h/lane, {args.episodes} episode(s) from "
+         f"seed {args.seed} ({args.seed_stream} seeds"
+         f"{held.get(args.seed_stream, ', not held out')})")
     result = run_stack(args, run_dir, spec, hold_watchdog=True)
     try:
         return _report(args, result)
