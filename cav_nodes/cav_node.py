@@ -66,7 +66,6 @@ import torch
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import AccelStamped
 from nav_msgs.msg import Odometry
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 from rclpy.experimental import EventsExecutor
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
@@ -76,10 +75,16 @@ from std_msgs.msg import String
 from cav_core.impairment import INBOUND, OUTBOUND, ImpairedLink, Impairment
 from cav_core.spec import CavSpec, RunDescription, SpecError
 from cav_core.v2x import observe_agent
-from cav_nodes.policies import AgentPolicy, make_agent_policy
+from cav_nodes.policies import POLICIES, AgentPolicy, make_agent_policy
 from msgs_schema import topics
 from msgs_schema.codec import decode_front_gap, decode_odometry, encode_command
 from msgs_schema.junction import JunctionReport, decode_junction
+from msgs_schema.node_params import (
+    NodeParameter,
+    check_command_line,
+    declare_parameters,
+    parameters_help,
+)
 from msgs_schema.records import OdomReading
 from msgs_schema.ros_types import LATCHED_QOS, QOS
 
@@ -93,31 +98,55 @@ EXIT_FOREIGN_RUN = 4
 WAITING_LOG_PERIOD_S = 5.0
 """How often a node with no bridge in sight says so."""
 
+PARAMETERS = (
+    NodeParameter("slot", 0, f"the agent slot this node drives, 0..{topics.N_SLOTS - 1} (the "
+                  "node is named cav_<slot>)"),
+    NodeParameter("policy", "keep", f"one of {', '.join(POLICIES)}, or a checkpoint folder"),
+    NodeParameter("epsilon", 0.0, "exploration of network policies, in [0, 1]",
+                  dynamic_typing=True),
+    NodeParameter("sample", False, "network policies draw from the masked softmax of their "
+                  "outputs instead of taking the argmax"),
+    NodeParameter("network_seed", 0, "seed of the untrained network's weights"),
+    NodeParameter("seed", 0, "the run's first episode seed (the policy is reset with seed + "
+                  "episode)"),
+    NodeParameter("spec_json", "", "the scenario's CAV spec, JSON ('': take the bridge's from "
+                  f"{topics.SPEC_TOPIC})"),
+    NodeParameter("run_id", "", "the run to follow ('': the first one seen)"),
+    NodeParameter("bridge_timeout_s", 5.0,
+                  "exit once the bridge has been silent this long, in seconds"),
+    NodeParameter("autostart", True, "configure and activate on its own once a spec is known "
+                  "(false: a launcher drives the lifecycle, as cav-launch does)"),
+    NodeParameter("impair_delay_ms", 0.0, "fault injector: mean one-way delay of every message "
+                  "in and out, in ms (0: none)", dynamic_typing=True),
+    NodeParameter("impair_loss", 0.0, "fault injector: probability that a message in or out "
+                  "is lost (0: none)", dynamic_typing=True),
+    NodeParameter("impair_seed", 0, "fault injector: seed of its draws"),
+)
+"""A CAV node's ROS parameters (declared from this table; ``cav-node --help`` lists it)."""
+
 
 class CavNode(LifecycleNode):
     """Drives whichever vehicle holds one slot."""
 
     def __init__(self, slot: int) -> None:
         super().__init__(f"cav_{slot}")
-        p = self.declare_parameter
-        self.slot = int(p("slot", slot).value)
+        p = declare_parameters(self, PARAMETERS, {"slot": slot})
+        self.slot = int(p["slot"])
         if not 0 <= self.slot < topics.N_SLOTS:
             raise ValueError(f"slot={self.slot} is out of range [0, {topics.N_SLOTS})")
-        self.policy_name = str(p("policy", "keep").value)
-        self.epsilon = float(p("epsilon", 0.0, ParameterDescriptor(dynamic_typing=True)).value)
+        self.policy_name = str(p["policy"])
+        self.epsilon = float(p["epsilon"])
         if not 0.0 <= self.epsilon <= 1.0:
             raise ValueError(f"epsilon={self.epsilon} must be in [0, 1]")
-        self.sample = bool(p("sample", False).value)
-        self.network_seed = int(p("network_seed", 0).value)
-        self.run_seed = int(p("seed", 0).value)
-        spec_json = str(p("spec_json", "").value)
-        self.run_id = str(p("run_id", "").value)
-        self.bridge_timeout_s = float(p("bridge_timeout_s", 5.0).value)
-        self.autostart = bool(p("autostart", True).value)
+        self.sample = bool(p["sample"])
+        self.network_seed = int(p["network_seed"])
+        self.run_seed = int(p["seed"])
+        spec_json = str(p["spec_json"])
+        self.run_id = str(p["run_id"])
+        self.bridge_timeout_s = float(p["bridge_timeout_s"])
+        self.autostart = bool(p["autostart"])
         self.impairment = Impairment(
-            float(p("impair_delay_ms", 0.0, ParameterDescriptor(dynamic_typing=True)).value),
-            float(p("impair_loss", 0.0, ParameterDescriptor(dynamic_typing=True)).value),
-            int(p("impair_seed", 0).value),
+            float(p["impair_delay_ms"]), float(p["impair_loss"]), int(p["impair_seed"])
         )
         self.links: tuple[ImpairedLink, ImpairedLink] | None = (
             (ImpairedLink(self.impairment, self.slot, INBOUND),
@@ -395,6 +424,12 @@ def slot_from_argv(argv: list[str]) -> int:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``cav-node``."""
     argv = list(argv if argv is not None else sys.argv)
+    early = check_command_line("cav-node", argv, parameters_help(
+        "cav-node", (__doc__ or "").split("\n", 1)[0], PARAMETERS,
+        "cav-node --ros-args -p slot:=3 -p policy:=default",
+    ))
+    if early is not None:
+        return early
     torch.set_num_threads(1)
     try:
         slot = slot_from_argv(argv)

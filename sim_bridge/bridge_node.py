@@ -58,6 +58,7 @@ from sensor_msgs.msg import Range
 from std_msgs.msg import Bool, String
 from visualization_msgs.msg import MarkerArray
 
+from cav_core.layout import DEFAULT_DENSITY_VEH_H_LANE
 from cav_core.spec import CavSpec, RunDescription, SpecError
 from msgs_schema import topics
 from msgs_schema.codec import (
@@ -73,6 +74,12 @@ from msgs_schema.codec import (
     encode_step_status,
 )
 from msgs_schema.junction import ROAD_SIDE_ID, junction_values
+from msgs_schema.node_params import (
+    NodeParameter,
+    check_command_line,
+    declare_parameters,
+    parameters_help,
+)
 from msgs_schema.ros_types import LATCHED_QOS, QOS
 from sim_bridge.commands import CommandCollector
 from sim_bridge.config import EnvConfig
@@ -84,6 +91,40 @@ LISTENER_REFRESH_S = 0.5
 """How often the bridge asks the graph who listens to its optional topics."""
 SNAPSHOT_STEP = 60
 """Step of the first episode whose vehicle positions are kept for the top-down picture."""
+
+
+PARAMETERS = (
+    NodeParameter("episodes", 1, "episodes to run"),
+    NodeParameter("seed", 0, "seed of the first episode (episode k runs seed + k)"),
+    NodeParameter("mode", "lockstep", "lockstep (step once every CAV has answered) or realtime "
+                  "(step every step_length_s, 10 Hz)"),
+    NodeParameter("command_deadline_s", 1.0, "lockstep: step with the fallback for the slots "
+                  "whose command is still missing after this long, in seconds"),
+    NodeParameter("expected_cav_nodes", 8, "CAV nodes to wait for before the first step"),
+    NodeParameter("expect_recorder", False, "also wait for the recorder "
+                  f"({topics.RECORDER_READY_TOPIC}) before the first step"),
+    NodeParameter("start_timeout_s", 120.0, "give up if not everything has matched within this "
+                  "long, in seconds"),
+    NodeParameter("wait_report_s", 10.0, "while waiting to start, say on stderr what is still "
+                  "missing every this many seconds"),
+    NodeParameter("results_path", "", "write the run's results (JSON) here after every episode "
+                  "('': not written)"),
+    NodeParameter("sumo_output_dir", "", "write SUMO's tripinfo, collisions and summary XML into "
+                  "this folder ('': none)"),
+    NodeParameter("progress_every", 20, "a progress line (JSON, stdout) every this many steps"),
+    NodeParameter("cav_driver", "policy", "who drives the slot vehicles: policy (the CAV nodes) "
+                  "or sumo (SUMO's drivers; the nodes send the no-op)"),
+    NodeParameter("density", DEFAULT_DENSITY_VEH_H_LANE,
+                  "traffic demand, vehicles per hour and lane"),
+    NodeParameter("config_json", "{}", "overrides of the environment's configuration "
+                  "(sim_bridge/config.py), a JSON object"),
+    NodeParameter("run_id", "", "this run's id ('': a new random one)"),
+    NodeParameter("spec_json", "", "the CAV spec (JSON) the scenario must equal ('': not "
+                  "checked)"),
+    NodeParameter("wait_for_start", False, "also wait for this run's id on "
+                  f"{topics.START_TOPIC} (the launcher's start) before the first step"),
+)
+"""The bridge's ROS parameters (declared from this table; ``cav-bridge --help`` lists it)."""
 
 
 class ForeignRunError(RuntimeError):
@@ -110,25 +151,25 @@ class BridgeNode(Node):
 
     def __init__(self) -> None:
         super().__init__("sumo_bridge")
-        p = self.declare_parameter
-        self.episodes = int(p("episodes", 1).value)
-        self.seed = int(p("seed", 0).value)
-        self.mode = str(p("mode", "lockstep").value)
-        self.deadline_s = float(p("command_deadline_s", 1.0).value)
-        self.expected_nodes = int(p("expected_cav_nodes", 8).value)
-        self.expect_recorder = bool(p("expect_recorder", False).value)
-        self.start_timeout_s = float(p("start_timeout_s", 120.0).value)
-        self.wait_report_s = float(p("wait_report_s", 10.0).value)
+        p = declare_parameters(self, PARAMETERS)
+        self.episodes = int(p["episodes"])
+        self.seed = int(p["seed"])
+        self.mode = str(p["mode"])
+        self.deadline_s = float(p["command_deadline_s"])
+        self.expected_nodes = int(p["expected_cav_nodes"])
+        self.expect_recorder = bool(p["expect_recorder"])
+        self.start_timeout_s = float(p["start_timeout_s"])
+        self.wait_report_s = float(p["wait_report_s"])
         """How often, while waiting to start, the bridge says on stderr what is still missing."""
-        self.results_path = str(p("results_path", "").value)
-        self.sumo_output = str(p("sumo_output_dir", "").value)
-        self.progress_every = int(p("progress_every", 20).value)
-        cav_driver = str(p("cav_driver", "policy").value)
-        density = float(p("density", 150.0).value)
-        overrides = json.loads(str(p("config_json", "{}").value))
-        self.run_id = str(p("run_id", "").value) or new_run_id()
-        expected_spec = str(p("spec_json", "").value)
-        self.wait_for_start = bool(p("wait_for_start", False).value)
+        self.results_path = str(p["results_path"])
+        self.sumo_output = str(p["sumo_output_dir"])
+        self.progress_every = int(p["progress_every"])
+        cav_driver = str(p["cav_driver"])
+        density = float(p["density"])
+        overrides = json.loads(str(p["config_json"]))
+        self.run_id = str(p["run_id"]) or new_run_id()
+        expected_spec = str(p["spec_json"])
+        self.wait_for_start = bool(p["wait_for_start"])
         if self.mode not in ("lockstep", "realtime"):
             raise ValueError(f"mode={self.mode!r} must be lockstep or realtime")
         if self.episodes < 1 or self.seed < 0 or self.deadline_s <= 0:
@@ -445,8 +486,10 @@ class BridgeNode(Node):
         env.reset(seed=self.episode_seed)
         before = (self.collector.late_commands, self.collector.invalid_commands,
                   self.collector.fallback_steps)
-        self._publish_state(0, 0.0, {}, False, [-1] * self.n)
-        done, step = False, 0
+        # A policy-driven warm-up's states have negative step indices (the CAV nodes drive them;
+        # the bag decoder starts every episode at step 0, and nothing before it is scored).
+        self._publish_state(env.step_index, 0.0, {}, False, [-1] * self.n)
+        done = False
         next_tick = time.monotonic() + self.dt
         while not done:
             started = time.monotonic()
@@ -456,7 +499,7 @@ class BridgeNode(Node):
             commands = self.collector.finish()
             reward, terminated, info = env.step(commands.actions, commands.fallback_slots)
             stepped = time.monotonic()
-            step += 1
+            step = env.step_index
             self.state_index += 1
             done = terminated or info["truncated"]
             info["terminated"] = terminated
@@ -477,7 +520,7 @@ class BridgeNode(Node):
                 if finished > next_tick + self.dt:
                     self.deadline_misses += 1
                 next_tick += self.dt
-            if step % self.progress_every == 0 or done:
+            if step > 0 and (step % self.progress_every == 0 or done):
                 emit("progress", episode=self.episode, step=step,
                      mean_speed=_finite(env.metrics.speed_series[-1]),
                      collisions=env.metrics.collisions)
@@ -541,7 +584,14 @@ def _finite(value: float) -> float | None:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``cav-bridge``."""
-    rclpy.init(args=argv if argv is not None else sys.argv)
+    argv = list(argv if argv is not None else sys.argv)
+    early = check_command_line("cav-bridge", argv, parameters_help(
+        "cav-bridge", (__doc__ or "").split("\n", 1)[0], PARAMETERS,
+        "cav-bridge --ros-args -p episodes:=2 -p seed:=0 -p density:=150.0",
+    ))
+    if early is not None:
+        return early
+    rclpy.init(args=argv)
     node = None
     code = 0
     try:

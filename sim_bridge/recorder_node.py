@@ -39,9 +39,26 @@ from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackRet
 from std_msgs.msg import Bool
 
 from msgs_schema import topics
+from msgs_schema.node_params import (
+    NodeParameter,
+    check_command_line,
+    declare_parameters,
+    parameters_help,
+)
 from msgs_schema.ros_types import LATCHED_QOS, MESSAGE_CLASSES, QOS
 from sim_bridge.bags import BagWriter
 from sim_bridge.follow import RunWatch, follow_run
+
+PARAMETERS = (
+    NodeParameter("output", "bags/run", "the bag folder to create (refused if it exists)"),
+    NodeParameter("bridge_timeout_s", 5.0,
+                  "stop once the bridge has been silent this long, in seconds"),
+    NodeParameter("autostart", True, "configure and activate on its own (false: a launcher "
+                  "drives the lifecycle, as cav-launch does)"),
+    NodeParameter("markers", True, "also record what a viewer draws (road, vehicle markers, "
+                  "poses, metrics); false: the contract topics only, lean training bags"),
+)
+"""The recorder's ROS parameters (declared from this table; ``cav-record --help`` lists it)."""
 
 
 class RecorderNode(LifecycleNode):
@@ -49,10 +66,11 @@ class RecorderNode(LifecycleNode):
 
     def __init__(self) -> None:
         super().__init__("recorder")
-        self.output = Path(str(self.declare_parameter("output", "bags/run").value))
-        self.bridge_timeout_s = float(self.declare_parameter("bridge_timeout_s", 5.0).value)
-        self.autostart = bool(self.declare_parameter("autostart", True).value)
-        self.markers = bool(self.declare_parameter("markers", True).value)
+        values = declare_parameters(self, PARAMETERS)
+        self.output = Path(str(values["output"]))
+        self.bridge_timeout_s = float(values["bridge_timeout_s"])
+        self.autostart = bool(values["autostart"])
+        self.markers = bool(values["markers"])
         """Record what a viewer draws too (road, vehicle markers, poses, metrics); off for lean
         training bags (training reads the contract topics only)."""
         self.specs = topics.contract_topics() + (topics.viz_topics() if self.markers else ())
@@ -140,7 +158,14 @@ class StopSignals:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``cav-record``."""
-    rclpy.init(args=argv if argv is not None else sys.argv)
+    argv = list(argv if argv is not None else sys.argv)
+    early = check_command_line("cav-record", argv, parameters_help(
+        "cav-record", (__doc__ or "").split("\n", 1)[0], PARAMETERS,
+        "cav-record --ros-args -p output:=bags/run1 -p markers:=false",
+    ))
+    if early is not None:
+        return early
+    rclpy.init(args=argv)
     stop = StopSignals()
     stop.install()  # after rclpy.init, which installs handlers of its own
     node = None

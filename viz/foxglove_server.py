@@ -5,8 +5,10 @@ An rclpy node subscribes (raw, serialized) to every contract topic and every vie
 the CDR bytes, unchanged, to a ``foxglove-sdk`` channel per topic whose schema is the type's
 ``ros2msg`` definition (the one ``rosbags`` writes into bags): Foxglove decodes them as it
 decodes a bag's. The server binds to ``127.0.0.1`` unless told otherwise (``host``), and speaks
-the Foxglove WebSocket protocol (subprotocol ``foxglove.sdk.v1``). A client that subscribes to a
-latched topic (the spec, the road) gets its last message again, as a late ROS subscriber would.
+the Foxglove WebSocket protocol (subprotocol ``foxglove.sdk.v1``; ``foxglove-sdk`` refuses a
+client that offers only the older ``foxglove.websocket.v1``, see :data:`LEGACY_SUBPROTOCOL`). A
+client that subscribes to a latched topic (the spec, the road) gets its last message again, as a
+late ROS subscriber would.
 
 It is a viewer: the bridge does not wait for it, and it exits with the run (the step status says
 ``run_done``), when the bridge has gone, or on SIGINT/SIGTERM. ``cav-launch --foxglove [PORT]``
@@ -31,6 +33,12 @@ from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 
 from msgs_schema import topics
+from msgs_schema.node_params import (
+    NodeParameter,
+    check_command_line,
+    declare_parameters,
+    parameters_help,
+)
 from msgs_schema.ros_types import LATCHED_QOS, MESSAGE_CLASSES, QOS
 from sim_bridge.bags import TYPESTORE
 from sim_bridge.follow import RunWatch, follow_run
@@ -38,6 +46,26 @@ from viz import FOXGLOVE_PORT
 
 SUBPROTOCOL = "foxglove.sdk.v1"
 """The WebSocket subprotocol the server speaks (the Foxglove WebSocket protocol)."""
+LEGACY_SUBPROTOCOL = "foxglove.websocket.v1"
+"""The older name of the same protocol (``ws-protocol``, ``foxglove_bridge`` before 3.x).
+``foxglove-sdk`` 0.30.3 accepts only ``foxglove.sdk.v1`` and ``foxglove.sdk.v1.1``: it refuses a
+client that offers only this one (HTTP 400 ``Missing expected sec-websocket-protocol header``)
+and ``start_server`` has no option to accept it, so the server says at start-up what a client
+must offer."""
+CLIENT_NOTE = (
+    f"clients must offer the WebSocket subprotocol {SUBPROTOCOL}: one that offers only "
+    f"{LEGACY_SUBPROTOCOL} (an older Foxglove or Lichtblick, a ws-protocol client) is refused "
+    "with HTTP 400"
+)
+"""What the start-up line says about the subprotocol."""
+
+PARAMETERS = (
+    NodeParameter("port", FOXGLOVE_PORT, "the WebSocket port to listen on (0: any free one)"),
+    NodeParameter("host", "127.0.0.1", "the address to listen on (0.0.0.0: every interface)"),
+    NodeParameter("bridge_timeout_s", 5.0,
+                  "exit once the bridge has been silent this long, in seconds"),
+)
+"""The server's ROS parameters (declared from this table; ``cav-foxglove --help`` lists it)."""
 
 
 def ros2msg_schema(msgtype: str) -> bytes:
@@ -51,9 +79,10 @@ class FoxgloveServerNode(Node):
 
     def __init__(self) -> None:
         super().__init__("foxglove_server")
-        self.port = int(self.declare_parameter("port", FOXGLOVE_PORT).value)
-        self.host = str(self.declare_parameter("host", "127.0.0.1").value)
-        self.bridge_timeout_s = float(self.declare_parameter("bridge_timeout_s", 5.0).value)
+        values = declare_parameters(self, PARAMETERS)
+        self.port = int(values["port"])
+        self.host = str(values["host"])
+        self.bridge_timeout_s = float(values["bridge_timeout_s"])
         self.specs = topics.contract_topics() + topics.viz_topics()
         self.channels = {
             spec.name: Channel(
@@ -85,7 +114,7 @@ class FoxgloveServerNode(Node):
         self.watch = RunWatch(self, self.bridge_timeout_s)
         self.get_logger().info(
             f"Foxglove WebSocket server on ws://{self.host}:{self.server.port} "
-            f"({len(self.specs)} topics)"
+            f"({len(self.specs)} topics); {CLIENT_NOTE}"
         )
 
     def _on_message(self, topic: str, data: bytes) -> None:
@@ -116,7 +145,14 @@ class _Relatch(ServerListener):
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``cav-foxglove``."""
-    rclpy.init(args=argv if argv is not None else sys.argv)
+    argv = list(argv if argv is not None else sys.argv)
+    early = check_command_line("cav-foxglove", argv, parameters_help(
+        "cav-foxglove", f"{(__doc__ or '').split(chr(10), 1)[0]}\nNote: {CLIENT_NOTE}.", PARAMETERS,
+        f"cav-foxglove --ros-args -p port:={FOXGLOVE_PORT} -p host:=127.0.0.1",
+    ))
+    if early is not None:
+        return early
+    rclpy.init(args=argv)
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
     node = None
     code = 0
