@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import libsumo
 
+from cav_core.layout import DEFAULT_DENSITY_VEH_H_LANE
 from cav_nodes.policies import TeamPolicy
 from sim_bridge.config import EnvConfig
 from sim_bridge.env import IntersectionEnv
@@ -34,7 +35,8 @@ class EnvBenchResult:
         return self.env_steps_per_s / self.raw_steps_per_s
 
 
-def run_env_bench(episodes: int = 20, seed: int = 0, density: float = 150.0) -> EnvBenchResult:
+def run_env_bench(episodes: int = 20, seed: int = 0, density: float = DEFAULT_DENSITY_VEH_H_LANE
+                  ) -> EnvBenchResult:
     """Time ``episodes`` episodes through the environment and through raw libsumo."""
     env = IntersectionEnv(EnvConfig.from_kwargs(density=density))
     keep = TeamPolicy.build("keep")
@@ -67,7 +69,8 @@ def run_env_bench(episodes: int = 20, seed: int = 0, density: float = 150.0) -> 
     return EnvBenchResult(total / env_time, total / raw_time, total, total / read_time)
 
 
-def main_env(episodes: int = 20, seed: int = 0, density: float = 150.0) -> float:
+def main_env(episodes: int = 20, seed: int = 0,
+             density: float = DEFAULT_DENSITY_VEH_H_LANE) -> float:
     """Print the figures; the last line is ``ratio=<float>``."""
     result = run_env_bench(episodes, seed, density)
     print(f"scenario: density={density:g} veh/h/lane, {episodes} episodes x 200 steps, 8 agents")

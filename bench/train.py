@@ -30,6 +30,7 @@ from pathlib import Path
 
 import torch
 
+from cav_core.layout import DEFAULT_DENSITY_VEH_H_LANE
 from cav_nodes.agent_net import untrained_network
 from cav_nodes.policies import NetworkTeam
 from sim_bridge.config import EnvConfig
@@ -142,7 +143,7 @@ def main_train(steps: int = 100_000, budget: int = 1_500_000, workers: int = 2,
 def collection_rate(workers: int, episodes_each: int, ray: str | None) -> float:
     """Env steps/s of ``workers`` collectors running ``episodes_each`` epsilon-greedy episodes
     each, timed from the first job out to the last episode in (pool start-up excluded)."""
-    spec = CollectorSpec(150.0, {}, untrained_network(0).config.as_dict())
+    spec = CollectorSpec(DEFAULT_DENSITY_VEH_H_LANE, {}, untrained_network(0).config.as_dict())
     pool = make_pool(workers, spec, ray)
     weights = export_weights(untrained_network(0))
     try:

@@ -35,6 +35,9 @@ import os
 import queue
 import signal
 import socket
+import subprocess
+import sys
+import time
 import traceback
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -55,7 +58,26 @@ cores, equal priority left the learner about 70 % of a core)."""
 Weights = dict[str, np.ndarray]
 """An agent network's state dict as NumPy arrays (what crosses process boundaries)."""
 RAY_CONNECT_TIMEOUT_S = 30.0
-"""How long ``--ray ADDRESS`` may take to answer before the command gives up, naming it."""
+"""How long ``--ray ADDRESS`` may take to answer before the command gives up, naming it (read
+at each call, so a test may lower it)."""
+_HTTP2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + bytes((0, 0, 0, 4, 0, 0, 0, 0, 0))
+"""An HTTP/2 client's connection preface and an empty SETTINGS frame: a gRPC server (a Ray head)
+answers with a SETTINGS frame of its own."""
+_HTTP2_SETTINGS = 4
+"""The frame type byte of an HTTP/2 SETTINGS frame."""
+_PROBE_MARK = "cav-ray-probe:"
+_RAY_PROBE = f"""
+import sys
+try:
+    import ray
+    ray.init(address=sys.argv[1], log_to_driver=False)
+    ray.shutdown()
+except Exception as exc:
+    text = str(exc).strip()
+    print("{_PROBE_MARK}", type(exc).__name__ + ": " + (text.splitlines()[0] if text else ""))
+    sys.exit(3)
+"""
+"""The throw-away driver of :func:`_probe_ray`."""
 
 
 def export_weights(agent: AgentNetwork) -> Weights:
@@ -327,33 +349,112 @@ class RayPool:
             ray.shutdown()
 
 
-def check_ray_address(address: str, timeout_s: float = RAY_CONNECT_TIMEOUT_S) -> None:
-    """``ValueError`` naming ``--ray ADDRESS`` unless its head answers a TCP connection within
-    ``timeout_s`` (``""``, a local instance, and ``auto``, which Ray resolves itself, pass).
-    Checked before anything is created: Ray's own connect waits for minutes."""
+def _http2_reply(conn: socket.socket, deadline: float) -> bytes:
+    """The first frame header (9 bytes, fewer if the peer closes) a server sends back to an
+    HTTP/2 client preface on ``conn``, waiting until ``deadline`` (``TimeoutError`` then)."""
+    conn.sendall(_HTTP2_PREFACE)
+    reply = b""
+    while len(reply) < 9:
+        conn.settimeout(max(deadline - time.monotonic(), 1e-3))
+        chunk = conn.recv(9 - len(reply))
+        if not chunk:
+            break
+        reply += chunk
+    return reply
+
+
+def _not_grpc(reply: bytes) -> str:
+    """What a reply that is not an HTTP/2 SETTINGS frame says about the server."""
+    if not reply:
+        return "it closed the connection without a word"
+    if reply.startswith(b"HTTP/") or reply.lstrip().startswith(b"<"):  # a status line or a page
+        return "an HTTP/1 server answered"
+    return f"it answered {reply!r}, not HTTP/2"
+
+
+def check_ray_address(address: str, timeout_s: float | None = None) -> None:
+    """``ValueError`` naming ``--ray ADDRESS`` unless its head answers within ``timeout_s``
+    (default :data:`RAY_CONNECT_TIMEOUT_S`) the way a Ray head does: a TCP connection, then an
+    HTTP/2 SETTINGS frame to an HTTP/2 preface (Ray's GCS and its client server speak gRPC, so an
+    HTTP server, a database or anything else that listens there is refused at once, not waited
+    on for minutes by Ray's own connect). ``""``, a local instance, and ``auto``, which Ray
+    resolves itself, pass without a probe (:func:`init_ray` checks those). With ``RAY_USE_TLS``
+    set the head speaks TLS first, so only the TCP connection is checked."""
     if address in ("", "auto"):
         return
+    timeout_s = RAY_CONNECT_TIMEOUT_S if timeout_s is None else timeout_s
     target = address.removeprefix("ray://")
     host, sep, port_text = target.rpartition(":")
     if not sep or not host or not port_text.isdigit():
         raise ValueError(f"--ray {address}: give HEAD:PORT (e.g. 10.0.0.5:6379) or auto")
+    deadline = time.monotonic() + timeout_s
     try:
-        with socket.create_connection((host.strip("[]"), int(port_text)), timeout=timeout_s):
-            pass
+        conn = socket.create_connection((host.strip("[]"), int(port_text)), timeout=timeout_s)
     except OSError as exc:
         reason = "no answer" if isinstance(exc, TimeoutError) else (exc.strerror or str(exc))
         raise ValueError(f"--ray {address}: the Ray head cannot be reached within "
                          f"{timeout_s:g} s ({reason})") from None
+    with conn:
+        if os.environ.get("RAY_USE_TLS", "0").lower() in ("1", "true"):
+            return
+        try:
+            reply = _http2_reply(conn, deadline)
+        except TimeoutError:
+            raise ValueError(f"--ray {address}: something accepted the connection but did not "
+                             f"answer within {timeout_s:g} s as a Ray head does (gRPC)") from None
+        except OSError as exc:
+            reply = b""
+            if not isinstance(exc, ConnectionResetError):
+                raise ValueError(f"--ray {address}: the connection failed "
+                                 f"({exc.strerror or exc})") from None
+    if len(reply) < 9 or reply[3] != _HTTP2_SETTINGS:
+        raise ValueError(f"--ray {address} is not a Ray head: {_not_grpc(reply)} (a Ray head's "
+                         "GCS port speaks gRPC; `ray start --head` prints the address, "
+                         "HEAD:6379 by default)")
 
 
-def init_ray(address: str, size: int) -> None:
+def _probe_ray(address: str, timeout_s: float) -> None:
+    """Connect a throw-away driver process to the cluster at ``address`` and disconnect:
+    ``ValueError`` naming the address when it fails or takes over ``timeout_s`` (the process
+    group is then killed). Ray's own connect retries for many minutes; this bounds it, and it
+    resolves ``auto`` as Ray does."""
+    proc = subprocess.Popen([sys.executable, "-c", _RAY_PROBE, address],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        out, _ = proc.communicate(timeout=max(timeout_s, 1e-3))
+    except subprocess.TimeoutExpired:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        raise ValueError(f"--ray {address}: no Ray cluster answered within {timeout_s:g} s "
+                         "(is the head up, and is it Ray's GCS port?)") from None
+    if proc.returncode != 0:
+        lines = [line for line in out.splitlines() if line.startswith(_PROBE_MARK)]
+        reason = (lines[-1].removeprefix(_PROBE_MARK).strip() if lines
+                  else f"the probe exited with {proc.returncode}")
+        raise ValueError(f"--ray {address}: cannot connect to a Ray cluster ({reason})")
+
+
+def init_ray(address: str, size: int, timeout_s: float | None = None) -> None:
     """Connect to the cluster at ``address``, or start a local Ray instance with CPUs for
     ``size`` single-CPU actors (at least the machine's count), no dashboard and a small object
-    store (episodes and weights are a few MB)."""
+    store (episodes and weights are a few MB). A cluster must answer within ``timeout_s``
+    (default :data:`RAY_CONNECT_TIMEOUT_S`; :func:`check_ray_address`, then a probe driver):
+    otherwise ``ValueError`` naming the address, before this process connects."""
     import ray
 
     if address:
-        ray.init(address=address, log_to_driver=True)
+        timeout_s = RAY_CONNECT_TIMEOUT_S if timeout_s is None else timeout_s
+        started = time.monotonic()
+        check_ray_address(address, timeout_s)
+        _probe_ray(address, timeout_s - (time.monotonic() - started))
+        try:
+            ray.init(address=address, log_to_driver=True)
+        except (ConnectionError, RuntimeError) as exc:
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise ValueError(f"--ray {address}: cannot connect to a Ray cluster "
+                             f"({first})") from None
         return
     ray.init(num_cpus=max(size, os.cpu_count() or 1), include_dashboard=False,
              object_store_memory=256 * 1024 * 1024, log_to_driver=True)

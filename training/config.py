@@ -19,8 +19,11 @@ import typing
 from dataclasses import MISSING, dataclass, field, fields
 from typing import Any
 
+from cav_core.layout import DEFAULT_DENSITY_VEH_H_LANE
 from sim_bridge.config import EnvConfig, parse_overrides
 from training.device import DEVICES
+from training.learner import INITS, MIXERS, OPTIMISERS, TARGETS
+from training.ppo import CRITICS
 from training.registry import POLICY, method
 
 JOBS_AHEAD = 2
@@ -31,6 +34,102 @@ SOURCES = ("sim", "bags")
 PAPER_TRAINER_RECIPE: dict[str, int] = {"batch_size": 64, "episodes_per_update": 2}
 """The paper's replay recipe (batch 64 episodes, one update per 2 episodes: the project's default
 before the cheaper one): what the paper's reproduction and the method table train with."""
+
+
+# ---------------------------------------------------------------------- learner settings' rules
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_number(value: Any) -> bool:
+    return (isinstance(value, (int, float)) and not isinstance(value, bool)
+            and math.isfinite(value))
+
+
+def _count(value: Any) -> bool:
+    return _is_int(value) and value >= 1
+
+
+def _unit(value: Any) -> bool:
+    return _is_number(value) and 0.0 <= value <= 1.0
+
+
+def _positive(value: Any) -> bool:
+    return _is_number(value) and value > 0.0
+
+
+def _non_negative(value: Any) -> bool:
+    return _is_number(value) and value >= 0.0
+
+
+def _flag(value: Any) -> bool:
+    return isinstance(value, bool)
+
+
+def _one_of(allowed: tuple[str, ...]) -> tuple[Any, str]:
+    return (lambda value: isinstance(value, str) and value in allowed), f"one of {allowed}"
+
+
+def _clip_range(value: Any) -> bool:
+    return value is None or (isinstance(value, tuple) and len(value) == 2
+                             and all(_is_number(v) for v in value) and value[0] < value[1])
+
+
+_COUNT = (_count, "an int >= 1")
+_UNIT = (_unit, "a number in [0, 1]")
+_POSITIVE = (_positive, "a finite number > 0")
+_NON_NEGATIVE = (_non_negative, "a finite number >= 0")
+_FLAG = (_flag, "true or false")
+LEARNER_RULES: dict[str, tuple[Any, str]] = {
+    # the value methods' LearnerConfig
+    "mixer": _one_of(MIXERS),
+    "optimiser": _one_of(OPTIMISERS),
+    "init": _one_of(INITS),
+    "target": _one_of(TARGETS),
+    "gamma": _UNIT,
+    "td_lambda": _UNIT,
+    "reward_clip": (_clip_range, "null or [LOW, HIGH], finite numbers, LOW < HIGH"),
+    "lr": _POSITIVE,
+    "lr_decay": (lambda v: _is_number(v) and 0.0 < v <= 1.0, "a number in (0, 1]"),
+    "lr_decay_period": _COUNT,
+    "target_update_period": _COUNT,
+    "grad_clip": _POSITIVE,
+    "mixer_embed_dim": _COUNT,
+    # PPO's PPOConfig (gamma, lr and grad_clip above)
+    "critic": _one_of(CRITICS),
+    "gae_lambda": _UNIT,
+    "clip": (lambda v: _is_number(v) and 0.0 < v < 1.0, "a number in (0, 1)"),
+    "value_clip": (_non_negative, "a finite number >= 0 (0: no clip)"),
+    "epochs": _COUNT,
+    "minibatch_episodes": _COUNT,
+    "rollout_episodes": _COUNT,
+    "anneal_lr": _FLAG,
+    "total_rollouts": _COUNT,
+    "entropy_coef": _NON_NEGATIVE,
+    "value_coef": _NON_NEGATIVE,
+    "critic_hidden": _COUNT,
+    "critic_layers": _COUNT,
+    "normalise_advantages": _FLAG,
+    "value_norm": _FLAG,
+}
+"""What each field of the learners' configs (:class:`~training.learner.LearnerConfig`,
+:class:`~training.ppo.PPOConfig`; ``variant`` is the method's, not a setting) takes: a check and
+its words. ``--learner-set`` values are checked against it when the :class:`TrainConfig` is
+built, so a bad one is refused before anything starts (a test checks every field has a rule)."""
+
+
+def check_learner_settings(variant: str, settings: dict[str, Any]) -> None:
+    """``ValueError`` naming ``--learner-set NAME=VALUE`` for the first setting of ``settings``
+    that breaks its :data:`LEARNER_RULES` rule; names the method's config does not have are left
+    to :meth:`~training.registry.Method.config`, which refuses them listing the known ones."""
+    known = {f.name for f in fields(method(variant).family.config_class)} - {"variant"}
+    for name, value in settings.items():
+        if name not in known:
+            continue
+        check, words = LEARNER_RULES[name]
+        if not check(value):
+            shown = list(value) if isinstance(value, tuple) else value
+            raise ValueError(f"--learner-set {name}={shown!r} is invalid: must be {words}")
 
 
 @dataclass
@@ -52,7 +151,7 @@ class TrainConfig:
     (hashed with the episode index into the training stream, cav_core.seeds)."""
     out: str = "runs/qmix"
     """The run folder."""
-    density: float = 150.0
+    density: float = DEFAULT_DENSITY_VEH_H_LANE
     """Arrivals, veh/h/lane."""
     workers: int = 2
     """Collectors (sim): local processes, or Ray actors with --ray. Given --collect-ahead, the
@@ -181,6 +280,7 @@ class TrainConfig:
         if self.resume and self.warm_start:
             raise ValueError("--resume continues a run, --warm-start begins a new one: give one")
         EnvConfig.from_kwargs(density=self.density, **self.env)  # unknown or bad --set values
+        check_learner_settings(self.variant, self.learner)  # each value's type and range
         spec.config(**self.learner)  # unknown or bad learner settings, named
 
     @property
@@ -263,7 +363,7 @@ def build_parser() -> argparse.ArgumentParser:
         help_text = docs.get(f.name, "")
         options: dict[str, Any] = {"dest": f.name, "help": help_text}
         if kind is bool:
-            options["action"] = "store_true"
+            options.update(action="store_true", help=f"{help_text} (default: {default!r})")
         elif typing.get_origin(kind) is dict:
             options.update(action="append", metavar=f.metadata.get("metavar", "NAME=VALUE"))
         else:

@@ -39,8 +39,9 @@ from cav_core.seeds import SELECTION_FIRST, stream_of, training_seed
 from cav_core.spec import CavSpec
 from cav_nodes.checkpoint import Checkpoint, load_checkpoint
 from msgs_schema.episode import Episode
+from sim_bridge.cav_spec import spec_for
 from sim_bridge.config import EnvConfig
-from sim_bridge.env import spec_for
+from sim_bridge.report import check_writable
 from sim_bridge.scenario import generate
 from training.collect import (
     CollectorPool,
@@ -50,6 +51,7 @@ from training.collect import (
     Weights,
     check_ray_address,
     export_weights,
+    init_ray,
     make_pool,
     seed_blocks,
 )
@@ -62,6 +64,7 @@ from training.config import (
     given_fields,
     tuples_for_lists,
 )
+from training.device import resolve_device
 from training.learner import Learner
 from training.on_policy import train_on_policy
 from training.registry import METHODS, method
@@ -513,14 +516,33 @@ def check_warm_start(config: TrainConfig, spec: CavSpec) -> Checkpoint:
     return checkpoint
 
 
+def _connect_ray(config: TrainConfig) -> bool:
+    """Join the cluster ``--ray`` names, or start the local instance (``--ray`` alone), unless
+    this process is connected already; ``True`` when it connected here (the caller then shuts
+    Ray down). ``ValueError`` naming the address when no cluster answers within
+    :data:`training.collect.RAY_CONNECT_TIMEOUT_S`."""
+    import ray  # only with --ray: importing Ray costs a second
+
+    if ray.is_initialized():
+        return False
+    assert config.ray is not None
+    init_ray(config.ray, config.workers)
+    return True
+
+
 def train(config: TrainConfig, stop: StopRequested | None = None) -> int:
     """Run the training ``config`` describes; the exit code of ``cav-train`` (0 done, 1 data
     error, 2 bad input, 130 stopped with a resumable state). Every input is checked (the run
     folder, the resumed state, the warm start, the bags, the Ray address) before the run folder
-    is created or touched."""
+    is created or touched: the run folder's place (:func:`check_writable`), the device, and,
+    last, the Ray cluster, which must answer (:func:`init_ray`, bounded) before anything is
+    written."""
     torch.set_num_threads(1)
+    owns_ray = False
     try:
+        check_writable(Path(config.out), "--out", folder=True)
         check_out_folder(config)
+        resolve_device(config.device)
         if config.ray is not None:
             check_ray_address(config.ray)
         state = None
@@ -532,18 +554,27 @@ def train(config: TrainConfig, stop: StopRequested | None = None) -> int:
         else:
             spec, env_config = sim_spec(config), config.env_config
         warm = check_warm_start(config, spec) if config.warm_start else None
+        if config.ray is not None and config.source == "sim":
+            owns_ray = _connect_ray(config)  # the last check: it starts or joins a cluster
     except BagError as exc:
         print(f"cav-train: {exc}", file=sys.stderr)
         return 1
     except ValueError as exc:  # CheckpointError, SpecError, StateError: the file and the field
         print(f"cav-train: {exc}", file=sys.stderr)
         return 2
-    with stop or StopRequested() as stopper:
-        run = Run(config, spec, env_config, state=state, warm=warm, stop=stopper)
-        try:
-            finished = train_sim(run) if config.source == "sim" else train_bags(run, episodes)
-        finally:
-            run.close()
+    try:
+        with stop or StopRequested() as stopper:
+            run = Run(config, spec, env_config, state=state, warm=warm, stop=stopper)
+            try:
+                finished = (train_sim(run) if config.source == "sim"
+                            else train_bags(run, episodes))
+            finally:
+                run.close()
+    finally:
+        if owns_ray:
+            import ray  # only with --ray (see _connect_ray)
+
+            ray.shutdown()
     if not finished:
         print(f"[train] stopped: resume with cav-train --resume {run.out}", file=sys.stderr)
         return 130
