@@ -1,5 +1,5 @@
 """``cav-report coordination``: the learned policies across training seeds, against the rules, and
-issue 23's bars.
+the bars the shipped seed must pass.
 
 Input: a ``cav-compare`` ``results.json`` whose groups hold the rules (``sumo``, ``signal``,
 ``accelerate``), the hand-written ``glide`` and ``yield``, the limit, and one row per training
@@ -149,11 +149,15 @@ def markdown(summaries: list[dict[str, Any]], prefix: str) -> str:
 
 def add_coordination_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--results", type=Path, required=True,
-                        help="a cav-compare results.json with the rules and the seed rows")
-    parser.add_argument("--prefix", default="qmix", help="seed rows are '<prefix> s<K>'")
+                        help="a cav-compare results.json with the rules and the seed rows "
+                             "(required)")
+    parser.add_argument("--prefix", default="qmix",
+                        help="seed rows are '<prefix> s<K>' (default: %(default)s)")
     parser.add_argument("--shipped", default="", metavar="DENSITY=SEED,...",
-                        help="the seed shipped per density (default: the first seed)")
-    parser.add_argument("--out", type=Path, required=True)
+                        help="the seed shipped per density (default: none given, the first "
+                             "seed)")
+    parser.add_argument("--out", type=Path, required=True,
+                        help="folder for coordination.md and coordination.json (required)")
 
 
 def main_coordination(args: argparse.Namespace) -> int:

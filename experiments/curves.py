@@ -147,14 +147,18 @@ def table(rows: list[dict[str, Any]], episodes: int, seed: int) -> str:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--run", action="append", required=True, metavar="LABEL=DIR",
-                        help="a run folder and its label (repeatable)")
-    parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--episodes", type=int, default=100)
+                        help="a run folder and its label (repeatable; required)")
+    parser.add_argument("--out", type=Path, required=True,
+                        help="folder for curves.png, curves.md and curves.json (required)")
+    parser.add_argument("--episodes", type=int, default=100,
+                        help="held-out episodes per final checkpoint (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=2_000_000,
-                        help="first held-out seed (report stream)")
+                        help="first held-out seed (report stream; default: %(default)s)")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                        help="environment override of every held-out evaluation")
-    parser.add_argument("--title", default="learning curves")
+                        help="environment override of every held-out evaluation (repeatable; "
+                             "default: none)")
+    parser.add_argument("--title", default="learning curves",
+                        help="title of the figure (default: %(default)s)")
 
 
 def main_curves(args: argparse.Namespace) -> int:

@@ -49,6 +49,7 @@ from typing import Any
 import numpy as np
 
 from bags.decode import read_bag_episodes
+from cav_core.layout import DEFAULT_DENSITY_VEH_H_LANE
 from msgs_schema.observation import OBS_FIELDS
 from msgs_schema.topics import QOS_RELIABILITIES
 from sim_bridge.config import parse_number_list
@@ -67,15 +68,22 @@ class CellError(RuntimeError):
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--out", type=Path, required=True,
+                        help="folder for impairment.md, impairment.json and every cell's run "
+                             "(required)")
     parser.add_argument("--delays", default=",".join(f"{d:g}" for d in DEFAULT_DELAYS_MS),
-                        help="mean one-way delays, ms")
+                        help="comma-separated mean one-way delays, ms (default: %(default)s)")
     parser.add_argument("--losses", default=",".join(f"{x:g}" for x in DEFAULT_LOSSES),
-                        help="shares of messages lost")
-    parser.add_argument("--episodes", type=int, default=3)
-    parser.add_argument("--seed", type=int, default=7000)
-    parser.add_argument("--policy", default="default")
-    parser.add_argument("--density", type=float, default=150.0)
+                        help="comma-separated shares of messages lost (default: %(default)s)")
+    parser.add_argument("--episodes", type=int, default=3,
+                        help="episodes of every cell, the same seeds (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=7000,
+                        help="seed of the first episode (default: %(default)s)")
+    parser.add_argument("--policy", default="default",
+                        help="the CAV nodes' policy, as cav-launch --policy (default: "
+                             "%(default)s, the density's shipped policy)")
+    parser.add_argument("--density", type=float, default=DEFAULT_DENSITY_VEH_H_LANE,
+                        help="veh/h/lane (default: %(default)g)")
     parser.add_argument("--split-hosts", action="store_true",
                         help="every run with the bridge and the nodes on two hosts")
     parser.add_argument("--wire", action="store_true",
@@ -83,7 +91,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "instead of the nodes' messages; implies --split-hosts")
     parser.add_argument("--qos", default="reliable",
                         help="reliabilities of the per-state topics to run every cell under "
-                             "(comma-separated: reliable, best-effort)")
+                             "(comma-separated: reliable, best-effort; default: %(default)s)")
     parser.add_argument("--domain-id", type=int, default=None,
                         help="ROS_DOMAIN_ID of every run (default: ROS_DOMAIN_ID if set, else "
                              "a domain per cell derived from the process id)")

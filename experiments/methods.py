@@ -4,7 +4,7 @@ training seeds, with the references beside it and the paper's own numbers quoted
 Every training run under ``--runs`` (a folder with ``config.json`` and ``checkpoints/best``, as
 ``cav-train`` writes) is one seed of one cell ``(variant, density, observation mode)``. Its best
 checkpoint is evaluated on the same held-out episodes (``--episodes`` from ``--seed``, protocol
-``--protocol``) twice: with the junction safety shield, and without it (``safety_shield=false``:
+``--protocol``) twice: with the junction safety shield, and without it (``road_side=none``:
 the paper had no shield, so its collision column only compares with that one). The references
 (``overpass``, ``overpass-sumo``, ``sumo``, ``signal``, ``accelerate``) run the same episodes once
 per density (the policy-driven ``accelerate`` and ``overpass`` also without the shield; SUMO drives
@@ -64,6 +64,7 @@ from sim_bridge.report import nanmean_rows, plot_run
 from sim_bridge.stats import gap_share, mean_ci95
 from training.config import PAPER_TRAINER_RECIPE, TrainConfig
 from training.registry import METHOD_NAMES
+from training.rollout import start_episode
 from training.train import train
 
 matplotlib.use("Agg")
@@ -239,7 +240,7 @@ def eval_jobs(runs: list[RunInfo], densities: list[float], protocol: str, out: P
     index: dict[str, EvalJob] = {}
     for run in runs:
         for shield in (True, False):
-            overrides = {**base, "obs": run.obs, "safety_shield": shield}
+            overrides = {**base, "obs": run.obs, "road_side": "zones" if shield else "none"}
             name = f"{tag}-{'shield' if shield else 'noshield'}.json"
             job = EvalJob(str(run.path / "checkpoints" / "best"), run.density, shield,
                           tuple(sorted(overrides.items())), run.path / "eval" / name)
@@ -248,7 +249,7 @@ def eval_jobs(runs: list[RunInfo], densities: list[float], protocol: str, out: P
     for density in densities:
         for policy in REFERENCES:
             for shield in (True, False) if policy in SHIELDED_REFERENCES else (True,):
-                overrides = {**base} if shield else {**base, "safety_shield": False}
+                overrides = {**base} if shield else {**base, "road_side": "none"}
                 name = f"{policy}-d{density:g}-{tag}-{'shield' if shield else 'noshield'}.json"
                 job = EvalJob(policy, density, shield, tuple(sorted(overrides.items())),
                               out / "refs" / name)
@@ -556,8 +557,7 @@ def plot_snapshot(checkpoint: Path, density: float, obs: str, protocol: str, see
     env = IntersectionEnv(config)
     try:
         team = TeamPolicy.build(str(checkpoint), spec=shield_load_spec(str(checkpoint), env.spec))
-        env.reset(seed=seed)
-        team.reset(seed)
+        start_episode(env, team, seed)
         snapshot: list[dict[str, Any]] = []
         done, step, shown_at = False, 0, 0
         while not done:
@@ -630,10 +630,12 @@ def train_grid(runs_dir: Path, variants: list[str], densities: list[float], obs_
 
 
 # ---------------------------------------------------------------------- entry point
-def parse_args(argv: list[str] | None) -> argparse.Namespace:
+def build_parser() -> argparse.ArgumentParser:
+    """The command line of ``cav-report`` and its subcommands."""
     parser = argparse.ArgumentParser(
         prog="cav-report", description="Reports: the method table over methods, densities, "
-        "observation modes and training seeds (methods), runs side by side (curves), and "
+        "observation modes and training seeds (methods), runs side by side (curves), "
+        "learned policies across training seeds against the rules (coordination), and "
         "real-time runs under delay and loss (impairment).")
     sub = parser.add_subparsers(dest="report", required=True)
     add_impairment_arguments(sub.add_parser(
@@ -643,29 +645,50 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                        "held-out seeds (experiments.curves)"))
     add_coordination_arguments(sub.add_parser(
         "coordination", help="learned policies across training seeds against the rules, and "
-                             "issue 23's bars (experiments.coordination)"))
+                             "the bars the shipped seed must pass (experiments.coordination)"))
     methods = sub.add_parser("methods", help="the method table over seeds (see the module doc)")
-    methods.add_argument("--runs", type=Path, required=True, help="folder of training runs")
-    methods.add_argument("--out", type=Path, required=True)
-    methods.add_argument("--episodes", type=int, default=100)
+    methods.add_argument("--runs", type=Path, required=True,
+                         help="folder of training runs (required)")
+    methods.add_argument("--out", type=Path, required=True,
+                         help="folder for methods.md, methods.json, configs/ and the PNGs "
+                              "(required)")
+    methods.add_argument("--episodes", type=int, default=100,
+                         help="held-out episodes per evaluation (default: %(default)s)")
     methods.add_argument("--seed", type=int, default=REPORT_FIRST,
-                         help=f"first held-out episode seed (default {REPORT_FIRST:,}: the "
+                         help=f"first held-out episode seed (default: {REPORT_FIRST:,}: the "
                               "report stream of cav_core.seeds, which no run trains or selects "
                               "on)")
-    methods.add_argument("--protocol", default="warm", help="cold or warm")
-    methods.add_argument("--workers", type=int, default=2)
+    methods.add_argument("--protocol", default="warm",
+                         help="cold or warm (default: %(default)s)")
+    methods.add_argument("--workers", type=int, default=2,
+                         help="parallel evaluation processes, and collectors of a run trained "
+                              "with --train (default: %(default)s)")
     methods.add_argument("--train", action="store_true", help="train the missing grid runs first")
-    methods.add_argument("--variants", default=",".join(METHODS))
-    methods.add_argument("--densities", default="150,300")
-    methods.add_argument("--obs", default="paper,v2x")
-    methods.add_argument("--seeds", default="0,1,2")
-    methods.add_argument("--steps", type=int, default=PAPER_BUDGET, help="budget of a new run")
+    methods.add_argument("--variants", default=",".join(METHODS),
+                         help="comma-separated methods of the grid --train fills (default: "
+                              "%(default)s)")
+    methods.add_argument("--densities", default="150,300",
+                         help="comma-separated veh/h/lane of the grid (default: %(default)s)")
+    methods.add_argument("--obs", default="paper,v2x",
+                         help="comma-separated observation modes of the grid: paper, v2x "
+                              "(default: %(default)s)")
+    methods.add_argument("--seeds", default="0,1,2",
+                         help="comma-separated training seeds of the grid (default: "
+                              "%(default)s)")
+    methods.add_argument("--steps", type=int, default=PAPER_BUDGET,
+                         help=f"budget of a new run, environment steps (default: "
+                              f"{PAPER_BUDGET:,}, the paper's)")
     methods.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
                          help="with --train: the runs' collectors as Ray actors (a local Ray "
-                              "instance, or the cluster at ADDRESS)")
+                              "instance, or the cluster at ADDRESS; default: no Ray)")
     methods.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                         help="environment override of every evaluation (and new run)")
-    return parser.parse_args(argv)
+                         help="environment override of every evaluation (and new run; "
+                              "repeatable; default: none)")
+    return parser
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    return build_parser().parse_args(argv)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -694,8 +717,8 @@ def main(argv: list[str] | None = None) -> int:
         if not args.train and not args.runs.is_dir():
             raise ValueError(f"--runs {args.runs} is not a folder")
         extra = parse_overrides(args.set)
-        if {"obs", "safety_shield", "density"} & set(extra):
-            raise ValueError("--set obs, safety_shield and density are the table's own axes")
+        if {"obs", "road_side", "safety_shield", "conflict_model", "density"} & set(extra):
+            raise ValueError("--set obs, road_side and density are the table's own axes")
         EnvConfig.from_kwargs(**extra)  # unknown or bad values, named
     except ValueError as exc:
         print(f"cav-report: {exc}", file=sys.stderr)

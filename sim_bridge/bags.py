@@ -11,11 +11,13 @@ them into a new, complete bag, atomically; every way it can fail raises :class:`
 A recovery records which state of its source it was taken from (the ``.mcap``'s size and
 modification time): running it again leaves a recovery of the same source as it is, and redoes
 one taken from an earlier state (say, while the recorder was still writing), replacing it only
-once the new one is complete and holds no fewer messages. A bag written with ``lock=True`` (the
-recorder's) holds :data:`LOCK_NAME` (the writer's process id and host) until it is closed;
-recovery warns (:attr:`RecoveryReport.warnings`) when the source looks still being written: its
-writer's lock held by a live process, the file growing while it was read, or, without a lock, no
-``metadata.yaml`` and a modification moments ago.
+once the new one is complete and holds no fewer messages. A recovery of another run (the run id
+of the bag's spec message differs: a second recording at the same path, not a later state of the
+first) is refused with :class:`RecoveryRefusedError` unless ``overwrite`` says to replace it. A
+bag written with ``lock=True`` (the recorder's) holds :data:`LOCK_NAME` (the writer's process id
+and host) until it is closed; recovery warns (:attr:`RecoveryReport.warnings`) when the source
+looks still being written: its writer's lock held by a live process, the file growing while it
+was read, or, without a lock, no ``metadata.yaml`` and a modification moments ago.
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
 from rosbags.typesys import Stores, get_typestore
 
-from msgs_schema.topics import TopicSpec
+from msgs_schema.topics import SPEC_TOPIC, TopicSpec
 
 if TYPE_CHECKING:
     from mcap.data_stream import ReadDataStream
@@ -58,6 +60,32 @@ def bag_topics(bag: Path) -> set[str]:
     """The topics a complete bag holds (from its index: nothing is decoded)."""
     with Reader(bag) as reader:
         return {c.topic for c in reader.connections}
+
+
+def bag_message_counts(bag: Path) -> dict[str, int]:
+    """Topic -> number of messages of a complete bag (from its metadata: nothing is read); a
+    topic the bag has a connection for but no message of counts 0."""
+    counts: dict[str, int] = {}
+    with Reader(bag) as reader:
+        for connection in reader.connections:
+            counts[connection.topic] = counts.get(connection.topic, 0) + connection.msgcount
+    return counts
+
+
+SPEC_MSGTYPE = "std_msgs/msg/String"
+"""The message type of :data:`msgs_schema.topics.SPEC_TOPIC` (a run description as JSON)."""
+
+
+def spec_run_id(data: bytes) -> str | None:
+    """The run id of a spec message (the CDR of a ``std_msgs/String`` holding a run description,
+    :class:`cav_core.spec.RunDescription`), or ``None`` where it holds none."""
+    try:
+        message: Any = TYPESTORE.deserialize_cdr(data, SPEC_MSGTYPE)
+        value = json.loads(message.data)
+    except Exception:  # not a String, not JSON: no run id to tell
+        return None
+    run_id = value.get("run_id") if isinstance(value, dict) else None
+    return run_id if isinstance(run_id, str) else None
 
 
 class BagWriter:
@@ -193,6 +221,11 @@ class RecoveryError(RuntimeError):
     """A bag could not be recovered; the message names the bag and says why."""
 
 
+class RecoveryRefusedError(RecoveryError):
+    """The output holds the recovery of another run than the bag's: nothing was done (recover
+    with ``overwrite=True`` to replace it)."""
+
+
 @dataclass(frozen=True)
 class RecoveryReport:
     """What :func:`recover_bag` did.
@@ -200,7 +233,9 @@ class RecoveryReport:
     ``messages`` is the number of messages in ``recovered``; ``already`` is true when
     ``recovered`` was left as an earlier recovery of the same bag, of the same state of its
     ``.mcap``, had written it (and ``messages`` was read from it) instead of being written now;
-    ``replaced`` is the message count of a stale earlier recovery this one replaced.
+    ``replaced`` is the message count of a stale earlier recovery this one replaced, and
+    ``replaced_run`` its run id where it was another run's (replaced with ``overwrite``);
+    ``run_id`` is the run id of the recovered bag's spec message (``None``: it holds none).
     ``warnings`` say why the source may still be being written (the recovery is then a
     snapshot: recover again once its recorder has stopped); a heuristic, so they take no part
     in comparing reports.
@@ -212,6 +247,8 @@ class RecoveryReport:
     already: bool = False
     warnings: tuple[str, ...] = field(default=(), compare=False)
     replaced: int | None = None
+    run_id: str | None = None
+    replaced_run: str | None = None
 
 
 def mcap_file(bag: Path) -> Path:
@@ -342,9 +379,9 @@ def _read_mcap(
 
 
 def _existing_recovery(bag: Path, out: Path) -> tuple[RecoveryReport, str | None]:
-    """Report on an output folder that exists already, with the source state it was recovered
-    from (``None`` for a recovery that did not record it), or raise if it is not a finished
-    recovery.
+    """Report on an output folder that exists already (with the run id of its spec message),
+    with the source state it was recovered from (``None`` for a recovery that did not record
+    it), or raise if it is not a finished recovery.
 
     Finished means: a complete bag (``metadata.yaml``, opens with ``rosbags``) whose metadata
     says it was recovered from this very bag. Anything else (a half-written folder, another bag)
@@ -362,6 +399,11 @@ def _existing_recovery(bag: Path, out: Path) -> tuple[RecoveryReport, str | None
         with Reader(out) as reader:
             count = reader.message_count
             custom = getattr(getattr(reader.storage, "metadata", None), "custom", None) or {}
+            specs = [c for c in reader.connections if c.topic == SPEC_TOPIC]
+            run_id = None  # (no connections would read every message)
+            if specs:
+                run_id = next((spec_run_id(raw) for _, _, raw in
+                               reader.messages(connections=specs)), None)
     except Exception as exc:
         raise RecoveryError(f"{bag}: output {out} exists but does not open as a bag ({exc}); "
                             f"{remove}") from exc
@@ -369,7 +411,8 @@ def _existing_recovery(bag: Path, out: Path) -> tuple[RecoveryReport, str | None
         raise RecoveryError(f"{bag}: output {out} exists and is not a recovery of this bag; "
                             f"{remove}")
     state = custom.get(RECOVERED_STATE_KEY)
-    return RecoveryReport(bag, out, count, already=True), None if state is None else str(state)
+    return (RecoveryReport(bag, out, count, already=True, run_id=run_id),
+            None if state is None else str(state))
 
 
 def _live_warnings(bag: Path, source: Path, first: os.stat_result) -> list[str]:
@@ -420,7 +463,7 @@ def _fsync(path: Path) -> None:
         os.close(fd)
 
 
-def recover_bag(bag: Path, out: Path | None = None) -> RecoveryReport:
+def recover_bag(bag: Path, out: Path | None = None, overwrite: bool = False) -> RecoveryReport:
     """Rebuild a complete bag from the readable part of a bag whose writer died.
 
     Reads the MCAP file of ``bag`` record by record and keeps every message before the first
@@ -435,23 +478,28 @@ def recover_bag(bag: Path, out: Path | None = None) -> RecoveryReport:
     report says ``already=True``; an earlier recovery of another state of the ``.mcap`` (or one
     that did not record it) is stale: it is recovered again and replaced, unless the new
     recovery holds fewer messages (then nothing is replaced and :class:`RecoveryError` says
-    so). If ``out`` exists and is anything else, nothing is written. (A recovery killed mid-way
-    may leave a ``.<out name>.*.partial`` folder, never ``out``.) ``warnings`` in the report
-    say when ``bag`` looks still being written.
+    so). An earlier recovery of another run (its spec message's run id is not the bag's: a
+    second recording at the same path) is no earlier state: :class:`RecoveryRefusedError`
+    leaves it as it is. ``overwrite`` replaces an earlier recovery of ``bag`` in either case
+    (the report's ``replaced_run`` names the other run). If ``out`` exists and is anything
+    else, nothing is written, ``overwrite`` or not. (A recovery killed mid-way may leave a
+    ``.<out name>.*.partial`` folder, never ``out``.) ``warnings`` in the report say when
+    ``bag`` looks still being written.
 
     Raises :class:`RecoveryError`, and nothing else, for every failure: ``bag`` missing or not
     a folder, none or several ``.mcap`` files, not an MCAP file, no message readable, ``out``
     in the way, or the new bag not writable.
     """
     try:
-        return _recover(Path(bag), Path(out) if out is not None else Path(f"{bag}-recovered"))
+        return _recover(Path(bag), Path(out) if out is not None else Path(f"{bag}-recovered"),
+                        overwrite)
     except RecoveryError:
         raise
     except Exception as exc:  # anything unforeseen still reaches the caller as a RecoveryError
         raise RecoveryError(f"{bag}: recovery failed: {type(exc).__name__}: {exc}") from exc
 
 
-def _recover(bag: Path, out: Path) -> RecoveryReport:
+def _recover(bag: Path, out: Path, overwrite: bool = False) -> RecoveryReport:
     """:func:`recover_bag`, raising :class:`RecoveryError` for every failure it foresees."""
     if not bag.is_dir():
         what = "does not exist" if not bag.exists() else "is not a bag folder"
@@ -473,7 +521,7 @@ def _recover(bag: Path, out: Path) -> RecoveryReport:
         if recorded == state:
             warnings = _live_warnings(bag, source, first)
             return RecoveryReport(bag, out, existing.messages, already=True,
-                                  warnings=tuple(warnings))
+                                  warnings=tuple(warnings), run_id=existing.run_id)
         stale = existing
 
     topics, messages, stopped = _read_mcap(bag, source)
@@ -481,12 +529,24 @@ def _recover(bag: Path, out: Path) -> RecoveryReport:
     if not messages:
         raise RecoveryError(f"{bag}: nothing to recover: no complete message in {source.name} "
                             f"(reading stopped {stopped})")
-    if stale is not None and len(messages) < stale.messages:
+    run_id = next((spec_run_id(data) for topic, _, data in messages if topic == SPEC_TOPIC),
+                  None)
+    # A later state of a recording holds all the earlier one held, its spec message included:
+    # another run id (or none where the earlier one had one) is another recording.
+    other_run = stale is not None and stale.run_id is not None and run_id != stale.run_id
+    if stale is not None and other_run and not overwrite:
+        now = f"run {run_id}" if run_id is not None else "a recording without a spec message"
+        raise RecoveryRefusedError(
+            f"{bag}: output {out} holds the recovery of run {stale.run_id} ({stale.messages} "
+            f"messages) and {bag} now holds {now}: another recording at the same path, not a "
+            f"later state of it; {out} is left as it is: recover with --overwrite to replace "
+            "it, or choose another output")
+    if stale is not None and len(messages) < stale.messages and not overwrite:
         raise RecoveryError(
             f"{bag}: output {out} is an earlier recovery of this bag ({stale.messages} messages) "
             f"and {source.name} has changed since, but now yields only {len(messages)} messages "
-            f"(reading stopped {stopped}): {out} is left as it is; remove it (or choose another "
-            "output) to recover what the bag holds now")
+            f"(reading stopped {stopped}): {out} is left as it is; remove it, choose another "
+            "output or recover with --overwrite to recover what the bag holds now")
 
     staging: Path | None = None
     try:
@@ -518,4 +578,5 @@ def _recover(bag: Path, out: Path) -> RecoveryReport:
         if staging is not None:
             shutil.rmtree(staging, ignore_errors=True)
     return RecoveryReport(bag, out, len(messages), warnings=tuple(warnings),
-                          replaced=None if stale is None else stale.messages)
+                          replaced=None if stale is None else stale.messages, run_id=run_id,
+                          replaced_run=stale.run_id if stale is not None and other_run else None)

@@ -23,7 +23,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, cast
 
-from cav_core.layout import ARM_DIRECTIONS, ARMS, LANES_PER_ARM, SLOTS
+from cav_core.layout import ARM_DIRECTIONS, ARMS, DEFAULT_DENSITY_VEH_H_LANE, LANES_PER_ARM, SLOTS
 from sim_bridge.config import JUNCTION_TYPES, SUMO_NODE_TYPES, ScenarioConfig
 
 SUMOCFG_NAME = "intersection.sumocfg"
@@ -382,13 +382,21 @@ def generate(
     )
 
 
+def build_parser() -> argparse.ArgumentParser:
+    """The command line of ``cav-scenario``."""
+    parser = argparse.ArgumentParser(prog="cav-scenario", description=main.__doc__)
+    parser.add_argument("--density", type=float, default=DEFAULT_DENSITY_VEH_H_LANE,
+                        help="veh/h/lane (default: %(default)g)")
+    parser.add_argument("--junction-type", default="priority", choices=JUNCTION_TYPES,
+                        help="the junction's control (default: %(default)s)")
+    parser.add_argument("--out", type=Path, default=Path("scenario"),
+                        help="output folder (default: %(default)s)")
+    return parser
+
+
 def main(argv: list[str] | None = None) -> int:
     """``cav-scenario``: write a scenario's files into a folder and print how to open it."""
-    parser = argparse.ArgumentParser(description=main.__doc__)
-    parser.add_argument("--density", type=float, default=150.0, help="veh/h/lane")
-    parser.add_argument("--junction-type", default="priority", choices=JUNCTION_TYPES)
-    parser.add_argument("--out", type=Path, default=Path("scenario"), help="output folder")
-    args = parser.parse_args(argv)
+    args = build_parser().parse_args(argv)
     cfg = ScenarioConfig(density_veh_h_lane=args.density, junction_type=args.junction_type)
     files = generate(cfg)
     args.out.mkdir(parents=True, exist_ok=True)
