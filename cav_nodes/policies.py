@@ -56,6 +56,7 @@ import numpy as np
 import torch
 
 from cav_core.fallback import fallback_action
+from cav_core.layout import DEFAULT_DENSITY_VEH_H_LANE
 from cav_core.spec import CavSpec
 from cav_nodes.agent_net import (
     AgentNetConfig,
@@ -93,10 +94,10 @@ density (``--policy default`` takes the one of the nearest density)."""
 
 
 def default_policies() -> dict[float, Path]:
-    """Density (veh/h/lane) -> shipped checkpoint folder, from :data:`DEFAULTS_FILE` (150 ->
-    :data:`DEFAULT_POLICY_DIR` where the file is missing)."""
+    """Density (veh/h/lane) -> shipped checkpoint folder, from :data:`DEFAULTS_FILE` (the
+    default density -> :data:`DEFAULT_POLICY_DIR` where the file is missing)."""
     if not DEFAULTS_FILE.is_file():
-        return {150.0: DEFAULT_POLICY_DIR}
+        return {DEFAULT_DENSITY_VEH_H_LANE: DEFAULT_POLICY_DIR}
     try:
         table = json.loads(DEFAULTS_FILE.read_text())
         return {float(density): POLICIES_DIR / str(folder) for density, folder in table.items()}
@@ -106,9 +107,9 @@ def default_policies() -> dict[float, Path]:
 
 def default_policy_dir(density: float | None = None) -> Path:
     """The shipped policy trained for the density nearest ``density`` (ties: the lower
-    density); ``None``: the one of 150 veh/h/lane, or the nearest to it."""
+    density); ``None``: the one of the default density, or the nearest to it."""
     table = default_policies()
-    wanted = 150.0 if density is None else float(density)
+    wanted = DEFAULT_DENSITY_VEH_H_LANE if density is None else float(density)
     nearest = min(table, key=lambda d: (abs(d - wanted), d))
     return table[nearest]
 

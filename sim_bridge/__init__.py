@@ -10,7 +10,7 @@ The names below are imported on first use, so ``import sim_bridge.bags`` or
 Public entry point::
 
     from sim_bridge import make_env
-    env = make_env(density=150, seed=0)        # PettingZoo ParallelEnv
+    env = make_env(density=300, seed=0)        # PettingZoo ParallelEnv
     obs, infos = env.reset()                   # seeded with 0
     env.pymarl.get_env_info()                  # the pymarl-style environment underneath
 """
@@ -20,6 +20,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from cav_core.layout import DEFAULT_DENSITY_VEH_H_LANE
 from sim_bridge.config import EnvConfig, ScenarioConfig
 
 if TYPE_CHECKING:
@@ -40,7 +41,7 @@ def __getattr__(name: str) -> Any:
 
 
 def make_env(
-    density: float = 150.0,
+    density: float = DEFAULT_DENSITY_VEH_H_LANE,
     seed: int = 0,
     sumo_output_dir: Path | str | None = None,
     scenario_dir: Path | str | None = None,

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import ast
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -53,14 +54,15 @@ LAYERS: dict[str, frozenset[str]] = {
     "bags": frozenset({"msgs_schema", "cav_core", "sim_bridge", "viz"}),
     "training": frozenset({"msgs_schema", "cav_core", "sim_bridge", "cav_nodes", "bags"}),
     "experiments": frozenset({"msgs_schema", "cav_core", "sim_bridge", "cav_nodes", "bags",
-                              "training"}),
+                              "training", "stack"}),
     "bench": frozenset({"msgs_schema", "cav_core", "sim_bridge", "cav_nodes", "bags",
                         "training"}),
 }
 """What each folder may import of the project: a vehicle (``cav_nodes``) needs no simulator; the
 road side (``sim_bridge``) no agent network; the launcher (``stack``) no trainer; the trainer no
-experiment, launcher or benchmark; nothing imports the benchmarks or the experiments except what
-sits above them."""
+experiment, launcher or benchmark; the experiments the launcher's run set-up
+(``stack.run_setup``, shared with ``cav-launch``); nothing imports the benchmarks or the
+experiments except what sits above them."""
 
 MSGS_SCHEMA_ROS_MODULES = frozenset({"codec", "ros_types"})
 """The only modules of ``msgs_schema`` that build ROS messages (everything else is pure)."""
@@ -395,3 +397,30 @@ def test_the_function_level_scanner_sees_an_unexplained_import(tmp_path: Path) -
         "def g():\n    # lazy: only with --ray\n    from training import collect\n")
     found = _function_level_project_imports(tmp_path / "mod.py")
     assert found == [(2, "training", False), (5, "training", True)]
+
+
+@pytest.mark.parametrize("module", ["sim_bridge.cav_spec", "stack.run_setup"])
+def test_the_spec_and_the_run_set_up_load_without_libsumo(module: str) -> None:
+    """Whoever needs only the spec of a configuration (the trainer reading bags, the launcher,
+    the evaluation tools' set-up) builds it without loading the simulator."""
+    _check_pulls_in_none(module, SUMO)
+
+
+_DENSITY_LITERAL = re.compile(
+    r"(density\w*\s*(:\s*float\s*)?=\s*150(\.0)?\b)|(--density.*default=150)|"
+    r"(\{150(\.0)?:)|(CollectorSpec\(150)|(\"density\",\s*150)")
+
+
+def test_the_default_density_is_written_once() -> None:
+    """The default demand (150 veh/h/lane) is one constant,
+    :data:`cav_core.layout.DEFAULT_DENSITY_VEH_H_LANE`; every default that means it imports it
+    (a second literal drifts the day the default changes)."""
+    found = []
+    for path in sorted(ROOT.glob("*/**/*.py")):
+        rel = path.relative_to(ROOT)
+        if rel.parts[0] in (".venv", "tests") or rel == Path("cav_core/layout.py"):
+            continue
+        for number, line in enumerate(path.read_text().splitlines(), 1):
+            if _DENSITY_LITERAL.search(line):
+                found.append(f"{rel}:{number}: {line.strip()}")
+    assert not found, "the default density written again:\n" + "\n".join(found)
