@@ -81,7 +81,7 @@ obstacle is ``front_gap_m = inf``.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 
 import numpy as np
 
@@ -288,3 +288,38 @@ def action_mask(
         stop_margin_m,
         [speed_bound_mps],
     )[0]
+
+
+def checked_actions(
+    actions: Sequence[object], rows: Sequence[Sequence[int]], skip: Collection[int] = ()
+) -> list[int]:
+    """``actions`` (one per agent) as action indices, each checked against its agent's mask row
+    in ``rows``; agents in ``skip`` get the no-op (the caller drives them otherwise).
+
+    Raises ``ValueError`` naming the agent for a wrong number of actions, an action that is not
+    an integer index, an index out of range or an action its mask does not allow: the caller
+    lets nothing reach the simulator then."""
+    if len(actions) != len(rows):
+        raise ValueError(f"expected {len(rows)} actions, got {len(actions)}")
+    n_actions = len(ACCELERATIONS_MPS2)
+    chosen = []
+    for agent, action in enumerate(actions):
+        if agent in skip:
+            chosen.append(NOOP_ACTION)
+            continue
+        if type(action) is int and 0 <= action < n_actions and rows[agent][action]:
+            chosen.append(action)  # the common case, decided as below
+            continue
+        if isinstance(action, (bool, np.bool_)) or not isinstance(action, (int, np.integer)):
+            raise ValueError(f"agent {agent}: action {action!r} is not an integer index")
+        index = int(action)
+        if not 0 <= index < n_actions:
+            raise ValueError(f"agent {agent}: action {index} is out of range [0, {n_actions})")
+        if not rows[agent][index]:
+            available = [i for i, ok in enumerate(rows[agent]) if ok]
+            raise ValueError(
+                f"agent {agent}: action {index} ({ACCELERATIONS_MPS2[index]:+} m/s^2) is not "
+                f"available; available: {available}"
+            )
+        chosen.append(index)
+    return chosen

@@ -25,20 +25,21 @@ import numpy as np
 from cav_core.fallback import fallback_action
 from cav_core.kinematics import next_speed
 from cav_core.layout import OUT_EDGES, SLOT_BY_LANE
-from cav_core.masks import NOOP_ONLY_MASK, mask_row
-from cav_core.observe import SlotObserver, sumo_angle_quaternion, v2x_entries
+from cav_core.masks import NOOP_ONLY_MASK, checked_actions, mask_row
+from cav_core.observe import SlotObserver, sumo_angle_quaternion
 from cav_core.rewards import RewardWeights, road_reward, team_reward
 from cav_core.shield import JunctionState
 from cav_core.spec import CavSpec
 from cav_core.zones import ZoneDecision
-from msgs_schema.actions import ACCELERATIONS_MPS2, N_ACTIONS, NOOP_ACTION
+from msgs_schema.actions import ACCELERATIONS_MPS2, N_ACTIONS
 from msgs_schema.observation import ObservationNormalisation
 from msgs_schema.records import OdomReading
 from msgs_schema.topics import sensed_gap
 from sim_bridge.cav_spec import LEADER_LOOKAHEAD_M, spec_for
 from sim_bridge.config import EnvConfig
 from sim_bridge.metrics import EpisodeMetrics
-from sim_bridge.road_side import RoadSide, RoadSideContext, Sensed, build_road_side
+from sim_bridge.obs_rows import ObservationRows, Sensed
+from sim_bridge.road_side import RoadSide, RoadSideContext, build_road_side
 from sim_bridge.scenario import ScenarioFiles, generate
 from sim_bridge.sumo_sim import (
     ANGLE,
@@ -52,11 +53,6 @@ from sim_bridge.sumo_sim import (
 )
 
 _NO_LEADER: tuple[str | None, float] = (None, math.inf)
-
-def _same_items(new: Sequence[object], old: Sequence[object]) -> bool:
-    """Whether two lists hold the very same objects, position by position."""
-    return len(new) == len(old) and all(a is b for a, b in zip(new, old, strict=True))
-
 
 class IntersectionEnv:
     """pymarl-style environment: ``reset``, ``step(actions)``, ``get_obs``, ``get_state``,
@@ -122,12 +118,24 @@ class IntersectionEnv:
         self._policy_warmup = self._policy_driven and self.config.warmup_driver == "policy"
         """The warm-up runs through :meth:`step` (the policy drives it under the road side)
         rather than as SUMO-driven steps inside :meth:`reset`."""
+        self._demand = self.config.scenario.density_veh_h_lane * self.n_agents
+        """Demand of all incoming lanes together, veh/h (one incoming lane per slot)."""
+        self.seed: int | None = None
+        self._clear_episode()
+        self.done = True
+        self._v2x = self.config.obs == "v2x"
+        """Observations carry the V2X entries (:data:`msgs_schema.observation.V2X_OBS_FIELDS`)."""
+        self.obs_dim = self.spec.obs_dim
+        """Entries of one agent's observation (10 paper, 49 v2x)."""
+        self._rows = ObservationRows(self._observer, self.n_agents, self._policy_driven)
+        """The slots' observation and mask arrays after the last step."""
+
+    def _clear_episode(self) -> None:
+        """The state of a run that lasts one episode, as before its first step."""
         self._warmup_left = 0
         """Warm-up steps still to run before step 0 (policy-driven warm-up only)."""
-        self.seed: int | None = None
         self.steps = 0
         """Scored steps of this episode (the warm-up's are not counted)."""
-        self.done = True
         self.holders: list[str | None] = [None] * self.n_agents
         """Vehicle id holding each slot (``None``: empty slot)."""
         self._leaders: list[tuple[str | None, float]] = [_NO_LEADER] * self.n_agents
@@ -149,24 +157,9 @@ class IntersectionEnv:
         self._ever_deferred: set[str] = set()
         """Vehicles of this episode that SUMO drove in their slot for a while (the record's
         ``deferred_vehicles``)."""
-        self._v2x = self.config.obs == "v2x"
-        """Observations carry the V2X entries (:data:`msgs_schema.observation.V2X_OBS_FIELDS`)."""
-        self.obs_dim = self.spec.obs_dim
-        """Entries of one agent's observation (10 paper, 49 v2x)."""
-        self._empty_observation = (0.0,) * self.obs_dim
         self.junction: JunctionState | None = None
         """The road side's decisions after the last step (``None`` when no road side speaks):
         what ``/intersection/junction`` publishes."""
-        self._obs = np.zeros((self.n_agents, self.obs_dim), dtype=np.float32)
-        self._avail = np.zeros((self.n_agents, N_ACTIONS), dtype=np.int8)
-        self._mask_rows: list[list[int]] = [[0] * N_ACTIONS for _ in range(self.n_agents)]
-        """The rows of ``_avail`` as plain lists (validation and the fallback read them)."""
-        self._obs_rows: list[tuple[float, ...]] = []
-        """The rows ``_obs`` was built from."""
-        self._noop_avail = np.zeros((self.n_agents, N_ACTIONS), dtype=np.int8)
-        self._noop_avail[:, NOOP_ACTION] = 1
-        self._demand = self.config.scenario.density_veh_h_lane * self.n_agents
-        """Demand of all incoming lanes together, veh/h (one incoming lane per slot)."""
         self.metrics = EpisodeMetrics(self.config.step_length_s, demand_veh_h=self._demand)
 
     # ------------------------------------------------------------------ pymarl interface
@@ -185,15 +178,9 @@ class IntersectionEnv:
             raise ValueError(f"seed {seed!r} must be a non-negative int")
         self.seed = int(seed)
         self._sim.start(self.seed, self.sumo_output_dir, tag=f"_seed{self.seed}")
-        self.steps = 0
+        self._clear_episode()
         self.done = False
-        self.holders = [None] * self.n_agents
-        self._controlled = {}
-        self._driven = {}
-        self._ever_deferred = set()
-        self._deferred_slots = []
         self.road_side.reset()
-        self.metrics = EpisodeMetrics(self.config.step_length_s, demand_veh_h=self._demand)
         sumo_warmup = 0 if self._policy_warmup else self.config.warmup_steps
         self._warmup_left = self.config.warmup_steps - sumo_warmup
         # Time 0 -> first step: vehicles with depart=0 are inserted by SUMO's first step.
@@ -241,7 +228,7 @@ class IntersectionEnv:
         fallback = sorted(
             s for s in set(fallback_slots) if 0 <= s < self.n_agents and self.holders[s]
         )
-        chosen = self._validate(actions, skip=fallback)
+        chosen = checked_actions(actions, self._rows.mask_rows, skip=fallback)
         acting = list(self.holders)
         commanded = self._apply_actions(acting, chosen, fallback)
         pairs, crossed = self._advance(acting, fallback)
@@ -305,9 +292,8 @@ class IntersectionEnv:
                 if self._policy_driven:
                     self._sim.release_speed(vid)
             elif self._policy_driven:
-                action = (
-                    fallback_action(self._mask_rows[slot]) if slot in fallback else chosen[slot]
-                )
+                action = (fallback_action(self._rows.mask_rows[slot]) if slot in fallback
+                          else chosen[slot])
                 commanded[slot] = next_speed(speed, ACCELERATIONS_MPS2[action], dt, v_max)
                 self._sim.command_speed(vid, commanded[slot])
             else:
@@ -348,27 +334,27 @@ class IntersectionEnv:
 
     def get_obs(self) -> list[np.ndarray]:
         """Per-agent observations, each shape ``(obs_dim,)`` float32 (layout: msgs_schema)."""
-        return [row.copy() for row in self._obs]
+        return [row.copy() for row in self._rows.obs]
 
     def get_obs_agent(self, agent_id: int) -> np.ndarray:
-        return self._obs[agent_id].copy()
+        return self._rows.obs[agent_id].copy()
 
     def get_obs_size(self) -> int:
         return self.obs_dim
 
     def get_state(self) -> np.ndarray:
         """Global state for the mixer: all observations concatenated, ``(n_agents * obs_dim,)``."""
-        return self._obs.reshape(-1).copy()
+        return self._rows.obs.reshape(-1).copy()
 
     def get_state_size(self) -> int:
         return self.n_agents * self.obs_dim
 
     def get_avail_actions(self) -> list[np.ndarray]:
         """Per-agent action masks, each shape ``(N_ACTIONS,)`` int8 (rule: cav_core.masks)."""
-        return [row.copy() for row in self._avail]
+        return [row.copy() for row in self._rows.avail]
 
     def get_avail_agent_actions(self, agent_id: int) -> np.ndarray:
-        return self._avail[agent_id].copy()
+        return self._rows.avail[agent_id].copy()
 
     def policy_slots(self) -> list[int]:
         """Occupied slots whose vehicle the policy drives now (under a road side: taken over;
@@ -446,33 +432,6 @@ class IntersectionEnv:
     def vehicle_ids(self) -> list[str]:
         """Vehicles on the road after the last step."""
         return list(self._sim.raw)
-
-    def _validate(self, actions: Sequence[int], skip: Collection[int] = ()) -> list[int]:
-        if len(actions) != self.n_agents:
-            raise ValueError(f"expected {self.n_agents} actions, got {len(actions)}")
-        rows = self._mask_rows
-        chosen = []
-        for agent, action in enumerate(actions):
-            if agent in skip:
-                chosen.append(NOOP_ACTION)
-                continue
-            if type(action) is int and 0 <= action < N_ACTIONS and rows[agent][action]:
-                chosen.append(action)  # the common case, decided as below
-                continue
-            if isinstance(action, (bool, np.bool_)) or not isinstance(
-                action, (int, np.integer)
-            ):
-                raise ValueError(f"agent {agent}: action {action!r} is not an integer index")
-            if not 0 <= action < N_ACTIONS:
-                raise ValueError(f"agent {agent}: action {action} is out of range [0, {N_ACTIONS})")
-            if not rows[agent][action]:
-                available = [i for i, ok in enumerate(rows[agent]) if ok]
-                raise ValueError(
-                    f"agent {agent}: action {action} ({ACCELERATIONS_MPS2[action]:+} m/s^2) is not "
-                    f"available; available: {available}"
-                )
-            chosen.append(int(action))
-        return chosen
 
     def _mark_left(self) -> int:
         """Release slot vehicles that reached their exit edge; return how many vehicles crossed."""
@@ -574,38 +533,7 @@ class IntersectionEnv:
             ]
         self._deferred_slots = deferred
         self.junction = junction
-        self._fill_rows(sensed, gaps, junction if self._v2x else None, deferred)
-
-    def _fill_rows(self, sensed: Sequence[Sensed | None], gaps: Sequence[float],
-                   v2x_junction: JunctionState | None, deferred: Collection[int]) -> None:
-        """The observation and mask arrays of the slots (rows the observer handed back
-        unchanged, the same objects, leave the arrays as they are)."""
-        observer = self._observer
-        obs_rows: list[tuple[float, ...]] = []
-        mask_rows: list[list[int]] = []
-        empty = self._empty_observation
-        if v2x_junction is not None:
-            peers = [(v[1], v[2], v[5]) if v is not None else None for v in sensed]
-        for slot, v in enumerate(sensed):
-            if v is None:
-                obs_rows.append(empty)
-                mask_rows.append(NOOP_ONLY_MASK)
-                continue
-            obs, mask = observer.observe(slot, v[1], v[2], v[3], v[4], v[5], gaps[slot])
-            if v2x_junction is not None:
-                obs = obs + v2x_entries(self.spec, slot, peers, v2x_junction)
-            obs_rows.append(obs)
-            mask_rows.append(NOOP_ONLY_MASK if slot in deferred else mask)
-        if not _same_items(obs_rows, self._obs_rows):
-            self._obs = np.array(obs_rows, dtype=np.float32)
-            self._obs_rows = obs_rows
-        if self._policy_driven:
-            if not _same_items(mask_rows, self._mask_rows):
-                self._avail = np.array(mask_rows, dtype=np.int8)
-                self._mask_rows = mask_rows
-        else:
-            self._mask_rows = [NOOP_ONLY_MASK] * self.n_agents
-            self._avail = self._noop_avail  # never written: get_* hand out copies
+        self._rows.fill(sensed, gaps, junction if self._v2x else None, deferred)
 
     @property
     def readings(self) -> list[OdomReading | None]:

@@ -50,6 +50,7 @@ from cav_core.zones import (
 )
 from sim_bridge.config import ROAD_SIDES, EnvConfig
 from sim_bridge.conflicts import junction_conflicts, junction_geometry
+from sim_bridge.obs_rows import Sensed
 from sim_bridge.scenario import ScenarioFiles
 from sim_bridge.sumo_sim import (
     DEFAULT_SPEED_MODE,
@@ -62,9 +63,6 @@ from sim_bridge.sumo_sim import (
 FOLLOWER_MARGIN_M = 0.5
 """How far short of its hold point a held follower must always be able to stop
 (:func:`cav_core.zones.follower_speed_cap`)."""
-
-Sensed = tuple[str, float, float, float, float, float]
-"""A slot vehicle as sensed after a step: ``(vid, x, y, qz, qw, speed)``."""
 
 
 @dataclass(frozen=True)
