@@ -47,7 +47,7 @@ from msgs_schema.junction import decode_junction
 from msgs_schema.records import StepStatus, decode_front_gap, decode_odometry, decode_step_status
 from sim_bridge.bags import read_messages
 from sim_bridge.cav_spec import spec_for
-from sim_bridge.config import EnvConfig
+from sim_bridge.config import EnvConfig, map_deprecated, recorded_values
 from sim_bridge.scenario import generate
 
 log = logging.getLogger(__name__)
@@ -75,8 +75,8 @@ def default_scenario_spec(overrides: Mapping[str, Any] | None = None) -> CavSpec
 
 def check_overrides(run: RunDescription, overrides: Mapping[str, Any], source: str) -> None:
     """Raise :class:`BagError` if a ``--set`` value contradicts the recorded configuration."""
-    recorded = run.flat_config()
-    for name, value in overrides.items():
+    recorded = recorded_values(run.flat_config())
+    for name, value in map_deprecated(overrides).items():
         key = "density_veh_h_lane" if name == "density" else name
         if key in recorded and recorded[key] != value:
             raise BagError(

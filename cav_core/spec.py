@@ -34,6 +34,12 @@ from msgs_schema.observation import (
 from msgs_schema.topics import N_SLOTS
 
 
+def legacy_road_side(safety_shield: object = True, conflict_model: object = "zones") -> str:
+    """The ``road_side`` that the settings it replaced meant: ``safety_shield=false`` is
+    ``none``; otherwise ``conflict_model`` names the rule (``zones`` unless given)."""
+    return str(conflict_model) if safety_shield else "none"
+
+
 class SpecError(ValueError):
     """A spec that cannot be read, or two specs that do not agree; the message names the fields."""
 
@@ -243,7 +249,12 @@ class RunDescription:
         config = values.get("config", {})
         if not isinstance(config, dict):
             raise SpecError(f"{source}: config must be an object")
-        return cls(values["run_id"], CavSpec.from_dict(values.get("spec"), source), config)
+        spec = values.get("spec")
+        if isinstance(spec, dict) and "road_side" not in spec and "safety_shield" in config:
+            # Recorded before the spec carried it: the run's own settings name the rule.
+            spec = {**spec, "road_side": legacy_road_side(
+                config["safety_shield"], config.get("conflict_model", "zones"))}
+        return cls(values["run_id"], CavSpec.from_dict(spec, source), config)
 
     @staticmethod
     def run_id_of(text: str) -> str:

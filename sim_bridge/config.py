@@ -18,6 +18,7 @@ from typing import Any, Protocol
 
 from cav_core.layout import DEFAULT_DENSITY_VEH_H_LANE
 from cav_core.rewards import REWARDS
+from cav_core.spec import legacy_road_side
 from msgs_schema.observation import OBS_LAYOUTS
 from msgs_schema.topics import N_SLOTS
 
@@ -306,12 +307,8 @@ class EnvConfig:
     @classmethod
     def from_recorded(cls, flat: Mapping[str, Any]) -> EnvConfig:
         """The config a bag or a run recorded (flat, as :meth:`RunDescription.flat_config` gives
-        it), from this version or an earlier one: the deprecated names are mapped silently, and
-        a recording made before ``warmup_driver`` existed had SUMO drive its warm-up."""
-        values = dict(flat)
-        if "warmup_driver" not in values and "road_side" not in values:
-            values["warmup_driver"] = "sumo"
-        return cls.from_kwargs(**map_deprecated(values, notice=False))
+        it), from this version or an earlier one (:func:`recorded_values`)."""
+        return cls.from_kwargs(**recorded_values(flat))
 
     @property
     def shielded(self) -> bool:
@@ -352,7 +349,7 @@ def map_deprecated(values: Mapping[str, Any], notice: bool = True) -> dict[str, 
     _require(isinstance(shield, bool), "safety_shield", shield, "must be true or false")
     _require(model in ("zones", "box", "conservative"), "conflict_model", model,
              "must be one of ('zones', 'box', 'conservative')")
-    out["road_side"] = model if shield else "none"
+    out["road_side"] = legacy_road_side(shield, model)
     if notice:
         for name, value in legacy.items():
             if name not in _noticed:
@@ -360,6 +357,16 @@ def map_deprecated(values: Mapping[str, Any], notice: bool = True) -> dict[str, 
                 print(f"notice: {name}={json.dumps(value)} is deprecated and will be removed: "
                       f"use road_side={out['road_side']}", file=sys.stderr)
     return out
+
+
+def recorded_values(flat: Mapping[str, Any]) -> dict[str, Any]:
+    """A flat configuration recorded by this version or an earlier one, in this version's names:
+    the deprecated ones mapped silently (:func:`map_deprecated`), and ``warmup_driver=sumo`` for
+    a recording made before the setting existed (SUMO drove every warm-up then)."""
+    values = dict(flat)
+    if "warmup_driver" not in values and "road_side" not in values:
+        values["warmup_driver"] = "sumo"
+    return map_deprecated(values, notice=False)
 
 
 class DrivesEnv(Protocol):

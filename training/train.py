@@ -410,7 +410,7 @@ def load_bags(config: TrainConfig) -> tuple[list[Episode], CavSpec, EnvConfig]:
     recorded = [c.run.flat_config() for c in contents if c.run is not None]
     env_config = config.env_config
     if recorded:
-        env_config = EnvConfig.from_kwargs(**tuples_for_lists(recorded[0]))
+        env_config = EnvConfig.from_recorded(tuples_for_lists(recorded[0]))
         for flat in recorded[1:]:
             different = sorted(k for k in set(flat) | set(recorded[0])
                                if flat.get(k) != recorded[0].get(k))
