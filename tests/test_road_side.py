@@ -205,3 +205,29 @@ def test_every_road_side_builds_its_class() -> None:
         assert all(z is None for row in free.road_side.table.zones for z in row)
     finally:
         free.close()
+
+
+@pytest.mark.sumo
+@pytest.mark.parametrize("road_side", ["none", "zones", "box", "conservative"])
+def test_cav_eval_and_cav_compare_run_under_every_road_side(
+    tmp_path: Path, road_side: str
+) -> None:
+    """The same two short episodes through ``cav-eval`` and ``cav-compare``: the road side is
+    the one asked for, and both tools give the same records."""
+    from experiments.compare import main as compare_main
+    from experiments.evaluate import main as eval_main
+
+    sets = ["--set", f"road_side={road_side}", "--set", "episode_steps=30"]
+    out = tmp_path / "eval.json"
+    assert eval_main(["--policy", "accelerate", "--density", "300", "--episodes", "2",
+                      *sets, "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert report["config"]["road_side"] == road_side
+    assert compare_main(["--policies", "accelerate", "--densities", "300", "--protocols",
+                         "cold", "--episodes", "2", "--workers", "1", *sets,
+                         "--out", str(tmp_path / "compare")]) == 0
+    results = json.loads((tmp_path / "compare" / "results.json").read_text())
+    (cell,) = results["groups"][0]["cells"].values()
+    assert cell["config"]["road_side"] == road_side
+    assert [e["avg_speed_mps"] for e in cell["episodes"]] == [
+        e["avg_speed_mps"] for e in report["episodes"]]
