@@ -1,5 +1,5 @@
 """Hand-written rules that read the ``v2x`` observation: what the action space allows beyond
-``accelerate``, measured before any training (issue 23).
+``accelerate`` without any learning (the bar a learned coordination policy has to clear).
 
 Under the zone road side (:mod:`cav_core.zones`) a CAV that may not enter yet has an obstacle at
 its hold point (or at the first zone a moving holder still occupies), and the road side tells it

@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
-# Issue 23: the coordination runs. QMIX under the zone road side with the team reward over every
-# vehicle (reward=team), the V2X observation, warm-started episodes (30 s of traffic first), a
-# start from the accelerate rule (--init-from, low exploration after it), the full 1.5 M-step
+# The coordination runs: can a learned policy cross better than first-come-first-served? QMIX
+# under the zone road side with the team reward over every vehicle (reward=team), the V2X
+# observation, warm-started episodes (30 s of traffic first, driven by SUMO's drivers,
+# warmup_driver=sumo, the protocol the committed seed-0 runs were trained under),
+# a start from the accelerate rule (--init-from, low exploration after it), the full 1.5 M-step
 # budget, at 300 and 150 veh/h/lane, seeds 0-2; in the order the results need them most.
 # Ablations (one change each against qmix-d300-s0, same seed): noinit-d300-s0 (no start from the
 # rule, exploration from 1.0), paperreward-d300-s0 (reward=paper), paperobs-d300-s0 (obs=paper).
@@ -41,13 +43,14 @@ for name in "${NAMES[@]}"; do
   density=${name#*-d}; density=${density%%-*}
   seed=${name##*-s}
   steps=$BUDGET
-  env=(--set reward=team --set obs=v2x --set warmup_steps=300)
+  warm=(--set warmup_steps=300 --set warmup_driver=sumo)  # the committed seed-0 runs' warm-up
+  env=(--set reward=team --set obs=v2x "${warm[@]}")
   start=(--init-from accelerate --epsilon-start 0.2)
   case "$name" in
     qmix-d*) ;;
     noinit-*) start=() ;;
-    paperreward-*) env=(--set reward=paper --set obs=v2x --set warmup_steps=300) ;;
-    paperobs-*) env=(--set reward=team --set obs=paper --set warmup_steps=300) ;;
+    paperreward-*) env=(--set reward=paper --set obs=v2x "${warm[@]}") ;;
+    paperobs-*) env=(--set reward=team --set obs=paper "${warm[@]}") ;;
     *) echo "unknown run name $name" >&2; exit 2 ;;
   esac
   case "$name" in qmix-d*) schedule=() ;; *) steps=$ABLATION_STEPS

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The GPU check (issue 22): the learner on a CUDA GPU, on a machine with one GPU, its CPU cores,
+# The GPU check: the learner on a CUDA GPU, on a machine with one GPU, its CPU cores,
 # Python 3.12 with PyTorch preinstalled, no ROS and no internet. Two steps:
 #
 #   scripts/gpu-check.sh prepare          here, with the package registry reachable: writes

@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
-# Issue 22: the paper's three methods at the paper's budget, trained as the paper did (its recipe,
-# not the project's cheaper default: batch 64 episodes, one update per 2; no safety shield, the
+# The paper's three methods at the paper's budget, trained as the paper did (its recipe,
+# not the project's cheaper default: batch 64 episodes, one update per 2; no road side, that is
+# road_side=none (passed as safety_shield=false by the earlier sessions that trained it); the
 # paper's reward and observation, 150 veh/h/lane, cold episodes, 1.5 M steps), then the method
-# table on 100 held-out cold episodes, without the shield (the paper's setting) and with it.
+# table on 100 held-out cold episodes, without a road side (the paper's setting) and under the
+# zone road side.
 # Each run resumes where it stopped (run this again after any interruption); a finished run is
 # left as it is. About 60 minutes per QMIX run and 40 for MAPPO on 2 cores, one after another.
 # The runs' configurations, metrics, curves and final checkpoints are copied to OUT/runs/.
@@ -40,7 +42,7 @@ for variant in qmix qmix-original mappo; do
     recipe=()
     [ "$variant" = mappo ] || recipe=(--batch-size 64 --episodes-per-update 2)
     "$BIN/cav-train" --variant "$variant" --density 150 --steps "$BUDGET" --seed 0 \
-      --set safety_shield=false "${recipe[@]}" --out "$run" --overwrite
+      --set road_side=none "${recipe[@]}" --out "$run" --overwrite
   fi
 done
 "$BIN/cav-report" methods --runs "$RUNS" --out "$OUT" --protocol cold --densities 150 \

@@ -1,4 +1,6 @@
-"""Issue 23's pieces: the team reward over every vehicle, and the rules that read the V2X state."""
+"""Learned coordination's pieces: the team reward over every vehicle, the rules that read the V2X
+state (``glide``, ``yield``), the start from a rule (``--init-from``), ``--policy default`` by
+density, the coordination report and ``cav-compare --verdict``."""
 
 from __future__ import annotations
 
