@@ -41,7 +41,7 @@ from sim_bridge.bags import (
     recover_bag,
     truncation_hint,
 )
-from sim_bridge.config import EnvConfig, parse_overrides
+from sim_bridge.config import EnvConfig, parse_overrides, recorded_values
 
 
 def _message_counts(bag: Path) -> dict[str, int]:
@@ -161,9 +161,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{args.bag}: no spec in the bag (an older recording); decoded with the "
               "configuration given")
     else:
-        shield = "on" if run.spec.shielded else "off"
-        print(f"{args.bag}: run {run.run_id}, safety shield {shield}, density "
-              f"{run.flat_config().get('density_veh_h_lane')} veh/h/lane")
+        recorded = recorded_values(run.flat_config())
+        warmup = (f", {recorded.get('warmup_steps')} warm-up steps driven by "
+                  f"{recorded.get('warmup_driver')}" if recorded.get("warmup_steps") else "")
+        print(f"{args.bag}: run {run.run_id}, road side {run.spec.road_side}, density "
+              f"{recorded.get('density_veh_h_lane')} veh/h/lane{warmup}")
     print(f"  spec: {contents.spec.to_json()}")
     episodes = contents.episodes
     print(f"  {len(episodes)} complete episode(s)")

@@ -14,10 +14,11 @@ time series), ``table.md`` and ``speed.png`` (average speed with its interval, p
 
 ``--add LABEL=FILE`` puts a run made elsewhere beside them (the JSON of ``cav-launch`` or
 ``cav-eval``: the ROS stack, say), as the row ``LABEL`` of every cell that runs its density and
-protocol (its :data:`PROTOCOL_FIELDS`: episode and warm-up steps, step length, demand), whatever
-the protocol is called: a ``cav-eval --set episode_steps=50`` run joins ``--protocols cold --set
-episode_steps=50``. Its episodes must be the cells' seeds. A run that no cell runs, one of other
-seeds and a label that is already a row are refused before any cell runs, naming what differs.
+protocol (its :data:`PROTOCOL_FIELDS`: episode and warm-up steps, warm-up driver, step length,
+demand), whatever the protocol is called: a ``cav-eval --set episode_steps=50`` run joins
+``--protocols cold --set episode_steps=50``. Its episodes must be the cells' seeds. A run that no
+cell runs, one of other seeds and a label that is already a row are refused before any cell runs,
+naming what differs.
 
 Cells run in ``--workers`` spawned processes (libsumo holds one simulation per process); every
 episode depends on its seed only, so the records are those of serial runs.
@@ -502,6 +503,10 @@ def main(argv: list[str] | None = None) -> int:
                 except ValueError as exc:
                     print(f"cav-compare: {exc}", file=sys.stderr)
                     return 2
+                ran, wanted = _flat(config), cell_values(key[2], overrides)
+                if stale is None and protocol_key(key[1], ran) != protocol_key(key[1], wanted):
+                    stale = (f"it ran {describe_steps(ran)}, this run's cell runs "
+                             f"{describe_steps(wanted)}")
                 if stale is not None:
                     print(f"not reusing {key[0]} {key[1]:g} {key[2]} from {args.reuse}: "
                           f"{stale}", file=sys.stderr)

@@ -12,8 +12,10 @@ Evaluation protocols (:data:`PROTOCOLS`):
 
 - episodic, cold start (the default): the paper's 200 steps from time 0, one vehicle at rest per
   lane (``--set warmup_steps=0``);
-- episodic, warm start: the same 200 steps after 30 s of SUMO-driven traffic
-  (``--set warmup_steps=300``); the protocol the comparison tables report;
+- episodic, warm start: the same 200 steps after a 30 s warm-up (``--set warmup_steps=300``),
+  driven by the policy under the road side being measured (``warmup_driver=policy``, the
+  default; ``--set warmup_driver=sumo``: by SUMO's drivers at its priority junction, the
+  earlier protocol); the protocol the comparison tables report;
 - continuous: ``--duration SECONDS`` of traffic after a warm-up (60 s unless ``--set
   warmup_steps=K`` says otherwise), with the demand running to the end; the record's
   ``served_share`` (throughput against demand), ``mean_delay_s`` and ``queue_end_veh`` /
@@ -48,7 +50,6 @@ from sim_bridge.report import (
     plot_series,
 )
 from stack.run_setup import set_up_run
-from stack.run_setup import shield_load_spec as shield_load_spec  # re-exported (methods.py)
 from training.collect import check_ray_address, init_ray, seed_blocks
 from training.rollout import run_episodes
 

@@ -55,13 +55,14 @@ from cav_nodes.policies import LIMIT_POLICY, TeamPolicy
 from experiments.coordination import add_coordination_arguments, main_coordination
 from experiments.curves import add_arguments as add_curves_arguments
 from experiments.curves import main_curves
-from experiments.evaluate import PROTOCOLS, evaluate_policy, shield_load_spec, stale_reason
+from experiments.evaluate import PROTOCOLS, evaluate_policy, stale_reason
 from experiments.impairment import add_arguments as add_impairment_arguments
 from experiments.impairment import main_impairment
 from sim_bridge.config import EnvConfig, parse_number_list, parse_overrides
 from sim_bridge.env import IntersectionEnv
 from sim_bridge.report import nanmean_rows, plot_run
 from sim_bridge.stats import gap_share, mean_ci95
+from stack.run_setup import shield_load_spec
 from training.config import PAPER_TRAINER_RECIPE, TrainConfig
 from training.registry import METHOD_NAMES
 from training.rollout import start_episode

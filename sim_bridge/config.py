@@ -180,7 +180,8 @@ class EnvConfig:
     episode_steps: int = 200
     """Steps per episode (paper: 200); reaching it is a truncation, not a termination."""
     warmup_steps: int = 0
-    """SUMO-driven steps run before step 0 of an episode (0: the episode starts at time 0)."""
+    """Steps run before step 0 of an episode, neither scored nor stored (0: the episode starts
+    at time 0); who drives them is ``warmup_driver``."""
     n_agents: int = N_SLOTS
     """Number of agent slots; must be 8, one per incoming lane of the 4-arm, 2-lane junction."""
     mask_min_gap_m: float = 5.0
@@ -207,7 +208,7 @@ class EnvConfig:
     """End the episode (termination) at the first collision instead of going on."""
     obs: str = "paper"
     """Observation mode: ``paper``, the CAV's own 10 values; ``v2x``, plus the other slots' states
-    (V2V, from their odometry) and the road side's junction state (V2I), 48 values
+    (V2V, from their odometry) and the road side's junction state (V2I), 49 values
     (:mod:`msgs_schema.observation`)."""
     road_side: str = "zones"
     """The road side that keeps conflicting movements apart (:mod:`sim_bridge.road_side`):

@@ -71,7 +71,7 @@ class RunSetup:
 
 def shield_load_spec(policy_name: str, spec: CavSpec, prog: str | None = "cav-eval") -> CavSpec:
     """The spec to load a checkpoint with: ``spec``, except that a network trained under the
-    shield may be run without it (``--set safety_shield=false``: what the network alone has
+    shield may be run without it (``--set road_side=none``: what the network alone has
     learnt, the shield's own contribution taken away), and one trained without it (the paper's
     setting) may be run under it (what the shield adds to it). The two specs then differ only in
     the mask's stopping margin and the road side, which the network never reads; every other

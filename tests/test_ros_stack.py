@@ -354,7 +354,7 @@ with open(sys.argv[2], "wb") as f:
 def test_bag_without_the_shield_decodes_with_its_own_spec_and_trains_with_those_masks(
     tmp_path: Path, capsys
 ) -> None:
-    """A round recorded with ``--set safety_shield=false``: the bag carries its spec, so it
+    """A round recorded with ``--set road_side=none``: the bag carries its spec, so it
     decodes (also where rclpy cannot be imported) into exactly the in-process environment's
     observations and masks under that configuration, whatever the reader's defaults; training on
     it uses those masks and stores that spec; a contradicting ``--set`` is refused."""
@@ -368,13 +368,13 @@ def test_bag_without_the_shield_decodes_with_its_own_spec_and_trains_with_those_
     bag, run_dir = bags / "noshield", tmp_path / "run"
     domain = fresh_domain_id()
     argv = launch_argv(*PATIENT, "--episodes", "1", "--seed", "41", "--policy", "untrained",
-                       "--epsilon", "0.3", "--set", "safety_shield=false",
+                       "--epsilon", "0.3", "--set", "road_side=none",
                        "--record", str(bag), "--run-dir", str(run_dir),
                        "--domain-id", str(domain))
     with process_group(argv, ros_env(domain)) as proc:
         assert proc.wait(timeout=300) == 0
 
-    env = IntersectionEnv(EnvConfig.from_kwargs(safety_shield=False))
+    env = IntersectionEnv(EnvConfig.from_kwargs(road_side="none"))
     try:
         reference = collect_episode(env, TeamPolicy.build("untrained", epsilon=0.3), 41)
     finally:
@@ -389,7 +389,7 @@ def test_bag_without_the_shield_decodes_with_its_own_spec_and_trains_with_those_
         assert pickle.load(f)[0].equals(reference) == []
 
     episodes, spec, _ = load_bags(TrainConfig(source="bags", bags=str(bags),
-                                           env={"safety_shield": False}))
+                                           env={"road_side": "none"}))
     assert spec.stop_margin_m is None and episodes[0].equals(reference) == []
     run = tmp_path / "train"
     assert train_main(["--source", "bags", "--bags", str(bags), "--steps", "200",
@@ -397,9 +397,9 @@ def test_bag_without_the_shield_decodes_with_its_own_spec_and_trains_with_those_
     meta = json.loads((run / "checkpoints" / "last" / "meta.json").read_text())
     assert meta["spec"]["stop_margin_m"] is None
     # The run folder records the configuration the data was recorded with, not the command
-    # line's defaults (safety_shield=true there).
+    # line's defaults (road_side=zones there).
     recorded = json.loads((run / "config.json").read_text())
-    assert recorded["env"]["safety_shield"] is False
+    assert recorded["env"]["road_side"] == "none"
     assert recorded["env"]["scenario"]["density_veh_h_lane"] == 150.0
     # A bag run resumes exactly too: stopped after 2 updates, continued, it ends as the
     # uninterrupted one.
@@ -426,12 +426,12 @@ def test_bag_without_the_shield_decodes_with_its_own_spec_and_trains_with_those_
     assert len(_rows_without_wall(whole)) == 4
     capsys.readouterr()
     assert train_main(["--source", "bags", "--bags", str(bags), "--steps", "200", "--strict",
-                       "--out", str(tmp_path / "t2"), "--set", "safety_shield=true"]) == 1
+                       "--out", str(tmp_path / "t2"), "--set", "road_side=zones"]) == 1
     err = capsys.readouterr().err
-    assert "safety_shield=True" in err and "safety_shield=False" in err
+    assert "road_side='zones'" in err and "road_side='none'" in err
     assert not (tmp_path / "t2").exists()
     assert bag_cli.main(["info", str(bag)]) == 0
-    assert "safety shield off" in capsys.readouterr().out
+    assert "road side none" in capsys.readouterr().out
 
 
 def _rows_without_wall(run: Path) -> list[dict[str, str]]:

@@ -36,7 +36,7 @@ from cav_core.spec import CavSpec
 from cav_nodes.agent_net import AgentNetConfig, AgentNetwork
 from cav_nodes.checkpoint import Checkpoint, save_checkpoint
 from msgs_schema.episode import Episode
-from sim_bridge.config import EnvConfig
+from sim_bridge.config import EnvConfig, map_deprecated, recorded_values
 from training.config import TrainConfig
 from training.device import device_name, resolve_device
 from training.learner import Learner
@@ -352,8 +352,17 @@ def resumable_state(path: Path) -> tuple[Path, dict[str, Any]]:
 
 
 def stored_config(run_dir: Path) -> dict[str, Any]:
-    """The :class:`TrainConfig` fields a run folder's ``config.json`` records."""
-    return dict(json.loads((run_dir / "config.json").read_text())["train"])
+    """The :class:`TrainConfig` fields a run folder's ``config.json`` records, in this version's
+    names: a run started before ``road_side`` existed has its deprecated ``--set`` names mapped
+    and ran its warm-up with SUMO's drivers (``warmup_driver=sumo``), which its resumption
+    keeps."""
+    document = json.loads((run_dir / "config.json").read_text())
+    train = dict(document["train"])
+    if isinstance(train.get("env"), dict):
+        legacy = "road_side" not in document.get("env", {})
+        train["env"] = (recorded_values(train["env"]) if legacy
+                        else map_deprecated(train["env"], notice=False))
+    return train
 
 
 def snapshot_state(snapshot: Snapshot) -> dict[str, Any]:

@@ -40,7 +40,7 @@ from cav_core.spec import CavSpec
 from cav_nodes.checkpoint import Checkpoint, load_checkpoint
 from msgs_schema.episode import Episode
 from sim_bridge.cav_spec import spec_for
-from sim_bridge.config import EnvConfig
+from sim_bridge.config import EnvConfig, map_deprecated
 from sim_bridge.report import check_writable
 from sim_bridge.scenario import generate
 from training.collect import (
@@ -484,6 +484,12 @@ def _resume_config(given: dict[str, Any]) -> TrainConfig:
             continue
         if name == "overwrite" and value:
             conflicts.append("--overwrite (a resumed run continues its folder)")
+            continue
+        if name == "env":  # in this version's names (stored_config maps the run's own)
+            theirs = {"warmup_driver": "policy", **stored["env"]}
+            mine = {"warmup_driver": theirs["warmup_driver"], **map_deprecated(value)}
+            if mine != theirs:
+                conflicts.append(f"--set {mine!r} (the run has {theirs!r})")
             continue
         if stored.get(name) != value:
             conflicts.append(f"{flag_of(name)} {value!r} (the run has {stored.get(name)!r})")

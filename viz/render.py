@@ -106,8 +106,9 @@ class Episode:
             return "it has no states"
         first, last = self.states[0].status, self.states[-1].status
         why = []
-        if first.step != 0:
-            why.append(f"it starts at step {first.step}, not at the reset (step 0)")
+        if first.step > 0:  # a policy-driven warm-up's states come first, at negative steps
+            why.append(f"it starts at step {first.step}, not at the reset (step 0, or the "
+                       "warm-up's first state)")
         if not (last.terminated or last.truncated):
             why.append(f"it ends at step {last.step} without terminating or being truncated "
                        "(the recording stopped during the episode)")
