@@ -445,8 +445,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--reuse", type=Path, default=None, metavar="RESULTS_JSON",
                         help="take the cells an earlier run of the same seeds and --set already "
                              "measured from its results.json; run only the others (and a "
-                             "cell measured with another driver or junction than its policy "
-                             "now runs with)")
+                             "cell measured with another driver, junction or protocol than it "
+                             "now runs with; default: none, every cell runs)")
     parser.add_argument("--add", action="append", default=[], metavar="LABEL=FILE",
                         help="a stored cav-launch/cav-eval JSON as row LABEL of the cells that "
                              "run its density and protocol, on their seeds; refused if no cell "

@@ -484,14 +484,16 @@ class BridgeNode(Node):
         if self.episode > 0:
             self.state_index += 1  # the reset state gets a stamp of its own
         env.reset(seed=self.episode_seed)
-        before = (self.collector.late_commands, self.collector.invalid_commands,
-                  self.collector.fallback_steps)
+        before = (0, 0, 0)
         # A policy-driven warm-up's states have negative step indices (the CAV nodes drive them;
         # the bag decoder starts every episode at step 0, and nothing before it is scored).
         self._publish_state(env.step_index, 0.0, {}, False, [-1] * self.n)
         done = False
         next_tick = time.monotonic() + self.dt
         while not done:
+            if env.step_index == 0:  # the episode's own counts start at step 0, after a warm-up
+                before = (self.collector.late_commands, self.collector.invalid_commands,
+                          self.collector.fallback_steps)
             started = time.monotonic()
             acting = tuple(env.holders)
             collected = self._collect(next_tick)

@@ -856,7 +856,9 @@ def build_parser() -> argparse.ArgumentParser:
                              "(a PPO actor's stochastic policy) instead of the argmax")
     parser.add_argument("--network-seed", type=int, default=0,
                         help="seed of the weights of 'untrained' (default: %(default)s)")
-    parser.add_argument("--record", type=Path, help="record a rosbag2 bag into this new folder")
+    parser.add_argument("--record", type=Path,
+                        help="record a rosbag2 bag into this new folder (default: none, "
+                             "nothing recorded)")
     parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
                         help="lockstep: the bridge steps as soon as every CAV has answered; "
                              "realtime: one step per step length of wall time "
@@ -871,12 +873,13 @@ def build_parser() -> argparse.ArgumentParser:
                         help="stop the run when a CAV node dies instead of respawning it")
     parser.add_argument("--json", type=Path,
                         help="write the run's episodes, mean and 95 %% CI, status and failures "
-                             "as JSON here")
+                             "as JSON here (default: none)")
     parser.add_argument("--plot", type=Path,
                         help="write a PNG of speed and fuel over time and a top-down snapshot "
-                             "here")
+                             "here (default: none)")
     parser.add_argument("--sumo-output", type=Path,
-                        help="folder for SUMO's XML outputs (tripinfo, collisions, summary)")
+                        help="folder for SUMO's XML outputs (tripinfo, collisions, summary; "
+                             "default: none, SUMO writes none)")
     parser.add_argument("--run-dir", type=Path, default=None,
                         help=f"logs and bridge results (default: {DEFAULT_RUN_DIR}/<time>)")
     parser.add_argument("--clean-namespaces", action="store_true",
@@ -888,20 +891,21 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--foxglove", type=int, nargs="?", const=FOXGLOVE_PORT,
                         metavar="PORT",
                         help="stream the run to Foxglove over WebSocket (port "
-                             f"{FOXGLOVE_PORT} if none given)")
+                             f"{FOXGLOVE_PORT} if none given; default: no Foxglove server)")
     parser.add_argument("--foxglove-host", default="127.0.0.1",
                         help="address the Foxglove server binds to (default: %(default)s, "
                              "localhost only)")
     parser.add_argument("--impair", metavar="DELAY_MS:LOSS",
                         help="the CAV nodes' fault injector: mean one-way delay (ms) and share "
-                             "of messages lost, both directions (e.g. 20:0.2); seeded by --seed")
+                             "of messages lost, both directions (e.g. 20:0.2); seeded by --seed "
+                             "(default: none, no impairment)")
     parser.add_argument("--split-hosts", action="store_true",
                         help="bridge and recorder in one network namespace, the CAV nodes in "
                              "another (created for the run, removed after it; needs root)")
     parser.add_argument("--wire", metavar="DELAY_MS:LOSS",
                         help="with --split-hosts: impair the link between the hosts itself, "
                              "below DDS (frames delayed and lost by a relay between them, where "
-                             "reliable QoS can repair them); seeded by --seed")
+                             "reliable QoS can repair them); seeded by --seed (default: none)")
     parser.add_argument("--qos", choices=QOS_RELIABILITIES, default="reliable",
                         help="reliability of the per-state topics (states, commands, viewer "
                              "topics) in every process of the run (default: %(default)s)")

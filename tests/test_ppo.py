@@ -259,6 +259,9 @@ def test_a_mappo_checkpoint_drives_the_cav_nodes_greedily(tmp_path: Path) -> Non
     bag, report = tmp_path / "bag", tmp_path / "drive.json"
     argv = launch_argv(*PATIENT, "--episodes", "1", "--seed", "17", "--policy", str(checkpoint),
                        "--set", "episode_steps=40", "--set", "warmup_steps=100",
+                       # SUMO drives the warm-up: the recurrent state the nodes start step 0
+                       # with is then the fresh one the trainer's greedy pass starts from.
+                       "--set", "warmup_driver=sumo",
                        "--record", str(bag), "--json", str(report),
                        "--run-dir", str(tmp_path / "stack"), "--domain-id", str(domain))
     with process_group(argv, ros_env(domain)) as proc:

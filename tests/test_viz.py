@@ -398,7 +398,9 @@ def test_the_bag_s_markers_match_its_odometry_step_by_step(live_run: LiveRun) ->
     messages = _independent_read(live_run.bag)
     assert len(messages[topics.ROAD_TOPIC]) == 1
     states = len(messages[topics.STEP_TOPIC])
-    assert len(messages[topics.MARKERS_TOPIC]) == states == 2 * 41
+    # Two episodes of 40 steps, each after a 100-step warm-up the CAV nodes drove: the bag holds
+    # the warm-up's states too (at negative steps).
+    assert len(messages[topics.MARKERS_TOPIC]) == states == 2 * (100 + 41)
     frames = {f.stamp_ns: f for f in map(scene.decode_vehicle_markers,
                                          messages[topics.MARKERS_TOPIC])}
     counts = {_stamp(m): int(m.vector.z) for m in messages[topics.METRICS_TOPIC]}
@@ -450,8 +452,10 @@ def test_render_writes_one_frame_per_state_drawn_where_the_bag_puts_them(
                          "--still", str(still)]) == 0
     assert "41 frames" in capsys.readouterr().out
     messages = _independent_read(live_run.bag)
-    statuses = [m for m in messages[topics.STEP_TOPIC]
-                if dict((kv.key, kv.value) for kv in m.status[0].values)["episode"] == "1"]
+    values = [dict((kv.key, kv.value) for kv in m.status[0].values)
+              for m in messages[topics.STEP_TOPIC]]
+    statuses = [m for m, v in zip(messages[topics.STEP_TOPIC], values, strict=True)
+                if v["episode"] == "1" and int(v["step"]) >= 0]  # from step 0: not the warm-up
     with Image.open(gif) as animation:
         assert animation.n_frames == len(statuses) == 41
         assert animation.info["duration"] == 100

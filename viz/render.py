@@ -106,9 +106,8 @@ class Episode:
             return "it has no states"
         first, last = self.states[0].status, self.states[-1].status
         why = []
-        if first.step > 0:  # a policy-driven warm-up's states come first, at negative steps
-            why.append(f"it starts at step {first.step}, not at the reset (step 0, or the "
-                       "warm-up's first state)")
+        if first.step != 0:
+            why.append(f"it starts at step {first.step}, not at the reset (step 0)")
         if not (last.terminated or last.truncated):
             why.append(f"it ends at step {last.step} without terminating or being truncated "
                        "(the recording stopped during the episode)")
@@ -140,7 +139,8 @@ class Rendered:
 
 def read_episode(bag: Path, episode: int = 0) -> Episode:
     """The ``episode``-th episode recorded in ``bag`` (0: the first one it holds), every state
-    of it that has its step status and its markers."""
+    of it from step 0 that has its step status and its markers (a policy-driven warm-up's
+    states, at negative steps, are in the bag but not the episode's)."""
     bag = Path(bag)
     if not (bag / "metadata.yaml").exists():
         raise RenderError(f"bag {bag} has no metadata.yaml (not a bag, or a killed recorder's: "
@@ -187,7 +187,7 @@ def read_episode(bag: Path, episode: int = 0) -> Episode:
     collisions, seen = [], 0
     for stamp, entry in complete:
         status = entry["status"]
-        if status.episode != chosen:
+        if status.episode != chosen or status.step < 0:  # a policy-driven warm-up's states
             continue
         metrics = entry.get("metrics")
         states.append(State(
