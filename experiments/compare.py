@@ -363,21 +363,22 @@ def place_added_runs(
     (``densities`` x ``protocols`` under ``--set`` ``overrides``) that runs its density and
     protocol (:func:`protocol_key`), whatever the protocol is called. Checked before any cell
     runs: a run that no cell runs (naming its protocol and the run's), one of other seeds than
-    the cells' (``seed`` .. ``seed + episodes - 1``) and a label that is a policy of the run or
-    given twice raise ``ValueError``."""
+    the cells' (``seed`` .. ``seed + episodes - 1``), a label that is a policy of the run and
+    a label given twice in one cell raise ``ValueError`` (one label across densities is one
+    row)."""
     cells = {(d, pr): cell_values(pr, overrides) for d in densities for pr in protocols}
     expected = list(range(seed, seed + episodes))
     placed: dict[tuple[float, str], list[AddedRun]] = {}
-    labels: set[str] = set()
     for run in added:
         if run.label in policies:
             raise ValueError(f"--add {run.label}: row {run.label} is a policy of this run; give "
                              "the added run another label")
-        if run.label in labels:
-            raise ValueError(f"--add {run.label}: row {run.label} is added twice")
-        labels.add(run.label)
         where = [cell for cell, values in cells.items()
                  if protocol_key(cell[0], values) == run.key]
+        for cell in where:  # one label may name one run per cell (a row across densities)
+            if any(other.label == run.label for other in placed.get(cell, [])):
+                raise ValueError(f"--add {run.label}: row {run.label} is added twice to the "
+                                 f"cell {cell[0]:g} veh/h/lane {cell[1]}")
         if not where:
             ran = "; ".join(f"{d:g} veh/h/lane {pr} ({describe_steps(values)})"
                             for (d, pr), values in cells.items())

@@ -140,6 +140,11 @@ def test_added_runs_are_placed_by_what_their_cells_run() -> None:
                  demand_duration_s=3660.1)  # what cav-eval --duration 3600 runs
     assert place_added_runs([hour], [150.0, 300.0], ["warm", "continuous:3600"], {},
                             ["sumo"], REPORT_FIRST, 2) == {(300.0, "continuous:3600"): [hour]}
+    # One label for one run per density is one row across the densities (measure-zones.sh).
+    warm_150, warm_300 = added(warmup_steps=300), added(density=300, warmup_steps=300)
+    assert place_added_runs([warm_150, warm_300], [150.0, 300.0], ["warm"], {}, ["sumo"],
+                            REPORT_FIRST, 2) == {(150.0, "warm"): [warm_150],
+                                                 (300.0, "warm"): [warm_300]}
 
 
 @pytest.mark.sumo
