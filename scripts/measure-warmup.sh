@@ -35,5 +35,16 @@ for density in 150 300; do
   [ -f "$json" ] || "$BIN/cav-eval" --policy accelerate --density "$density" --episodes 100 \
     --seed "$SEED" --duration 1200 --json "$json" > /dev/null
 done
+# The per-step series of the cav-eval files are not kept (55 MB for the continuous runs).
+"$BIN/python" - "$OUT" <<'PY'
+import json, pathlib, sys
+for path in pathlib.Path(sys.argv[1]).glob("*/**/*.json"):
+    report = json.loads(path.read_text())
+    if "episodes" in report and "groups" not in report:
+        for record in report["episodes"]:
+            for key in [k for k in record if k.endswith("_series")]:
+                del record[key]
+        path.write_text(json.dumps(report, indent=1, allow_nan=False))
+PY
 "$BIN/python" scripts/warmup-table.py "$OUT" > "$OUT/table.md"
 cat "$OUT/table.md"
