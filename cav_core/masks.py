@@ -82,11 +82,16 @@ from __future__ import annotations
 
 import math
 from collections.abc import Collection, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from cav_core.kinematics import next_speed, step_distance
 from msgs_schema.actions import ACCELERATIONS_MPS2, NOOP_ACTION
+from msgs_schema.topics import sensed_gap
+
+if TYPE_CHECKING:
+    from cav_core.spec import CavSpec
 
 _SPEED_TOLERANCE = 1e-9
 NOOP_ONLY_MASK: list[int] = [1 if i == NOOP_ACTION else 0 for i in range(len(ACCELERATIONS_MPS2))]
@@ -323,3 +328,19 @@ def checked_actions(
             )
         chosen.append(index)
     return chosen
+
+
+def paper_masks(
+    spec: CavSpec, speeds_mps: Sequence[float | None], front_gaps_m: Sequence[float]
+) -> np.ndarray:
+    """The paper's masks of the slots, ``(n_slots, N_ACTIONS)`` int8: rules 1-4 on the leader's
+    gap alone (as the range sensor reads it), without a road side's stop lines and stopping
+    rule. ``speeds_mps`` per slot, ``None`` for an empty slot (no-op only)."""
+    masks = np.zeros((len(speeds_mps), len(ACCELERATIONS_MPS2)), dtype=np.int8)
+    for slot, speed in enumerate(speeds_mps):
+        masks[slot] = (
+            mask_row(True, speed, sensed_gap(front_gaps_m[slot]), spec.step_length_s,
+                     spec.v_max_mps, spec.mask_min_gap_m, None)
+            if speed is not None else NOOP_ONLY_MASK
+        )
+    return masks

@@ -25,8 +25,8 @@ import numpy as np
 from cav_core.fallback import fallback_action
 from cav_core.kinematics import next_speed
 from cav_core.layout import OUT_EDGES, SLOT_BY_LANE
-from cav_core.masks import NOOP_ONLY_MASK, checked_actions, mask_row
-from cav_core.observe import SlotObserver, sumo_angle_quaternion
+from cav_core.masks import checked_actions, paper_masks
+from cav_core.observe import SlotObserver
 from cav_core.rewards import RewardWeights, road_reward, team_reward
 from cav_core.shield import JunctionState
 from cav_core.spec import CavSpec
@@ -34,7 +34,6 @@ from cav_core.zones import ZoneDecision
 from msgs_schema.actions import ACCELERATIONS_MPS2, N_ACTIONS
 from msgs_schema.observation import ObservationNormalisation
 from msgs_schema.records import OdomReading
-from msgs_schema.topics import sensed_gap
 from sim_bridge.cav_spec import LEADER_LOOKAHEAD_M, spec_for
 from sim_bridge.config import EnvConfig
 from sim_bridge.metrics import EpisodeMetrics
@@ -42,10 +41,8 @@ from sim_bridge.obs_rows import ObservationRows, Sensed
 from sim_bridge.road_side import RoadSide, RoadSideContext, build_road_side
 from sim_bridge.scenario import ScenarioFiles, generate
 from sim_bridge.sumo_sim import (
-    ANGLE,
     FUEL,
     ODOMETER,
-    POSITION,
     ROAD,
     SPEED,
     SumoSimulation,
@@ -373,19 +370,11 @@ class IntersectionEnv:
         return [s for s, vid in enumerate(self.holders) if vid is not None and s in deferred]
 
     def paper_masks(self) -> np.ndarray:
-        """The paper's masks of the slots now, ``(n_agents, N_ACTIONS)`` int8: rules 1-4 of
-        :mod:`cav_core.masks` on the leader's gap alone, without the road side's stop lines and
-        stopping rule. What a policy would choose under it, against what it chose under
-        :meth:`get_avail_actions`, counts the road side's interventions."""
-        masks = np.zeros((self.n_agents, N_ACTIONS), dtype=np.int8)
-        spec = self.spec
-        for slot, sensed in enumerate(self._sensed):
-            masks[slot] = (
-                mask_row(True, sensed[5], sensed_gap(self.front_gaps_m[slot]), spec.step_length_s,
-                         spec.v_max_mps, spec.mask_min_gap_m, None)
-                if sensed is not None else NOOP_ONLY_MASK
-            )
-        return masks
+        """The paper's masks of the slots now, ``(n_agents, N_ACTIONS)`` int8
+        (:func:`cav_core.masks.paper_masks`): what a policy would choose under them, against what
+        it chose under :meth:`get_avail_actions`, counts the road side's interventions."""
+        speeds = [v[5] if v is not None else None for v in self._sensed]
+        return paper_masks(self.spec, speeds, self.front_gaps_m)
 
     def get_total_actions(self) -> int:
         return N_ACTIONS
@@ -511,18 +500,7 @@ class IntersectionEnv:
 
         Each slot's observation and mask are :func:`cav_core.observe.observe` of its reading and
         obstacle gap, computed by its per-step form :class:`~cav_core.observe.SlotObserver`."""
-        raw = self._sim.raw
-        tracked = self._sim.tracked
-        sensed: list[Sensed | None] = []
-        for vid in self.holders:
-            if vid is None:
-                sensed.append(None)
-                continue
-            t = tracked[vid]
-            x, y = t[POSITION]
-            qz, qw = sumo_angle_quaternion(t[ANGLE])
-            sensed.append((vid, x, y, qz, qw, raw[vid][SPEED]))
-        self._sensed = sensed
+        sensed = self._sensed = self._sim.sense(self.holders)
         self._readings = None
         junction, deferred = self.road_side.decide(sensed, self._driven, self._controlled)
         self._ever_deferred.update(cast(str, self.holders[slot]) for slot in deferred)

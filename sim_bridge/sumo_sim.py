@@ -19,7 +19,7 @@ loudly instead of silently sharing the simulation.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -27,6 +27,7 @@ from typing import Any
 import libsumo
 from libsumo import constants as tc
 
+from cav_core.observe import sumo_angle_quaternion
 from sim_bridge.scenario import CAV_TYPE, ScenarioFiles
 
 ROAD, SPEED, ODOMETER, FUEL = (
@@ -206,6 +207,23 @@ class SumoSimulation:
             r[ROAD], libsumo.vehicle.getLanePosition(vid), r[SPEED], x, y, t[ANGLE], r[ODOMETER],
             leader, front_gap,
         )
+
+    def sense(
+        self, holders: Sequence[str | None]
+    ) -> list[tuple[str, float, float, float, float, float] | None]:
+        """What each slot's vehicle senses of itself after a step, ``(vid, x, y, qz, qw, speed)``
+        (its odometry: position, yaw quaternion, speed); ``None`` for an empty slot."""
+        raw, tracked = self.raw, self.tracked
+        sensed: list[tuple[str, float, float, float, float, float] | None] = []
+        for vid in holders:
+            if vid is None:
+                sensed.append(None)
+                continue
+            t = tracked[vid]
+            x, y = t[POSITION]
+            qz, qw = sumo_angle_quaternion(t[ANGLE])
+            sensed.append((vid, x, y, qz, qw, raw[vid][SPEED]))
+        return sensed
 
     def position(self, vid: str) -> tuple[float, float]:
         """Front-bumper position (m) of a slot vehicle or a tracked released one."""

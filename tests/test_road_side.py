@@ -109,7 +109,7 @@ def test_a_recorded_config_from_before_the_road_side_had_sumo_drive_its_warm_up(
 
 def test_the_shipped_checkpoints_written_before_the_road_side_still_load() -> None:
     from cav_nodes.checkpoint import read_checkpoint_spec
-    from experiments.evaluate import shield_load_spec
+    from stack.run_setup import shield_load_spec
 
     folder = Path(__file__).resolve().parents[1] / "policies" / "coordination-150"
     meta = json.loads((folder / "meta.json").read_text())
