@@ -172,7 +172,7 @@ def test_launch_refuses_a_checkpoint_with_another_obs_dim(launch, tmp_path) -> N
 
 @pytest.mark.sumo
 def test_launch_refuses_the_shipped_policy_without_the_shield(launch) -> None:
-    code, err = launch("--policy", "default", "--set", "safety_shield=false")
+    code, err = launch("--policy", "default", "--set", "road_side=none")
     assert code == 2
     assert "stop_margin_m" in err
 
