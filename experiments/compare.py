@@ -48,7 +48,7 @@ from experiments.evaluate import (
     protocol_overrides,
     stale_reason,
 )
-from sim_bridge.config import EnvConfig, parse_number_list, parse_overrides
+from sim_bridge.config import EnvConfig, parse_number_list, parse_overrides, recorded_values
 from sim_bridge.stats import gap_share, mean_ci95, paired_difference
 from stack.run_setup import set_up_run
 from training.collect import seed_blocks
@@ -248,12 +248,11 @@ cells of its density whose values of these are its own, whatever their protocol 
 
 def _flat(config: Mapping[str, Any]) -> dict[str, Any]:
     """A nested config (as :meth:`EnvConfig.as_dict` gives it) with the scenario's fields lifted
-    to the top level, over the defaults (a file from before a field existed ran with its
-    default)."""
+    to the top level, over the defaults, in this version's names (a file from before a field
+    existed ran with its default, or as :func:`~sim_bridge.config.recorded_values` says)."""
     defaults = EnvConfig().as_dict()
-    if config and "warmup_driver" not in config and "road_side" not in config:
-        defaults["warmup_driver"] = "sumo"  # written before the setting: SUMO drove its warm-up
-    return {**defaults, **defaults["scenario"], **config, **config.get("scenario", {})}
+    flat = {**config, **config.get("scenario", {})}
+    return {**defaults, **defaults["scenario"], **(recorded_values(flat) if flat else {})}
 
 
 def protocol_key(density: float, values: Mapping[str, Any]) -> tuple[float | str, ...]:

@@ -147,7 +147,9 @@ class BoxRoadSide(RoadSide):
 
     def __init__(self, context: RoadSideContext) -> None:
         super().__init__(context)
-        self.conflicts = self._conflict_table()
+        no_conflicts: tuple[frozenset[int], ...] = (frozenset(),) * self.n_agents
+        self.conflicts = no_conflicts if context.overpass else self._conflict_table()
+        """The movements each slot's conflicts with (none at an overpass)."""
         config = context.config
         self._clear_at_m = (
             context.files.junction_entry_m + config.scenario.vehicle_length_m + 0.5
@@ -156,8 +158,7 @@ class BoxRoadSide(RoadSide):
         along either axis (a vehicle length plus 0.5 m beyond the junction's edge)."""
 
     def _conflict_table(self) -> tuple[frozenset[int], ...]:
-        if self.context.overpass:
-            return (frozenset(),) * self.n_agents
+        """The rule's conflict table at a junction (not an overpass)."""
         return junction_conflicts(
             self.context.files.net, vehicle_length_m=self.context.config.scenario.vehicle_length_m
         )
@@ -219,8 +220,6 @@ class ConservativeRoadSide(BoxRoadSide):
     name = "conservative"
 
     def _conflict_table(self) -> tuple[frozenset[int], ...]:
-        if self.context.overpass:
-            return (frozenset(),) * self.n_agents
         return CONFLICTS
 
 
@@ -235,9 +234,7 @@ class NoRoadSide(BoxRoadSide):
     def _conflict_table(self) -> tuple[frozenset[int], ...]:
         if not self.context.v2x:
             return (frozenset(),) * self.n_agents  # unused (the network need not have a foe matrix)
-        if self.context.policy_driven:
-            return super()._conflict_table()
-        return (frozenset(),) * self.n_agents if self.context.overpass else CONFLICTS
+        return super()._conflict_table() if self.context.policy_driven else CONFLICTS
 
     def release(self, vid: str, slot: int) -> None:
         if not self.context.v2x:
