@@ -103,7 +103,12 @@ def test_killed_cav_node_is_covered_by_the_fallback_and_respawned(tmp_path: Path
     respawns, configures and activates it again, and the run completes with exit 0."""
     out, run_dir = tmp_path / "out.json", tmp_path / "run"
     domain = fresh_domain_id()
+    # A long episode: the bridge does not wait for a respawned node, so the episode must outlast
+    # the respawn's cold start and its configure/activate round trips. On a fresh CI clone that
+    # took more than the 160 steps (about 5 s) a default episode has left after step 40.
+    steps = 1000
     argv = launch_argv("--episodes", "1", "--seed", "4", "--policy", "keep",
+                       "--set", f"episode_steps={steps}",
                        "--json", str(out), "--run-dir", str(run_dir), "--domain-id", str(domain))
     with process_group(argv, ros_env(domain), stderr=PIPE, text=True) as proc:
         wait_for_line(proc.stderr, "step  40", timeout_s=180)
@@ -116,13 +121,12 @@ def test_killed_cav_node_is_covered_by_the_fallback_and_respawned(tmp_path: Path
         assert proc.wait(timeout=240) == 0, rest
     report = json.loads(out.read_text())
     episode = report["episodes"][0]
-    assert report["status"] == "complete" and episode["steps"] == 200
+    assert report["status"] == "complete" and episode["steps"] == steps
     assert report["restarts"] == {"cav_2": 1}
     assert report["fallback_steps"] == episode["fallback_steps"]
     # Covered from the next step, then rejoined before the episode's end (killed at step 40 or
-    # later). How soon it rejoins is the respawn's start-up time, which is the machine's: a fresh
-    # CI clone's cold imports once took 156 steps.
-    assert 1 <= episode["fallback_steps"] < 200 - 40
+    # later). How soon it rejoins is the respawn's start-up time, which is the machine's.
+    assert 1 <= episode["fallback_steps"] < steps - 40
     assert episode["late_commands"] == episode["fallback_steps"]
     log = (run_dir / "logs" / "cav_2.log").read_text()
     assert log.count("slot 2: policy keep") == 2 and log.count("]: active") == 2
