@@ -105,8 +105,9 @@ from __future__ import annotations
 import math
 from collections.abc import Collection, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
-from cav_core.masks import MAX_BRAKE_MPS2, stopping_slack_m
+from cav_core.masks import MAX_BRAKE_MPS2
 from cav_core.takeover import COMMIT_TOLERANCE_M
 from msgs_schema.actions import ACCELERATIONS_MPS2
 
@@ -248,6 +249,10 @@ MAX_WAIT_S = 10.0
 """Cap of :attr:`ZoneDecision.wait_s`."""
 
 
+Entry = tuple[str, int, float, float, str, float]
+"""A placed participant in :func:`decide`: vid, slot, front, speed, driver, rear (front - L)."""
+
+
 def decide(
     participants: Sequence[Participant],
     table: ZoneTable,
@@ -266,146 +271,152 @@ def decide(
         brake_mps2: ``b``, the braking the commitment test assumes.
         overdue: participants held for :data:`MAX_HOLD_S` in a row (the caller counts).
         v_max_mps: the speed limit, for the timing of :data:`FOLLOW_LEAD_S`.
+
+    Written for speed (it runs every step): each participant's stopping slack, commitment and
+    rear position are computed once, and the pairwise tests are inlined. The same decisions, bit
+    for bit, as the plain transcription of the rule it replaced (``tests/zones_reference.py``,
+    compared on random states by ``tests/test_zones_fast.py``).
     """
     length = table.vehicle_length_m
     zones = table.zones
     hold = table.hold_point_m
     n = table.n_slots
-    seen: set[str] = set()
-    for p in participants:
-        if p.vid in seen:
-            raise ValueError(f"participant {p.vid!r} listed twice")
-        seen.add(p.vid)
-        if not 0 <= p.slot < n or p.driver not in DRIVERS:
-            raise ValueError(f"participant {p!r}: slot out of range or unknown driver")
-        if p.speed_mps != p.speed_mps or p.front_m != p.front_m:
-            raise ValueError(f"participant {p.vid!r}: NaN position or speed")
-
-    def slack(p: Participant) -> float:
-        return stopping_slack_m(hold[p.slot] - p.front_m, p.speed_mps, brake_mps2)
-
-    def is_committed(p: Participant) -> bool:
-        if p.driver == SUMO or p.driver == RELEASED:
-            return True
-        if p.front_m > hold[p.slot]:
-            return True
-        return p.speed_mps > 0.0 and slack(p) < COMMIT_TOLERANCE_M
-
+    two_b = 2.0 * brake_mps2
+    overdue_set = overdue if isinstance(overdue, (set, frozenset)) else set(overdue)
     previous = {vid: k for k, vid in enumerate(previous_order)}
-    committed = [p for p in participants if is_committed(p)]
-    free = [p for p in participants if not is_committed(p)]
-    committed.sort(key=lambda p: (previous.get(p.vid, math.inf), slack(p), p.slot))
-    free.sort(key=lambda p: (p.vid not in overdue, slack(p), p.slot))
-
-    def uncleared(q: Participant, p_slot: int) -> bool:
-        zone = zones[q.slot][p_slot]
-        return zone is not None and q.front_m - length <= zone[1]
-
-    def _remaining(q: Participant, p_slot: int) -> float:
-        """How far ``q`` still has to go to clear its zone with ``p_slot`` (m, >= 0)."""
-        zone = zones[q.slot][p_slot]
-        return 0.0 if zone is None else max(0.0, zone[1] + length - q.front_m)
-
-    def occupying(q: Participant, p_slot: int) -> bool:
-        zone = zones[q.slot][p_slot]
-        return zone is not None and q.front_m >= zone[0] and q.front_m - length <= zone[1]
+    inf = math.inf
+    # Per participant, once: (sort key, index, vid, slot, front, speed, driver, slack).
+    committed: list[tuple[Any, ...]] = []
+    free: list[tuple[Any, ...]] = []
+    seen: set[str] = set()
+    for index, p in enumerate(participants):
+        vid, slot, front, speed, driver = p.vid, p.slot, p.front_m, p.speed_mps, p.driver
+        if vid in seen:
+            raise ValueError(f"participant {vid!r} listed twice")
+        seen.add(vid)
+        if not 0 <= slot < n or driver not in DRIVERS:
+            raise ValueError(f"participant {p!r}: slot out of range or unknown driver")
+        if speed != speed or front != front:
+            raise ValueError(f"participant {vid!r}: NaN position or speed")
+        slack = (hold[slot] - front) - speed * speed / two_b  # stopping_slack_m
+        if (driver in (SUMO, RELEASED) or front > hold[slot]
+                or (speed > 0.0 and slack < COMMIT_TOLERANCE_M)):
+            committed.append((previous.get(vid, inf), slack, slot, index, vid, front, speed,
+                              driver))
+        else:
+            free.append((vid not in overdue_set, slack, slot, index, vid, front, speed, driver))
+    # The index breaks the remaining ties as a stable sort of the participants would.
+    committed.sort()
+    free.sort()
 
     # Rule 3 for committed candidates, in order: each is checked against those before it.
-    placed: list[Participant] = []
+    # ``placed``: (vid, slot, front, speed, driver, rear = front - L), first to last.
+    placed: list[Entry] = []
     taken_over: set[str] = set()
     deferred: set[str] = set()
-    for p in committed:
-        if p.driver == CANDIDATE:
+    for _, _, slot, _, vid, front, speed, driver in committed:
+        if driver == CANDIDATE:
             safe = True
-            for q in placed:
-                if not uncleared(q, p.slot):
-                    continue
-                start = zones[p.slot][q.slot][0]  # type: ignore[index]
-                if stopping_slack_m(start - p.front_m, p.speed_mps, brake_mps2) < (
-                    COMMIT_TOLERANCE_M
-                ):
+            row = zones[slot]
+            for _, q_slot, _, _, _, q_rear in placed:
+                zone = zones[q_slot][slot]
+                if zone is None or not q_rear <= zone[1]:
+                    continue  # no conflict, or cleared
+                start = row[q_slot][0]  # type: ignore[index]
+                if (start - front) - speed * speed / two_b < COMMIT_TOLERANCE_M:
                     safe = False
                     break
             if safe:
-                taken_over.add(p.vid)
-                p = Participant(p.vid, p.slot, p.front_m, p.speed_mps, POLICY)
+                taken_over.add(vid)
+                driver = POLICY
             else:
-                deferred.add(p.vid)
-                p = Participant(p.vid, p.slot, p.front_m, p.speed_mps, SUMO)
-        elif p.driver == SUMO:
-            deferred.add(p.vid)
-        placed.append(p)
-    for p in free:
-        if p.driver == CANDIDATE:
-            taken_over.add(p.vid)
-            p = Participant(p.vid, p.slot, p.front_m, p.speed_mps, POLICY)
-        placed.append(p)
+                deferred.add(vid)
+                driver = SUMO
+        elif driver == SUMO:
+            deferred.add(vid)
+        placed.append((vid, slot, front, speed, driver, front - length))
+    for _, _, slot, _, vid, front, speed, driver in free:
+        if driver == CANDIDATE:
+            taken_over.add(vid)
+            driver = POLICY
+        placed.append((vid, slot, front, speed, driver, front - length))
 
     # Rule 2: obstacles of the policy-driven participants. ``active``: those that may be in
     # their zones (committed ones, and those granted this step), in order.
-    committed_ids = {p.vid for p in committed}
+    committed_ids = {entry[4] for entry in committed}
     obstacle: dict[str, float] = {}
     blocker: dict[str, str] = {}
     wait: dict[str, float] = {}
     waiting_for: dict[str, int] = {}
     clear: set[str] = set()
     held: set[str] = set()
-    active: list[Participant] = []
-    for k, p in enumerate(placed):
-        if p.driver != POLICY and p.driver != FOLLOWER:
-            active.append(p)
+    active: list[Entry] = []
+    # Only a participant at or past its hold point can be in a zone (every zone starts there or
+    # later): the candidates for ``occupying``, with their place in the order.
+    reached = [(j, q) for j, q in enumerate(placed) if q[2] >= hold[q[1]]]
+    for k, q_entry in enumerate(placed):
+        vid, slot, front, speed, driver, _ = q_entry
+        if driver != POLICY and driver != FOLLOWER:
+            active.append(q_entry)
             continue
-        inside = p.vid in committed_ids
-        row = zones[p.slot]
-        holders: list[tuple[float, Participant]] = []  # (zone start on p's path, holder)
+        row = zones[slot]
+        # (zone start on p's path, holder, how far the holder still has to go to clear its
+        # zone with p (m, >= 0))
+        holders: list[tuple[float, Entry, float]] = []
         for q in active:
-            zone = row[q.slot]
-            if zone is not None and uncleared(q, p.slot):
-                holders.append((zone[0], q))
-        for q in placed[k + 1:]:
-            zone = row[q.slot]
-            if zone is not None and occupying(q, p.slot):
-                holders.append((zone[0], q))
-        waiting_for[p.vid] = len(holders)
+            zone = row[q[1]]
+            if zone is not None:
+                end = zones[q[1]][slot][1]  # type: ignore[index]
+                if q[5] <= end:  # not cleared
+                    holders.append((zone[0], q, max(0.0, end + length - q[2])))
+        for j, q in reached:
+            if j <= k:
+                continue
+            zone = row[q[1]]
+            if zone is not None:
+                back = zones[q[1]][slot]
+                if q[2] >= back[0] and q[5] <= back[1]:  # type: ignore[index]  # occupying
+                    holders.append((zone[0], q, max(0.0, back[1] + length - q[2])))  # type: ignore[index]
+        waiting_for[vid] = len(holders)
         if not holders:
-            obstacle[p.vid] = math.inf
-            clear.add(p.vid)
-            active.append(p)
+            obstacle[vid] = inf
+            clear.add(vid)
+            active.append(q_entry)
             continue
-        if inside:
+        chosen: tuple[float, Entry, float] | None
+        if vid in committed_ids:
             # Only from states the rule did not build: wait at the first held zone not yet
             # entered (none: drive on and clear the ones it is in).
-            ahead = [(start, q) for start, q in holders if start > p.front_m]
-            start, holder = min(ahead, key=lambda e: e[0]) if ahead else (math.inf, None)
-            obstacle[p.vid] = start - p.front_m
-            active.append(p)
-        elif all(
-            (q.vid in clear and q.vid in committed_ids) or q.driver == RELEASED
-            for _, q in holders
-        ) and (
-            max(_remaining(q, p.slot) / max(q.speed_mps, 1.0) for _, q in holders)
-            <= time_to_cover(min(start for start, _ in holders) - p.front_m, p.speed_mps,
+            start, chosen = inf, None
+            for entry in holders:
+                if entry[0] > front and entry[0] < start:
+                    start, chosen = entry[0], entry
+            obstacle[vid] = start - front
+            active.append(q_entry)
+        elif all((q[0] in clear and q[0] in committed_ids) or q[4] == RELEASED
+                 for _, q, _ in holders) and (
+            max(remaining / max(q[3], 1.0) for _, q, remaining in holders)
+            <= time_to_cover(min(start for start, _, _ in holders) - front, speed,
                              v_max_mps=v_max_mps) + FOLLOW_LEAD_S
         ):
             # Every holder drives through without waiting: p may follow up to the first of
             # their zones on its path, which each holder leaves for good.
-            start, holder = min(holders, key=lambda e: e[0])
-            obstacle[p.vid] = start - p.front_m
-            active.append(p)
+            chosen = min(holders, key=_zone_start)
+            obstacle[vid] = chosen[0] - front
+            active.append(q_entry)
         else:
-            held.add(p.vid)
-            obstacle[p.vid] = hold[p.slot] - p.front_m
-            holder = max(holders, key=lambda e: _remaining(e[1], p.slot))[1]
-            if p.vid in overdue:
-                active.append(p)  # it has waited long enough: it reserves its zones
-        if holder is not None:
-            blocker[p.vid] = holder.vid
-            wait[p.vid] = min(
-                MAX_WAIT_S, _remaining(holder, p.slot) / max(holder.speed_mps, 1.0)
-            )
+            held.add(vid)
+            obstacle[vid] = hold[slot] - front
+            chosen = max(holders, key=_remaining)
+            if vid in overdue_set:
+                active.append(q_entry)  # it has waited long enough: it reserves its zones
+        if chosen is not None:
+            _, holder, remaining = chosen
+            blocker[vid] = holder[0]
+            wait[vid] = min(MAX_WAIT_S, remaining / max(holder[3], 1.0))
     return ZoneDecision(
-        order=tuple(p.vid for p in placed),
-        committed=frozenset(p.vid for p in committed),
+        order=tuple(entry[0] for entry in placed),
+        committed=frozenset(committed_ids),
         obstacle_m=obstacle,
         blocker=blocker,
         wait_s=wait,
@@ -415,6 +426,14 @@ def decide(
         clear=frozenset(clear),
         held=frozenset(held),
     )
+
+
+def _zone_start(holder: tuple[float, Entry, float]) -> float:
+    return holder[0]
+
+
+def _remaining(holder: tuple[float, Entry, float]) -> float:
+    return holder[2]
 
 
 def cleared_all(table: ZoneTable, slot: int, front_m: float) -> bool:
