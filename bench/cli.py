@@ -30,8 +30,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="episodes of each side (default: %(default)s)")
     env.add_argument("--seed", type=int, default=0,
                      help="the first episode's seed (default: %(default)s)")
-    env.add_argument("--density", type=float, default=DEFAULT_DENSITY_VEH_H_LANE,
-                     help="arrivals, veh/h/lane (default: %(default)s)")
+    env.add_argument("--density", default=f"{DEFAULT_DENSITY_VEH_H_LANE:g},300",
+                     help="arrivals, veh/h/lane, one or a comma-separated list measured in the "
+                          "same run (default: %(default)s)")
     ros = sub.add_parser("ros", help="lockstep ROS stack vs raw rclpy echo; real-time misses",
                          description="The lockstep ROS stack against a raw rclpy echo "
                                      "baseline, and the real-time mode's deadline misses.")
@@ -85,8 +86,16 @@ def main(argv: list[str] | None = None) -> int:
     bad = [f"{flag} {value}" for flag, value in positive.items() if value < 1]
     if args.which == "ros" and args.realtime_steps < 0:
         bad.append(f"--realtime-steps {args.realtime_steps}")
-    if args.which == "env" and args.seed < 0:
-        bad.append(f"--seed {args.seed}")
+    densities: list[float] = []
+    if args.which == "env":
+        if args.seed < 0:
+            bad.append(f"--seed {args.seed}")
+        try:
+            densities = [float(d) for d in args.density.split(",") if d.strip()]
+        except ValueError:
+            densities = []
+        if not densities or not all(d > 0 for d in densities):
+            parser.error(f"--density {args.density!r}: one or more comma-separated numbers > 0")
     if bad:
         parser.error(f"{', '.join(bad)}: must be >= 1 (--realtime-steps and --seed >= 0)")
     # Each benchmark is imported when chosen: ``ros`` loads rclpy, ``train`` and ``collect``
@@ -94,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.which == "env":
         from bench.env import main_env  # (see above)
 
-        main_env(args.episodes, args.seed, args.density)
+        main_env(args.episodes, args.seed, densities)
     elif args.which == "ros":
         from bench.ros import main_ros  # (see above)
 

@@ -4,12 +4,16 @@ Both sides step the same episodes (same seeds, same ``.sumocfg``): the baseline 
 ``libsumo.simulationStep`` and nothing else; the environment runs its full step (validation,
 commands for the 8 slots, slot tracking, leader gaps, collisions, observations, masks, reward,
 metrics) with the ``keep`` policy's actions. Only the stepping loops are timed (resets are not),
-and the two sides alternate per episode so that machine noise hits both alike.
+and the sides alternate per episode so that machine noise hits them alike. The third side is the
+*subscription ceiling*: the environment's own libsumo adapter stepped bare (every vehicle's
+subscription read, no slot vehicle, no logic), the fastest any environment that reads what this
+one reads could be; ``ceiling_ratio`` is the environment's rate over it.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import libsumo
@@ -33,6 +37,11 @@ class EnvBenchResult:
     @property
     def ratio(self) -> float:
         return self.env_steps_per_s / self.raw_steps_per_s
+
+    @property
+    def ceiling_ratio(self) -> float:
+        """The environment's rate over the subscription ceiling's (the bar is 0.5)."""
+        return self.env_steps_per_s / self.read_only_steps_per_s
 
 
 def run_env_bench(episodes: int = 20, seed: int = 0, density: float = DEFAULT_DENSITY_VEH_H_LANE
@@ -70,15 +79,21 @@ def run_env_bench(episodes: int = 20, seed: int = 0, density: float = DEFAULT_DE
 
 
 def main_env(episodes: int = 20, seed: int = 0,
-             density: float = DEFAULT_DENSITY_VEH_H_LANE) -> float:
-    """Print the figures; the last line is ``ratio=<float>``."""
-    result = run_env_bench(episodes, seed, density)
-    print(f"scenario: density={density:g} veh/h/lane, {episodes} episodes x 200 steps, 8 agents")
-    print(f"raw libsumo: {result.raw_steps_per_s:,.0f} steps/s")
-    print(
-        f"libsumo + reading the vehicles' subscription only: {result.read_only_steps_per_s:,.0f}"
-        f" steps/s (ceiling ratio {result.read_only_steps_per_s / result.raw_steps_per_s:.3f})"
-    )
-    print(f"environment: {result.env_steps_per_s:,.0f} steps/s")
-    print(f"ratio={result.ratio:.3f}")
-    return result.ratio
+             densities: Sequence[float] = (DEFAULT_DENSITY_VEH_H_LANE,)) -> float:
+    """Print the figures of each density, measured one after the other in this run; the last
+    line is ``ratio=<float>``, the environment over raw libsumo at the first density."""
+    results = [(density, run_env_bench(episodes, seed, density)) for density in densities]
+    for density, result in results:
+        print(f"scenario: density={density:g} veh/h/lane, {episodes} episodes x 200 steps, "
+              "8 agents")
+        print(f"raw libsumo: {result.raw_steps_per_s:,.0f} steps/s")
+        print(
+            "libsumo + reading the vehicles' subscription only (the ceiling): "
+            f"{result.read_only_steps_per_s:,.0f} steps/s "
+            f"({result.read_only_steps_per_s / result.raw_steps_per_s:.3f} of raw)"
+        )
+        print(f"environment: {result.env_steps_per_s:,.0f} steps/s, "
+              f"{result.ratio:.3f} of raw, ceiling_ratio={result.ceiling_ratio:.3f} at "
+              f"{density:g}")
+    print(f"ratio={results[0][1].ratio:.3f}")
+    return results[0][1].ratio

@@ -14,7 +14,9 @@ line reads ``projected_minutes=<float>``; the first names the device the learner
 (``--device``, as ``cav-train``'s). ``--time-limit SECONDS`` stops the measured run there the way
 Ctrl-C stops a run (a resumable state) and projects from where it got: how ``scripts/gpu-check.sh``
 measures a machine in a fixed time. ``--train-args`` passes more ``cav-train`` flags (another
-recipe).
+recipe). Raw libsumo is timed on the run's own scenario just before and just after the run, and
+``train_ratio=`` is the run's second-half rate over it: a ratio, comparable between machines
+whose absolute speeds differ.
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ from cav_nodes.policies import NetworkTeam
 from sim_bridge.config import EnvConfig
 from sim_bridge.env import IntersectionEnv
 from training.collect import CollectorSpec, Job, export_weights, make_pool
-from training.config import TrainConfig
+from training.config import TrainConfig, parse_args
 from training.device import device_name, resolve_device
 from training.learner import time_updates
 from training.replay import collate
@@ -58,6 +60,26 @@ def learner_rates(episodes: int = 4, batch_size: int | None = None, updates: int
         env.close()
     batch = collate([collected[i % len(collected)] for i in range(batch_size)])
     return time_updates(batch, updates, device=device)
+
+
+def raw_libsumo_rate(config: EnvConfig, episodes: int = 3, seed: int = 0) -> float:
+    """Steps/s of bare ``libsumo.simulationStep`` on the scenario files of ``config`` (the
+    baseline of ``train_ratio``; SUMO drives every vehicle, nothing is read)."""
+    import libsumo
+
+    env = IntersectionEnv(config)  # generates the scenario files and starts libsumo once
+    try:
+        spent, steps = 0.0, 0
+        for episode in range(episodes):
+            libsumo.load(["-c", str(env.files.sumocfg), "--seed", str(seed + episode)])
+            start = time.perf_counter()
+            for _ in range(env.episode_limit):
+                libsumo.simulationStep()
+            spent += time.perf_counter() - start
+            steps += env.episode_limit
+    finally:
+        env.close()
+    return steps / spent
 
 
 def _train_rows(metrics: Path) -> list[tuple[float, float]]:
@@ -120,10 +142,15 @@ def main_train(steps: int = 100_000, budget: int = 1_500_000, workers: int = 2,
           f"{rates['fused_updates_per_s']:.2f} updates/s, GRUCell loop "
           f"{rates['reference_updates_per_s']:.2f} updates/s (x{rates['speedup']:.2f})",
           flush=True)
+    # The baseline of train_ratio: raw libsumo on the run's own scenario, before and after the
+    # run (their mean), so that a machine whose speed drifts during the run weighs on both.
+    scenario = parse_args(["--steps", str(steps), *extra]).env_config
+    raw_before = raw_libsumo_rate(scenario)
     with tempfile.TemporaryDirectory() as tmp:
         out = keep if keep is not None else Path(tmp) / "run"
         run = timed_run(steps, workers, out, ray, extra=("--device", device, *extra),
                         time_limit_s=time_limit_s)
+    raw = 0.5 * (raw_before + raw_libsumo_rate(scenario))
     remaining = max(0.0, budget - run["steps"])
     projected_s = run["wall_s"] + remaining / run["late_rate"]
     where = "local processes" if ray is None else f"Ray actors ({ray or 'local Ray'})"
@@ -134,6 +161,8 @@ def main_train(steps: int = 100_000, budget: int = 1_500_000, workers: int = 2,
           f"{run['late_rate']:,.0f} steps/s over its second half"
           + (f" (stopped at the {time_limit_s:.0f} s limit after {run['steps']:,.0f} steps)"
              if run["stopped"] else ""))
+    print(f"raw libsumo on the run's scenario (before and after the run): {raw:,.0f} steps/s; "
+          f"train_ratio={run['late_rate'] / raw:.3f} (the run's second half over raw libsumo)")
     print(f"budget {budget:,} steps: {run['wall_s']:.0f} s measured + "
           f"{remaining:,.0f} steps at {run['late_rate']:,.0f} steps/s")
     print(f"projected_minutes={projected_s / 60:.1f}")

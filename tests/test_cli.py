@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import xml.etree.ElementTree as ET
 
 import numpy as np
@@ -93,6 +94,24 @@ def test_bench_env_runs_both_sides() -> None:
     assert result.env_steps_per_s > 0 and result.raw_steps_per_s > 0
     assert result.read_only_steps_per_s > 0
     assert result.ratio == pytest.approx(result.env_steps_per_s / result.raw_steps_per_s)
+    assert result.ceiling_ratio == pytest.approx(
+        result.env_steps_per_s / result.read_only_steps_per_s)
+
+
+def test_cav_bench_env_measures_every_density_in_one_run(capsys) -> None:
+    """The default measures 150 and 300 veh/h/lane; each density's block names its ceiling
+    ratio, and the last line stays ``ratio=`` (the first density's)."""
+    from bench.cli import main as bench_main
+
+    assert bench_main(["env", "--episodes", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "density=150 veh/h/lane" in out and "density=300 veh/h/lane" in out
+    ceilings = re.findall(r"ceiling_ratio=([0-9.]+) at (\d+)", out)
+    assert [d for _, d in ceilings] == ["150", "300"] and all(float(r) > 0 for r, _ in ceilings)
+    assert re.fullmatch(r"ratio=[0-9.]+", out.strip().splitlines()[-1])
+    with pytest.raises(SystemExit) as refused:
+        bench_main(["env", "--density", "150,-3"])
+    assert refused.value.code == 2 and "--density '150,-3'" in capsys.readouterr().err
 
 
 def test_cav_scenario_writes_an_openable_folder(tmp_path, capsys) -> None:
