@@ -105,7 +105,7 @@ from __future__ import annotations
 import math
 from collections.abc import Collection, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 from cav_core.masks import MAX_BRAKE_MPS2
 from cav_core.takeover import COMMIT_TOLERANCE_M
@@ -175,9 +175,11 @@ class ZoneTable:
         return len(self.zones)
 
 
-@dataclass(frozen=True)
-class Participant:
-    """A vehicle the rule orders: a slot vehicle, or a released one still in its zones."""
+class Participant(NamedTuple):
+    """A vehicle the rule orders: a slot vehicle, or a released one still in its zones.
+
+    A named tuple, not a dataclass: the road side builds a dozen every step, and a frozen
+    dataclass costs about three times as much to build."""
 
     vid: str
     slot: int
