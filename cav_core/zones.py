@@ -395,23 +395,38 @@ def decide(
                     start, chosen = entry[0], entry
             obstacle[vid] = start - front
             active.append(q_entry)
-        elif all((q[0] in clear and q[0] in committed_ids) or q[4] == RELEASED
-                 for _, q, _ in holders) and (
-            max(remaining / max(q[3], 1.0) for _, q, remaining in holders)
-            <= time_to_cover(min(start for start, _, _ in holders) - front, speed,
-                             v_max_mps=v_max_mps) + FOLLOW_LEAD_S
-        ):
-            # Every holder drives through without waiting: p may follow up to the first of
-            # their zones on its path, which each holder leaves for good.
-            chosen = min(holders, key=_zone_start)
-            obstacle[vid] = chosen[0] - front
-            active.append(q_entry)
         else:
-            held.add(vid)
-            obstacle[vid] = hold[slot] - front
-            chosen = max(holders, key=_remaining)
-            if vid in overdue_set:
-                active.append(q_entry)  # it has waited long enough: it reserves its zones
+            # Following (rule 2) needs every holder moving (granted while committed) or
+            # released, and the last of them clear by about when p could reach the first.
+            follow = False
+            for _, q, _ in holders:
+                if not ((q[0] in clear and q[0] in committed_ids) or q[4] == RELEASED):
+                    break
+            else:
+                latest = -inf  # the latest a holder clears (s)
+                chosen = holders[0]  # the first zone on p's path (the earliest listed on ties)
+                for entry in holders:
+                    clears_s = entry[2] / max(entry[1][3], 1.0)
+                    if clears_s > latest:
+                        latest = clears_s
+                    if entry[0] < chosen[0]:
+                        chosen = entry
+                follow = latest <= time_to_cover(chosen[0] - front, speed,
+                                                 v_max_mps=v_max_mps) + FOLLOW_LEAD_S
+            if follow:
+                # Every holder drives through without waiting: p may follow up to the first of
+                # their zones on its path, which each holder leaves for good.
+                obstacle[vid] = chosen[0] - front
+                active.append(q_entry)
+            else:
+                held.add(vid)
+                obstacle[vid] = hold[slot] - front
+                chosen = holders[0]  # the one furthest from clearing (the earliest on ties)
+                for entry in holders:
+                    if entry[2] > chosen[2]:
+                        chosen = entry
+                if vid in overdue_set:
+                    active.append(q_entry)  # it has waited long enough: it reserves its zones
         if chosen is not None:
             _, holder, remaining = chosen
             blocker[vid] = holder[0]
@@ -428,14 +443,6 @@ def decide(
         clear=frozenset(clear),
         held=frozenset(held),
     )
-
-
-def _zone_start(holder: tuple[float, Entry, float]) -> float:
-    return holder[0]
-
-
-def _remaining(holder: tuple[float, Entry, float]) -> float:
-    return holder[2]
 
 
 def cleared_all(table: ZoneTable, slot: int, front_m: float) -> bool:

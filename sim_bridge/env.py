@@ -330,8 +330,9 @@ class IntersectionEnv:
         return self.metrics.summary()
 
     def get_obs(self) -> list[np.ndarray]:
-        """Per-agent observations, each shape ``(obs_dim,)`` float32 (layout: msgs_schema)."""
-        return [row.copy() for row in self._rows.obs]
+        """Per-agent observations, each shape ``(obs_dim,)`` float32 (layout: msgs_schema): rows
+        of one fresh copy (the environment's own arrays are never handed out)."""
+        return list(self._rows.obs.copy())
 
     def get_obs_agent(self, agent_id: int) -> np.ndarray:
         return self._rows.obs[agent_id].copy()
@@ -347,8 +348,9 @@ class IntersectionEnv:
         return self.n_agents * self.obs_dim
 
     def get_avail_actions(self) -> list[np.ndarray]:
-        """Per-agent action masks, each shape ``(N_ACTIONS,)`` int8 (rule: cav_core.masks)."""
-        return [row.copy() for row in self._rows.avail]
+        """Per-agent action masks, each shape ``(N_ACTIONS,)`` int8 (rule: cav_core.masks): rows of
+        one fresh copy."""
+        return list(self._rows.avail.copy())
 
     def get_avail_agent_actions(self, agent_id: int) -> np.ndarray:
         return self._rows.avail[agent_id].copy()
