@@ -64,6 +64,7 @@ from cav_nodes.agent_net import (
     build_inputs,
     masked_greedy,
     sample_masked,
+    uniform_action,
     untrained_network,
 )
 from cav_nodes.checkpoint import load_checkpoint, read_checkpoint_spec
@@ -230,7 +231,7 @@ class RandomPolicy:
     def act(self, obs: np.ndarray, mask: np.ndarray, vehicle_id: str | None) -> int:
         if vehicle_id is None:
             return NOOP_ACTION
-        return int(self._rng.choice(np.flatnonzero(mask)))
+        return uniform_action(mask, self._rng)
 
     def preferred(self, mask: np.ndarray) -> int | None:
         """A uniform draw has no preferred action: ``None`` (not counted as an intervention)."""
@@ -302,7 +303,7 @@ class NetworkPolicy:
             return self._last_action
         greedy = int(masked_greedy(q_values, torch.as_tensor(mask).unsqueeze(0))[0])
         explore = self.epsilon > 0.0 and self._rng.random() < self.epsilon
-        action = int(self._rng.choice(np.flatnonzero(mask))) if explore else greedy
+        action = uniform_action(mask, self._rng) if explore else greedy
         self._last_action = action
         return action
 
@@ -523,11 +524,14 @@ class NetworkTeam:
     def q_values(self, observations: np.ndarray, changed: np.ndarray) -> np.ndarray:
         """One forward of the ``n`` agents: ``observations`` ``(n, obs_dim)``, ``changed`` ``(n,)``
         bool (a new vehicle: zero hidden state, no previous action) -> Q-values ``(n, A)``; the
-        hidden states advance."""
-        self._hidden[changed] = 0.0
-        self._last[changed] = -1
+        hidden states advance. (The r and z gates share one exponential: elementwise, so the
+        same numbers as two.)"""
+        if changed.any():
+            self._hidden[changed] = 0.0
+            self._last[changed] = -1
         inputs = self._inputs
         o = self._obs_dim
+        h = self._hidden_dim
         inputs[:, o:o + self._w_out.shape[1]] = 0.0
         inputs[:, :o] = observations
         has_last = self._last >= 0
@@ -535,9 +539,8 @@ class NetworkTeam:
         x = np.maximum(inputs @ self._w_in + self._b_in, 0.0)  # (n, H)
         gi = x @ self._w_ih + self._b_ih  # (n, 3H)
         gh = self._hidden @ self._w_hh + self._b_hh  # (n, 3H)
-        h = self._hidden_dim
-        r = 1.0 / (1.0 + np.exp(-(gi[:, :h] + gh[:, :h])))
-        z = 1.0 / (1.0 + np.exp(-(gi[:, h:2 * h] + gh[:, h:2 * h])))
+        rz = 1.0 / (1.0 + np.exp(-(gi[:, :2 * h] + gh[:, :2 * h])))  # (n, 2H): r | z
+        r, z = rz[:, :h], rz[:, h:]
         candidate = np.tanh(gi[:, 2 * h:] + r * gh[:, 2 * h:])
         self._hidden = (1.0 - z) * candidate + z * self._hidden
         return self._hidden @ self._w_out + self._b_out  # (n, A)
@@ -548,28 +551,30 @@ class NetworkTeam:
         masks: Sequence[np.ndarray],
         vehicle_ids: Sequence[str | None],
     ) -> list[int]:
-        changed = np.fromiter((v != old for v, old in zip(vehicle_ids, self._vehicles,
-                                                          strict=True)), dtype=bool,
-                              count=self.n)
+        changed = np.array([v != old for v, old in zip(vehicle_ids, self._vehicles, strict=True)],
+                           dtype=bool)
         self._vehicles = list(vehicle_ids)
         q = self._last_q = self.q_values(np.asarray(observations, dtype=np.float32), changed)
         mask = np.asarray(masks)
         greedy = np.where(mask != 0, q, -np.inf).argmax(axis=1).tolist()
-        actions = []
+        actions: list[int] = []
+        last: list[int] = []
+        epsilon, sample, rngs = self.epsilon, self.sample, self._rngs
         for slot, vid in enumerate(vehicle_ids):
             if vid is None:
                 actions.append(NOOP_ACTION)
+                last.append(-1)
                 continue
-            rng = self._rngs[slot]
-            if self.sample:
-                actions.append(sample_masked(q[slot], mask[slot], rng))
-                continue
-            explore = self.epsilon > 0.0 and rng.random() < self.epsilon
-            actions.append(int(rng.choice(np.flatnonzero(mask[slot]))) if explore
-                           else greedy[slot])
-        self._last = np.array([a if v is not None else -1
-                               for a, v in zip(actions, vehicle_ids, strict=True)],
-                              dtype=np.int64)
+            rng = rngs[slot]
+            if sample:
+                action = sample_masked(q[slot], mask[slot], rng)
+            elif epsilon > 0.0 and rng.random() < epsilon:
+                action = uniform_action(mask[slot], rng)
+            else:
+                action = greedy[slot]
+            actions.append(action)
+            last.append(action)
+        self._last = np.array(last, dtype=np.int64)
         return actions
 
     def preferred(self, masks: np.ndarray) -> list[int | None]:

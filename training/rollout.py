@@ -35,21 +35,25 @@ def collect_episode(env: IntersectionEnv, policy: TeamPolicy | NetworkTeam, seed
     """One episode of ``policy`` on ``env`` seeded with ``seed``, as the episode schema (from
     step 0: the warm-up is not part of it)."""
     start_episode(env, policy, seed)
-    obs, avail, vehicles = [np.stack(env.get_obs())], [np.stack(env.get_avail_actions())], []
+    # Each state's observations and masks are read once: stored (stacked, a copy) and given to
+    # the policy's next decision.
+    seen, allowed = env.get_obs(), env.get_avail_actions()
+    obs, avail, vehicles = [np.stack(seen)], [np.stack(allowed)], []
     vehicles.append(list(env.holders))
     actions, fallback, rewards, collisions = [], [], [], []
     terminated = truncated = False
     while not (terminated or truncated):
         holders = list(env.holders)
-        chosen = policy.act(env.get_obs(), env.get_avail_actions(), holders)
+        chosen = policy.act(seen, allowed, holders)
         reward, terminated, info = env.step(chosen)
         truncated = info["truncated"]
         actions.append([a if v is not None else -1 for a, v in zip(chosen, holders, strict=True)])
         fallback.append([False] * env.n_agents)
         rewards.append(reward)
         collisions.append(info["collisions"])
-        obs.append(np.stack(env.get_obs()))
-        avail.append(np.stack(env.get_avail_actions()))
+        seen, allowed = env.get_obs(), env.get_avail_actions()
+        obs.append(np.stack(seen))
+        avail.append(np.stack(allowed))
         vehicles.append(list(env.holders))
     return Episode(
         seed=seed,
