@@ -26,6 +26,7 @@ from __future__ import annotations
 import copy
 import time
 from dataclasses import asdict, dataclass
+from functools import cached_property
 from typing import Any
 
 import torch
@@ -34,7 +35,7 @@ from torch import nn
 from cav_nodes.agent_net import AgentNetConfig, AgentNetwork, build_inputs
 from training.device import synchronise
 from training.mixers import QMixer, VDNMixer
-from training.recurrence import Workspace, unroll_agent
+from training.recurrence import Packing, Workspace, unroll_agent, unroll_pair
 from training.replay import Batch
 from training.targets import one_step_targets, q_lambda_targets
 
@@ -114,13 +115,34 @@ class UnrollInputs:
 
     @classmethod
     def of(cls, batch: Batch, config: AgentNetConfig) -> UnrollInputs:
-        b, steps, n, _ = batch.obs.shape
-        obs = batch.obs.transpose(0, 1).reshape(steps * b * n, -1)  # time-major rows
-        last = batch.last_actions.transpose(0, 1).reshape(-1)  # (T+1 * B * n,)
-        ids = torch.arange(n, device=obs.device).repeat(steps * b)
-        features = build_inputs(obs, last, ids, config).view(steps, b * n, -1)
-        keep = (last >= 0).float().view(steps, b * n, 1)
-        return cls(features=features, keep=keep, batch=b)
+        """The inputs of :func:`~cav_nodes.agent_net.build_inputs`' layout (the same values),
+        written straight into the time-major tensor: a copy of the observations, one scatter
+        for the previous actions' one-hots and one diagonal fill for the slot ids (a third of
+        the time of building rows and concatenating them)."""
+        b, steps, n, obs_dim = batch.obs.shape
+        if n > config.n_agents or obs_dim != config.obs_dim:
+            raise ValueError(f"a batch of {n} slots x {obs_dim} observations does not fit "
+                             f"the agent network's {config.n_agents} x {config.obs_dim}")
+        features = torch.zeros(steps, b, n, config.input_dim, device=batch.obs.device)
+        features[..., :obs_dim].copy_(batch.obs.transpose(0, 1))
+        last = batch.last_actions.transpose(0, 1)  # (T+1, B, n)
+        has_last = last >= 0
+        actions = features[..., obs_dim : obs_dim + config.n_actions]
+        actions.scatter_(3, last.clamp(min=0).unsqueeze(-1), has_last.unsqueeze(-1).float())
+        features[..., obs_dim + config.n_actions :].diagonal(dim1=2, dim2=3).fill_(1.0)
+        keep = has_last.float().reshape(steps, b * n, 1)
+        return cls(features=features.view(steps, b * n, -1), keep=keep, batch=b)
+
+    @cached_property
+    def packing(self) -> Packing:
+        """The fused unroll's packed layout of these inputs (:class:`Packing`), built on first
+        use and shared by every unroll of them (online and target)."""
+        return Packing.of(self.features, self.keep)
+
+    def batch_major(self, qs: torch.Tensor) -> torch.Tensor:
+        """A time-major unroll output ``(T+1, B*n, A)`` as ``(B, T+1, n, A)`` (a view)."""
+        steps, rows = self.keep.shape[:2]
+        return qs.view(steps, self.batch, rows // self.batch, -1).transpose(0, 1)
 
 
 class Learner:
@@ -180,7 +202,7 @@ class Learner:
     def agent_qs(self, network: AgentNetwork, batch: Batch) -> torch.Tensor:
         """Q-values of every state, ``(B, T+1, n, n_actions)``, unrolling the GRU over time.
 
-        Uses the fused unroll (:func:`training.recurrence.reset_gru`) unless the learner was
+        Uses the fused unroll (:func:`training.recurrence.unroll_agent`) unless the learner was
         built with ``fused=False``, in which case it steps the cell (:meth:`agent_qs_cell_loop`).
         """
         batch = batch.to(self.device)
@@ -190,9 +212,17 @@ class Learner:
 
     def _fused_qs(self, network: AgentNetwork, inputs: UnrollInputs) -> torch.Tensor:
         """The fused unroll on prepared inputs, ``(B, T+1, n, A)`` (a time-major view)."""
-        steps, rows = inputs.keep.shape[:2]
-        qs = unroll_agent(network, inputs.features, inputs.keep, self._workspace)  # (T+1, B*n, A)
-        return qs.view(steps, inputs.batch, rows // inputs.batch, -1).transpose(0, 1)
+        qs = unroll_agent(network, inputs.features, inputs.keep, self._workspace,
+                          inputs.packing)  # (T+1, B*n, A)
+        return inputs.batch_major(qs)
+
+    def _fused_pair(self, inputs: UnrollInputs) -> tuple[torch.Tensor, torch.Tensor]:
+        """The online agent's Q-values (with their graph) and the target agent's (without),
+        each ``(B, T+1, n, A)``, from one fused unroll of both networks."""
+        qs, target_qs = unroll_pair(self.agent, self.target_agent, inputs.features, inputs.keep,
+                                    self._workspace, inputs.packing)
+        assert target_qs is not None
+        return inputs.batch_major(qs), inputs.batch_major(target_qs)
 
     def agent_qs_cell_loop(self, network: AgentNetwork, batch: Batch) -> torch.Tensor:
         """The reference unroll: the GRU cell stepped in a Python loop under autograd,
@@ -233,15 +263,14 @@ class Learner:
         (``(B*n, T)`` for IQL), and the agent network's Q-values ``qs``, ``(B, T+1, n, A)``."""
         cfg = self.config
         batch = batch.to(self.device)
-        if self.fused:
-            inputs = UnrollInputs.of(batch, self.agent.config)
-            qs = self._fused_qs(self.agent, inputs)  # (B, T+1, n, A)
+        if self.fused:  # both agents in one unroll: the target's values carry no graph
+            qs, all_target_qs = self._fused_pair(UnrollInputs.of(batch, self.agent.config))
         else:
-            qs = self.agent_qs_cell_loop(self.agent, batch)
+            qs = self.agent_qs_cell_loop(self.agent, batch)  # (B, T+1, n, A)
         chosen = torch.gather(qs[:, :-1], 3, batch.actions.unsqueeze(-1)).squeeze(-1)
         with torch.no_grad():
             if self.fused:
-                target_qs = self._fused_qs(self.target_agent, inputs)[:, 1:]
+                target_qs = all_target_qs[:, 1:]
             else:
                 target_qs = self.agent_qs_cell_loop(self.target_agent, batch)[:, 1:]
             target_qs = target_qs.masked_fill(batch.avail[:, 1:] == 0, float("-inf"))

@@ -30,22 +30,33 @@ def q_lambda_targets(
     gamma: float,
     lam: float,
 ) -> torch.Tensor:
-    """Peng's Q(lambda) returns, ``(B, T)``."""
+    """Peng's Q(lambda) returns, ``(B, T)``.
+
+    The recursion is linear, ``G_t = c_t + a_t G_{t+1}`` with ``a_t = gamma * lambda`` where
+    transition ``t + 1`` is real (0 where it is not: ``G_t`` then bootstraps) and ``c_t`` the
+    rest of the step's target, so it is solved by a doubling scan (``ceil(log2 T)`` rounds of
+    a few whole-batch ops) instead of ``T`` steps of small ops: after the round of offset
+    ``s``, ``G_t`` holds the sum over ``t <= k < t + 2s`` and ``A_t`` the product of the
+    ``a`` over ``[t, t + 2s)``. Same values up to float rounding (the sums' order differs)."""
     _check(rewards, terminated, filled, next_values)
-    batch, horizon = rewards.shape
-    targets = torch.zeros_like(rewards)
-    following = torch.zeros(batch, dtype=rewards.dtype, device=rewards.device)  # G_{t+1}
-    has_following = torch.zeros(batch, dtype=torch.bool, device=rewards.device)  # t+1 real?
-    for t in reversed(range(horizon)):
-        real = filled[:, t] > 0
-        bootstrap = (1.0 - terminated[:, t]) * next_values[:, t]
-        mixed = torch.where(has_following, (1.0 - lam) * next_values[:, t] + lam * following,
-                            bootstrap)
-        value = rewards[:, t] + gamma * mixed
-        targets[:, t] = torch.where(real, value, torch.zeros_like(value))
-        following = torch.where(real, value, following)
-        has_following = real
-    return targets
+    horizon = rewards.shape[1]
+    real = filled > 0  # (B, T)
+    following = torch.zeros_like(real)  # transition t + 1 is real: G_t goes on into G_{t+1}
+    following[:, :-1] = real[:, 1:]
+    mixed = torch.where(following, (1.0 - lam) * next_values,
+                        (1.0 - terminated) * next_values)
+    # Padding's c is 0 so that no value of a padded step (maybe not finite) reaches a real one.
+    g = torch.where(real, rewards + gamma * mixed, torch.zeros_like(rewards))  # c_t, then G_t
+    a = following.to(rewards.dtype) * (gamma * lam)  # a_t, then A_t
+    shift = 1
+    while shift < horizon:
+        reach = horizon - shift  # t with a partner t + shift inside the horizon
+        term = a[:, :reach] * g[:, shift:]  # where a is 0, G_{t+s} must not count at all
+        g = torch.cat([g[:, :reach] + torch.where(a[:, :reach] != 0, term, 0.0),
+                       g[:, reach:]], dim=1)
+        a = torch.cat([a[:, :reach] * a[:, shift:], torch.zeros_like(a[:, reach:])], dim=1)
+        shift *= 2
+    return torch.where(real, g, torch.zeros_like(g))
 
 
 def one_step_targets(
