@@ -324,7 +324,7 @@ def decide(
                 zone = zones[q_slot][slot]
                 if zone is None or not q_rear <= zone[1]:
                     continue  # no conflict, or cleared
-                start = row[q_slot][0]  # type: ignore[index]
+                start = row[q_slot][0]
                 if (start - front) - speed * speed / two_b < COMMIT_TOLERANCE_M:
                     safe = False
                     break
@@ -399,24 +399,25 @@ def decide(
             # Following (rule 2) needs every holder moving (granted while committed) or
             # released, and the last of them clear by about when p could reach the first.
             follow = False
+            first = holders[0]  # the first zone on p's path (the earliest listed on ties)
             for _, q, _ in holders:
                 if not ((q[0] in clear and q[0] in committed_ids) or q[4] == RELEASED):
                     break
             else:
                 latest = -inf  # the latest a holder clears (s)
-                chosen = holders[0]  # the first zone on p's path (the earliest listed on ties)
                 for entry in holders:
                     clears_s = entry[2] / max(entry[1][3], 1.0)
                     if clears_s > latest:
                         latest = clears_s
-                    if entry[0] < chosen[0]:
-                        chosen = entry
-                follow = latest <= time_to_cover(chosen[0] - front, speed,
+                    if entry[0] < first[0]:
+                        first = entry
+                follow = latest <= time_to_cover(first[0] - front, speed,
                                                  v_max_mps=v_max_mps) + FOLLOW_LEAD_S
             if follow:
                 # Every holder drives through without waiting: p may follow up to the first of
                 # their zones on its path, which each holder leaves for good.
-                obstacle[vid] = chosen[0] - front
+                chosen = first
+                obstacle[vid] = first[0] - front
                 active.append(q_entry)
             else:
                 held.add(vid)

@@ -20,7 +20,7 @@ submodules under autograd (:meth:`QMixer.reference`), up to float rounding.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
 import torch
 from torch import nn
@@ -135,7 +135,8 @@ class QMixer(nn.Module):
     def forward(self, agent_qs: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
         """``q_tot`` ``(batch, 1)`` (one autograd node, see the module docstring)."""
         self._check(agent_qs, states)
-        first = (self.hyper_w1[0], self.hyper_w2[0], self.hyper_b2[0], self.hyper_b1)
+        first = tuple(cast(nn.Linear, layer) for layer in (
+            self.hyper_w1[0], self.hyper_w2[0], self.hyper_b2[0], self.hyper_b1))
         w_first = torch.cat([layer.weight for layer in first])  # (2 hd + 2 e, S)
         b_first = torch.cat([layer.bias for layer in first])
         out = _QMix.apply(agent_qs.contiguous(), states.contiguous(), self._space, w_first,
