@@ -36,6 +36,7 @@ def test_the_train_benchmark_prints_train_ratio_against_raw_libsumo_on_its_scena
     late = re.search(r"([0-9,]+) steps/s over its second half", out)
     raw = re.search(r"before and after the run\): ([0-9,]+) steps/s", out)
     assert ratio and late and raw
+    # The printed figures are rounded (rates to 1 step/s, the ratio to 3 decimals).
     assert float(ratio.group(1)) == pytest.approx(
-        float(late.group(1).replace(",", "")) / float(raw.group(1).replace(",", "")), rel=0.01)
+        float(late.group(1).replace(",", "")) / float(raw.group(1).replace(",", "")), abs=1e-3)
     assert out.strip().splitlines()[-1] == f"projected_minutes={projected:.1f}"
