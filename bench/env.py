@@ -44,6 +44,18 @@ class EnvBenchResult:
         return self.env_steps_per_s / self.read_only_steps_per_s
 
 
+def raw_episode_s(env: IntersectionEnv, seed: int) -> float:
+    """Seconds of ``env.episode_limit`` bare ``libsumo.simulationStep`` calls on ``env``'s
+    scenario files with SUMO's seed ``seed`` (SUMO drives every vehicle, nothing is read): the
+    raw baseline. The process's one simulation is reloaded, so ``env`` must be reset before it
+    steps again."""
+    libsumo.load(["-c", str(env.files.sumocfg), "--seed", str(seed)])
+    start = time.perf_counter()
+    for _ in range(env.episode_limit):
+        libsumo.simulationStep()
+    return time.perf_counter() - start
+
+
 def run_env_bench(episodes: int = 20, seed: int = 0, density: float = DEFAULT_DENSITY_VEH_H_LANE
                   ) -> EnvBenchResult:
     """Time ``episodes`` episodes through the environment and through raw libsumo."""
@@ -59,12 +71,7 @@ def run_env_bench(episodes: int = 20, seed: int = 0, density: float = DEFAULT_DE
                 env.step(keep.act(env.get_obs(), env.get_avail_actions(), env.holders))
             env_time += time.perf_counter() - start
 
-            # Raw libsumo on the same files and seed: the process's one simulation is reused.
-            libsumo.load(["-c", str(env.files.sumocfg), "--seed", str(seed + episode)])
-            start = time.perf_counter()
-            for _ in range(steps):
-                libsumo.simulationStep()
-            raw_time += time.perf_counter() - start
+            raw_time += raw_episode_s(env, seed + episode)
 
             # The environment's own adapter, stepped bare: subscriptions, no commands, no logic.
             env.sumo.start(seed + episode)

@@ -32,6 +32,7 @@ from pathlib import Path
 
 import torch
 
+from bench.env import raw_episode_s
 from cav_core.layout import DEFAULT_DENSITY_VEH_H_LANE
 from cav_nodes.agent_net import untrained_network
 from cav_nodes.policies import NetworkTeam
@@ -65,18 +66,10 @@ def learner_rates(episodes: int = 4, batch_size: int | None = None, updates: int
 def raw_libsumo_rate(config: EnvConfig, episodes: int = 3, seed: int = 0) -> float:
     """Steps/s of bare ``libsumo.simulationStep`` on the scenario files of ``config`` (the
     baseline of ``train_ratio``; SUMO drives every vehicle, nothing is read)."""
-    import libsumo
-
     env = IntersectionEnv(config)  # generates the scenario files and starts libsumo once
     try:
-        spent, steps = 0.0, 0
-        for episode in range(episodes):
-            libsumo.load(["-c", str(env.files.sumocfg), "--seed", str(seed + episode)])
-            start = time.perf_counter()
-            for _ in range(env.episode_limit):
-                libsumo.simulationStep()
-            spent += time.perf_counter() - start
-            steps += env.episode_limit
+        spent = sum(raw_episode_s(env, seed + episode) for episode in range(episodes))
+        steps = episodes * env.episode_limit
     finally:
         env.close()
     return steps / spent
