@@ -35,6 +35,7 @@ CAV_DRIVERS = ("policy", "sumo")
 ROAD_SIDES = ("zones", "box", "conservative", "none", "free")
 """Values of ``road_side`` (:mod:`sim_bridge.road_side` has one class per rule)."""
 WARMUP_DRIVERS = ("policy", "sumo")
+INITIAL_SPEEDS = ("rest", "random")
 DEPRECATED_NAMES = ("safety_shield", "conflict_model")
 """Settings replaced by ``road_side``; still accepted for one release (a notice says so)."""
 OBS_MODES = tuple(OBS_LAYOUTS)
@@ -230,6 +231,14 @@ class EnvConfig:
     vehicles queued at rest at 300 veh/h/lane). The references that SUMO drives
     (``cav_driver=sumo``) warm up with SUMO's drivers either way. The warm-up's steps are
     simulated but neither scored nor stored."""
+    initial_speed: str = "rest"
+    """Speed of the vehicles present at time 0 (``initial_vehicles_per_lane``, the first CAV of
+    every lane): ``rest`` (default), at rest, so that no vehicle starts unable to stop for a
+    crossing one and the road side's guarantees hold from the first step; ``random``, as the
+    paper's vehicles "approach the intersection at random speeds": each drawn uniformly from
+    ``[v_min_mps, speed_limit_mps]`` (the paper's 2-15 m/s), a function of the episode seed and
+    the vehicle (:func:`cav_core.initial.initial_speed`). The vehicles that arrive later enter at
+    SUMO's ``departSpeed="random"`` either way. For the paper's setting (``road_side=none``)."""
     cav_driver: str = "policy"
     """``policy``: slot vehicles follow the actions given to ``step``; ``sumo``: SUMO drives them
     like human vehicles and only the no-op is available (the ``sumo``, ``signal`` and
@@ -269,6 +278,10 @@ class EnvConfig:
         _require(
             self.warmup_driver in WARMUP_DRIVERS, "warmup_driver", self.warmup_driver,
             f"must be one of {WARMUP_DRIVERS}",
+        )
+        _require(
+            self.initial_speed in INITIAL_SPEEDS, "initial_speed", self.initial_speed,
+            f"must be one of {INITIAL_SPEEDS}",
         )
         _require(
             self.cav_driver in CAV_DRIVERS,

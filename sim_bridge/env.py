@@ -23,6 +23,7 @@ from typing import Any, cast
 import numpy as np
 
 from cav_core.fallback import fallback_action
+from cav_core.initial import initial_speed
 from cav_core.kinematics import next_speed
 from cav_core.layout import OUT_EDGES, SLOT_BY_LANE
 from cav_core.masks import checked_actions, paper_masks
@@ -39,7 +40,7 @@ from sim_bridge.config import EnvConfig
 from sim_bridge.metrics import EpisodeMetrics
 from sim_bridge.obs_rows import ObservationRows, Sensed
 from sim_bridge.road_side import RoadSide, RoadSideContext, build_road_side
-from sim_bridge.scenario import ScenarioFiles, generate
+from sim_bridge.scenario import INITIAL_VEHICLE_PREFIX, ScenarioFiles, generate
 from sim_bridge.sumo_sim import (
     FUEL,
     ODOMETER,
@@ -181,12 +182,24 @@ class IntersectionEnv:
         sumo_warmup = 0 if self._policy_warmup else self.config.warmup_steps
         self._warmup_left = self.config.warmup_steps - sumo_warmup
         # Time 0 -> first step: vehicles with depart=0 are inserted by SUMO's first step.
-        for _ in range(1 + sumo_warmup):
+        self._sim.step()
+        self._mark_left()
+        if self.config.initial_speed == "random":
+            self._draw_initial_speeds()
+        for _ in range(sumo_warmup):
             self._sim.step()
             self._mark_left()
         self._assign_slots()
         self._observe()
         return self.get_obs(), self.get_state()
+
+    def _draw_initial_speeds(self) -> None:
+        """``initial_speed=random``: every vehicle placed at time 0 starts at its own speed,
+        uniform in ``[v_min_mps, speed_limit_mps]`` (:func:`cav_core.initial.initial_speed`)."""
+        low, high = self.config.v_min_mps, self.config.scenario.speed_limit_mps
+        for vid in list(self._sim.raw):
+            if vid.startswith(INITIAL_VEHICLE_PREFIX):
+                self._sim.set_current_speed(vid, initial_speed(self.seed or 0, vid, low, high))
 
     @property
     def warming_up(self) -> bool:

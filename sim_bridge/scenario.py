@@ -34,6 +34,8 @@ GENERATOR_VERSION = 3
 """Bumped whenever the generated files change, so stale cached scenarios are never reused."""
 HDV_TYPE = "hdv"
 CAV_TYPE = "cav"
+INITIAL_VEHICLE_PREFIX = "init_"
+"""Id prefix of the vehicles placed on every lane at time 0 (``initial_vehicles_per_lane``)."""
 """Type a vehicle takes when it first holds an agent slot: the same physical parameters as
 ``hdv`` but red (as in the paper's figure), so SUMO's outputs and sumo-gui tell CAVs apart."""
 
@@ -227,7 +229,7 @@ def _demand(cfg: ScenarioConfig, folder: Path) -> None:
             ET.SubElement(
                 routes,
                 "trip",
-                id=f"init_{slot.index}_{k}",
+                id=f"{INITIAL_VEHICLE_PREFIX}{slot.index}_{k}",
                 type=HDV_TYPE,
                 depart="0",
                 departLane=str(slot.lane_index),

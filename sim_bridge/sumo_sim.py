@@ -365,6 +365,13 @@ class SumoSimulation:
             libsumo.vehicle.setSpeed(vid, speed_mps)
             self._commanded[vid] = speed_mps
 
+    def set_current_speed(self, vid: str, speed_mps: float) -> None:
+        """Give a vehicle on the road the speed ``speed_mps`` now, as if it had driven at it in
+        the last step (SUMO's ``setPreviousSpeed``): the next step starts from it. The cached
+        subscription result is updated too, so every reading of this step sees it."""
+        libsumo.vehicle.setPreviousSpeed(vid, speed_mps)
+        self.raw[vid][SPEED] = speed_mps
+
     def add_vehicle(
         self, vid: str, edges: tuple[str, ...], lane: int, pos_m: float, speed_mps: float
     ) -> None:

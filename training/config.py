@@ -31,6 +31,8 @@ JOBS_AHEAD = 2
 LR_DECAYS_OVER_BUDGET = 509
 """0.991 ** 509 = 1 %: the learning rate's decay period is set so the budget spans this many."""
 SOURCES = ("sim", "bags")
+LR_DECAY_UNITS = ("budget", "episode", "100-episodes", "none")
+"""What ``--lr-decay-unit`` counts (:meth:`TrainConfig.learner_overrides`)."""
 PAPER_TRAINER_RECIPE: dict[str, int] = {"batch_size": 64, "episodes_per_update": 2}
 """The paper's replay recipe (batch 64 episodes, one update per 2 episodes: the project's default
 before the cheaper one): what the paper's reproduction and the method table train with."""
@@ -93,6 +95,7 @@ LEARNER_RULES: dict[str, tuple[Any, str]] = {
     "lr_decay": (lambda v: _is_number(v) and 0.0 < v <= 1.0, "a number in (0, 1]"),
     "lr_decay_period": _COUNT,
     "target_update_period": _COUNT,
+    "target_tau": _UNIT,
     "grad_clip": _POSITIVE,
     "mixer_embed_dim": _COUNT,
     # PPO's PPOConfig (gamma, lr and grad_clip above)
@@ -183,10 +186,17 @@ class TrainConfig:
     episodes_per_update: int = 2
     """Episodes collected between two updates (pymarl's parallel runner: one update per batch of
     episodes from its workers)."""
+    lr_decay_unit: str = "budget"
+    """What the value methods' learning-rate decay (x lr_decay, the paper's 0.991) counts:
+    budget (the period in updates set so that 509 decays, 0.991^509 = 1 %, span the budget),
+    episode (a decay per episode collected), 100-episodes (one per 100 episodes) or none (a
+    constant rate). An explicit --learner-set lr_decay_period or lr_decay goes with budget."""
     eval_every_episodes: int = field(default=200, metadata={"flag": "--eval-every"})
     """Episodes between two greedy evaluations on the selection seeds (0: only at the end)."""
-    eval_episodes: int = 10
-    """Episodes of each greedy evaluation."""
+    eval_episodes: int = 30
+    """Episodes of each greedy evaluation, on the selection seeds (the same ones every time, so
+    that evaluations compare pairwise): enough for ``best``'s lead to be larger than the noise
+    (training.selection)."""
     strict: bool = False
     """Stop at an unreadable bag instead of skipping it."""
     resume: str = ""
@@ -259,6 +269,20 @@ class TrainConfig:
         if self.collect_ahead < self.episodes_per_update:
             raise ValueError(f"--collect-ahead {self.collect_ahead} must be at least "
                              f"--episodes-per-update {self.episodes_per_update}")
+        if self.lr_decay_unit not in LR_DECAY_UNITS:
+            raise ValueError(f"--lr-decay-unit {self.lr_decay_unit!r} must be one of "
+                             f"{LR_DECAY_UNITS}")
+        if self.lr_decay_unit != "budget":
+            if spec.family is POLICY:
+                raise ValueError(f"--lr-decay-unit is the value methods' schedule; --variant "
+                                 f"{self.variant} decays its rate linearly (anneal_lr)")
+            given = sorted({"lr_decay", "lr_decay_period"} & set(self.learner))
+            if given:
+                raise ValueError(f"--lr-decay-unit {self.lr_decay_unit} sets the decay itself: "
+                                 f"drop --learner-set {', '.join(given)}")
+            if self.lr_decay_unit == "100-episodes" and 100 % self.episodes_per_update:
+                raise ValueError(f"--lr-decay-unit 100-episodes needs --episodes-per-update "
+                                 f"dividing 100, not {self.episodes_per_update}")
         if self.device not in DEVICES:
             raise ValueError(f"--device {self.device!r} must be one of {DEVICES}")
         if self.init_from:
@@ -308,11 +332,34 @@ class TrainConfig:
                                         spec.config().rollout_episodes))  # type: ignore[union-attr]
             overrides.setdefault(
                 "total_rollouts", max(1, math.ceil(self.steps / episode_steps / rollout)))
-        else:
+        elif self.lr_decay_unit == "budget":
             updates_budget = max(1, self.steps // episode_steps // self.episodes_per_update)
             overrides.setdefault("lr_decay_period",
                                  max(1, updates_budget // LR_DECAYS_OVER_BUDGET))
+        else:
+            decay = float(spec.config().lr_decay)  # type: ignore[union-attr]
+            epu = self.episodes_per_update
+            overrides.update({
+                # one update per epu episodes: a decay per episode is decay**epu per update
+                "episode": {"lr_decay": decay**epu, "lr_decay_period": 1},
+                "100-episodes": {"lr_decay": decay, "lr_decay_period": 100 // epu},
+                "none": {"lr_decay": 1.0, "lr_decay_period": 1},
+            }[self.lr_decay_unit])
         return overrides
+
+    def updates_budget(self, episode_steps: int) -> int:
+        """The updates a full run of a value method makes: :func:`updates_made` over the
+        budget's episodes (sim), or ``steps / episode_steps`` (bags)."""
+        episodes = max(0, self.steps // episode_steps)
+        return max(1, episodes) if self.source == "bags" else updates_made(self, episodes)
+
+
+def updates_made(config: TrainConfig, episodes: int) -> int:
+    """Updates the recipe makes after ``episodes`` episodes: one per ``episodes_per_update``
+    episodes once the replay holds ``min(batch_size, 8)``."""
+    warm = min(config.batch_size, 8)
+    epu = config.episodes_per_update
+    return max(0, episodes // epu - (warm - 1) // epu)
 
 
 def epsilon_at(config: TrainConfig, steps: int) -> float:

@@ -70,7 +70,12 @@ class LearnerConfig:
     lr_decay_period: int = 100
     """Updates between two multiplications of the learning rate by ``lr_decay``."""
     target_update_period: int = 100
-    """Updates between two copies of the online networks into the target networks."""
+    """Updates between two copies of the online networks into the target networks (with
+    ``target_tau`` 0). At one update per 2 episodes, 100 updates are pymarl's 200 episodes."""
+    target_tau: float = 0.0
+    """0: the target networks are copies, made every ``target_update_period`` updates; in
+    (0, 1]: a soft update instead, after every update each target weight moves this fraction of
+    the way to the online one (Polyak averaging)."""
     grad_clip: float = 10.0
     mixer_embed_dim: int = 32
 
@@ -314,7 +319,9 @@ class Learner:
         self.optimizer.step()
         self.scheduler.step()
         self.updates += 1
-        if self.updates % cfg.target_update_period == 0:
+        if cfg.target_tau > 0.0:
+            self.soft_update_targets(cfg.target_tau)
+        elif self.updates % cfg.target_update_period == 0:
             self.sync_targets()
         mask = filled_ > 0
         return {
@@ -355,6 +362,34 @@ class Learner:
         if self.mixer is not None:
             assert self.target_mixer is not None  # a copy of the mixer
             self.target_mixer.load_state_dict(self.mixer.state_dict())
+
+    def soft_update_targets(self, tau: float) -> None:
+        """Every target weight ``w_t <- w_t + tau (w - w_t)``, ``w`` the online one."""
+        pairs: list[tuple[nn.Module, nn.Module]] = [(self.target_agent, self.agent)]
+        if self.mixer is not None:
+            assert self.target_mixer is not None
+            pairs.append((self.target_mixer, self.mixer))
+        with torch.no_grad():
+            for target, online in pairs:
+                for t, w in zip(target.parameters(), online.parameters(), strict=True):
+                    t.lerp_(w, tau)
+
+
+def schedule_after(config: LearnerConfig, updates: int) -> dict[str, float | int | None]:
+    """What the recipe's schedules have done after ``updates`` updates: the learning rate then
+    (``lr_end``), the target networks' hard copies (``target_copies``; 0 with a soft update) and
+    the soft update's ``target_tau``. The trainer records it in ``config.json``: planned for the
+    budget when a run starts, and as done when it ends."""
+    decays = updates // config.lr_decay_period
+    soft = config.target_tau > 0.0
+    return {
+        "updates": updates,
+        "lr_start": config.lr,
+        "lr_end": config.lr * config.lr_decay**decays,
+        "lr_decays": decays if config.lr_decay < 1.0 else 0,
+        "target_copies": 0 if soft else updates // config.target_update_period,
+        "target_tau": config.target_tau if soft else None,
+    }
 
 
 def time_updates(batch: Batch, updates: int = 3,

@@ -39,9 +39,10 @@ from msgs_schema.episode import Episode
 from sim_bridge.config import EnvConfig, map_deprecated, recorded_values
 from training.config import TrainConfig
 from training.device import device_name, resolve_device
-from training.learner import Learner
+from training.learner import Learner, LearnerConfig, schedule_after
 from training.registry import ConfigLike, LearnerLike, method
 from training.replay import EpisodeReplay
+from training.selection import Evaluation, candidates, excess_collisions, select_best
 from training.state import (
     REPLAY_DIR,
     StateError,
@@ -68,6 +69,9 @@ TB_TAGS = {
     "eval_collisions": "eval/collisions", "eval_speed": "eval/avg_speed",
 }
 STATE_EVERY_S = 300.0
+EVALS_DIR = "evals"
+"""``checkpoints/evals/NNN``: the networks of every greedy evaluation, which ``best`` is picked
+from (:mod:`training.selection`)."""
 """Seconds between two saves of the resumable state besides those at the evaluations."""
 
 
@@ -149,7 +153,10 @@ class Run:
             self._start_from_rule()
         self.replay = EpisodeReplay(config.buffer_episodes, seed=config.seed)
         self.stop = stop or StopRequested()
-        self.best: tuple[float, float] | None = None
+        self.selection: list[Evaluation] = []
+        """The run's greedy evaluations so far, in order (:mod:`training.selection`)."""
+        self.best_index: int | None = None
+        """The evaluation whose networks ``checkpoints/best`` holds."""
         self.stored = 0
         """Episodes stored in the replay so far (in the loop's order)."""
         self._unsaved: list[Episode] = []
@@ -159,16 +166,38 @@ class Run:
         if state is not None:
             self._restore(state)
             metrics_rows = int(state["metrics_rows"])
-        (self.out / "config.json").write_text(json.dumps(
-            {"train": asdict(config), "device": device_name(self.device),
-             "learner": self.learner_config.as_dict(), "env": env_config.as_dict(),
-             "spec": spec.as_dict()}, indent=1))
+        self.schedule: dict[str, Any] = {}
+        if isinstance(self.learner_config, LearnerConfig):
+            self.schedule["planned"] = schedule_after(
+                self.learner_config, config.updates_budget(self.episode_steps))
+        self._write_config()
         self.metrics_rows = metrics_rows
         self._open_metrics(metrics_rows, resumed=state is not None)
         purge = int(state["env_steps"]) + 1 if state is not None else None
         self.tb = tensorboard_writer(self.out / "tb", purge)
         self.started = time.monotonic()
         self._last_state_save = self.started
+
+    def _write_config(self) -> None:
+        """``config.json``: the whole configuration, and for value methods the ``schedule``
+        (:func:`~training.learner.schedule_after`): ``planned`` for the budget, and ``done``
+        once the run has ended (:meth:`record_schedule`)."""
+        document = {"train": asdict(self.config), "device": device_name(self.device),
+                    "learner": self.learner_config.as_dict(),
+                    "env": self.env_config.as_dict(), "spec": self.spec.as_dict()}
+        if self.schedule:
+            document["schedule"] = self.schedule
+        (self.out / "config.json").write_text(json.dumps(document, indent=1))
+
+    def record_schedule(self) -> None:
+        """Add what the schedules did to ``config.json`` (the run has ended): the updates made,
+        the optimiser's learning rate now and the target copies made."""
+        if not isinstance(self.learner_config, LearnerConfig):
+            return
+        done = schedule_after(self.learner_config, self.learner.updates)
+        done["lr_end"] = float(self.learner.optimizer.param_groups[0]["lr"])
+        self.schedule["done"] = done
+        self._write_config()
 
     def _start_from_rule(self) -> None:
         """``--init-from``: fit the learner to the rule (:mod:`training.imitate`), write
@@ -266,21 +295,54 @@ class Run:
 
     def judge(self, records: list[dict[str, Any]], env_steps: int,
               snapshot: Snapshot) -> dict[str, Any]:
-        """The figures of greedy episodes on the selection seeds; keeps ``snapshot`` as the best
-        checkpoint if it is (fewest collisions, then highest reward)."""
-        seeds = sorted(int(r["seed"]) for r in records)
-        reward = float(np.mean([r["episode_reward"] for r in records]))
-        collisions = float(np.mean([r["collisions"] for r in records]))
+        """The figures of greedy episodes on the selection seeds. The snapshot is kept as
+        ``checkpoints/evals/NNN`` (NNN: the evaluation's index), and ``checkpoints/best``
+        becomes the evaluation :func:`~training.selection.select_best` picks among all so far
+        (fewest collisions within their noise, then highest reward)."""
+        records = sorted(records, key=lambda r: int(r["seed"]))
+        seeds = [int(r["seed"]) for r in records]
+        evaluation = Evaluation(
+            len(self.selection), env_steps, tuple(seeds),
+            tuple(float(r["collisions"]) for r in records),
+            tuple(float(r["episode_reward"]) for r in records))
+        self.selection.append(evaluation)
         result: dict[str, Any] = {
-            "eval_seeds": f"{seeds[0]}-{seeds[-1]}", "eval_reward": reward,
-            "eval_collisions": collisions,
+            "eval_seeds": f"{seeds[0]}-{seeds[-1]}", "eval_reward": evaluation.mean_reward,
+            "eval_collisions": evaluation.mean_collisions,
             "eval_speed": float(np.mean([r["avg_speed_mps"] for r in records])),
         }
-        key = (-collisions, reward)
-        if self.best is None or key > self.best:
-            self.best = key
-            self.save("best", env_steps, extra={"eval": result}, snapshot=snapshot)
+        name = f"{EVALS_DIR}/{evaluation.index:03d}"
+        self.save(name, env_steps, extra={"eval": {**result, "index": evaluation.index}},
+                  snapshot=snapshot)
+        best = select_best(self.selection)
+        self._write_selection(best)
+        if best.index != self.best_index:
+            self.best_index = best.index
+            folder = self.out / "checkpoints"
+            staging = folder / "best.tmp"
+            shutil.rmtree(staging, ignore_errors=True)
+            shutil.copytree(folder / EVALS_DIR / f"{best.index:03d}", staging)
+            shutil.rmtree(folder / "best", ignore_errors=True)
+            staging.rename(folder / "best")
         return result
+
+    def _write_selection(self, best: Evaluation) -> None:
+        """``selection.json``: every evaluation so far (its means, its collisions' excess over
+        the fewest with the interval, whether it was a candidate) and the one ``best`` holds."""
+        chosen = {e.index for e in candidates(self.selection)}
+        fewest = min(self.selection, key=lambda e: (e.mean_collisions, -e.mean_reward, -e.index))
+        rows = []
+        for e in self.selection:
+            excess, half = excess_collisions(e, fewest)
+            rows.append({"index": e.index, "env_steps": e.env_steps, "episodes": len(e.seeds),
+                         "mean_collisions": e.mean_collisions, "mean_reward": e.mean_reward,
+                         "excess_collisions": excess, "excess_ci95": half,
+                         "candidate": e.index in chosen})
+        (self.out / "selection.json").write_text(json.dumps(
+            {"rule": "fewest collisions within their paired 95 % interval, then the highest "
+                     "reward (training.selection)",
+             "fewest_index": fewest.index, "best_index": best.index,
+             "best_env_steps": best.env_steps, "evaluations": rows}, indent=1))
 
     # ------------------------------------------------------------ replay and state
     def store(self, episode: Episode) -> None:
@@ -296,7 +358,8 @@ class Run:
     def save_state(self, env_steps: int, loop: dict[str, Any], replay_chunks: bool = True) -> None:
         """Write the resumable state: the learner, the replay (its new episodes as a chunk,
         unless ``replay_chunks`` is off: a replay the loop refills itself, from bags) and its
-        sampler, the best evaluation so far, the rows logged, and ``loop``'s own counters."""
+        sampler, the evaluations so far and the best's index, the rows logged, and ``loop``'s
+        own counters."""
         if replay_chunks and self._unsaved:
             write_replay_chunk(self.out / REPLAY_DIR, self.stored - len(self._unsaved),
                                self._unsaved)
@@ -304,7 +367,8 @@ class Run:
         prune_replay_chunks(self.out / REPLAY_DIR, self.stored, self.config.buffer_episodes)
         save_state(self.out, {
             "learner": self.learner.state_dict(), "replay_rng": self.replay.rng_state,
-            "stored": self.stored, "best": list(self.best) if self.best else None,
+            "stored": self.stored, "best_index": self.best_index,
+            "selection": [e.as_dict() for e in self.selection],
             "metrics_rows": self.metrics_rows, "env_steps": env_steps,
             "wall_s": self.wall_s(), "torch_rng": torch.get_rng_state(),
             "variant": self.config.variant, "loop": loop, "replay_chunks": replay_chunks,
@@ -321,7 +385,9 @@ class Run:
         if state["replay_chunks"]:
             self.replay.episodes = read_replay_chunks(self.out / REPLAY_DIR, self.stored,
                                                       self.config.buffer_episodes)
-        self.best = (float(state["best"][0]), float(state["best"][1])) if state["best"] else None
+        self.selection = [Evaluation.from_dict(e) for e in state.get("selection", [])]
+        best_index = state.get("best_index")
+        self.best_index = None if best_index is None else int(best_index)
         self.elapsed_before = float(state["wall_s"])
         torch.set_rng_state(state["torch_rng"])
         self.loop_state = dict(state["loop"])

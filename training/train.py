@@ -63,6 +63,7 @@ from training.config import (
     flag_of,
     given_fields,
     tuples_for_lists,
+    updates_made,
 )
 from training.device import resolve_device
 from training.learner import Learner
@@ -78,14 +79,6 @@ from training.run import (
     stored_config,
 )
 from training.state import StateError
-
-
-def _target_updates(config: TrainConfig, episodes: int) -> int:
-    """Updates the recipe makes after ``episodes`` episodes: one per ``episodes_per_update``
-    episodes once the replay holds ``min(batch_size, 8)``."""
-    warm = min(config.batch_size, 8)
-    epu = config.episodes_per_update
-    return max(0, episodes // epu - (warm - 1) // epu)
 
 
 def sim_spec(config: TrainConfig) -> CavSpec:
@@ -128,10 +121,10 @@ class OverlappedLoop:
 
     The loop's logic runs on a logical clock, the episodes stored in issue order: episode ``k``
     is stored only after ``0 .. k-1`` (a result that arrives early waits in :attr:`arrived`),
-    then the learner makes the updates the recipe owes (:func:`_target_updates`), publishing its
-    weights every ``weights_every`` updates, and then the loop releases the train jobs the
-    throttle now allows: at most ``collect_ahead`` (:attr:`TrainConfig.collect_ahead`) beyond
-    what the updates have consumed, within the budget. A released job's seed, weights version
+    then the learner makes the updates the recipe owes (:func:`~training.config.updates_made`),
+    publishing its weights every ``weights_every`` updates, and then the loop releases the train
+    jobs the throttle now allows: at most ``collect_ahead`` (:attr:`TrainConfig.collect_ahead`)
+    beyond what the updates have consumed, within the budget. A released job's seed, weights version
     and epsilon are fixed then; collectors run released jobs as they have room
     (:data:`JOBS_AHEAD` each). So every episode, update and evaluation is a function of the
     configuration alone: the collectors' speed only changes when things happen, never what.
@@ -329,7 +322,7 @@ class OverlappedLoop:
         run, cfg = self.run, self.cfg
         learner = run.learner
         assert isinstance(learner, Learner)  # the value-based methods' loop
-        while learner.updates < _target_updates(cfg, run.stored):
+        while learner.updates < updates_made(cfg, run.stored):
             start = time.perf_counter()
             self.stats = learner.update(run.replay.sample(cfg.batch_size))
             self.learn_s += time.perf_counter() - start
@@ -380,6 +373,7 @@ def train_sim(run: Run) -> bool:
         return False
     run.save("last", loop.env_steps)
     loop.save_state()
+    run.record_schedule()
     elapsed = time.monotonic() - run.started
     done = loop.env_steps - int(run.loop_state.get("env_steps_at_start", 0))
     print(f"[train] {loop.env_steps:,} steps, {run.stored} episodes, "
@@ -463,6 +457,7 @@ def train_bags(run: Run, episodes: list[Episode]) -> bool:
     run.save("last", data_steps)
     run.save("best", data_steps)
     save_state()
+    run.record_schedule()
     return True
 
 

@@ -1,0 +1,149 @@
+"""Campaigns of training runs that outlive a session: run, resume, keep.
+
+A campaign is an ordered list of ``cav-train`` runs (:data:`CAMPAIGNS`). ``python -m
+experiments.campaign NAME`` works through it one run at a time: a run whose committed copy under
+``results/<campaign>/runs/<run>`` holds the whole budget is left alone (taken from the copy, never
+trained again); a run with a resumable state under ``--runs`` is resumed exactly (``cav-train
+--resume``); any other starts. A finished run is copied at once into the committed folder, small:
+``config.json``, ``metrics.csv``, ``learning_curve.png``, ``selection.json`` (the greedy
+evaluations ``best`` was picked from) and the ``best`` and ``last`` checkpoints. So a session may
+stop at any moment, and the next one runs the same command.
+
+The paper's setting (:data:`PAPER_SETTING`): no road side, the paper's reward and observation,
+150 veh/h/lane, cold episodes (no warm-up) and random initial speeds, 1.5 M steps, the batch-16
+recipe (docs/training.md, "The recipe").
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+PAPER_SETTING: tuple[str, ...] = (
+    "--density", "150", "--set", "road_side=none", "--set", "initial_speed=random",
+)
+"""``cav-train`` flags of the paper's setting (cold: no warm-up, the default)."""
+BUDGET = 1_500_000
+
+
+@dataclass(frozen=True)
+class CampaignRun:
+    """One run of a campaign: its name (its folder) and what it adds to the paper's setting."""
+
+    name: str
+    variant: str
+    seed: int
+    flags: tuple[str, ...] = ()
+    steps: int = BUDGET
+
+    def command(self, folder: Path) -> list[str]:
+        return ["--variant", self.variant, "--seed", str(self.seed), "--steps", str(self.steps),
+                *PAPER_SETTING, *self.flags, "--out", str(folder)]
+
+
+@dataclass(frozen=True)
+class Campaign:
+    name: str
+    description: str
+    runs: tuple[CampaignRun, ...] = field(default_factory=tuple)
+
+
+SCHEDULES: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("base", ()),
+    ("lr-episode", ("--lr-decay-unit", "episode")),
+    ("lr-100ep", ("--lr-decay-unit", "100-episodes")),
+    ("lr-none", ("--lr-decay-unit", "none")),
+    ("target-20", ("--learner-set", "target_update_period=20")),
+    ("tau-0.05", ("--learner-set", "target_tau=0.05")),
+)
+"""Issue 31's schedule settings, one change at a time from ``qmix``'s recipe: the learning
+rate's decay unit (``base``: the budget's, 509 decays; per episode; per 100 episodes; none) and
+the target networks' update (``base``: a copy every 100 updates, which at one update per 2
+episodes is pymarl's 200 episodes; a copy every 20 updates; a soft update with tau 0.05)."""
+
+CAMPAIGNS: dict[str, Campaign] = {
+    "schedules": Campaign(
+        "schedules", "qmix in the paper's setting, one schedule change at a time, 2 seeds",
+        tuple(CampaignRun(f"qmix-{name}-s{seed}", "qmix", seed, flags)
+              for seed in (0, 1) for name, flags in SCHEDULES),
+    ),
+}
+
+
+def finished(folder: Path, steps: int) -> bool:
+    """Whether ``folder``'s last checkpoint holds ``steps`` environment steps."""
+    meta = folder / "checkpoints" / "last" / "meta.json"
+    return meta.is_file() and int(json.loads(meta.read_text())["steps"]) >= steps
+
+
+def keep(run_folder: Path, kept: Path) -> None:
+    """Copy what is committed of a finished run into ``kept`` (replacing it)."""
+    staging = kept.with_name(kept.name + ".tmp")
+    shutil.rmtree(staging, ignore_errors=True)
+    (staging / "checkpoints").mkdir(parents=True)
+    for name in ("config.json", "metrics.csv", "learning_curve.png", "selection.json"):
+        if (run_folder / name).is_file():
+            shutil.copy2(run_folder / name, staging / name)
+    for name in ("best", "last"):
+        shutil.copytree(run_folder / "checkpoints" / name, staging / "checkpoints" / name)
+    shutil.rmtree(kept, ignore_errors=True)
+    staging.rename(kept)
+
+
+def run_campaign(campaign: Campaign, runs: Path, results: Path, bin_dir: Path,
+                 only: set[str] | None = None) -> int:
+    """Work through ``campaign`` (see the module docstring); the exit code of the first run
+    that fails or is stopped, else 0."""
+    for run in campaign.runs:
+        if only and run.name not in only:
+            continue
+        folder, kept = runs / run.name, results / "runs" / run.name
+        if finished(kept, run.steps):
+            print(f"[campaign] {run.name}: finished (committed)", flush=True)
+            continue
+        if not finished(folder, run.steps):
+            if (folder / "state" / "state.json").is_file():
+                command = [str(bin_dir / "cav-train"), "--resume", str(folder)]
+            else:
+                command = [str(bin_dir / "cav-train"), *run.command(folder), "--overwrite"]
+            print(f"[campaign] {run.name}: {' '.join(command)}", flush=True)
+            code = subprocess.call(command)
+            if code != 0:
+                return code
+        keep(folder, kept)
+        print(f"[campaign] {run.name}: kept in {kept}", flush=True)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m experiments.campaign",
+                                     description=__doc__.splitlines()[0])
+    parser.add_argument("campaign", choices=sorted(CAMPAIGNS))
+    parser.add_argument("--runs", type=Path, default=Path("runs"),
+                        help="where the run folders live while they train (default: runs)")
+    parser.add_argument("--results", type=Path, default=None,
+                        help="the committed folder (default: results/<campaign>)")
+    parser.add_argument("--only", action="append", default=None, metavar="RUN",
+                        help="only this run (repeatable)")
+    parser.add_argument("--list", action="store_true", help="print the runs and exit")
+    args = parser.parse_args(argv)
+    campaign = CAMPAIGNS[args.campaign]
+    results = args.results or Path("results") / campaign.name
+    if args.list:
+        for run in campaign.runs:
+            state = ("finished" if finished(results / "runs" / run.name, run.steps) else
+                     "to run")
+            print(f"{run.name:28s} {state:9s} {' '.join(run.command(Path('...')))}")
+        return 0
+    bin_dir = Path(sys.executable).parent
+    return run_campaign(campaign, args.runs / campaign.name, results, bin_dir,
+                        set(args.only) if args.only else None)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

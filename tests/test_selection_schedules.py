@@ -1,0 +1,157 @@
+"""The trainer's ``best`` rule on synthetic evaluation sequences (:mod:`training.selection`), and
+the schedules' units: the learning rate and the target copies after N updates."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from tests.test_learner_fused import SMALL, random_batch
+from training.config import TrainConfig
+from training.learner import Learner, LearnerConfig, schedule_after
+from training.registry import method
+from training.selection import Evaluation, candidates, excess_collisions, select_best
+
+SEEDS = tuple(range(1_000_000, 1_000_030))
+
+
+def _evaluation(index: int, collisions, rewards) -> Evaluation:
+    return Evaluation(index, 40_000 * (index + 1), SEEDS,
+                      tuple(float(c) for c in collisions), tuple(float(r) for r in rewards))
+
+
+def _sequence(rng: np.random.Generator, count: int, rate: float = 1.0) -> list[Evaluation]:
+    """Evaluations of networks that collide at one rate (on the same seeds) while their reward
+    climbs from 100 to 600: a run whose collisions are noise from start to end."""
+    out = []
+    for k in range(count):
+        collisions = rng.poisson(rate, size=len(SEEDS))
+        rewards = 100.0 + 500.0 * k / (count - 1) + rng.normal(0.0, 20.0, size=len(SEEDS))
+        out.append(_evaluation(k, collisions, rewards))
+    return out
+
+
+def test_a_lucky_early_evaluation_does_not_win_by_noise() -> None:
+    wins_early, paper_early = 0, 0
+    for trial in range(50):
+        evaluations = _sequence(np.random.default_rng(trial), 20)
+        # The paper's rule read literally: fewest mean collisions, then reward.
+        paper = min(evaluations, key=lambda e: (e.mean_collisions, -e.mean_reward))
+        paper_early += paper.index < 10
+        best = select_best(evaluations)
+        wins_early += best.index < 10
+        # best is the highest reward among the evaluations within the fewest's noise
+        assert best in candidates(evaluations)
+        assert best.mean_reward == max(e.mean_reward for e in candidates(evaluations))
+    assert paper_early >= 15  # literal rule: about half the time an early, barely-trained one
+    assert wins_early == 0
+
+
+def test_a_real_lead_in_collisions_still_decides() -> None:
+    rng = np.random.default_rng(3)
+    evaluations = _sequence(rng, 12, rate=2.0)
+    safe = _evaluation(3, np.zeros(len(SEEDS)), np.full(len(SEEDS), 150.0))
+    evaluations[3] = safe
+    assert select_best(evaluations) is safe  # lower reward, but far fewer collisions
+    mean, half = excess_collisions(evaluations[11], safe)
+    assert mean > half > 0
+
+
+def test_ties_go_to_the_later_evaluation_and_paired_differences_are_used() -> None:
+    same = [_evaluation(k, np.ones(len(SEEDS)), np.full(len(SEEDS), 300.0)) for k in range(4)]
+    assert select_best(same).index == 3
+    # Paired: one extra collision on one seed of 30 is within the paired interval (mean 0.033,
+    # half-width 1.96 x 0.18 / sqrt(30) = 0.066).
+    base = np.ones(len(SEEDS))
+    one_more = base.copy()
+    one_more[5] += 1.0
+    a, b = _evaluation(0, base, np.full(30, 100.0)), _evaluation(1, one_more, np.full(30, 200.0))
+    mean, half = excess_collisions(b, a)
+    assert mean == pytest.approx(1 / 30)
+    assert half == pytest.approx(1.96 * np.sqrt(1 / 30) / np.sqrt(30), rel=1e-3)
+    assert select_best([a, b]) is b
+    # Four extra collisions are beyond it.
+    four_more = base.copy()
+    four_more[:4] += 1.0
+    c = _evaluation(1, four_more, np.full(30, 200.0))
+    assert select_best([a, c]) is a
+
+
+def test_evaluations_round_trip_and_refuse_bad_input() -> None:
+    e = _evaluation(2, np.arange(30) % 3, np.linspace(0, 1, 30))
+    assert Evaluation.from_dict(json.loads(json.dumps(e.as_dict()))) == e
+    with pytest.raises(ValueError, match="one length"):
+        Evaluation(0, 0, (1, 2), (0.0,), (1.0, 2.0))
+    with pytest.raises(ValueError, match="no evaluation"):
+        select_best([])
+
+
+# ---------------------------------------------------------------------- schedules
+EPISODE_STEPS = 200
+
+
+@pytest.mark.filterwarnings("ignore:Detected call of")
+@pytest.mark.parametrize(("unit", "decay", "period", "lr_end"), [
+    ("budget", 0.991, 7, 1e-4 * 0.991 ** (3746 // 7)),
+    ("episode", 0.991**2, 1, 1e-4 * 0.991 ** (2 * 3746)),
+    ("100-episodes", 0.991, 50, 1e-4 * 0.991 ** (3746 // 50)),
+    ("none", 1.0, 1, 1e-4),
+])
+def test_the_learning_rate_decay_unit(unit: str, decay: float, period: int,
+                                      lr_end: float) -> None:
+    config = TrainConfig(steps=1_500_000, lr_decay_unit=unit)
+    learner_config = method("qmix").config(**config.learner_overrides(EPISODE_STEPS))
+    assert isinstance(learner_config, LearnerConfig)
+    assert learner_config.lr_decay == pytest.approx(decay)
+    assert learner_config.lr_decay_period == period
+    updates = config.updates_budget(EPISODE_STEPS)
+    assert updates == 7500 // 2 - 3  # one per 2 episodes once 8 are stored
+    planned = schedule_after(learner_config, updates)
+    assert planned["lr_end"] == pytest.approx(lr_end, rel=1e-9)
+    assert planned["target_copies"] == updates // 100
+    # The optimiser's rate after N scheduler steps is the one planned.
+    learner = method("qmix").build(learner_config, SMALL, 0)
+    assert isinstance(learner, Learner)
+    for _ in range(300):
+        learner.scheduler.step()
+    lr_now = learner.optimizer.param_groups[0]["lr"]
+    assert lr_now == pytest.approx(schedule_after(learner_config, 300)["lr_end"], rel=1e-9)
+
+
+def test_a_decay_unit_is_refused_with_an_explicit_decay_or_for_ppo() -> None:
+    with pytest.raises(ValueError, match="lr_decay_period"):
+        TrainConfig(lr_decay_unit="none", learner={"lr_decay_period": 3})
+    with pytest.raises(ValueError, match="lr-decay-unit"):
+        TrainConfig(variant="mappo", lr_decay_unit="episode")
+    with pytest.raises(ValueError, match="lr-decay-unit"):
+        TrainConfig(lr_decay_unit="weekly")
+    with pytest.raises(ValueError, match="target_tau"):
+        TrainConfig(learner={"target_tau": 1.5})
+
+
+def _updates(learner: Learner, count: int) -> None:
+    batch = random_batch(0)
+    for _ in range(count):
+        learner.update(batch)
+
+
+def test_hard_target_copies_come_every_period_and_soft_updates_every_update() -> None:
+    hard = Learner(LearnerConfig(target_update_period=3), SMALL, seed=0)
+    copies = []
+    original_sync = hard.sync_targets
+    hard.sync_targets = lambda: (copies.append(hard.updates), original_sync())  # type: ignore[method-assign]
+    _updates(hard, 10)
+    assert copies == [3, 6, 9]
+    assert schedule_after(hard.config, 10)["target_copies"] == 3
+    # Soft: each update moves every target weight tau of the way to the online one.
+    soft = Learner(LearnerConfig(target_tau=0.25), SMALL, seed=0)
+    target_before = [p.detach().clone() for p in soft.target_agent.parameters()]
+    _updates(soft, 1)
+    for t_before, t_now, w in zip(target_before, soft.target_agent.parameters(),
+                                  soft.agent.parameters(), strict=True):
+        torch.testing.assert_close(t_now, t_before + 0.25 * (w - t_before))
+    summary = schedule_after(soft.config, 10)
+    assert summary["target_copies"] == 0 and summary["target_tau"] == 0.25

@@ -1,0 +1,100 @@
+"""Which greedy evaluation of a run becomes its ``best`` checkpoint.
+
+The paper keeps "the policy with the maximum reward and the minimum number of collisions". Read
+literally (fewest mean collisions, then highest reward) on a few selection episodes, that rule is
+decided by noise: evaluations whose collision counts differ by less than their sampling error are
+ordered by chance, and a barely-trained early network that happened to collide least wins over
+every later one. This module's rule keeps the paper's priorities and respects the noise:
+
+1. the *fewest* is the evaluation with the lowest mean collisions per episode (ties: the higher
+   reward, then the later);
+2. the *candidates* are the evaluations whose collisions are not worse than the fewest's beyond
+   its 95 % confidence interval: every evaluation runs the same selection seeds, so the test is
+   on the paired per-episode differences, ``mean(c_e - c_fewest) <= z * sd / sqrt(n)``;
+3. ``best`` is the candidate with the highest mean episode reward (ties: the later).
+
+So an early network is chosen only if no later one is within the noise of its collisions while
+earning more reward, and a real lead in collisions (beyond the interval) still decides. Pure
+Python and NumPy: no torch, SUMO or ROS.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+Z_95 = 1.959963984540054
+"""The two-sided 95 % normal quantile."""
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """One greedy evaluation: per-episode figures on the selection seeds, in seed order."""
+
+    index: int
+    """Its position in the run's order of evaluations (0 first)."""
+    env_steps: int
+    seeds: tuple[int, ...]
+    collisions: tuple[float, ...]
+    rewards: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        if not self.seeds or not len(self.seeds) == len(self.collisions) == len(self.rewards):
+            raise ValueError(f"evaluation {self.index}: seeds, collisions and rewards must be "
+                             f"non-empty and of one length")
+
+    @property
+    def mean_collisions(self) -> float:
+        return float(np.mean(self.collisions))
+
+    @property
+    def mean_reward(self) -> float:
+        return float(np.mean(self.rewards))
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"index": self.index, "env_steps": self.env_steps, "seeds": list(self.seeds),
+                "collisions": list(self.collisions), "rewards": list(self.rewards)}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Evaluation:
+        return cls(int(data["index"]), int(data["env_steps"]),
+                   tuple(int(s) for s in data["seeds"]),
+                   tuple(float(c) for c in data["collisions"]),
+                   tuple(float(r) for r in data["rewards"]))
+
+
+def excess_collisions(evaluation: Evaluation, fewest: Evaluation) -> tuple[float, float]:
+    """``(mean, half-width of its 95 % interval)`` of ``evaluation``'s collisions minus
+    ``fewest``'s: paired per episode when both ran the same seeds, otherwise as two independent
+    samples. A single episode has no spread: the half-width is 0."""
+    a, b = np.asarray(evaluation.collisions), np.asarray(fewest.collisions)
+    if evaluation.seeds == fewest.seeds:
+        diff = a - b
+        spread = float(np.std(diff, ddof=1)) / math.sqrt(diff.size) if diff.size > 1 else 0.0
+        return float(diff.mean()), Z_95 * spread
+    var = sum(float(np.var(x, ddof=1)) / x.size for x in (a, b) if x.size > 1)
+    return float(a.mean() - b.mean()), Z_95 * math.sqrt(var)
+
+
+def candidates(evaluations: Sequence[Evaluation]) -> list[Evaluation]:
+    """The evaluations whose collisions are within the noise of the fewest's (rule 2)."""
+    if not evaluations:
+        return []
+    fewest = min(evaluations, key=lambda e: (e.mean_collisions, -e.mean_reward, -e.index))
+    out = []
+    for evaluation in evaluations:
+        mean, half = excess_collisions(evaluation, fewest)
+        if mean <= half + 1e-12:
+            out.append(evaluation)
+    return out
+
+
+def select_best(evaluations: Sequence[Evaluation]) -> Evaluation:
+    """The evaluation whose networks are the run's ``best`` (the module's rule)."""
+    if not evaluations:
+        raise ValueError("no evaluation to select from")
+    return max(candidates(evaluations), key=lambda e: (e.mean_reward, e.index))
