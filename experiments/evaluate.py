@@ -54,8 +54,9 @@ from training.collect import check_ray_address, init_ray, seed_blocks
 from training.rollout import run_episodes
 
 REPORTED_KEYS: tuple[str, ...] = (
-    *METRIC_KEYS, "avg_cav_speed_mps", "episode_reward", "crossed_vehicles", "served_share",
-    "queue_end_veh", "backlog_end_veh", "interventions_per_vehicle", "intervention_share",
+    *METRIC_KEYS, "avg_cav_speed_mps", "avg_moving_speed_mps", "episode_reward",
+    "crossed_vehicles", "served_share", "queue_end_veh", "backlog_end_veh",
+    "interventions_per_vehicle", "intervention_share",
 )
 """Keys of the JSON's ``mean`` and ``ci95`` (those present in every record)."""
 

@@ -62,7 +62,7 @@ def check(record_path: Path, episodes: int) -> bool:
     again = run_episodes(setup.team, len(wanted), first, setup.config)
     differing = []
     for old, new in zip(wanted, again, strict=True):
-        keys = (set(old) | set(new)) - SKIP
+        keys = set(old) - SKIP  # every figure recorded (metrics added since have no old value)
         for key in sorted(keys):
             if old.get(key) != new.get(key):
                 differing.append(f"seed {old['seed']} {key}: {old.get(key)!r} -> {new.get(key)!r}")

@@ -4,6 +4,10 @@
   road (CAVs and humans), averaged over the steps that had at least one vehicle (empty-road time
   is left out, as the paper wipes out its zero-speed stretches).
 - ``avg_cav_speed_mps``: the same over the vehicles holding agent slots only.
+- ``avg_moving_speed_mps``: the other reading of the paper's "wiping out the zero-speed
+  duration": per step, the mean speed of the vehicles that move (faster than SUMO's halting
+  speed, :data:`MOVING_SPEED_MPS`), averaged over the steps where any does; stopped vehicles
+  are left out as well as empty-road time. Always at least ``avg_speed_mps``' per-step value.
 - ``avg_fuel_ml_s``: per step, the mean fuel rate (ml/s, SUMO's volumetric fuel) of the vehicles
   on the road, averaged over non-empty steps.
 - ``collisions``: collision events in the episode (one per pair of vehicles involved);
@@ -38,6 +42,10 @@ METRIC_KEYS: tuple[str, ...] = (
 """Headline metrics, in table order (the keys outside checks rely on)."""
 
 
+MOVING_SPEED_MPS = 0.1
+"""SUMO's halting speed: a vehicle slower than this counts as stopped (``avg_moving_speed_mps``)."""
+
+
 def mean_or_nan(values: Iterable[float]) -> float:
     """Mean of ``values``, NaN when there are none (plain Python: called every step)."""
     total, count = 0.0, 0
@@ -57,6 +65,8 @@ class EpisodeMetrics:
     fuel_series: list[float] = field(default_factory=list)
     """Mean fuel rate (ml/s) of vehicles on the road per step (NaN when empty)."""
     cav_speed_series: list[float] = field(default_factory=list)
+    moving_speed_series: list[float] = field(default_factory=list)
+    """Mean speed of the moving vehicles per step (NaN when none moves)."""
     collisions: int = 0
     collided_vehicles: set[str] = field(default_factory=set)
     crossed: int = 0
@@ -83,7 +93,10 @@ class EpisodeMetrics:
         reward: float,
     ) -> None:
         """Record one step: values of the vehicles on the road after the step."""
+        speeds_mps = list(speeds_mps)
         self.speed_series.append(mean_or_nan(speeds_mps))
+        self.moving_speed_series.append(
+            mean_or_nan(v for v in speeds_mps if v > MOVING_SPEED_MPS))
         self.fuel_series.append(mean_or_nan(fuel_ml_s))
         self.cav_speed_series.append(mean_or_nan(cav_speeds_mps))
         for pair in collision_pairs:
@@ -110,6 +123,7 @@ class EpisodeMetrics:
             "throughput_veh_h": throughput,
             "mean_delay_s": float(np.mean(delays)) if delays else 0.0,
             "avg_cav_speed_mps": self._mean_non_empty(self.cav_speed_series),
+            "avg_moving_speed_mps": self._mean_non_empty(self.moving_speed_series),
             "collided_vehicles": len(self.collided_vehicles),
             "crossed_vehicles": self.crossed,
             "episode_reward": self.reward_sum,

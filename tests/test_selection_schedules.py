@@ -121,9 +121,23 @@ def test_the_learning_rate_decay_unit(unit: str, decay: float, period: int,
     assert lr_now == pytest.approx(schedule_after(learner_config, 300)["lr_end"], rel=1e-9)
 
 
+def test_the_unit_counts_the_recipes_factor_or_the_given_one() -> None:
+    # qmix-original has no decay (factor 1) whatever the unit; given a factor, the unit counts it
+    plain = TrainConfig(variant="qmix-original", lr_decay_unit="100-episodes")
+    assert plain.learner_overrides(EPISODE_STEPS)["lr_decay"] == 1.0
+    added = TrainConfig(variant="qmix-original", lr_decay_unit="episode",
+                        learner={"lr_decay": 0.99})
+    overrides = added.learner_overrides(EPISODE_STEPS)
+    assert overrides["lr_decay"] == pytest.approx(0.99**2) and overrides["lr_decay_period"] == 1
+    budget = TrainConfig(variant="qmix-original", learner={"lr_decay": 0.991})
+    assert budget.learner_overrides(EPISODE_STEPS)["lr_decay_period"] == 7
+
+
 def test_a_decay_unit_is_refused_with_an_explicit_decay_or_for_ppo() -> None:
     with pytest.raises(ValueError, match="lr_decay_period"):
-        TrainConfig(lr_decay_unit="none", learner={"lr_decay_period": 3})
+        TrainConfig(lr_decay_unit="100-episodes", learner={"lr_decay_period": 3})
+    with pytest.raises(ValueError, match="lr_decay"):
+        TrainConfig(lr_decay_unit="none", learner={"lr_decay": 0.9})
     with pytest.raises(ValueError, match="lr-decay-unit"):
         TrainConfig(variant="mappo", lr_decay_unit="episode")
     with pytest.raises(ValueError, match="lr-decay-unit"):

@@ -190,7 +190,8 @@ class TrainConfig:
     """What the value methods' learning-rate decay (x lr_decay, the paper's 0.991) counts:
     budget (the period in updates set so that 509 decays, 0.991^509 = 1 %, span the budget),
     episode (a decay per episode collected), 100-episodes (one per 100 episodes) or none (a
-    constant rate). An explicit --learner-set lr_decay_period or lr_decay goes with budget."""
+    constant rate). The factor is the recipe's (qmix-original's is 1: no decay) or --learner-set
+    lr_decay; an explicit --learner-set lr_decay_period goes with budget only."""
     eval_every_episodes: int = field(default=200, metadata={"flag": "--eval-every"})
     """Episodes between two greedy evaluations on the selection seeds (0: only at the end)."""
     eval_episodes: int = 30
@@ -276,10 +277,11 @@ class TrainConfig:
             if spec.family is POLICY:
                 raise ValueError(f"--lr-decay-unit is the value methods' schedule; --variant "
                                  f"{self.variant} decays its rate linearly (anneal_lr)")
-            given = sorted({"lr_decay", "lr_decay_period"} & set(self.learner))
+            given = sorted(({"lr_decay", "lr_decay_period"} if self.lr_decay_unit == "none"
+                            else {"lr_decay_period"}) & set(self.learner))
             if given:
-                raise ValueError(f"--lr-decay-unit {self.lr_decay_unit} sets the decay itself: "
-                                 f"drop --learner-set {', '.join(given)}")
+                raise ValueError(f"--lr-decay-unit {self.lr_decay_unit} sets the decay's period "
+                                 f"itself: drop --learner-set {', '.join(given)}")
             if self.lr_decay_unit == "100-episodes" and 100 % self.episodes_per_update:
                 raise ValueError(f"--lr-decay-unit 100-episodes needs --episodes-per-update "
                                  f"dividing 100, not {self.episodes_per_update}")
@@ -337,7 +339,10 @@ class TrainConfig:
             overrides.setdefault("lr_decay_period",
                                  max(1, updates_budget // LR_DECAYS_OVER_BUDGET))
         else:
-            decay = float(spec.config().lr_decay)  # type: ignore[union-attr]
+            # the factor per unit: the recipe's (qmix: 0.991; qmix-original: 1, no decay),
+            # or --learner-set lr_decay
+            decay = float(overrides.get("lr_decay",
+                                        spec.config().lr_decay))  # type: ignore[union-attr]
             epu = self.episodes_per_update
             overrides.update({
                 # one update per epu episodes: a decay per episode is decay**epu per update

@@ -98,3 +98,19 @@ def select_best(evaluations: Sequence[Evaluation]) -> Evaluation:
     if not evaluations:
         raise ValueError("no evaluation to select from")
     return max(candidates(evaluations), key=lambda e: (e.mean_reward, e.index))
+
+
+def best_not_worse(collision_diffs: Sequence[float], reward_diffs: Sequence[float]) -> bool:
+    """Whether ``best`` kept what it found, judged on held-out episodes from the per-episode
+    differences ``best - last`` (same seeds): not more collisions beyond the 95 % interval of
+    their mean and, where the collisions do not differ beyond it, not less reward beyond its
+    interval. The same priorities as the selection rule."""
+    from sim_bridge.stats import mean_ci95
+
+    collisions, c_half = mean_ci95(collision_diffs)
+    if collisions > c_half:
+        return False
+    if collisions < -c_half:
+        return True
+    reward, r_half = mean_ci95(reward_diffs)
+    return not reward < -r_half

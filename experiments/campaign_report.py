@@ -1,0 +1,251 @@
+"""The table and curves of a campaign (:mod:`experiments.campaign`): every run's ``best`` and
+``last`` on held-out episodes, grouped by setting.
+
+A run named ``<setting>-s<seed>`` is one seed of its setting. Each of its two checkpoints runs
+``--episodes`` held-out episodes of the report stream under the run's own scenario (its ``--set``
+values; episodes never cut short at a collision), cached under ``results/<campaign>/eval/`` with
+the digest of the weights it judged. Per setting and checkpoint the table gives the mean over the
+seeds of each run's episode mean, with a 95 % interval over all the setting's episodes (seeds
+pooled: with 2 seeds an interval across seeds says little, so the pooled one is given and the
+seeds' own means are listed); the difference to the baseline setting, paired episode by episode
+on the same seeds (pooled over the training seeds, so it leaves the seeds' spread out); and each
+run's paired ``best - last`` with the verdict of :func:`training.selection.best_not_worse`.
+
+Writes ``table.md``, ``table.json`` and ``curves.png`` (the greedy evaluations on the selection
+seeds and the training reward, mean over each setting's seeds) into the campaign's folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cav_core.seeds import REPORT_FIRST, check_evaluation_seeds
+from experiments.campaign import CAMPAIGNS, Campaign
+from experiments.curves import curve, moving_mean, read_metrics
+from experiments.evaluate import evaluate_policy
+from sim_bridge.stats import mean_ci95, paired_difference
+from training.selection import best_not_worse
+
+KEYS: tuple[tuple[str, str, int], ...] = (
+    ("avg_speed_mps", "speed m/s", 2),
+    ("avg_moving_speed_mps", "moving speed m/s", 2),
+    ("collisions", "collisions/ep", 2),
+    ("episode_reward", "reward", 1),
+    ("avg_fuel_ml_s", "fuel ml/s", 2),
+)
+CHECKPOINTS = ("best", "last")
+
+
+def setting_of(run_name: str) -> tuple[str, int]:
+    """``(setting, seed)`` of a run named ``<setting>-s<seed>``."""
+    setting, sep, seed = run_name.rpartition("-s")
+    if not sep or not seed.isdigit():
+        raise ValueError(f"run {run_name!r} is not named <setting>-s<seed>")
+    return setting, int(seed)
+
+
+def _digest(checkpoint: Path) -> str:
+    return hashlib.sha1((checkpoint / "model.safetensors").read_bytes()).hexdigest()
+
+
+def held_out(run: Path, checkpoint: str, cache_dir: Path, first_seed: int,
+             episodes: int) -> list[dict[str, Any]]:
+    """The per-episode records of ``run``'s ``checkpoint`` on the held-out episodes, under the
+    run's own scenario; from the cache when it judged the same weights."""
+    folder = run / "checkpoints" / checkpoint
+    digest = _digest(folder)
+    cache = cache_dir / f"{run.name}-{checkpoint}-s{first_seed}x{episodes}.json"
+    if cache.is_file():
+        cached = json.loads(cache.read_text())
+        if cached.get("policy_sha1") == digest:
+            return list(cached["episodes"])
+    config = json.loads((run / "config.json").read_text())
+    train = config["train"]
+    result = evaluate_policy(str(folder), float(train["density"]), dict(train.get("env", {})),
+                             first_seed, episodes)
+    result["policy_sha1"] = digest
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    cache.write_text(json.dumps(result, allow_nan=False))
+    print(f"[report] {run.name} {checkpoint}: "
+          f"{np.mean([r['avg_speed_mps'] for r in result['episodes']]):.2f} m/s", flush=True)
+    return list(result["episodes"])
+
+
+def _pm(value: tuple[float, float] | None, digits: int) -> str:
+    return "-" if value is None else f"{value[0]:.{digits}f} ± {value[1]:.{digits}f}"
+
+
+def build(campaign: Campaign, results: Path, first_seed: int, episodes: int,
+          baseline: str | None) -> dict[str, Any]:
+    """Evaluate (or read) every kept run's checkpoints and aggregate them by setting."""
+    runs_dir = results / "runs"
+    records: dict[tuple[str, int, str], list[dict[str, Any]]] = {}
+    schedules: dict[tuple[str, int], dict[str, Any]] = {}
+    for run in campaign.runs:
+        folder = runs_dir / run.name
+        if not (folder / "checkpoints" / "last").is_dir():
+            continue
+        setting, seed = setting_of(run.name)
+        for checkpoint in CHECKPOINTS:
+            records[(setting, seed, checkpoint)] = sorted(
+                held_out(folder, checkpoint, results / "eval", first_seed, episodes),
+                key=lambda r: int(r["seed"]))
+        config = json.loads((folder / "config.json").read_text())
+        schedules[(setting, seed)] = config.get("schedule", {}).get("done", {})
+    settings = list(dict.fromkeys(s for s, _, _ in records))
+    base = baseline if baseline in settings else (settings[0] if settings else None)
+    rows: list[dict[str, Any]] = []
+    for setting in settings:
+        seeds = sorted({s for st, s, _ in records if st == setting})
+        for checkpoint in CHECKPOINTS:
+            per_seed = [records[(setting, s, checkpoint)] for s in seeds]
+            row: dict[str, Any] = {"setting": setting, "checkpoint": checkpoint, "seeds": seeds,
+                                   "episodes": sum(len(r) for r in per_seed)}
+            for key, _, _ in KEYS:
+                run_means = [float(np.mean([e[key] for e in r])) for r in per_seed]
+                pooled = [float(e[key]) for r in per_seed for e in r]
+                row[key] = {"mean": float(np.mean(run_means)), "ci95": mean_ci95(pooled)[1],
+                            "per_seed": run_means}
+            if base is not None and setting != base:
+                shared = [s for s in seeds if (base, s, checkpoint) in records]
+                for key in ("avg_speed_mps", "collisions", "episode_reward"):
+                    a = [float(e[key]) for s in shared for e in records[(setting, s, checkpoint)]]
+                    b = [float(e[key]) for s in shared for e in records[(base, s, checkpoint)]]
+                    mean, half = paired_difference(a, b)
+                    row[f"vs_{base}_{key}"] = {"mean": mean, "ci95": half, "seeds": shared}
+            rows.append(row)
+    verdicts = []
+    for (setting, seed, checkpoint), best in sorted(records.items()):
+        if checkpoint != "best":
+            continue
+        last = records[(setting, seed, "last")]
+        if [r["seed"] for r in best] != [r["seed"] for r in last]:
+            raise ValueError(f"{setting}-s{seed}: best and last ran different episodes")
+        diffs = {key: [float(x[key]) - float(y[key]) for x, y in zip(best, last, strict=True)]
+                 for key in ("collisions", "avg_speed_mps", "episode_reward")}
+        verdicts.append({
+            "run": f"{setting}-s{seed}", "setting": setting, "seed": seed,
+            **{key: dict(zip(("mean", "ci95"), mean_ci95(v), strict=True))
+               for key, v in diffs.items()},
+            "best_not_worse": best_not_worse(diffs["collisions"], diffs["episode_reward"]),
+            "schedule": schedules.get((setting, seed), {}),
+        })
+    return {"campaign": campaign.name, "description": campaign.description,
+            "held_out_seeds": [first_seed, first_seed + episodes - 1], "baseline": base,
+            "rows": rows, "best_vs_last": verdicts}
+
+
+def markdown(table: dict[str, Any]) -> str:
+    """``table.md`` of :func:`build`'s document."""
+    first, last_seed = table["held_out_seeds"]
+    base = table["baseline"]
+    lines = [
+        f"# Campaign `{table['campaign']}`: {table['description']}", "",
+        f"Held-out cold episodes, seeds {first:,}-{last_seed:,} (report stream), each run's "
+        f"`best` and `last`. A figure is the mean over the seeds of each run's episode mean, "
+        f"± the 95 % interval over the setting's episodes (seeds pooled); `vs {base}` is the "
+        f"paired difference to `{base}` on the same episodes and training seeds.", "",
+        "| setting | ckpt | seeds | " + " | ".join(label for _, label, _ in KEYS)
+        + f" | speed vs {base} | collisions vs {base} |",
+        "| --- | --- | --- | " + " | ".join("---" for _ in KEYS) + " | --- | --- |",
+    ]
+    for row in table["rows"]:
+        cells = [_pm((row[k]["mean"], row[k]["ci95"]), d) for k, _, d in KEYS]
+        versus = [_pm((row[f"vs_{base}_{k}"]["mean"], row[f"vs_{base}_{k}"]["ci95"]), 2)
+                  if f"vs_{base}_{k}" in row else "-" for k in ("avg_speed_mps", "collisions")]
+        lines.append(f"| {row['setting']} | {row['checkpoint']} | "
+                     f"{','.join(map(str, row['seeds']))} | " + " | ".join(cells + versus) + " |")
+    lines += ["", "Per run: `best - last` on the same episodes (mean ± 95 % CI), the verdict "
+              "(`best` not worse: no more collisions beyond the interval, and with collisions "
+              "equal within it no less reward beyond its interval), and what the schedules did.",
+              "", "| run | collisions | speed m/s | reward | best not worse | updates | lr at the "
+              "end | target copies |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for v in table["best_vs_last"]:
+        sched = v["schedule"]
+        copies = (sched.get("target_copies") if not sched.get("target_tau")
+                  else f"soft, tau {sched['target_tau']}")
+        lines.append(
+            f"| {v['run']} | {_pm((v['collisions']['mean'], v['collisions']['ci95']), 2)} | "
+            f"{_pm((v['avg_speed_mps']['mean'], v['avg_speed_mps']['ci95']), 2)} | "
+            f"{_pm((v['episode_reward']['mean'], v['episode_reward']['ci95']), 1)} | "
+            f"{'yes' if v['best_not_worse'] else '**no**'} | {sched.get('updates', '-')} | "
+            f"{sched.get('lr_end', float('nan')):.2e} | {copies if copies is not None else '-'} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_curves(campaign: Campaign, results: Path, path: Path) -> None:
+    """The settings' learning curves side by side: the greedy evaluations' reward, speed and
+    collisions on the selection seeds and the training reward, each the mean over the seeds."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    by_setting: dict[str, list[list[dict[str, str]]]] = {}
+    for run in campaign.runs:
+        folder = results / "runs" / run.name
+        if (folder / "metrics.csv").is_file():
+            by_setting.setdefault(setting_of(run.name)[0], []).append(read_metrics(folder))
+    panels = (("episode_reward", "training reward\n(moving mean of 50)"),
+              ("eval_reward", "greedy reward\n(selection seeds)"),
+              ("eval_speed", "greedy speed m/s"), ("eval_collisions", "greedy collisions/ep"))
+    fig, axes = plt.subplots(len(panels), 1, figsize=(9, 11), sharex=True)
+    for setting, runs in by_setting.items():
+        for ax, (key, _) in zip(axes, panels, strict=True):
+            series = [curve(rows, key) for rows in runs]
+            length = min(len(x) for x, _ in series)
+            if length == 0:
+                continue
+            x = series[0][0][:length]
+            y = np.mean([s[1][:length] for s in series], axis=0)
+            if key == "episode_reward":
+                y = moving_mean(y)
+            ax.plot(x, y, "-" if key == "episode_reward" else "o-", markersize=2,
+                    label=f"{setting} ({len(runs)} seeds)")
+    for ax, (_, label) in zip(axes, panels, strict=True):
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    axes[-1].set_xlabel("environment steps")
+    fig.suptitle(f"campaign {campaign.name}: mean over seeds")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m experiments.campaign_report",
+                                     description=__doc__.splitlines()[0])
+    parser.add_argument("campaign", choices=sorted(CAMPAIGNS))
+    parser.add_argument("--results", type=Path, default=None,
+                        help="the campaign's committed folder (default: results/<campaign>)")
+    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument("--seed", type=int, default=REPORT_FIRST,
+                        help="first held-out seed (report stream; default: %(default)s)")
+    parser.add_argument("--baseline", default="base", help="the setting differences are to")
+    args = parser.parse_args(argv)
+    try:
+        check_evaluation_seeds(args.seed, args.episodes, report=True)
+    except ValueError as exc:
+        print(f"campaign_report: {exc}", file=sys.stderr)
+        return 2
+    campaign = CAMPAIGNS[args.campaign]
+    results = args.results or Path("results") / campaign.name
+    table = build(campaign, results, args.seed, args.episodes, args.baseline)
+    (results / "table.json").write_text(json.dumps(table, indent=1, allow_nan=False))
+    text = markdown(table)
+    (results / "table.md").write_text(text)
+    plot_curves(campaign, results, results / "curves.png")
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

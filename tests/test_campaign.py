@@ -1,0 +1,72 @@
+"""Campaigns (:mod:`experiments.campaign`): a run is trained, kept small, never trained twice;
+the report (:mod:`experiments.campaign_report`) evaluates best and last on held-out episodes."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from experiments.campaign import Campaign, CampaignRun, finished, run_campaign
+from experiments.campaign_report import build, markdown, plot_curves, setting_of
+from training.selection import best_not_worse
+
+TINY = ("--eval-every", "4", "--eval-episodes", "2", "--workers", "1")
+
+
+def test_names_and_the_verdict() -> None:
+    assert setting_of("qmix-lr-none-s1") == ("qmix-lr-none", 1)
+    with pytest.raises(ValueError, match="setting"):
+        setting_of("qmix")
+    # more collisions beyond the interval: worse; equal collisions, less reward beyond: worse
+    assert not best_not_worse([1.0] * 10, [0.0] * 10)
+    assert not best_not_worse([0.0] * 10, [-5.0, -6.0] * 5)
+    assert best_not_worse([0.0] * 10, [-5.0, 6.0] * 5)  # reward within the noise
+    assert best_not_worse([-1.0] * 10, [-50.0] * 10)  # fewer collisions decide first
+
+
+def test_a_campaign_trains_keeps_and_reports(tmp_path: Path) -> None:
+    run = CampaignRun("qmix-tiny-s0", "qmix", 0, TINY, steps=1_600)
+    other = CampaignRun("qmix-other-s0", "qmix", 0, (*TINY, "--lr-decay-unit", "none"),
+                        steps=1_600)
+    campaign = Campaign("tiny", "two tiny runs", (run, other))
+    runs, results = tmp_path / "runs", tmp_path / "results"
+    bin_dir = Path(sys.executable).parent
+    assert run_campaign(campaign, runs, results, bin_dir) == 0
+    kept = results / "runs" / run.name
+    assert finished(kept, 1_600)
+    assert sorted(p.name for p in kept.iterdir()) == [
+        "checkpoints", "config.json", "learning_curve.png", "metrics.csv", "selection.json"]
+    assert sorted(p.name for p in (kept / "checkpoints").iterdir()) == ["best", "last"]
+    config = json.loads((kept / "config.json").read_text())
+    assert config["env"]["initial_speed"] == "random" and config["env"]["road_side"] == "none"
+    assert config["schedule"]["done"]["updates"] == config["schedule"]["planned"]["updates"]
+    other_config = json.loads((results / "runs" / other.name / "config.json").read_text())
+    assert other_config["schedule"]["done"]["lr_end"] == other_config["learner"]["lr"]
+    selection = json.loads((kept / "selection.json").read_text())
+    assert len(selection["evaluations"]) == 2 and selection["best_index"] in (0, 1)
+    # Kept runs are not trained again, even with the working folders gone.
+    stamp = (kept / "metrics.csv").stat().st_mtime_ns
+    for folder in runs.iterdir():
+        for path in sorted(folder.rglob("*"), reverse=True):
+            path.unlink() if path.is_file() else path.rmdir()
+    assert run_campaign(campaign, runs, results, bin_dir) == 0
+    assert (kept / "metrics.csv").stat().st_mtime_ns == stamp
+    # The report: both checkpoints of both runs on the same held-out episodes.
+    table = build(campaign, results, 2_000_000, 2, baseline="qmix-tiny")
+    assert [(r["setting"], r["checkpoint"]) for r in table["rows"]] == [
+        ("qmix-tiny", "best"), ("qmix-tiny", "last"), ("qmix-other", "best"),
+        ("qmix-other", "last")]
+    row = table["rows"][2]
+    assert row["episodes"] == 2 and "vs_qmix-tiny_avg_speed_mps" in row
+    assert {v["run"] for v in table["best_vs_last"]} == {run.name, other.name}
+    cache = sorted((results / "eval").iterdir())
+    assert len(cache) == 4
+    stamps = [p.stat().st_mtime_ns for p in cache]
+    assert build(campaign, results, 2_000_000, 2, baseline="qmix-tiny") == table  # cached
+    assert [p.stat().st_mtime_ns for p in cache] == stamps
+    assert "| qmix-other | last |" in markdown(table)
+    plot_curves(campaign, results, tmp_path / "curves.png")
+    assert (tmp_path / "curves.png").stat().st_size > 10_000
