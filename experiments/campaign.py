@@ -66,11 +66,53 @@ rate's decay unit (``base``: the budget's, 509 decays; per episode; per 100 epis
 the target networks' update (``base``: a copy every 100 updates, which at one update per 2
 episodes is pymarl's 200 episodes; a copy every 20 updates; a soft update with tau 0.05)."""
 
+ABLATION_STEPS = 500_000
+"""The ablation's budget: where the paper-budget runs' greedy curves had flattened (every
+method's evaluations within 1 % of their final value from 300-400 k steps on)."""
+TRICKS: tuple[tuple[str, dict[str, object], dict[str, object]], ...] = (
+    ("qlambda", {"target": "q_lambda", "td_lambda": 0.4}, {"target": "one_step", "td_lambda": 0.0}),
+    ("clip", {"reward_clip": [-5.0, 10.0]}, {"reward_clip": None}),
+    ("lr1e-4", {"lr": 1e-4}, {"lr": 5e-4}),
+    ("decay", {"lr_decay": 0.991}, {"lr_decay": 1.0}),
+    ("adam", {"optimiser": "adam"}, {"optimiser": "rmsprop"}),
+    ("init", {"init": "paper"}, {"init": "torch"}),
+)
+"""The six differences between ``qmix-original`` and ``qmix`` (training.registry): each trick's
+name, its values in ``qmix``, and in ``qmix-original``."""
+
+
+def learner_flags(values: dict[str, object]) -> tuple[str, ...]:
+    """``--learner-set NAME=VALUE`` flags of ``values`` (VALUE as JSON)."""
+    return tuple(flag for name, value in values.items()
+                 for flag in ("--learner-set", f"{name}={json.dumps(value)}"))
+
+
+def _ablation() -> tuple[CampaignRun, ...]:
+    runs = []
+    for seed in (0, 1):
+        runs.append(CampaignRun(f"original-s{seed}", "qmix-original", seed, (), ABLATION_STEPS))
+        runs.append(CampaignRun(f"modified-s{seed}", "qmix", seed, (), ABLATION_STEPS))
+        for trick, modified, original in TRICKS:
+            runs.append(CampaignRun(f"original+{trick}-s{seed}", "qmix-original", seed,
+                                    learner_flags(modified), ABLATION_STEPS))
+            runs.append(CampaignRun(f"modified-{trick}-s{seed}", "qmix", seed,
+                                    learner_flags(original), ABLATION_STEPS))
+    return tuple(runs)
+
+
 CAMPAIGNS: dict[str, Campaign] = {
     "schedules": Campaign(
         "schedules", "qmix in the paper's setting, one schedule change at a time, 2 seeds",
         tuple(CampaignRun(f"qmix-{name}-s{seed}", "qmix", seed, flags)
               for seed in (0, 1) for name, flags in SCHEDULES),
+    ),
+    "ablation": Campaign(
+        "ablation", f"the six tricks one at a time: each added alone to qmix-original, each "
+        f"removed alone from qmix, {ABLATION_STEPS:,} steps, 2 seeds", _ablation()),
+    "paper": Campaign(
+        "paper", "the paper's three methods in its setting, 1.5 M steps, 3 seeds",
+        tuple(CampaignRun(f"{variant}-s{seed}", variant, seed)
+              for variant in ("qmix", "qmix-original", "mappo") for seed in (0, 1, 2)),
     ),
 }
 

@@ -1,34 +1,50 @@
 """``cav-report methods``: the paper's comparison over methods, densities, observation modes and
 training seeds, with the references beside it and the paper's own numbers quoted.
 
-Every training run under ``--runs`` (a folder with ``config.json`` and ``checkpoints/best``, as
-``cav-train`` writes) is one seed of one cell ``(variant, density, observation mode)``. Its best
-checkpoint is evaluated on the same held-out episodes (``--episodes`` from ``--seed``, protocol
-``--protocol``) twice: with the junction safety shield, and without it (``road_side=none``:
-the paper had no shield, so its collision column only compares with that one). The references
-(``overpass``, ``overpass-sumo``, ``sumo``, ``signal``, ``accelerate``) run the same episodes once
-per density (the policy-driven ``accelerate`` and ``overpass`` also without the shield; SUMO drives
-the other three, which have none). Every row also gives its share of the average-speed gap from
-``sumo`` to the limit ``overpass`` (the ``accelerate`` rule through a junction where no movement
+Every training run under ``--runs`` (a folder with ``config.json``, ``checkpoints/best`` and
+``checkpoints/last``, as ``cav-train`` writes) is one seed of one cell ``(variant, density,
+observation mode, checkpoint)``: each checkpoint of ``--checkpoints`` (default both ``best``, the
+one the run selected on its selection seeds, and ``last``, where its budget ended) is evaluated
+on the same held-out episodes (``--episodes`` from ``--seed``, protocol ``--protocol``) twice:
+with the junction safety shield, and without it (``road_side=none``: the paper had no shield, so
+its collision column only compares with that one). The references (``overpass``,
+``overpass-sumo``, ``sumo``, ``signal``, ``accelerate``) run the same episodes once per density
+(the policy-driven ``accelerate`` and ``overpass`` also without the shield; SUMO drives the other
+three, which have none). Every row also gives its share of the average-speed gap from ``sumo``
+to the limit ``overpass`` (the ``accelerate`` rule through a junction where no movement
 conflicts with another: what CAVs could do with no conflicts at all), against the limit run the
-same way (with the shield, or without it).
+same way (with the shield, or without it). Beside our speed (all vehicles on the road) stands
+the other reading of the paper's (``avg_moving_speed_mps``: moving vehicles only, the stopped
+ones left out).
 
 A cell's figure is the mean over its seeds of each run's mean over the episodes, with the 95 %
 confidence interval across seeds (Student's t; none with one seed); a reference's interval is
 over the episodes. Each row names its seeds and its training budget (environment steps; the
-paper's is 1.5 M), so a cell trained for less says so. Evaluations are cached beside each run
-(``<run>/eval/*.json``, with the digest of the checkpoint they judged) and under ``--out/refs``,
-so the command can be re-run as runs are added.
+paper's is 1.5 M), so a cell trained for less says so. With both checkpoints evaluated, every
+run also gets a paired check, shield on and off: best minus last episode by episode (paired by
+seed) in collisions, speed and episode reward, mean ± 95 % CI, and whether best is not worse
+(it is worse with more collisions beyond the interval, or, collisions not different beyond it,
+a lower episode reward beyond it).
+
+Every evaluation runs in the settings ``--set`` gives (runs and references alike); a run trained
+with another ``initial_speed`` than the evaluation's (``rest`` unless ``--set`` says otherwise)
+is refused, so that e.g. runs trained with ``--set initial_speed=random`` are evaluated with it.
+Evaluations are cached beside each run (``<run>/eval/<tag>-<shield>.json`` for ``best``,
+``<run>/eval/last-<tag>-<shield>.json`` for ``last``, with the digest of the checkpoint they
+judged) and under ``--out/refs``, so the command can be re-run as runs are added; a cached
+result from before a metric of the table existed is run again.
 
 ``--train`` first launches the runs of the grid ``--variants x --densities x --obs x --seeds`` that
 ``--runs`` does not hold yet (``--steps`` each, named ``<variant>-<obs>-d<density>-s<seed>``,
 warm-started like the evaluation), one after another with ``--workers`` collectors.
 
-Writes ``methods.md`` (the tables), ``methods.json`` (every cell and run), ``configs/`` (each
-run's ``config.json``), ``episode_<density>.png`` (speed and fuel over an episode per method:
-the paper's figures 5-8), ``learning_<density>.png`` (training reward and collisions per
-episode, mean and min-max band over seeds, as the paper's figure 4) and ``snapshot.png`` (a
-top-down view of the junction under the best learned run).
+Writes ``methods.md`` (the tables, one row per method and checkpoint, and the best-against-last
+check), ``methods.json`` (every cell and run, and ``best_vs_last``), ``configs/`` (each run's
+``config.json``), ``episode_<density>.png`` (speed and fuel over an episode per method: the
+paper's figures 5-8), ``learning_<density>.png`` (training reward and collisions per episode,
+mean and min-max band over seeds, as the paper's figure 4) and ``snapshot.png`` (a top-down view
+of the junction under the best learned run); the figures use the ``best`` checkpoint (the first
+of ``--checkpoints`` without it).
 """
 
 from __future__ import annotations
@@ -42,6 +58,7 @@ import multiprocessing as mp
 import shutil
 import sys
 import time
+from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
@@ -66,6 +83,7 @@ from stack.run_setup import shield_load_spec
 from training.config import PAPER_TRAINER_RECIPE, TrainConfig
 from training.registry import METHOD_NAMES
 from training.rollout import start_episode
+from training.selection import kept_what_it_found
 from training.train import train
 
 matplotlib.use("Agg")
@@ -81,6 +99,7 @@ FLOOR, CEILING = "sumo", LIMIT_POLICY
 GAP_HEADER = "share of the sumo-to-limit gap"
 METRICS = (
     ("avg_speed_mps", "speed m/s"),
+    ("avg_moving_speed_mps", "moving speed m/s"),
     ("avg_fuel_ml_s", "fuel ml/s"),
     ("collisions", "collisions/ep"),
     ("mean_delay_s", "delay s"),
@@ -101,6 +120,14 @@ PAPER_ROWS: tuple[dict[str, Any], ...] = (
 """The paper's tables II and III, quoted (no shield; speed with the zero-speed stretches wiped
 out; collisions as the paper counts them, per evaluation, unit not stated)."""
 PAPER_BUDGET = 1_500_000
+CHECKPOINTS = ("best", "last")
+"""The checkpoints of a run that can be evaluated: ``best`` (the one the run selected on its
+selection seeds) and ``last`` (where its budget ended)."""
+PAIRED_KEYS = (("collisions", "collisions/ep"), ("avg_speed_mps", "speed m/s"),
+               ("episode_reward", "episode reward"))
+"""The per-episode figures of the paired best-against-last check."""
+RECORD_KEYS = ("seed", *(key for key, _ in METRICS), "episode_reward")
+"""What every episode record of a cached evaluation must hold to be reused."""
 
 
 @dataclass(frozen=True)
@@ -116,6 +143,8 @@ class RunInfo:
     """``--steps`` of the run."""
     trained: int
     """Environment steps of its last checkpoint."""
+    initial_speed: str = "rest"
+    """The ``initial_speed`` it was trained with (``rest`` where its config has none)."""
 
     @property
     def finished(self) -> bool:
@@ -139,7 +168,7 @@ def read_run(path: Path) -> RunInfo | None:
     return RunInfo(path=path, variant=train_config["variant"],
                    density=float(train_config["density"]), obs=str(env.get("obs", "paper")),
                    seed=int(train_config["seed"]), budget=int(train_config["steps"]),
-                   trained=trained)
+                   trained=trained, initial_speed=str(env.get("initial_speed", "rest")))
 
 
 def discover_runs(runs_dir: Path) -> tuple[list[RunInfo], list[RunInfo]]:
@@ -148,6 +177,34 @@ def discover_runs(runs_dir: Path) -> tuple[list[RunInfo], list[RunInfo]]:
     found = [read_run(p) for p in sorted(runs_dir.iterdir()) if p.is_dir()]
     runs = [r for r in found if r is not None]
     return [r for r in runs if r.finished], [r for r in runs if not r.finished]
+
+
+def check_initial_speed(runs: Sequence[RunInfo], extra: dict[str, Any] | None) -> None:
+    """``ValueError`` naming the runs trained with another ``initial_speed`` than the
+    evaluation's (``--set initial_speed=...``, ``rest`` unless given): a run is measured in its
+    own setting, and one table holds one setting."""
+    wanted = str((extra or {}).get("initial_speed", "rest"))
+    wrong = [r for r in runs if r.initial_speed != wanted]
+    if wrong:
+        names = ", ".join(f"{r.path} (initial_speed={r.initial_speed})" for r in wrong)
+        raise ValueError(f"run(s) {names} trained with another initial_speed than the "
+                         f"evaluation's initial_speed={wanted}: pass --set initial_speed="
+                         f"{wrong[0].initial_speed} (one table holds one setting)")
+
+
+def parse_checkpoints(text: str) -> list[str]:
+    """The checkpoints of ``--checkpoints`` (comma-separated, in order, each once);
+    ``ValueError`` for an empty list or a name not in :data:`CHECKPOINTS`."""
+    names = list(dict.fromkeys(n.strip() for n in text.split(",") if n.strip()))
+    bad = sorted(set(names) - set(CHECKPOINTS))
+    if bad or not names:
+        raise ValueError(f"--checkpoints {text!r} must name some of {', '.join(CHECKPOINTS)}")
+    return names
+
+
+def primary_checkpoint(checkpoints: Sequence[str]) -> str:
+    """The checkpoint the figures use: ``best`` if evaluated, else the first one given."""
+    return "best" if "best" in checkpoints else checkpoints[0]
 
 
 # ---------------------------------------------------------------------- evaluation
@@ -172,12 +229,16 @@ def policy_digest(policy: str) -> str | None:
 def _cached(job: EvalJob) -> dict[str, Any] | None:
     """The cached result of ``job`` if it was made with the policy as it is now: the same
     weights, and the driver and junction the policy runs with now (a cached ``overpass`` from
-    before the limit became policy-driven is run again)."""
+    before the limit became policy-driven is run again), and if its records hold every key of
+    :data:`RECORD_KEYS` (one from before ``avg_moving_speed_mps`` was recorded is run again)."""
     if not job.cache.is_file():
         return None
     result: dict[str, Any] = json.loads(job.cache.read_text())
     if result.get("policy_sha1") != policy_digest(job.policy):
         return None
+    records = result.get("episodes")
+    if not records or any(key not in r for r in records for key in RECORD_KEYS):
+        return None  # from before a metric of the table (avg_moving_speed_mps, say) existed
     return result if stale_reason(job.policy, result.get("config", {})) is None else None
 
 
@@ -225,13 +286,28 @@ def protocol_overrides_of(protocol: str) -> dict[str, Any]:
     return dict(PROTOCOLS[protocol])
 
 
+def run_key(path: str | Path, checkpoint: str, shield: bool) -> str:
+    """The key of a run's evaluation in :func:`eval_jobs`' index."""
+    return f"{path}|{checkpoint}|{shield}"
+
+
+def run_cache_name(checkpoint: str, tag: str, shield: bool) -> str:
+    """The cache file of a run's evaluation of ``checkpoint`` (in ``<run>/eval``):
+    ``<tag>-<shield>.json`` for ``best`` (the name from before ``last`` was evaluated too),
+    ``<checkpoint>-<tag>-<shield>.json`` for another."""
+    name = f"{tag}-{'shield' if shield else 'noshield'}.json"
+    return name if checkpoint == "best" else f"{checkpoint}-{name}"
+
+
 def eval_jobs(runs: list[RunInfo], densities: list[float], protocol: str, out: Path,
-              first_seed: int, episodes: int, extra: dict[str, Any] | None = None
+              first_seed: int, episodes: int, extra: dict[str, Any] | None = None,
+              checkpoints: Sequence[str] = CHECKPOINTS
               ) -> tuple[list[EvalJob], dict[str, EvalJob]]:
-    """The evaluations of every run (shield on and off) and of the references per density,
-    under the protocol's overrides and ``extra`` (``--set``); the second value maps
-    ``run path|shield`` and ``reference|density|shield`` to its job. A cache file's name says
-    the protocol, the seeds and (a digest of) the extra overrides."""
+    """The evaluations of every run's ``checkpoints`` (shield on and off) and of the references
+    per density, under the protocol's overrides and ``extra`` (``--set``); the second value maps
+    :func:`run_key` (``run path|checkpoint|shield``) and ``reference|density|shield`` to its
+    job. A cache file's name says the checkpoint (:func:`run_cache_name`), the protocol, the
+    seeds and (a digest of) the extra overrides."""
     base = {**protocol_overrides_of(protocol), **(extra or {})}
     tag = f"{protocol}-s{first_seed}x{episodes}"
     if extra:
@@ -240,13 +316,14 @@ def eval_jobs(runs: list[RunInfo], densities: list[float], protocol: str, out: P
     jobs: list[EvalJob] = []
     index: dict[str, EvalJob] = {}
     for run in runs:
-        for shield in (True, False):
-            overrides = {**base, "obs": run.obs, "road_side": "zones" if shield else "none"}
-            name = f"{tag}-{'shield' if shield else 'noshield'}.json"
-            job = EvalJob(str(run.path / "checkpoints" / "best"), run.density, shield,
-                          tuple(sorted(overrides.items())), run.path / "eval" / name)
-            jobs.append(job)
-            index[f"{run.path}|{shield}"] = job
+        for checkpoint in checkpoints:
+            for shield in (True, False):
+                overrides = {**base, "obs": run.obs, "road_side": "zones" if shield else "none"}
+                job = EvalJob(str(run.path / "checkpoints" / checkpoint), run.density, shield,
+                              tuple(sorted(overrides.items())),
+                              run.path / "eval" / run_cache_name(checkpoint, tag, shield))
+                jobs.append(job)
+                index[run_key(run.path, checkpoint, shield)] = job
     for density in densities:
         for policy in REFERENCES:
             for shield in (True, False) if policy in SHIELDED_REFERENCES else (True,):
@@ -266,30 +343,76 @@ def episode_means(result: dict[str, Any]) -> dict[str, float]:
     return {key: float(np.mean([r[key] for r in records])) for key, _ in METRICS}
 
 
+def best_not_worse(collisions: dict[str, float], reward: dict[str, float]) -> bool:
+    """The verdict of a paired best-minus-last check (each ``{"mean", "ci95"}`` of the
+    per-episode differences): best is worse if it has more collisions beyond the 95 % CI, or,
+    with collisions not different beyond it, a lower episode reward beyond it
+    (:func:`training.selection.kept_what_it_found`)."""
+    return kept_what_it_found((collisions["mean"], collisions["ci95"]),
+                              (reward["mean"], reward["ci95"]))
+
+
+def paired_best_minus_last(best: list[dict[str, Any]], last: list[dict[str, Any]]
+                           ) -> dict[str, Any]:
+    """Best minus last on the same held-out episodes (records paired by their ``seed``): per
+    figure of :data:`PAIRED_KEYS`, the mean and 95 % CI half-width of the per-episode
+    differences, the number of ``episodes`` paired, and the verdict ``best_not_worse``
+    (:func:`best_not_worse`). ``ValueError`` if no seed is in both."""
+    by_seed = {int(r["seed"]): r for r in last}
+    pairs = [(r, by_seed[int(r["seed"])]) for r in sorted(best, key=lambda r: int(r["seed"]))
+             if int(r["seed"]) in by_seed]
+    if not pairs:
+        raise ValueError("best and last were evaluated on no common episode")
+    out: dict[str, Any] = {"episodes": len(pairs)}
+    for key, _ in PAIRED_KEYS:
+        mean, half = mean_ci95([float(b[key]) - float(a[key]) for b, a in pairs])
+        out[key] = {"mean": mean, "ci95": half}
+    out["best_not_worse"] = best_not_worse(out["collisions"], out["episode_reward"])
+    return out
+
+
 def aggregate(runs: list[RunInfo], results: dict[Path, dict[str, Any]],
-              index: dict[str, EvalJob], densities: list[float]) -> dict[str, Any]:
-    """Cells (across seeds) and references (across episodes), shield on and off."""
+              index: dict[str, EvalJob], densities: list[float],
+              checkpoints: Sequence[str] = CHECKPOINTS) -> dict[str, Any]:
+    """Cells (across seeds, one per checkpoint) and references (across episodes), shield on
+    and off; with both ``best`` and ``last`` evaluated, the paired best-minus-last check of every
+    run (``best_vs_last``, and ``best_minus_last`` in its entries of the ``best`` cells)."""
     cells: list[dict[str, Any]] = []
+    best_vs_last: list[dict[str, Any]] = []
+    paired = "best" in checkpoints and "last" in checkpoints
     keys = sorted({r.cell for r in runs}, key=lambda c: (c[1], c[2], METHODS.index(c[0])
                                                          if c[0] in METHODS else 99))
     for variant, density, obs in keys:
         members = sorted((r for r in runs if r.cell == (variant, density, obs)),
                          key=lambda r: r.seed)
-        for shield in (True, False):
-            per_run = [episode_means(results[index[f"{r.path}|{shield}"].cache])
-                       for r in members]
-            figures = {}
-            for key, _ in METRICS:
-                values = [m[key] for m in per_run]
-                mean, half = mean_ci95(values)
-                figures[key] = {"mean": mean, "ci95": half if len(values) > 1 else None}
-            cells.append({
-                "variant": variant, "density": density, "obs": obs, "shield": shield,
-                "seeds": [r.seed for r in members], "budget_steps": [r.trained for r in members],
-                "figures": figures,
-                "runs": [{"path": str(r.path), "seed": r.seed, "steps": r.trained, **m}
-                         for r, m in zip(members, per_run, strict=True)],
-            })
+        for checkpoint in checkpoints:
+            for shield in (True, False):
+                per_run = [episode_means(results[index[run_key(r.path, checkpoint,
+                                                               shield)].cache])
+                           for r in members]
+                figures = {}
+                for key, _ in METRICS:
+                    values = [m[key] for m in per_run]
+                    mean, half = mean_ci95(values)
+                    figures[key] = {"mean": mean, "ci95": half if len(values) > 1 else None}
+                entries = [{"path": str(r.path), "seed": r.seed, "steps": r.trained, **m}
+                           for r, m in zip(members, per_run, strict=True)]
+                if paired and checkpoint == "best":
+                    for run, entry in zip(members, entries, strict=True):
+                        check = paired_best_minus_last(
+                            results[index[run_key(run.path, "best", shield)].cache]["episodes"],
+                            results[index[run_key(run.path, "last", shield)].cache]["episodes"])
+                        entry["best_minus_last"] = check
+                        best_vs_last.append({"path": str(run.path), "variant": variant,
+                                             "density": density, "obs": obs, "seed": run.seed,
+                                             "shield": shield, **check})
+                cells.append({
+                    "variant": variant, "density": density, "obs": obs,
+                    "checkpoint": checkpoint, "shield": shield,
+                    "seeds": [r.seed for r in members],
+                    "budget_steps": [r.trained for r in members],
+                    "figures": figures, "runs": entries,
+                })
     references: list[dict[str, Any]] = []
     for density in densities:
         for policy in REFERENCES:
@@ -304,7 +427,7 @@ def aggregate(runs: list[RunInfo], results: dict[Path, dict[str, Any]],
                 references.append({"policy": policy, "density": density, "shield": shield,
                                    "episodes": len(records), "figures": figures})
     add_gap_shares(cells, references)
-    return {"cells": cells, "references": references}
+    return {"cells": cells, "references": references, "best_vs_last": best_vs_last}
 
 
 def add_gap_shares(cells: list[dict[str, Any]], references: list[dict[str, Any]]) -> None:
@@ -343,14 +466,15 @@ def _cell_text(figure: dict[str, Any], key: str) -> str:
 
 def summary_table(summary: dict[str, Any], densities: list[float]) -> list[str]:
     """One compact table of the headline figures: per density, speed with the shield and its
-    share of the sumo-to-limit gap, speed without the shield, and collisions and fuel without it
-    (the paper's columns), each learned row over its seeds."""
+    share of the sumo-to-limit gap, speed and moving speed without the shield, and collisions
+    and fuel without it (the paper's columns), each learned row (one per checkpoint) over its
+    seeds."""
     columns = [(d, shield, key) for d in densities
                for shield, key in ((True, "avg_speed_mps"), (True, "gap_share"),
-                                   (False, "avg_speed_mps"), (False, "collisions"),
-                                   (False, "avg_fuel_ml_s"))]
-    names = {"avg_speed_mps": "speed", "gap_share": GAP_HEADER, "collisions": "collisions/ep",
-             "avg_fuel_ml_s": "fuel"}
+                                   (False, "avg_speed_mps"), (False, "avg_moving_speed_mps"),
+                                   (False, "collisions"), (False, "avg_fuel_ml_s"))]
+    names = {"avg_speed_mps": "speed", "avg_moving_speed_mps": "moving speed",
+             "gap_share": GAP_HEADER, "collisions": "collisions/ep", "avg_fuel_ml_s": "fuel"}
 
     def text(row: dict[str, Any] | None, key: str) -> str:
         if key == "gap_share":
@@ -375,17 +499,21 @@ def summary_table(summary: dict[str, Any], densities: list[float]) -> list[str]:
             row = find(summary["references"], density, shield, policy=policy)
             values.append(text(row, key))
         lines.append(f"| `{policy}` (reference) | - | " + " | ".join(values) + " |")
-    learned = sorted({(c["variant"], c["obs"]) for c in summary["cells"]},
-                     key=lambda k: (k[1], METHODS.index(k[0]) if k[0] in METHODS else 99))
-    for variant, obs in learned:
+    order = list(dict.fromkeys(c["checkpoint"] for c in summary["cells"]))
+    learned = sorted({(c["variant"], c["obs"], c["checkpoint"]) for c in summary["cells"]},
+                     key=lambda k: (k[1], METHODS.index(k[0]) if k[0] in METHODS else 99,
+                                    order.index(k[2])))
+    for variant, obs, checkpoint in learned:
         values, seeds = [], set()
         for density, shield, key in columns:
-            row = find(summary["cells"], density, shield, variant=variant, obs=obs)
+            row = find(summary["cells"], density, shield, variant=variant, obs=obs,
+                       checkpoint=checkpoint)
             values.append(text(row, key))
             if row:
                 seeds.add(len(row["seeds"]))
         count = "/".join(str(n) for n in sorted(seeds))
-        lines.append(f"| `{variant}` ({obs}) | {count} | " + " | ".join(values) + " |")
+        lines.append(f"| `{variant}` ({obs}, {checkpoint}) | {count} | " + " | ".join(values)
+                     + " |")
     for label in dict.fromkeys(row["label"] for row in PAPER_ROWS):
         values = []
         for density, shield, key in columns:
@@ -405,9 +533,12 @@ def markdown(summary: dict[str, Any], densities: list[float], protocol: str, fir
         f"Every row runs the same {episodes} held-out episodes (seeds {first_seed}-"
         f"{first_seed + episodes - 1}, protocol `{protocol}`). A learned row: mean over its "
         "training seeds of each run's mean over the episodes, ± the 95 % CI across seeds (no "
-        "interval with one seed). A reference row: mean ± 95 % CI over the episodes. The "
-        "budget column gives each run's environment steps. Quoted rows are the paper's own "
-        "numbers (no shield; its speed leaves out zero-speed stretches). The "
+        "interval with one seed), one row per checkpoint evaluated (`best`: the one each run "
+        "selected; `last`: where its budget ended). A reference row: mean ± 95 % CI over the "
+        "episodes. The budget column gives each run's environment steps. Quoted rows are the "
+        "paper's own numbers (no shield; its speed leaves out zero-speed stretches); our "
+        "speed is over all vehicles on the road, the moving speed over the moving ones only "
+        "(the other reading of the paper's). The "
         f"{GAP_HEADER}: the share of the average-speed gap from `{FLOOR}` (SUMO's drivers at the "
         f"priority junction) to the limit `{CEILING}` (the `accelerate` rule through a junction "
         "where no movement conflicts with another) that a row's mean speed closes, 0 at "
@@ -430,7 +561,7 @@ def markdown(summary: dict[str, Any], densities: list[float], protocol: str, fir
             for cell in summary["cells"]:
                 if cell["density"] == density and cell["shield"] == shield:
                     values = " | ".join(_cell_text(cell["figures"][k], k) for k, _ in METRICS)
-                    lines.append(f"| `{cell['variant']}` | {cell['obs']} | "
+                    lines.append(f"| `{cell['variant']}` ({cell['checkpoint']}) | {cell['obs']} | "
                                  f"{len(cell['seeds'])} | {_budget(cell['budget_steps'])} | "
                                  f"{values} | {_share_text(cell)} |")
             if not shield:
@@ -441,7 +572,35 @@ def markdown(summary: dict[str, Any], densities: list[float], protocol: str, fir
                         lines.append(f"| {row['label']} (quoted) | paper | 3 | 1.5M | {values} "
                                      "| - |")
             lines.append("")
+    lines += best_vs_last_section(summary.get("best_vs_last", []), episodes)
     return "\n".join(lines)
+
+
+def best_vs_last_section(checks: list[dict[str, Any]], episodes: int) -> list[str]:
+    """The markdown of the paired best-against-last check: per run and shield setting, the
+    differences best - last and the verdict (nothing without checks)."""
+    if not checks:
+        return []
+    lines = [
+        "## Best against last checkpoint",
+        "",
+        f"Each run's `best` checkpoint minus its `last` one on the same {episodes} held-out "
+        "episodes (paired by seed), mean ± 95 % CI of the per-episode differences. Best is "
+        "worse if it has more collisions beyond the interval, or, with collisions not different "
+        "beyond it, a lower episode reward beyond it.",
+        "",
+        "| run | shield | " + " | ".join(f"{h} (best - last)" for _, h in PAIRED_KEYS)
+        + " | best not worse |",
+        "|" + " --- |" * (3 + len(PAIRED_KEYS)),
+    ]
+    for check in checks:
+        values = " | ".join(_cell_text(check[k], k) for k, _ in PAIRED_KEYS)
+        lines.append(f"| {Path(check['path']).name} | {'with' if check['shield'] else 'without'} "
+                     f"| {values} | {'yes' if check['best_not_worse'] else 'no'} |")
+    worse = [f"{Path(c['path']).name} ({'with' if c['shield'] else 'without'} the shield)"
+             for c in checks if not c["best_not_worse"]]
+    lines += ["", "Best worse than last: " + (", ".join(worse) if worse else "none") + ".", ""]
+    return lines
 
 
 # ---------------------------------------------------------------------- figures
@@ -461,9 +620,10 @@ def _label(cell: dict[str, Any]) -> str:
 
 def plot_episodes(summary: dict[str, Any], results: dict[Path, dict[str, Any]],
                   index: dict[str, EvalJob], density: float, path: Path,
-                  step_length_s: float = 0.1) -> Path:
+                  step_length_s: float = 0.1, checkpoint: str = "best") -> Path:
     """Speed and fuel of all vehicles over an episode (mean over episodes, then over seeds),
-    one line per method (shield on) and per reference: the paper's figures 5-8."""
+    one line per method (shield on, its ``checkpoint``) and per reference: the paper's figures
+    5-8."""
     import matplotlib.pyplot as plt
 
     fig, (ax_speed, ax_fuel) = plt.subplots(2, 1, figsize=(9, 7), sharex=True)
@@ -472,9 +632,10 @@ def plot_episodes(summary: dict[str, Any], results: dict[Path, dict[str, Any]],
         result = results[index[f"{policy}|{density:g}|True"].cache]
         lines.append((policy, result["speed_series"], result["fuel_series"], "--"))
     for cell in summary["cells"]:
-        if cell["density"] != density or not cell["shield"]:
+        if cell["density"] != density or not cell["shield"] or cell["checkpoint"] != checkpoint:
             continue
-        per_run = [results[index[f"{r['path']}|True"].cache] for r in cell["runs"]]
+        per_run = [results[index[run_key(r["path"], checkpoint, True)].cache]
+                   for r in cell["runs"]]
         speed = nanmean_rows([r["speed_series"] for r in per_run]).tolist()
         fuel = nanmean_rows([r["fuel_series"] for r in per_run]).tolist()
         lines.append((_label(cell), speed, fuel, "-" if cell["obs"] == "paper" else ":"))
@@ -492,8 +653,8 @@ def plot_episodes(summary: dict[str, Any], results: dict[Path, dict[str, Any]],
     for ax in (ax_speed, ax_fuel):
         ax.grid(alpha=0.3)
     ax_speed.legend(fontsize=7, ncol=2)
-    fig.suptitle(f"All vehicles, {density:g} veh/h/lane, with the shield "
-                 "(mean over episodes and seeds)")
+    fig.suptitle(f"All vehicles, {density:g} veh/h/lane, with the shield, {checkpoint} "
+                 "checkpoints (mean over episodes and seeds)")
     return _save(fig, path)
 
 
@@ -516,14 +677,15 @@ def learning_curve(run: RunInfo, window: int = 10) -> tuple[np.ndarray, np.ndarr
 
 
 def plot_learning(summary: dict[str, Any], runs: list[RunInfo], density: float,
-                  path: Path) -> Path:
+                  path: Path, checkpoint: str = "best") -> Path:
     """Training episode reward and collisions per episode over training, per method: the mean
-    over seeds and the min-max band (the paper's figure 4 and its shading)."""
+    over seeds and the min-max band (the paper's figure 4 and its shading); one line per cell
+    (the cells of ``checkpoint``: training is the same for every checkpoint)."""
     import matplotlib.pyplot as plt
 
     fig, (ax_reward, ax_collisions) = plt.subplots(2, 1, figsize=(9, 7), sharex=True)
     for cell in summary["cells"]:
-        if cell["density"] != density or not cell["shield"]:
+        if cell["density"] != density or not cell["shield"] or cell["checkpoint"] != checkpoint:
             continue
         curves = [learning_curve(r) for r in runs if r.cell == (cell["variant"], density,
                                                                  cell["obs"])]
@@ -647,7 +809,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_coordination_arguments(sub.add_parser(
         "coordination", help="learned policies across training seeds against the rules, and "
                              "the bars the shipped seed must pass (experiments.coordination)"))
-    methods = sub.add_parser("methods", help="the method table over seeds (see the module doc)")
+    methods = sub.add_parser("methods", help="the method table over seeds, best and last "
+                             "checkpoints, with a paired best-against-last check and the "
+                             "moving-speed column (see the module doc)")
     methods.add_argument("--runs", type=Path, required=True,
                          help="folder of training runs (required)")
     methods.add_argument("--out", type=Path, required=True,
@@ -661,6 +825,11 @@ def build_parser() -> argparse.ArgumentParser:
                               "on)")
     methods.add_argument("--protocol", default="warm",
                          help="cold or warm (default: %(default)s)")
+    methods.add_argument("--checkpoints", default=",".join(CHECKPOINTS),
+                         help="comma-separated checkpoints of every run to evaluate, each its "
+                              "own table row: best (the run's selected one), last (where its "
+                              "budget ended); with both, a paired best-minus-last check of "
+                              "every run (default: %(default)s)")
     methods.add_argument("--workers", type=int, default=2,
                          help="parallel evaluation processes, and collectors of a run trained "
                               "with --train (default: %(default)s)")
@@ -683,8 +852,10 @@ def build_parser() -> argparse.ArgumentParser:
                          help="with --train: the runs' collectors as Ray actors (a local Ray "
                               "instance, or the cluster at ADDRESS; default: no Ray)")
     methods.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                         help="environment override of every evaluation (and new run; "
-                              "repeatable; default: none)")
+                         help="environment override of every evaluation, runs and references "
+                              "alike (and new run; repeatable; a run trained with another "
+                              "initial_speed is refused: pass --set initial_speed=random for "
+                              "runs trained so; default: none)")
     return parser
 
 
@@ -705,6 +876,7 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError("--episodes, --workers and --steps must be >= 1")
         check_evaluation_seeds(args.seed, args.episodes, report=True)
         protocol_overrides_of(args.protocol)
+        checkpoints = parse_checkpoints(args.checkpoints)
         variants = [v for v in args.variants.split(",") if v]
         unknown = sorted(set(variants) - set(METHODS))
         if unknown:
@@ -721,6 +893,8 @@ def main(argv: list[str] | None = None) -> int:
         if {"obs", "road_side", "safety_shield", "conflict_model", "density"} & set(extra):
             raise ValueError("--set obs, road_side and density are the table's own axes")
         EnvConfig.from_kwargs(**extra)  # unknown or bad values, named
+        if args.train and args.runs.is_dir():  # before hours of training, not after
+            check_initial_speed(discover_runs(args.runs)[0], extra)
     except ValueError as exc:
         print(f"cav-report: {exc}", file=sys.stderr)
         return 2
@@ -728,6 +902,11 @@ def main(argv: list[str] | None = None) -> int:
         train_grid(args.runs, variants, densities, obs_modes, seeds, args.steps, args.workers,
                    args.protocol, extra, args.ray)
     runs, unfinished = discover_runs(args.runs)
+    try:
+        check_initial_speed(runs, extra)
+    except ValueError as exc:
+        print(f"cav-report: {exc}", file=sys.stderr)
+        return 2
     for run in unfinished:
         print(f"cav-report: left out {run.path.name}: trained {run.trained:,} of its "
               f"{run.budget:,} steps (resume it with cav-train --resume {run.path})",
@@ -738,11 +917,12 @@ def main(argv: list[str] | None = None) -> int:
     densities = sorted({r.density for r in runs})
     args.out.mkdir(parents=True, exist_ok=True)
     jobs, index = eval_jobs(runs, densities, args.protocol, args.out, args.seed, args.episodes,
-                            extra)
+                            extra, checkpoints)
     results = run_jobs(jobs, args.seed, args.episodes, args.workers)
-    summary = aggregate(runs, results, index, densities)
+    summary = aggregate(runs, results, index, densities, checkpoints)
+    shown = primary_checkpoint(checkpoints)
     document = {"protocol": args.protocol, "first_seed": args.seed, "episodes": args.episodes,
-                "paper": list(PAPER_ROWS), **summary}
+                "checkpoints": checkpoints, "paper": list(PAPER_ROWS), **summary}
     (args.out / "methods.json").write_text(json.dumps(document, indent=1, allow_nan=False))
     configs = args.out / "configs"
     configs.mkdir(exist_ok=True)
@@ -754,13 +934,15 @@ def main(argv: list[str] | None = None) -> int:
             f"{r.path.name} ({r.trained:,} of {r.budget:,} steps)" for r in unfinished) + "."
     (args.out / "methods.md").write_text(table + "\n")
     for density in densities:
-        plot_episodes(summary, results, index, density, args.out / f"episode_{density:g}.png")
-        plot_learning(summary, runs, density, args.out / f"learning_{density:g}.png")
-    learned = [c for c in summary["cells"] if c["shield"]]
+        plot_episodes(summary, results, index, density, args.out / f"episode_{density:g}.png",
+                      checkpoint=shown)
+        plot_learning(summary, runs, density, args.out / f"learning_{density:g}.png",
+                      checkpoint=shown)
+    learned = [c for c in summary["cells"] if c["shield"] and c["checkpoint"] == shown]
     if learned:
         best = max(learned, key=lambda c: c["figures"]["avg_speed_mps"]["mean"])
         top = max(best["runs"], key=lambda r: r["avg_speed_mps"])
-        plot_snapshot(Path(top["path"]) / "checkpoints" / "best", best["density"], best["obs"],
+        plot_snapshot(Path(top["path"]) / "checkpoints" / shown, best["density"], best["obs"],
                       args.protocol, args.seed, args.out / "snapshot.png", extra)
     print(table)
     print(f"[methods] wrote {args.out / 'methods.md'}, methods.json and the PNGs",

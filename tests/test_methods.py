@@ -1,5 +1,6 @@
-"""``cav-report methods``: a tiny grid trained and evaluated by the one command, the table's
-figures against the runs' own evaluation records, and the caches reused on a second run."""
+"""``cav-report methods``: a tiny grid trained and evaluated by the one command (its best and
+last checkpoints), the table's figures and the paired best-against-last check against the runs'
+own evaluation records, and the caches reused on a second run."""
 
 from __future__ import annotations
 
@@ -10,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments.methods import METRICS, main, run_name
-from sim_bridge.stats import ci95
+from experiments.methods import METRICS, PAIRED_KEYS, main, run_name
+from sim_bridge.stats import ci95, mean_ci95
 
 pytestmark = pytest.mark.sumo
 SETS = ["--set", "episode_steps=40", "--set", "warmup_steps=50"]
@@ -30,21 +31,46 @@ def test_the_method_table_of_a_tiny_grid(tmp_path: Path, capsys) -> None:
     assert config["env"]["episode_steps"] == 40 and config["env"]["warmup_steps"] == 50
 
     document = json.loads((out / "methods.json").read_text())
-    cells = {(c["variant"], c["shield"]): c for c in document["cells"]}
-    assert set(cells) == {(v, s) for v in ("qmix", "mappo") for s in (True, False)}
-    for (variant, shield), cell in cells.items():
+    assert document["checkpoints"] == ["best", "last"]
+    cells = {(c["variant"], c["checkpoint"], c["shield"]): c for c in document["cells"]}
+    assert set(cells) == {(v, ck, s) for v in ("qmix", "mappo") for ck in ("best", "last")
+                          for s in (True, False)}
+
+    def records_of(variant: str, seed: int, checkpoint: str, shield: bool) -> list[dict]:
+        folder = runs / run_name(variant, "paper", 150.0, seed) / "eval"
+        prefix = "" if checkpoint == "best" else f"{checkpoint}-"
+        [cache] = folder.glob(f"{prefix}warm-s2000000x2-set*-{'shield' if shield else 'noshield'}"
+                              ".json")
+        records = json.loads(cache.read_text())["episodes"]
+        assert [r["seed"] for r in records] == [2000000, 2000001]
+        return records
+
+    for (variant, checkpoint, shield), cell in cells.items():
         assert cell["seeds"] == [0, 1] and cell["budget_steps"] == [400, 400]
-        tag = "shield" if shield else "noshield"
         for key, _ in METRICS:
-            per_run = []
-            for seed in (0, 1):
-                folder = runs / run_name(variant, "paper", 150.0, seed) / "eval"
-                [cache] = folder.glob(f"warm-s2000000x2-set*-{tag}.json")
-                records = json.loads(cache.read_text())["episodes"]
-                assert [r["seed"] for r in records] == [2000000, 2000001]
-                per_run.append(np.mean([r[key] for r in records]))
+            per_run = [np.mean([r[key] for r in records_of(variant, seed, checkpoint, shield)])
+                       for seed in (0, 1)]
             assert cell["figures"][key]["mean"] == pytest.approx(np.mean(per_run))
             assert cell["figures"][key]["ci95"] == pytest.approx(ci95(per_run))
+    # the paired check of every run and shield setting: best - last episode by episode
+    checks = {(c["variant"], c["seed"], c["shield"]): c for c in document["best_vs_last"]}
+    assert set(checks) == {(v, seed, s) for v in ("qmix", "mappo") for seed in (0, 1)
+                           for s in (True, False)}
+    for (variant, seed, shield), check in checks.items():
+        best = records_of(variant, seed, "best", shield)
+        last = records_of(variant, seed, "last", shield)
+        for key, _ in PAIRED_KEYS:
+            mean, half = mean_ci95([b[key] - a[key] for b, a in zip(best, last, strict=True)])
+            assert check[key] == {"mean": pytest.approx(mean), "ci95": pytest.approx(half)}
+        worse = (check["collisions"]["mean"] > check["collisions"]["ci95"]
+                 or (abs(check["collisions"]["mean"]) <= check["collisions"]["ci95"]
+                     and check["episode_reward"]["mean"] < -check["episode_reward"]["ci95"]))
+        assert check["best_not_worse"] is (not worse)
+        [entry] = [r for r in cells[(variant, "best", shield)]["runs"] if r["seed"] == seed]
+        assert entry["path"] == check["path"]
+        assert entry["best_minus_last"] == {k: v for k, v in check.items() if k in
+                                            entry["best_minus_last"]}
+        assert all("best_minus_last" not in r for r in cells[(variant, "last", shield)]["runs"])
     references = {(r["policy"], r["shield"]) for r in document["references"]}
     assert references == {(p, s) for p in ("overpass", "overpass-sumo", "sumo", "signal",
                                            "accelerate")
@@ -77,10 +103,17 @@ def test_the_method_table_of_a_tiny_grid(tmp_path: Path, capsys) -> None:
     limit_rows = [line for line in table.splitlines()
                   if line.startswith("| `overpass` (reference) | - | - | - |")]
     assert len(limit_rows) == 2 and all(line.endswith("| 1.00 |") for line in limit_rows)
-    assert "| `mappo` | paper | 2 | 0.4k (paper 1.5M) |" in table
+    assert "| `mappo` (best) | paper | 2 | 0.4k (paper 1.5M) |" in table
+    assert "| `mappo` (last) | paper | 2 | 0.4k (paper 1.5M) |" in table
+    assert "| moving speed m/s |" in table
+    paired = table.split("## Best against last checkpoint")[1]
+    for variant in ("qmix", "mappo"):
+        for seed in (0, 1):
+            assert paired.count(f"| {run_name(variant, 'paper', 150.0, seed)} | with") == 2
     assert "paper: PPO (quoted)" in table and "without the safety shield" in table
     summary_rows = table.split("## Summary")[1].split("\n## ")[0]
-    assert "| `mappo` (paper) | 2 |" in summary_rows
+    assert "| `mappo` (paper, best) | 2 |" in summary_rows
+    assert "| `mappo` (paper, last) | 2 |" in summary_rows
     assert "| paper: PPO (quoted) | 3 |" in summary_rows
     assert sorted(p.stem for p in (out / "configs").iterdir()) == names
     for png in ("episode_150.png", "learning_150.png", "snapshot.png"):
@@ -108,7 +141,7 @@ def test_the_method_table_of_a_tiny_grid(tmp_path: Path, capsys) -> None:
     assert "2 evaluations of 2 episodes to run" in err
     assert "left out qmix-paper-d150-s9: trained 400 of its 800 steps" in err
     table = (out / "methods.md").read_text()
-    assert "| `qmix` | paper | 2 |" in table  # the cell holds the two finished seeds only
+    assert "| `qmix` (best) | paper | 2 |" in table  # the cell holds the two finished seeds only
     assert "Left out, not trained to their budget: qmix-paper-d150-s9 (400 of 800 steps)" in table
 
 

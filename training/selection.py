@@ -100,17 +100,20 @@ def select_best(evaluations: Sequence[Evaluation]) -> Evaluation:
     return max(candidates(evaluations), key=lambda e: (e.mean_reward, e.index))
 
 
+def kept_what_it_found(collisions: tuple[float, float], reward: tuple[float, float]) -> bool:
+    """The verdict on ``best`` against ``last`` from the ``(mean, 95 % half-width)`` of their
+    per-episode differences ``best - last`` on the same held-out episodes: not more collisions
+    beyond the interval and, where the collisions do not differ beyond it, not less reward beyond
+    its interval (the selection rule's priorities). A mean on the interval's edge is within it."""
+    if collisions[0] > collisions[1]:
+        return False
+    if collisions[0] < -collisions[1]:
+        return True
+    return not reward[0] < -reward[1]
+
+
 def best_not_worse(collision_diffs: Sequence[float], reward_diffs: Sequence[float]) -> bool:
-    """Whether ``best`` kept what it found, judged on held-out episodes from the per-episode
-    differences ``best - last`` (same seeds): not more collisions beyond the 95 % interval of
-    their mean and, where the collisions do not differ beyond it, not less reward beyond its
-    interval. The same priorities as the selection rule."""
+    """:func:`kept_what_it_found` of the per-episode differences ``best - last``."""
     from sim_bridge.stats import mean_ci95
 
-    collisions, c_half = mean_ci95(collision_diffs)
-    if collisions > c_half:
-        return False
-    if collisions < -c_half:
-        return True
-    reward, r_half = mean_ci95(reward_diffs)
-    return not reward < -r_half
+    return kept_what_it_found(mean_ci95(collision_diffs), mean_ci95(reward_diffs))
