@@ -24,6 +24,8 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from training.run import reselect
+
 PAPER_SETTING: tuple[str, ...] = (
     "--density", "150", "--set", "road_side=none", "--set", "initial_speed=random",
 )
@@ -124,7 +126,11 @@ def finished(folder: Path, steps: int) -> bool:
 
 
 def keep(run_folder: Path, kept: Path) -> None:
-    """Copy what is committed of a finished run into ``kept`` (replacing it)."""
+    """Copy what is committed of a finished run into ``kept`` (replacing it), its ``best``
+    chosen again by today's rule (:func:`training.run.reselect`: a run trained under an
+    earlier one is brought up to it)."""
+    if (run_folder / "selection.json").is_file():
+        reselect(run_folder)
     staging = kept.with_name(kept.name + ".tmp")
     shutil.rmtree(staging, ignore_errors=True)
     (staging / "checkpoints").mkdir(parents=True)

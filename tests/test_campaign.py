@@ -11,6 +11,7 @@ import pytest
 
 from experiments.campaign import Campaign, CampaignRun, finished, run_campaign
 from experiments.campaign_report import build, markdown, plot_curves, setting_of
+from training.run import reselect
 from training.selection import best_not_worse
 
 TINY = ("--eval-every", "4", "--eval-episodes", "2", "--workers", "1")
@@ -47,6 +48,17 @@ def test_a_campaign_trains_keeps_and_reports(tmp_path: Path) -> None:
     assert other_config["schedule"]["done"]["lr_end"] == other_config["learner"]["lr"]
     selection = json.loads((kept / "selection.json").read_text())
     assert len(selection["evaluations"]) == 2 and selection["best_index"] in (0, 1)
+    # reselect applies the rule again, from selection.json or (a run of an earlier version that
+    # did not write its per-episode figures there) from the resumable state
+    folder = runs / run.name
+    document = json.loads((folder / "selection.json").read_text())
+    for row in document["evaluations"]:
+        row.pop("per_episode")
+    (folder / "selection.json").write_text(json.dumps(document))
+    assert reselect(folder) == document["best_index"]
+    again = json.loads((folder / "selection.json").read_text())
+    assert all("per_episode" in row for row in again["evaluations"])
+    assert reselect(folder) == document["best_index"]
     # Kept runs are not trained again, even with the working folders gone.
     stamp = (kept / "metrics.csv").stat().st_mtime_ns
     for folder in runs.iterdir():

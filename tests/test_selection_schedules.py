@@ -13,7 +13,13 @@ from tests.test_learner_fused import SMALL, random_batch
 from training.config import TrainConfig
 from training.learner import Learner, LearnerConfig, schedule_after
 from training.registry import method
-from training.selection import Evaluation, candidates, excess_collisions, select_best
+from training.selection import (
+    Evaluation,
+    candidates,
+    excess_collisions,
+    paired_excess,
+    select_best,
+)
 
 SEEDS = tuple(range(1_000_000, 1_000_030))
 
@@ -43,11 +49,32 @@ def test_a_lucky_early_evaluation_does_not_win_by_noise() -> None:
         paper_early += paper.index < 10
         best = select_best(evaluations)
         wins_early += best.index < 10
-        # best is the highest reward among the evaluations within the fewest's noise
+        # best is a candidate, and no candidate earns more reward beyond the paired interval
         assert best in candidates(evaluations)
-        assert best.mean_reward == max(e.mean_reward for e in candidates(evaluations))
+        for other in candidates(evaluations):
+            more, half = paired_excess(other, best, "rewards")
+            assert more <= half + 1e-9
     assert paper_early >= 15  # literal rule: about half the time an early, barely-trained one
     assert wins_early == 0
+
+
+def test_on_a_plateau_the_latest_networks_win() -> None:
+    late, literal_late = 0, 0
+    for trial in range(100):
+        rng = np.random.default_rng(trial)
+        # a converged run: the same collisions on the same seeds, rewards that differ by noise
+        # only (each episode's reward is its seed's own plus a little per evaluation)
+        collisions, reward = rng.poisson(1.0, 30), 600.0 + rng.normal(0.0, 80.0, 30)
+        evaluations = [_evaluation(k, collisions, reward + rng.normal(0.0, 10.0, 30))
+                       for k in range(15)]
+        late += select_best(evaluations).index >= 12
+        literal_late += max(evaluations, key=lambda e: e.mean_reward).index >= 12
+    assert late >= 95  # the last three of 15 (measured: 99 of 100)
+    assert literal_late <= 35  # the highest reward alone: any of the 15 (about 20 of 100)
+    # ... unless an earlier one earns more beyond the noise
+    evaluations[6] = _evaluation(6, evaluations[6].collisions,
+                                 np.asarray(evaluations[6].rewards) + 100.0)
+    assert select_best(evaluations).index == 6
 
 
 def test_a_real_lead_in_collisions_still_decides() -> None:

@@ -45,6 +45,7 @@ from training.replay import EpisodeReplay
 from training.selection import Evaluation, candidates, excess_collisions, select_best
 from training.state import (
     REPLAY_DIR,
+    STATE_DIR,
     StateError,
     load_state,
     prune_replay_chunks,
@@ -69,6 +70,8 @@ TB_TAGS = {
     "eval_collisions": "eval/collisions", "eval_speed": "eval/avg_speed",
 }
 STATE_EVERY_S = 300.0
+SELECTION_RULE = ("fewest collisions within their paired 95 % interval, then the highest reward "
+                  "within its paired 95 % interval, the latest of those (training.selection)")
 EVALS_DIR = "evals"
 """``checkpoints/evals/NNN``: the networks of every greedy evaluation, which ``best`` is picked
 from (:mod:`training.selection`)."""
@@ -315,34 +318,11 @@ class Run:
         self.save(name, env_steps, extra={"eval": {**result, "index": evaluation.index}},
                   snapshot=snapshot)
         best = select_best(self.selection)
-        self._write_selection(best)
+        write_selection(self.out, self.selection, best)
         if best.index != self.best_index:
             self.best_index = best.index
-            folder = self.out / "checkpoints"
-            staging = folder / "best.tmp"
-            shutil.rmtree(staging, ignore_errors=True)
-            shutil.copytree(folder / EVALS_DIR / f"{best.index:03d}", staging)
-            shutil.rmtree(folder / "best", ignore_errors=True)
-            staging.rename(folder / "best")
+            copy_best(self.out, best.index)
         return result
-
-    def _write_selection(self, best: Evaluation) -> None:
-        """``selection.json``: every evaluation so far (its means, its collisions' excess over
-        the fewest with the interval, whether it was a candidate) and the one ``best`` holds."""
-        chosen = {e.index for e in candidates(self.selection)}
-        fewest = min(self.selection, key=lambda e: (e.mean_collisions, -e.mean_reward, -e.index))
-        rows = []
-        for e in self.selection:
-            excess, half = excess_collisions(e, fewest)
-            rows.append({"index": e.index, "env_steps": e.env_steps, "episodes": len(e.seeds),
-                         "mean_collisions": e.mean_collisions, "mean_reward": e.mean_reward,
-                         "excess_collisions": excess, "excess_ci95": half,
-                         "candidate": e.index in chosen})
-        (self.out / "selection.json").write_text(json.dumps(
-            {"rule": "fewest collisions within their paired 95 % interval, then the highest "
-                     "reward (training.selection)",
-             "fewest_index": fewest.index, "best_index": best.index,
-             "best_env_steps": best.env_steps, "evaluations": rows}, indent=1))
 
     # ------------------------------------------------------------ replay and state
     def store(self, episode: Episode) -> None:
@@ -398,6 +378,52 @@ class Run:
         self.csv_file.close()
         plot_learning_curve(self.out / "metrics.csv", self.out / "learning_curve.png",
                             title=f"{self.config.variant}, {self.config.density:g} veh/h/lane")
+
+
+def write_selection(out: Path, evaluations: list[Evaluation], best: Evaluation) -> None:
+    """``selection.json``: every evaluation so far (its means, its collisions' excess over the
+    fewest with the interval, whether it was a candidate, and its per-episode figures, which
+    :func:`reselect` reads) and the one ``best`` holds."""
+    chosen = {e.index for e in candidates(evaluations)}
+    fewest = min(evaluations, key=lambda e: (e.mean_collisions, -e.mean_reward, -e.index))
+    rows = []
+    for e in evaluations:
+        excess, half = excess_collisions(e, fewest)
+        rows.append({"index": e.index, "env_steps": e.env_steps, "episodes": len(e.seeds),
+                     "mean_collisions": e.mean_collisions, "mean_reward": e.mean_reward,
+                     "excess_collisions": excess, "excess_ci95": half,
+                     "candidate": e.index in chosen, "per_episode": e.as_dict()})
+    (out / "selection.json").write_text(json.dumps(
+        {"rule": SELECTION_RULE, "fewest_index": fewest.index, "best_index": best.index,
+         "best_env_steps": best.env_steps, "evaluations": rows}, indent=1))
+
+
+def copy_best(out: Path, index: int) -> None:
+    """Make ``checkpoints/best`` a copy of evaluation ``index``'s networks (replacing it)."""
+    folder = out / "checkpoints"
+    staging = folder / "best.tmp"
+    shutil.rmtree(staging, ignore_errors=True)
+    shutil.copytree(folder / EVALS_DIR / f"{index:03d}", staging)
+    shutil.rmtree(folder / "best", ignore_errors=True)
+    staging.rename(folder / "best")
+
+
+def reselect(run_dir: Path) -> int:
+    """Apply today's selection rule to a run's evaluations again (a run trained under an
+    earlier rule): ``checkpoints/best`` and ``selection.json`` become what the rule picks from
+    ``checkpoints/evals``. The per-episode figures come from ``selection.json`` or, for a run
+    that did not write them there, from its resumable state. Returns the chosen index."""
+    document = json.loads((run_dir / "selection.json").read_text())
+    rows = document["evaluations"]
+    if all("per_episode" in row for row in rows):
+        evaluations = [Evaluation.from_dict(row["per_episode"]) for row in rows]
+    else:
+        state = json.loads((run_dir / STATE_DIR / "state.json").read_text())["state"]
+        evaluations = [Evaluation.from_dict(e) for e in state["selection"]]
+    best = select_best(evaluations)
+    copy_best(run_dir, best.index)
+    write_selection(run_dir, evaluations, best)
+    return best.index
 
 
 def resumable_state(path: Path) -> tuple[Path, dict[str, Any]]:

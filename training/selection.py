@@ -11,11 +11,13 @@ every later one. This module's rule keeps the paper's priorities and respects th
 2. the *candidates* are the evaluations whose collisions are not worse than the fewest's beyond
    its 95 % confidence interval: every evaluation runs the same selection seeds, so the test is
    on the paired per-episode differences, ``mean(c_e - c_fewest) <= z * sd / sqrt(n)``;
-3. ``best`` is the candidate with the highest mean episode reward (ties: the later).
+3. the *top* is the candidate with the highest mean episode reward; ``best`` is the latest
+   candidate whose reward is not below the top's beyond the 95 % interval of their paired
+   per-episode differences (ties in the noise go to the more-trained network).
 
-So an early network is chosen only if no later one is within the noise of its collisions while
-earning more reward, and a real lead in collisions (beyond the interval) still decides. Pure
-Python and NumPy: no torch, SUMO or ROS.
+So an early network is chosen only if every later one collides more beyond the noise, or earns
+less reward beyond it; a real lead in collisions or in reward still decides. Pure Python and
+NumPy: no torch, SUMO or ROS.
 """
 
 from __future__ import annotations
@@ -69,10 +71,17 @@ class Evaluation:
 
 def excess_collisions(evaluation: Evaluation, fewest: Evaluation) -> tuple[float, float]:
     """``(mean, half-width of its 95 % interval)`` of ``evaluation``'s collisions minus
-    ``fewest``'s: paired per episode when both ran the same seeds, otherwise as two independent
-    samples. A single episode has no spread: the half-width is 0."""
-    a, b = np.asarray(evaluation.collisions), np.asarray(fewest.collisions)
-    if evaluation.seeds == fewest.seeds:
+    ``fewest``'s (:func:`paired_excess`)."""
+    return paired_excess(evaluation, fewest, "collisions")
+
+
+def paired_excess(evaluation: Evaluation, other: Evaluation, figure: str) -> tuple[float, float]:
+    """``(mean, half-width of its 95 % interval)`` of ``evaluation``'s ``figure``
+    (``collisions`` or ``rewards``) minus ``other``'s: paired per episode when both ran the same
+    seeds, otherwise as two independent samples. One episode has no spread: half-width 0."""
+    a = np.asarray(getattr(evaluation, figure), dtype=float)
+    b = np.asarray(getattr(other, figure), dtype=float)
+    if evaluation.seeds == other.seeds:
         diff = a - b
         spread = float(np.std(diff, ddof=1)) / math.sqrt(diff.size) if diff.size > 1 else 0.0
         return float(diff.mean()), Z_95 * spread
@@ -97,7 +106,11 @@ def select_best(evaluations: Sequence[Evaluation]) -> Evaluation:
     """The evaluation whose networks are the run's ``best`` (the module's rule)."""
     if not evaluations:
         raise ValueError("no evaluation to select from")
-    return max(candidates(evaluations), key=lambda e: (e.mean_reward, e.index))
+    chosen = candidates(evaluations)
+    top = max(chosen, key=lambda e: (e.mean_reward, e.index))
+    tied = [e for e in chosen if -paired_excess(e, top, "rewards")[0]
+            <= paired_excess(e, top, "rewards")[1] + 1e-12]
+    return max(tied, key=lambda e: e.index)
 
 
 def kept_what_it_found(collisions: tuple[float, float], reward: tuple[float, float]) -> bool:
