@@ -149,7 +149,7 @@ def read_bag_episodes(
 def _episodes(bag: Path, states: dict[int, dict[str, Any]], spec: CavSpec) -> list[Episode]:
     n_slots = spec.n_slots
     needed = {"status"} | {f"{k}{i}" for i in range(n_slots) for k in ("odom", "gap")}
-    if spec.obs_mode != "paper":
+    if spec.obs_mode == "v2x":  # the V2I entries (v2v reads the peers' odometry only)
         if states and not any("junction" in entry for entry in states.values()):
             raise BagError(
                 f"bag {bag}: its spec observes {spec.obs_mode!r}, which needs the road side's "

@@ -23,6 +23,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+from cav_core.junction_map import JunctionMap
 from msgs_schema.actions import ACCELERATIONS_MPS2
 from msgs_schema.observation import (
     OBS_FIELDS,
@@ -89,6 +90,10 @@ class CavSpec:
     """Per slot, the speed limit through the junction: the lowest speed of the slot's internal
     lanes in the network (m/s; the mask's rule 6 caps the speed at it near and inside the
     junction). ``()``: no junction limits (hand-built specs); otherwise one value per slot."""
+    junction_map: JunctionMap | None = None
+    """The junction's map (every slot's path and the conflict zones) that the ``v2v``
+    observation reads (:mod:`cav_core.v2v`); ``None`` for the other modes, and in a spec written
+    before the field existed."""
 
     def __post_init__(self) -> None:
         for name in ("junction_entry_m", "step_length_s", "v_max_mps", "mask_min_gap_m",
@@ -126,6 +131,12 @@ class CavSpec:
             obs_mode_of(self.obs_fields, self.obs_version)
         except ValueError as exc:
             raise SpecError(f"spec fields obs_fields/obs_version: {exc}") from None
+        if self.junction_map is not None and (
+                not isinstance(self.junction_map, JunctionMap)
+                or self.junction_map.n_slots != self.n_slots):
+            raise SpecError(f"spec field junction_map must be a map of {self.n_slots} slots")
+        if self.obs_mode == "v2v" and self.junction_map is None:
+            raise SpecError("spec field junction_map: the v2v observation needs the map")
 
     @classmethod
     def layout_fields(cls, obs_mode: str) -> dict[str, Any]:
@@ -168,7 +179,9 @@ class CavSpec:
     # ------------------------------------------------------------------ JSON
     def as_dict(self) -> dict[str, Any]:
         """Plain-dict form (tuples as lists), for JSON."""
-        values = dataclasses.asdict(self)
+        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        values["junction_map"] = (self.junction_map.as_dict() if self.junction_map is not None
+                                  else None)
         return {k: list(v) if isinstance(v, tuple) else v for k, v in values.items()}
 
     def to_json(self) -> str:
@@ -182,6 +195,8 @@ class CavSpec:
         names = [f.name for f in dataclasses.fields(cls)]
         if "road_side" not in values:  # written before the field: derived from the margin
             values = {**values, "road_side": ""}
+        if "junction_map" not in values:  # written before the field: no map
+            values = {**values, "junction_map": None}
         unknown = sorted(set(values) - set(names))
         missing = sorted(set(names) - set(values))
         if unknown or missing:
@@ -191,6 +206,11 @@ class CavSpec:
             if not isinstance(kwargs[name], (list, tuple)):
                 raise SpecError(f"{source}: spec field {name} must be a list")
             kwargs[name] = tuple(kwargs[name])
+        if kwargs["junction_map"] is not None:
+            try:
+                kwargs["junction_map"] = JunctionMap.from_dict(kwargs["junction_map"])
+            except ValueError as exc:
+                raise SpecError(f"{source}: spec field {exc}") from None
         try:
             return cls(**kwargs)
         except SpecError as exc:

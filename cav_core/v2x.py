@@ -4,6 +4,8 @@
 with each other and with the environment's ``_observe``):
 
 - ``paper``: :func:`cav_core.observe.observe` of the slot's own odometry and front gap;
+- ``v2v``: the same, and for an occupied slot the entries of :func:`cav_core.v2v.v2v_entries`
+  from every slot's odometry of the same state and the spec's junction map (no road side);
 - ``v2x``: the same, and for an occupied slot the entries of
   :func:`cav_core.observe.v2x_entries` appended, from every slot's odometry of the same state
   (V2V) and the road side's junction state (V2I, ``/intersection/junction``); an empty slot's
@@ -24,6 +26,7 @@ from collections.abc import Sequence
 from cav_core.masks import NOOP_ONLY_MASK
 from cav_core.observe import VehicleReading, observe, v2x_entries
 from cav_core.spec import CavSpec
+from cav_core.v2v import v2v_entries
 from msgs_schema.junction import JunctionReport
 
 
@@ -60,6 +63,13 @@ def observe_agent(
         mask = NOOP_ONLY_MASK
     if spec.obs_mode == "paper":
         return obs, mask
+    if spec.obs_mode == "v2v":
+        if readings is None or len(readings) != spec.n_slots:
+            raise ValueError(f"the v2v observation of slot {slot} needs every slot's odometry "
+                             f"of the same stamp ({spec.n_slots} readings)")
+        if reading is None:
+            return (0.0,) * spec.obs_dim, mask
+        return obs + v2v_entries(spec, slot, peer_states(readings)), mask
     if readings is None or junction is None:
         raise ValueError(
             f"the {spec.obs_mode!r} observation of slot {slot} needs every slot's odometry and "

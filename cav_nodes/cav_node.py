@@ -186,7 +186,8 @@ class CavNode(LifecycleNode):
         # The junction state: V2I for v2x; under the shield also for the paper mode, which reads
         # only whether SUMO still drives this slot's vehicle (then its mask is the no-op alone).
         reads_junction = v2x or spec.shielded
-        odom_slots = range(topics.N_SLOTS) if v2x else (self.slot,)
+        # Every slot's odometry: V2V, for v2x and v2v.
+        odom_slots = range(topics.N_SLOTS) if spec.obs_mode in ("v2x", "v2v") else (self.slot,)
         for j in odom_slots:
             self.create_subscription(
                 Odometry, topics.odom_topic(j),
@@ -356,7 +357,7 @@ class CavNode(LifecycleNode):
         junction: JunctionReport | None = None
         if _JUNCTION in state:
             junction = cast(JunctionReport, state[_JUNCTION])
-        if self.spec.obs_mode == "v2x":  # every slot's odometry
+        if self.spec.obs_mode in ("v2x", "v2v"):  # every slot's odometry
             odometry = [cast(OdomReading, state[j]) for j in range(topics.N_SLOTS)]
             readings = [r if r.vehicle_id is not None else None for r in odometry]
         obs, mask = observe_agent(

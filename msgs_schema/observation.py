@@ -102,9 +102,43 @@ peers of :data:`V2X_PEER_FIELDS`, then :data:`V2X_OWN_FIELDS`: 49 entries."""
 V2X_OBS_VERSION: int = 2
 """Version of the ``v2x`` layout's meaning (the paper layout keeps :data:`OBS_VERSION`); 2: the
 zone road side, with ``v2i_zone_wait``."""
+
+# ---------------------------------------------------------------------------------------- V2V
+V2V_PEER_FIELDS: tuple[str, ...] = (
+    "present", "to_line", "speed", "conflicts", "peer_to_zone", "peer_cleared", "own_to_zone",
+    "committed", "through", "left", "right",
+)
+"""What a CAV knows of each other slot (``k = 1..7`` slots on, as in ``v2x``) with no road side:
+all of it from the peer's odometry (front-bumper position, speed) and the map every CAV carries
+(:class:`cav_core.junction_map.JunctionMap`: the slots' paths and conflict zones):
+
+- ``present`` (1: a vehicle holds the slot), ``to_line`` (its distance to its stop line along its
+  path / arm length, negative past it, clipped to [-1, 1]), ``speed`` (/ speed limit);
+- ``conflicts`` (1: the two movements conflict, so they share a zone), then, for a conflicting
+  peer (all 0 otherwise): ``peer_to_zone`` (the peer's front to the start of the shared zone on
+  its path / arm length, negative once in it, clipped), ``peer_cleared`` (1: its rear has left
+  that zone for good), ``own_to_zone`` (the receiver's front to the start of the zone on its own
+  path, the same way);
+- ``committed`` (1: the peer can no longer stop before its hold point: past it, or full braking
+  leaves less than :data:`cav_core.takeover.COMMIT_TOLERANCE_M` of slack);
+- the peer's movement, one-hot: ``through``, ``left``, ``right`` (this junction has no right
+  turns: always 0 here, kept so that the layout reads the same on a junction that has them)."""
+V2V_OWN_FIELDS: tuple[str, ...] = ("own_committed", "own_to_hold")
+"""The receiver's own ``committed`` flag and its distance to its hold point (its earliest zone
+start or stop line) / arm length, clipped to [-1, 1]."""
+V2V_OBS_FIELDS: tuple[str, ...] = (
+    *OBS_FIELDS,
+    *(f"v2v_{k}_{name}" for k in range(1, 8) for name in V2V_PEER_FIELDS),
+    *V2V_OWN_FIELDS,
+)
+"""The ``v2v`` layout: the paper's 10 entries, 7 peers of :data:`V2V_PEER_FIELDS` and
+:data:`V2V_OWN_FIELDS`: 89 entries, no road-side (V2I) field, so it reads the same with a road
+side or without one."""
+V2V_OBS_VERSION: int = 1
 OBS_LAYOUTS: dict[str, tuple[tuple[str, ...], int]] = {
     "paper": (OBS_FIELDS, OBS_VERSION),
     "v2x": (V2X_OBS_FIELDS, V2X_OBS_VERSION),
+    "v2v": (V2V_OBS_FIELDS, V2V_OBS_VERSION),
 }
 """Observation modes (``--set obs=paper|v2x``) -> ``(fields, version)``: what a spec carries."""
 

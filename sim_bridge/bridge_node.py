@@ -195,6 +195,8 @@ class BridgeNode(Node):
         self.junction_pub = self.create_publisher(DiagnosticArray, topics.JUNCTION_TOPIC, QOS)
         self.v2x = self.env.spec.obs_mode == "v2x"
         """The CAV nodes observe V2X: each subscribes to every slot's odometry and the junction."""
+        self.reads_peers = self.env.spec.obs_mode in ("v2x", "v2v")
+        """Each CAV node subscribes to every slot's odometry (V2V: v2x and v2v)."""
         self.junction_readers = self.v2x or self.env.spec.shielded
         """Every CAV node reads the junction state: V2I in v2x, the ``deferred`` flag of its slot
         under the shield in paper mode."""
@@ -299,8 +301,8 @@ class BridgeNode(Node):
             if i < n and self.cmd_subs[i].get_publisher_count() < 1:
                 nodes.append(i)
             want = (1 if i < n else 0) + extra
-            # A V2X node reads every slot's odometry, its own slot's front gap only.
-            odom_want = n + extra if self.v2x else want
+            # A V2X or V2V node reads every slot's odometry, its own slot's front gap only.
+            odom_want = n + extra if self.reads_peers else want
             if (got := self.odom_pubs[i].get_subscription_count()) < odom_want:
                 short.append(f"{topics.odom_topic(i)} ({got} of {odom_want})")
             if (got := self.gap_pubs[i].get_subscription_count()) < want:

@@ -7,10 +7,11 @@ configuration and the generated network's XML, nothing else.
 
 from __future__ import annotations
 
+from cav_core.junction_map import JunctionMap
 from cav_core.spec import CavSpec
 from msgs_schema.records import LOOKAHEAD_M
 from sim_bridge.config import EnvConfig
-from sim_bridge.conflicts import junction_speed_limits
+from sim_bridge.conflicts import junction_map, junction_speed_limits
 from sim_bridge.scenario import ScenarioFiles
 
 LEADER_LOOKAHEAD_M = LOOKAHEAD_M
@@ -34,4 +35,15 @@ def spec_for(config: EnvConfig, files: ScenarioFiles) -> CavSpec:
         road_side=config.road_side,
         **CavSpec.layout_fields(config.obs),
         junction_speed_mps=junction_speed_limits(files.net),
+        junction_map=map_for(config, files) if config.obs == "v2v" else None,
     )
+
+
+def map_for(config: EnvConfig, files: ScenarioFiles) -> JunctionMap:
+    """The junction map a V2V CAV carries (:func:`sim_bridge.conflicts.junction_map`).
+    ``ValueError`` at the ``overpass`` junction: its network holds no foe matrix to read the
+    zones from, and its movements do not meet (it is a limit for rules, not a V2V scenario)."""
+    if config.scenario.junction_type == "overpass":
+        raise ValueError("obs=v2v needs a junction whose conflicts its network holds; the "
+                         "overpass junction has none (its movements do not meet)")
+    return junction_map(files.net, vehicle_length_m=config.scenario.vehicle_length_m)

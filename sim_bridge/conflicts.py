@@ -145,7 +145,9 @@ import xml.etree.ElementTree as ET
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
+from cav_core.junction_map import JunctionMap, path_from_points
 from cav_core.layout import SLOTS
+from cav_core.zones import ZoneTable
 
 JUNCTION_ID = "C"
 DEFAULT_VEHICLE_WIDTH_M = 1.8
@@ -1043,3 +1045,15 @@ def junction_speed_limits(net_path: Path | str) -> tuple[float, ...]:
     junction, a slot's connection or its internal lanes. Cached per resolved path.
     """
     return _cached_speed_limits(str(Path(net_path).resolve()))
+
+
+def junction_map(net_path: Path | str,
+                 vehicle_length_m: float = DEFAULT_VEHICLE_LENGTH_M) -> JunctionMap:
+    """The map a V2V CAV carries (:class:`cav_core.junction_map.JunctionMap`): every slot's
+    path (:attr:`Movement.path`, whose first point lies one vehicle length before the stop line)
+    and the zone table, as :func:`junction_geometry` reads them from the network."""
+    geometry = junction_geometry(net_path, vehicle_length_m=vehicle_length_m)
+    paths = tuple(
+        path_from_points(m.path, -geometry.vehicle_length_m, geometry.internal_length_m[m.slot])
+        for m in geometry.movements)
+    return JunctionMap(paths, ZoneTable(geometry.zones, geometry.vehicle_length_m))

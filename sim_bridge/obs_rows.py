@@ -15,6 +15,7 @@ import numpy as np
 from cav_core.masks import NOOP_ONLY_MASK
 from cav_core.observe import SlotObserver, v2x_entries
 from cav_core.shield import JunctionState
+from cav_core.v2v import v2v_entries
 from msgs_schema.actions import N_ACTIONS, NOOP_ACTION
 
 Sensed = tuple[str, float, float, float, float, float]
@@ -43,6 +44,8 @@ class ObservationRows:
         self._obs_rows: list[tuple[float, ...]] = []
         """The rows ``obs`` was built from."""
         self._empty = (0.0,) * obs_dim
+        self._v2v = self.spec.obs_mode == "v2v"
+        """Observations carry the V2V entries (:mod:`cav_core.v2v`), from the sensed states."""
         self._noop_avail = np.zeros((n_agents, N_ACTIONS), dtype=np.int8)
         self._noop_avail[:, NOOP_ACTION] = 1
         self._noop_rows = [NOOP_ONLY_MASK] * n_agents
@@ -56,7 +59,8 @@ class ObservationRows:
         obs_rows: list[tuple[float, ...]] = []
         mask_rows: list[list[int]] = []
         empty = self._empty
-        if v2x_junction is not None:
+        v2v = self._v2v
+        if v2x_junction is not None or v2v:
             peers = [(v[1], v[2], v[5]) if v is not None else None for v in sensed]
         for slot, v in enumerate(sensed):
             if v is None:
@@ -66,6 +70,8 @@ class ObservationRows:
             obs, mask = observer.observe(slot, v[1], v[2], v[3], v[4], v[5], gaps[slot])
             if v2x_junction is not None:
                 obs = obs + v2x_entries(self.spec, slot, peers, v2x_junction)
+            elif v2v:
+                obs = obs + v2v_entries(self.spec, slot, peers)
             obs_rows.append(obs)
             mask_rows.append(NOOP_ONLY_MASK if slot in deferred else mask)
         if not _same_items(obs_rows, self._obs_rows):

@@ -169,9 +169,12 @@ def test_untrained_network_follows_the_specs_layout() -> None:
                                                  paper.network.parameters(), strict=True))
 
 
-def _published(env) -> tuple[list[OdomReading | None], list[float], JunctionReport]:
-    """What the bridge publishes of the environment's state, decoded as a node decodes it."""
+def _published(env) -> tuple[list[OdomReading | None], list[float], JunctionReport | None]:
+    """What the bridge publishes of the environment's state, decoded as a node decodes it (no
+    junction state without a road side)."""
     readings = env.readings
+    if env.junction is None:
+        return readings, list(env.obstacle_gaps_m), None
     driven = set(env.policy_slots())
     occupied = [vid is not None for vid in env.holders]
     deferred = [s for s in range(N) if occupied[s] and s not in driven]
@@ -181,7 +184,8 @@ def _published(env) -> tuple[list[OdomReading | None], list[float], JunctionRepo
 
 @pytest.mark.sumo
 @pytest.mark.parametrize(
-    ("obs_mode", "model"), [("v2x", "zones"), ("paper", "zones"), ("v2x", "box"), ("paper", "box")]
+    ("obs_mode", "model"), [("v2x", "zones"), ("paper", "zones"), ("v2x", "box"), ("paper", "box"),
+                            ("v2v", "zones"), ("v2v", "none")]
 )
 def test_observe_agent_of_the_published_state_equals_the_environments_rows(
     obs_mode: str, model: str
@@ -201,7 +205,7 @@ def test_observe_agent_of_the_published_state_equals_the_environments_rows(
         deferred_seen = done = False
         while not done:
             readings, gaps, junction = _published(env)
-            deferred_seen |= any(junction.deferred)
+            deferred_seen |= junction is not None and any(junction.deferred)
             want_obs, want_avail = np.array(env.get_obs()), np.array(env.get_avail_actions())
             for slot in range(N):
                 obs, mask = observe_agent(env.spec, slot, readings[slot], gaps[slot], readings,
@@ -212,7 +216,7 @@ def test_observe_agent_of_the_published_state_equals_the_environments_rows(
                                                     env.holders))
             done = terminated or info["truncated"]
         # Under the box rule the seed exercises the no-op-only mask of a SUMO-driven slot.
-        assert deferred_seen or model == "zones"
+        assert deferred_seen or model in ("zones", "none")
     finally:
         env.close()
 
@@ -228,7 +232,7 @@ def test_a_v2x_bag_without_the_junction_topic_is_refused_naming_it() -> None:
 
 
 @pytest.mark.ros
-@pytest.mark.parametrize("mode", ["paper", "v2x"])
+@pytest.mark.parametrize("mode", ["paper", "v2x", "v2v"])
 def test_a_cav_node_subscribes_to_what_its_mode_needs(monkeypatch, mode: str) -> None:
     """In process, on a domain of its own: a ``paper`` node reads its own slot's topics (and,
     under the shield, the junction state for its deferred flag; without it, nothing else), a
@@ -238,7 +242,15 @@ def test_a_cav_node_subscribes_to_what_its_mode_needs(monkeypatch, mode: str) ->
     from cav_nodes.cav_node import CavNode
     from tests.ros_helpers import fresh_domain_id
 
-    spec = CavSpec(junction_entry_m=10.4, **CavSpec.layout_fields(mode))
+    if mode == "v2v":  # a real map: what the v2v observation reads
+        from sim_bridge.cav_spec import spec_for
+        from sim_bridge.config import EnvConfig
+        from sim_bridge.scenario import generate
+
+        config = EnvConfig.from_kwargs(obs="v2v")
+        spec = spec_for(config, generate(config.scenario))
+    else:
+        spec = CavSpec(junction_entry_m=10.4, **CavSpec.layout_fields(mode))
     monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     monkeypatch.setenv("ROS_DOMAIN_ID", str(fresh_domain_id()))
     rclpy.init(args=["--ros-args", "-p", "slot:=2", "-p", f"spec_json:='{spec.to_json()}'"])
@@ -253,6 +265,8 @@ def test_a_cav_node_subscribes_to_what_its_mode_needs(monkeypatch, mode: str) ->
     own = {topics.SPEC_TOPIC, topics.odom_topic(2), topics.front_gap_topic(2)}
     if mode == "paper":
         assert names == own | {topics.JUNCTION_TOPIC}  # the spec is shielded
+    elif mode == "v2v":  # every odometry, and under the shield its deferred flag
+        assert names == own | {topics.odom_topic(j) for j in range(N)} | {topics.JUNCTION_TOPIC}
     else:
         assert names == own | {topics.odom_topic(j) for j in range(N)} | {topics.JUNCTION_TOPIC}
 
@@ -263,7 +277,7 @@ def test_a_cav_node_subscribes_to_what_its_mode_needs(monkeypatch, mode: str) ->
 @pytest.mark.parametrize(
     ("obs_mode", "model", "policy"),
     [("v2x", "zones", "untrained"), ("paper", "zones", "untrained"),
-     ("paper", "box", "untrained"), ("v2x", "zones", "glide")],
+     ("paper", "box", "untrained"), ("v2x", "zones", "glide"), ("v2v", "none", "untrained")],
 )
 def test_lockstep_stack_equals_the_environment_and_its_bag_decodes(
     tmp_path: Path, obs_mode: str, model: str, policy: str
@@ -308,10 +322,10 @@ def test_lockstep_stack_equals_the_environment_and_its_bag_decodes(
             report, env, TeamPolicy.build(policy, spec=env.spec))
     finally:
         env.close()
-    width = 49 if obs_mode == "v2x" else 10
+    width = {"v2x": 49, "v2v": 89, "paper": 10}[obs_mode]
     assert reference[0].obs.shape == (41, N, width)
-    if obs_mode == "v2x":
-        assert reference[0].obs[:, :, 10:].any()  # the V2X entries say something
+    if obs_mode != "paper":
+        assert reference[0].obs[:, :, 10:].any()  # the V2X or V2V entries say something
 
     contents = read_bag(bag)
     assert contents.spec.obs_mode == obs_mode
@@ -327,6 +341,9 @@ def test_lockstep_stack_equals_the_environment_and_its_bag_decodes(
         connections = [c for c in reader.connections if c.topic == topics.JUNCTION_TOPIC]
         junction = [decode_junction(TYPESTORE.deserialize_cdr(raw, c.msgtype))
                     for c, _, raw in reader.messages(connections=connections)]
+    if model == "none":  # no road side: no junction state on the wire
+        assert junction == []
+        return
     assert len(junction) == 2 * 41
     if model == "box":
         assert any(any(r.deferred) for r in junction)  # slots SUMO drove: the no-op-only mask
