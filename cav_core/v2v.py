@@ -1,8 +1,9 @@
 """The ``v2v`` observation's entries: what a CAV knows of the other slots with no road side.
 
-:func:`v2v_entries` appends, to an occupied slot's paper observation, the entries of
-:data:`msgs_schema.observation.V2V_OBS_FIELDS` from every slot's odometry of the same state (its
-``(x, y, speed)``) and the junction map of the spec (:class:`cav_core.junction_map.JunctionMap`).
+:func:`v2v_entries` appends, to a slot's paper observation (all zeros for an empty slot), the
+entries of :data:`msgs_schema.observation.V2V_OBS_FIELDS` from every slot's odometry of the
+same state (its ``(x, y, speed)``) and the junction map of the spec
+(:class:`cav_core.junction_map.JunctionMap`).
 The environment, the CAV node and the bag reader all call it with the same values, so a ROS run
 and an in-process run observe the same numbers bit for bit. Pure Python: no ROS, SUMO or torch.
 """
@@ -43,21 +44,21 @@ def v2v_entries(
     Args:
         spec: the scenario as the CAV knows it; must carry a junction map.
         slot: the agent's slot ``i``; peer ``k`` (1..7) is slot ``(i + k) mod n``.
-        peers: length ``n``, each slot's ``(x, y, speed)`` from its odometry (``None``: empty);
-            the agent's own entry must be set.
+        peers: length ``n``, each slot's ``(x, y, speed)`` from its odometry (``None``: empty).
+            With the agent's own slot empty, the peers' entries are given all the same (so that
+            a CAV node whose slot waits for its next vehicle keeps hearing the others) and every
+            entry about the receiver (``own_to_zone``, the own fields) is 0.
     """
     junction_map = spec.junction_map
     if junction_map is None:
         raise ValueError("the v2v observation needs a spec that carries the junction map")
     own = peers[slot]
-    if own is None:
-        raise ValueError(f"slot {slot}: the v2v entries are for an occupied slot")
     n = spec.n_slots
     scale = spec.normalisation.position_scale_m
     speed_scale = spec.normalisation.speed_scale_mps
     length = junction_map.table.vehicle_length_m
     zones = junction_map.table.zones
-    own_u = junction_map.arc_of(slot, own[0], own[1])
+    own_u = junction_map.arc_of(slot, own[0], own[1]) if own is not None else 0.0
     out: list[float] = []
     for k in range(1, n):
         other = (slot + k) % n
@@ -73,10 +74,14 @@ def v2v_entries(
             out.extend((0.0, 0.0, 0.0, 0.0))
         else:
             out.extend((1.0, _clip((theirs[0] - u) / scale), 1.0 if u - length > theirs[1] else 0.0,
-                        _clip((mine[0] - own_u) / scale)))
+                        _clip((mine[0] - own_u) / scale) if own is not None else 0.0))
         out.append(1.0 if committed(junction_map, other, u, speed) else 0.0)
         out.extend(MOVEMENT_ONE_HOT[SLOTS[other].movement])
+    if own is None:
+        out.extend((0.0, 0.0, 0.0))
+        return tuple(out)
     hold = junction_map.table.hold_point_m[slot]
-    out.extend((1.0 if committed(junction_map, slot, own_u, own[2]) else 0.0,
+    out.extend((_clip(-own_u / scale),
+                1.0 if committed(junction_map, slot, own_u, own[2]) else 0.0,
                 _clip((hold - own_u) / scale)))
     return tuple(out)

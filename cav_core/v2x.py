@@ -4,8 +4,9 @@
 with each other and with the environment's ``_observe``):
 
 - ``paper``: :func:`cav_core.observe.observe` of the slot's own odometry and front gap;
-- ``v2v``: the same, and for an occupied slot the entries of :func:`cav_core.v2v.v2v_entries`
-  from every slot's odometry of the same state and the spec's junction map (no road side);
+- ``v2v``: the same, and the entries of :func:`cav_core.v2v.v2v_entries` from every slot's
+  odometry of the same state and the spec's junction map (no road side), for an empty slot too
+  (its paper entries are zeros, its peers' entries given);
 - ``v2x``: the same, and for an occupied slot the entries of
   :func:`cav_core.observe.v2x_entries` appended, from every slot's odometry of the same state
   (V2V) and the road side's junction state (V2I, ``/intersection/junction``); an empty slot's
@@ -67,8 +68,7 @@ def observe_agent(
         if readings is None or len(readings) != spec.n_slots:
             raise ValueError(f"the v2v observation of slot {slot} needs every slot's odometry "
                              f"of the same stamp ({spec.n_slots} readings)")
-        if reading is None:
-            return (0.0,) * spec.obs_dim, mask
+        # an empty slot's node keeps hearing its peers (its paper entries are zeros)
         return obs + v2v_entries(spec, slot, peer_states(readings)), mask
     if readings is None or junction is None:
         raise ValueError(

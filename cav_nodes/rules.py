@@ -36,6 +36,7 @@ from cav_core.fallback import fallback_action
 from cav_core.kinematics import next_speed
 from cav_core.shield import CONFLICTS
 from cav_core.spec import CavSpec
+from cav_core.v2v_rule import V2vZoneRule, read_v2v
 from cav_core.zones import MAX_WAIT_S
 from msgs_schema.actions import ACCELERATIONS_MPS2, NOOP_ACTION
 from msgs_schema.observation import V2X_PEER_FIELDS
@@ -160,5 +161,40 @@ class YieldPolicy(RulePolicy):
         return glide
 
 
-RULES: dict[str, type[RulePolicy]] = {"glide": GlidePolicy, "yield": YieldPolicy}
+class V2vFcfsPolicy(RulePolicy):
+    """``v2v-fcfs``: every CAV runs the zone rule on what it hears (:mod:`cav_core.v2v_rule`),
+    on the ``v2v`` observation, with or without a road side. It reads every step, its slot
+    empty or not, so that its copy of the rule's history stays the same as every other CAV's."""
+
+    name = "v2v-fcfs"
+    scenario_overrides: ClassVar[dict[str, object]] = {"obs": "v2v"}
+
+    def __init__(self, slot: int = 0, spec: CavSpec | None = None) -> None:
+        if spec is None or spec.obs_mode != "v2v":
+            raise ValueError(f"the {self.name} rule reads the v2v observation: it needs the "
+                             "scenario's spec with obs=v2v")
+        self.slot = slot
+        self.spec = spec
+        self.rule = V2vZoneRule(spec)
+        self._gap = spec.obs_fields.index("obstacle_gap")
+
+    def reset(self, episode_seed: int) -> None:
+        del episode_seed
+        self.rule.reset()
+
+    def act(self, obs: np.ndarray, mask: np.ndarray, vehicle_id: str | None) -> int:
+        readings = read_v2v(obs, self.slot, self.spec)
+        self.rule.observe(readings)
+        own = readings[self.slot]
+        if vehicle_id is None or own is None:
+            return NOOP_ACTION
+        leader_m = float(obs[self._gap]) * self.spec.normalisation.position_scale_m
+        return self.rule.action(self.slot, own, [int(m) for m in mask], leader_m)
+
+    def choose(self, obs: np.ndarray, mask: np.ndarray) -> int:  # act() decides
+        raise NotImplementedError
+
+
+RULES: dict[str, type[RulePolicy]] = {"glide": GlidePolicy, "yield": YieldPolicy,
+                                      "v2v-fcfs": V2vFcfsPolicy}
 """The rules of this module by name."""

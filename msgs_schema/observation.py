@@ -123,16 +123,17 @@ all of it from the peer's odometry (front-bumper position, speed) and the map ev
   leaves less than :data:`cav_core.takeover.COMMIT_TOLERANCE_M` of slack);
 - the peer's movement, one-hot: ``through``, ``left``, ``right`` (this junction has no right
   turns: always 0 here, kept so that the layout reads the same on a junction that has them)."""
-V2V_OWN_FIELDS: tuple[str, ...] = ("own_committed", "own_to_hold")
-"""The receiver's own ``committed`` flag and its distance to its hold point (its earliest zone
-start or stop line) / arm length, clipped to [-1, 1]."""
+V2V_OWN_FIELDS: tuple[str, ...] = ("own_to_line", "own_committed", "own_to_hold")
+"""The receiver's own ``to_line`` (computed exactly as its peers compute it of it, so that every
+CAV holds the same numbers of every vehicle), its ``committed`` flag and its distance to its
+hold point (its earliest zone start or stop line) / arm length, clipped to [-1, 1]."""
 V2V_OBS_FIELDS: tuple[str, ...] = (
     *OBS_FIELDS,
     *(f"v2v_{k}_{name}" for k in range(1, 8) for name in V2V_PEER_FIELDS),
     *V2V_OWN_FIELDS,
 )
 """The ``v2v`` layout: the paper's 10 entries, 7 peers of :data:`V2V_PEER_FIELDS` and
-:data:`V2V_OWN_FIELDS`: 89 entries, no road-side (V2I) field, so it reads the same with a road
+:data:`V2V_OWN_FIELDS`: 90 entries, no road-side (V2I) field, so it reads the same with a road
 side or without one."""
 V2V_OBS_VERSION: int = 1
 OBS_LAYOUTS: dict[str, tuple[tuple[str, ...], int]] = {

@@ -17,6 +17,7 @@ from cav_core.observe import SlotObserver, v2x_entries
 from cav_core.shield import JunctionState
 from cav_core.v2v import v2v_entries
 from msgs_schema.actions import N_ACTIONS, NOOP_ACTION
+from msgs_schema.observation import OBS_FIELDS
 
 Sensed = tuple[str, float, float, float, float, float]
 """A slot vehicle as sensed after a step: ``(vid, x, y, qz, qw, speed)``."""
@@ -44,6 +45,7 @@ class ObservationRows:
         self._obs_rows: list[tuple[float, ...]] = []
         """The rows ``obs`` was built from."""
         self._empty = (0.0,) * obs_dim
+        self._paper_empty = (0.0,) * len(OBS_FIELDS)
         self._v2v = self.spec.obs_mode == "v2v"
         """Observations carry the V2V entries (:mod:`cav_core.v2v`), from the sensed states."""
         self._noop_avail = np.zeros((n_agents, N_ACTIONS), dtype=np.int8)
@@ -64,7 +66,9 @@ class ObservationRows:
             peers = [(v[1], v[2], v[5]) if v is not None else None for v in sensed]
         for slot, v in enumerate(sensed):
             if v is None:
-                obs_rows.append(empty)
+                # v2v: an empty slot's agent keeps hearing its peers (cav_core.v2v)
+                obs_rows.append(self._paper_empty + v2v_entries(self.spec, slot, peers)
+                                if v2v else empty)
                 mask_rows.append(NOOP_ONLY_MASK)
                 continue
             obs, mask = observer.observe(slot, v[1], v[2], v[3], v[4], v[5], gaps[slot])

@@ -28,7 +28,7 @@ def _spec(**values) -> CavSpec:
 
 
 def test_the_layout_and_the_spec_that_carries_the_map() -> None:
-    assert len(V2V_OBS_FIELDS) == 10 + 7 * len(V2V_PEER_FIELDS) + 2 == 89
+    assert len(V2V_OBS_FIELDS) == 10 + 7 * len(V2V_PEER_FIELDS) + 3 == 90
     assert not any("v2i" in name or "granted" in name for name in V2V_OBS_FIELDS)
     spec = _spec(road_side="none")
     assert spec.obs_mode == "v2v" and spec.junction_map is not None
@@ -96,6 +96,7 @@ def test_entries_equal_a_hand_computation_on_a_recorded_state(make_pymarl_env) -
     env.reset(seed=7)
     team.reset(7)
     checked_conflicts = checked_cleared = 0
+    empty_seen = False
     for _ in range(120):
         env.step(team.act(env.get_obs(), env.get_avail_actions(), env.holders))
         if env.done:
@@ -103,11 +104,13 @@ def test_entries_equal_a_hand_computation_on_a_recorded_state(make_pymarl_env) -
         peers = [(v[1], v[2], v[5]) if v is not None else None for v in env._sensed]
         obs = np.asarray(env.get_obs())
         for slot in range(N):
-            if peers[slot] is None:
-                assert not obs[slot].any()
-                continue
             entries = v2v_entries(spec, slot, peers)
             np.testing.assert_array_equal(obs[slot, 10:], np.float32(entries))
+            if peers[slot] is None:  # an empty slot hears its peers; nothing about itself
+                assert not obs[slot, :10].any() and entries[-3:] == (0.0, 0.0, 0.0)
+                assert all(entries[(k - 1) * 11 + 6] == 0.0 for k in range(1, N))
+                empty_seen = True
+                continue
             own_u = junction_map.arc_of(slot, *peers[slot][:2])
             for k in range(1, N):
                 other = (slot + k) % N
@@ -140,15 +143,13 @@ def test_entries_equal_a_hand_computation_on_a_recorded_state(make_pymarl_env) -
                 movement = SLOTS[other].movement
                 assert (row["through"], row["left"], row["right"]) == (
                     float(movement == "through"), float(movement == "left"), 0.0)
+            assert entries[-3] == max(-1.0, min(1.0, -own_u / 100.0))
             assert entries[-2] == float(committed(junction_map, slot, own_u, peers[slot][2]))
-    assert checked_conflicts > 100 and checked_cleared > 0
+    assert checked_conflicts > 100 and checked_cleared > 0 and empty_seen
 
 
-def test_entries_refuse_a_spec_without_a_map_and_an_empty_own_slot() -> None:
+def test_entries_refuse_a_spec_without_a_map() -> None:
     spec = _spec()
-    peers = [None] * N
-    with pytest.raises(ValueError, match="occupied"):
-        v2v_entries(spec, 0, peers)
     paper = CavSpec(junction_entry_m=10.4)
     with pytest.raises(ValueError, match="junction map"):
         v2v_entries(paper, 0, [(0.0, -50.0, 5.0)] + [None] * 7)

@@ -277,7 +277,8 @@ def test_a_cav_node_subscribes_to_what_its_mode_needs(monkeypatch, mode: str) ->
 @pytest.mark.parametrize(
     ("obs_mode", "model", "policy"),
     [("v2x", "zones", "untrained"), ("paper", "zones", "untrained"),
-     ("paper", "box", "untrained"), ("v2x", "zones", "glide"), ("v2v", "none", "untrained")],
+     ("paper", "box", "untrained"), ("v2x", "zones", "glide"), ("v2v", "none", "untrained"),
+     ("v2v", "none", "v2v-fcfs")],
 )
 def test_lockstep_stack_equals_the_environment_and_its_bag_decodes(
     tmp_path: Path, obs_mode: str, model: str, policy: str
@@ -322,7 +323,7 @@ def test_lockstep_stack_equals_the_environment_and_its_bag_decodes(
             report, env, TeamPolicy.build(policy, spec=env.spec))
     finally:
         env.close()
-    width = {"v2x": 49, "v2v": 89, "paper": 10}[obs_mode]
+    width = {"v2x": 49, "v2v": 90, "paper": 10}[obs_mode]
     assert reference[0].obs.shape == (41, N, width)
     if obs_mode != "paper":
         assert reference[0].obs[:, :, 10:].any()  # the V2X or V2V entries say something
