@@ -34,6 +34,17 @@ from dataclasses import dataclass
 REWARDS = ("paper", "team")
 """The reward choices (``EnvConfig.reward``): the paper's slot reward and the road's team one."""
 
+NO_ROAD_SIDE_COLLISION_WEIGHT = 200.0
+"""``alpha_collision`` of the ``team`` reward for learning without a road side (issue 32): a
+collision then costs what about 1.9 m/s of every vehicle's average speed over a 200-step
+episode earns, so crashing does not pay. Measured on development seeds (30 cold episodes, no
+road side), the episode sums at 150 / 300 veh/h/lane: ``accelerate`` (2.2 / 3.2 collisions an
+episode) 386 / -56, ``v2v-fcfs`` (no road side, 0 / 0.03) 1,128 / 1,050, SUMO's drivers (no
+collision, 7.4 m/s) 598 / 587: every crash-free rule ranks above the crashing greedy one. At the
+paper's weight 5 ``accelerate`` ranks first (1,244 / 1,205 against 1,128 / 1,063), and weights
+up to 150 still rank it above SUMO's drivers at 150. ``tests/test_reward_ranking.py`` checks
+the ranking."""
+
 
 @dataclass(frozen=True)
 class RewardWeights:
