@@ -1,0 +1,48 @@
+#!/usr/bin/env bash
+# Issue 32: the decentralised rule v2v-fcfs (no road side) beside accelerate without a road side
+# (which collides) and accelerate under the zone road side, on 100 held-out cold episodes
+# (report stream, seeds 2,000,000-2,000,099) at 150 and 300 veh/h/lane.
+# Usage: scripts/self-coordination-rules.sh [OUT]   (default results/self-coordination/rules)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+OUT=${1:-results/self-coordination/rules}
+mkdir -p "$OUT"
+for density in 150 300; do
+  .venv/bin/cav-eval --policy v2v-fcfs --density "$density" --episodes 100 \
+    --set road_side=none --json "$OUT/v2v-fcfs-none-$density.json"
+  .venv/bin/cav-eval --policy accelerate --density "$density" --episodes 100 \
+    --set road_side=none --json "$OUT/accelerate-none-$density.json"
+  .venv/bin/cav-eval --policy accelerate --density "$density" --episodes 100 \
+    --json "$OUT/accelerate-zones-$density.json"
+done
+.venv/bin/python - "$OUT" <<'PY'
+import json, sys
+from pathlib import Path
+from sim_bridge.stats import mean_ci95, paired_difference
+out = Path(sys.argv[1])
+for path in out.glob("*.json"):  # what is committed: the records without their series
+    doc = json.loads(path.read_text())
+    for e in doc["episodes"]:
+        e.pop("speed_series", None)
+        e.pop("fuel_series", None)
+    path.write_text(json.dumps(doc, indent=1))
+lines = ["| density | policy | road side | speed m/s | collisions/ep | collisions (100 ep) |",
+         "| --- | --- | --- | --- | --- | --- |"]
+for density in (150, 300):
+    records = {}
+    for name in ("v2v-fcfs-none", "accelerate-none", "accelerate-zones"):
+        doc = json.loads((out / f"{name}-{density}.json").read_text())
+        records[name] = doc["episodes"]
+        speed = mean_ci95([e["avg_speed_mps"] for e in doc["episodes"]])
+        coll = mean_ci95([e["collisions"] for e in doc["episodes"]])
+        policy, road_side = name.rsplit("-", 1)
+        lines.append(f"| {density} | `{policy}` | {road_side} | {speed[0]:.2f} ± {speed[1]:.2f} | "
+                     f"{coll[0]:.2f} ± {coll[1]:.2f} | {sum(e['collisions'] for e in doc['episodes'])} |")
+    a = [e["avg_speed_mps"] for e in records["v2v-fcfs-none"]]
+    b = [e["avg_speed_mps"] for e in records["accelerate-zones"]]
+    d, h = paired_difference(a, b)
+    lines.append(f"| {density} | v2v-fcfs - accelerate (zones), paired | | {d:+.2f} ± {h:.2f} "
+                 f"({100 * sum(a) / sum(b):.1f} %) | | |")
+(out / "table.md").write_text("\n".join(lines) + "\n")
+print("\n".join(lines))
+PY
