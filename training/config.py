@@ -211,6 +211,11 @@ class TrainConfig:
     """Start a new run from a rule (accelerate, glide, yield or keep; value methods): fit the
     agent network and the mixer to the rule's episodes before RL, so the run begins where the
     rule is (:mod:`training.imitate`; the run folder's init.json records it)."""
+    init_bags: str = field(default="", metadata={"metavar": "DIR"})
+    """Start a new run from the episodes recorded in the bags under DIR (value methods): fit
+    the agent network and the mixer to what the vehicles did there (the actions after the road
+    side's decisions) before RL, as --init-from does with a rule's episodes. The bags' spec must
+    observe the run's layout (the road side may differ); init.json records them."""
     init_episodes: int = field(default=64, metadata={"metavar": "EPISODES"})
     """Demonstration episodes of --init-from's rule."""
     init_updates: int = field(default=400, metadata={"metavar": "STEPS"})
@@ -299,6 +304,13 @@ class TrainConfig:
                                  f"{self.variant} learns on policy (not built for it)")
             if self.warm_start or self.source == "bags":
                 raise ValueError("--init-from begins a new in-process run: not with "
+                                 "--warm-start or --source bags")
+        if self.init_bags:
+            if spec.family is POLICY:
+                raise ValueError(f"--init-bags starts a value method from recorded episodes; "
+                                 f"--variant {self.variant} learns on policy (not built for it)")
+            if self.init_from or self.warm_start or self.source == "bags":
+                raise ValueError("--init-bags begins a new in-process run: not with --init-from, "
                                  "--warm-start or --source bags")
         if self.init_episodes < 1 or self.init_updates < 0:
             raise ValueError(f"--init-episodes {self.init_episodes} must be >= 1 and "

@@ -92,14 +92,18 @@ def decisions_of(batch: Batch, spec: CavSpec) -> torch.Tensor:
     return occupied & (batch.filled > 0).unsqueeze(-1)
 
 
-def margin_loss(qs: torch.Tensor, batch: Batch, decided: torch.Tensor) -> torch.Tensor:
+def margin_loss(qs: torch.Tensor, batch: Batch, decided: torch.Tensor,
+                over_all: bool = False) -> torch.Tensor:
     """DQfD's large-margin term (module docstring) over the ``decided`` entries; ``qs`` the agent
-    network's ``(B, T+1, n, A)``."""
+    network's ``(B, T+1, n, A)``. ``over_all``: against every action, not only the available."""
     q = qs[:, :-1]  # (B, T, n, A)
     taken = batch.actions.unsqueeze(-1)  # (B, T, n, 1)
     margins = torch.full_like(q, MARGIN).scatter(-1, taken, 0.0)
-    available = batch.avail[:, :-1] > 0
-    best = (q + margins).masked_fill(~available, float("-inf")).max(dim=-1).values  # (B, T, n)
+    if over_all:
+        best = (q + margins).max(dim=-1).values  # (B, T, n)
+    else:
+        available = batch.avail[:, :-1] > 0
+        best = (q + margins).masked_fill(~available, float("-inf")).max(dim=-1).values
     gap = best - q.gather(-1, taken).squeeze(-1)
     weight = decided.float()
     return (gap * weight).sum() / weight.sum().clamp(min=1.0)
@@ -134,6 +138,38 @@ class InitReport:
         return dict(self.__dict__)
 
 
+def fit_to_demonstrations(learner: Learner, fit: list[Episode], check: list[Episode],
+                          spec: CavSpec, run_seed: int, updates: int,
+                          margin_over_all: bool = False) -> tuple[float, float, float, float]:
+    """``updates`` steps of DQfD's loss (module docstring) on batches of ``fit``; returns the
+    agreement on ``fit`` and on ``check``, and the last TD and margin losses. The learner's own
+    optimiser and schedule are left as they are, its targets are synchronised.
+
+    ``margin_over_all``: the margin term compares the demonstrated action with every action, not
+    only those its recorded mask allowed (for demonstrations recorded under a road side whose
+    masks the network will not have: without one, it must still prefer what was done)."""
+    params = list(learner.agent.parameters()) + (
+        list(learner.mixer.parameters()) if learner.mixer is not None else [])
+    optimiser = torch.optim.Adam(params, lr=LR)
+    rng = np.random.default_rng([run_seed, 23])
+    td_value = margin_value = float("nan")
+    for step in range(updates):
+        chosen = rng.choice(len(fit), size=min(BATCH_EPISODES, len(fit)), replace=False)
+        batch = collate([fit[i] for i in chosen]).to(learner.device)
+        td, parts = learner.loss(batch)
+        margin = margin_loss(parts["qs"], batch, decisions_of(batch, spec), margin_over_all)
+        optimiser.zero_grad()
+        (td + MARGIN_WEIGHT * margin).backward()
+        torch.nn.utils.clip_grad_norm_(params, learner.config.grad_clip)
+        optimiser.step()
+        td_value, margin_value = float(td.detach()), float(margin.detach())
+        if (step + 1) % TARGET_EVERY == 0:
+            learner.sync_targets()
+    learner.sync_targets()
+    return (agreement(learner, fit, spec), agreement(learner, check, spec), td_value,
+            margin_value)
+
+
 def start_from_rule(learner: Learner, rule: str, env_config: EnvConfig, spec: CavSpec,
                     run_seed: int, episodes: int, updates: int) -> InitReport:
     """Fit ``learner`` (agent network and mixer) to ``rule`` on its demonstrations (module
@@ -147,26 +183,29 @@ def start_from_rule(learner: Learner, rule: str, env_config: EnvConfig, spec: Ca
     check_seeds = [clone_seed(run_seed, episodes + k) for k in range(CHECK_EPISODES)]
     fit = demonstrations(rule, env_config, fit_seeds)
     check = demonstrations(rule, env_config, check_seeds)
-    params = list(learner.agent.parameters()) + (
-        list(learner.mixer.parameters()) if learner.mixer is not None else [])
-    optimiser = torch.optim.Adam(params, lr=LR)
-    rng = np.random.default_rng([run_seed, 23])
-    td_value = margin_value = float("nan")
-    for step in range(updates):
-        chosen = rng.choice(len(fit), size=min(BATCH_EPISODES, len(fit)), replace=False)
-        batch = collate([fit[i] for i in chosen]).to(learner.device)
-        td, parts = learner.loss(batch)
-        margin = margin_loss(parts["qs"], batch, decisions_of(batch, spec))
-        optimiser.zero_grad()
-        (td + MARGIN_WEIGHT * margin).backward()
-        torch.nn.utils.clip_grad_norm_(params, learner.config.grad_clip)
-        optimiser.step()
-        td_value, margin_value = float(td.detach()), float(margin.detach())
-        if (step + 1) % TARGET_EVERY == 0:
-            learner.sync_targets()
-    learner.sync_targets()
+    fit_agree, check_agree, td, margin = fit_to_demonstrations(
+        learner, fit, check, spec, run_seed, updates)
     return InitReport(
         rule=rule, fit_seeds=fit_seeds, check_seeds=check_seeds, updates=updates,
-        agreement_fit=agreement(learner, fit, spec),
-        agreement_check=agreement(learner, check, spec), td_loss=td_value, margin_loss=margin_value,
+        agreement_fit=fit_agree, agreement_check=check_agree, td_loss=td, margin_loss=margin,
+    )
+
+
+def start_from_bags(learner: Learner, episodes: list[Episode], spec: CavSpec, run_seed: int,
+                    updates: int, bags: str) -> InitReport:
+    """Fit ``learner`` to the episodes recorded in bags (what the vehicles did: the actions
+    after the road side's decisions, with the margin over every action); the last
+    :data:`CHECK_EPISODES` (in seed order) are kept out of the fit to measure the agreement on,
+    unless there are too few."""
+    if not episodes or updates < 0:
+        raise ValueError(f"--init-bags {bags}: no episode, or --init-updates {updates} < 0")
+    ordered = sorted(episodes, key=lambda e: e.seed)
+    held = CHECK_EPISODES if len(ordered) > 2 * CHECK_EPISODES else 0
+    fit, check = ordered[:len(ordered) - held], ordered[len(ordered) - held:] or ordered
+    fit_agree, check_agree, td, margin = fit_to_demonstrations(
+        learner, fit, check, spec, run_seed, updates, margin_over_all=True)
+    return InitReport(
+        rule=f"bags:{bags}", fit_seeds=[e.seed for e in fit],
+        check_seeds=[e.seed for e in check] if held else [], updates=updates,
+        agreement_fit=fit_agree, agreement_check=check_agree, td_loss=td, margin_loss=margin,
     )

@@ -130,7 +130,8 @@ class Run:
 
     def __init__(self, config: TrainConfig, spec: CavSpec, env_config: EnvConfig,
                  state: dict[str, Any] | None = None, warm: Checkpoint | None = None,
-                 stop: StopRequested | None = None) -> None:
+                 stop: StopRequested | None = None,
+                 demonstrations: list[Episode] | None = None) -> None:
         self.config = config
         self.spec = spec
         self.method = method(config.variant)
@@ -154,6 +155,8 @@ class Run:
             self.learner.sync_targets()
         if config.init_from and state is None:
             self._start_from_rule()
+        if config.init_bags and state is None:
+            self._start_from_bags(demonstrations or [])
         self.replay = EpisodeReplay(config.buffer_episodes, seed=config.seed)
         self.stop = stop or StopRequested()
         self.selection: list[Evaluation] = []
@@ -221,6 +224,25 @@ class Run:
         (self.out / "init.json").write_text(json.dumps(report, indent=1))
         self.save("init", 0, extra={"init_from": config.init_from})
         print(f"[train] the network takes the rule's action in "
+              f"{100 * report['agreement_check']:.2f} % of held-out decisions "
+              f"({report['wall_s']:.0f} s)", file=sys.stderr, flush=True)
+
+    def _start_from_bags(self, episodes: list[Episode]) -> None:
+        """``--init-bags``: fit the learner to the recorded episodes
+        (:func:`training.imitate.start_from_bags`), write ``init.json`` and
+        ``checkpoints/init``."""
+        from training.imitate import start_from_bags
+
+        config = self.config
+        print(f"[train] starting from {len(episodes)} recorded episodes under "
+              f"{config.init_bags}: {config.init_updates} fit steps", file=sys.stderr, flush=True)
+        started = time.monotonic()
+        report = start_from_bags(cast(Learner, self.learner), episodes, self.spec, config.seed,
+                                 config.init_updates, config.init_bags).as_dict()
+        report["wall_s"] = time.monotonic() - started
+        (self.out / "init.json").write_text(json.dumps(report, indent=1))
+        self.save("init", 0, extra={"init_bags": config.init_bags})
+        print(f"[train] the network takes the recorded action in "
               f"{100 * report['agreement_check']:.2f} % of held-out decisions "
               f"({report['wall_s']:.0f} s)", file=sys.stderr, flush=True)
 

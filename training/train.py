@@ -421,6 +421,45 @@ def load_bags(config: TrainConfig) -> tuple[list[Episode], CavSpec, EnvConfig]:
     return episodes, spec, env_config
 
 
+DEMONSTRATION_REWARD_FIELDS = ("reward", "alpha_low_speed", "alpha_speed", "alpha_collision",
+                               "v_min_mps")
+"""What demonstrations must have been recorded with as the run has it: the reward."""
+
+
+def load_demonstrations(config: TrainConfig, spec: CavSpec) -> list[Episode]:
+    """``--init-bags``: every readable episode under the folder, checked to observe what the
+    run observes (the same observation layout, junction map, slots and action table; the road
+    side they were recorded under may differ) and to hold no selection or report seed."""
+    from bags.decode import read_bags  # here: rosbags is needed for bags only
+
+    folder = config.init_bags
+    contents = [c for c in read_bags(Path(folder), strict=config.strict) if c.episodes]
+    if not contents:
+        raise BagError(f"--init-bags {folder}: no readable episode")
+    for c in contents:
+        different = [d for d in spec.differences(
+            c.spec, ignore=("road_side", "stop_margin_m"))]
+        if different:
+            raise BagError(f"--init-bags {folder}: a bag was recorded with another observation "
+                           f"than the run's ({'; '.join(d.split(':')[0] for d in different)})")
+    mine = config.env_config.as_dict()
+    for c in contents:  # the recorded rewards are what the fit's TD loss learns the values of
+        theirs = EnvConfig.from_recorded(tuples_for_lists(c.run.flat_config())).as_dict() if (
+            c.run is not None) else mine
+        different = [k for k in DEMONSTRATION_REWARD_FIELDS if theirs.get(k) != mine.get(k)]
+        if different:
+            raise BagError(f"--init-bags {folder}: a bag was recorded with another reward than "
+                           f"the run's ({', '.join(f'{k}={theirs.get(k)!r}' for k in different)}"
+                           f"; record with the run's --set values)")
+    episodes = [ep for c in contents for ep in c.episodes]
+    for ep in episodes:
+        stream = stream_of(ep.seed)
+        if stream in ("selection", "report"):
+            raise BagError(f"--init-bags {folder} holds episode seed {ep.seed}, on the {stream} "
+                           f"seeds: record demonstrations on the development or training seeds")
+    return episodes
+
+
 def train_bags(run: Run, episodes: list[Episode]) -> bool:
     """Updates on recorded episodes (fallback steps are kept out of the loss): ``--steps`` worth
     of data, one update per episode length. ``False`` when stopped before the budget."""
@@ -555,6 +594,8 @@ def train(config: TrainConfig, stop: StopRequested | None = None) -> int:
         else:
             spec, env_config = sim_spec(config), config.env_config
         warm = check_warm_start(config, spec) if config.warm_start else None
+        demos = (load_demonstrations(config, spec)
+                 if config.init_bags and state is None else None)
         if config.ray is not None and config.source == "sim":
             owns_ray = _connect_ray(config)  # the last check: it starts or joins a cluster
     except BagError as exc:
@@ -565,7 +606,8 @@ def train(config: TrainConfig, stop: StopRequested | None = None) -> int:
         return 2
     try:
         with stop or StopRequested() as stopper:
-            run = Run(config, spec, env_config, state=state, warm=warm, stop=stopper)
+            run = Run(config, spec, env_config, state=state, warm=warm, stop=stopper,
+                      demonstrations=demos)
             try:
                 finished = (train_sim(run) if config.source == "sim"
                             else train_bags(run, episodes))
