@@ -26,7 +26,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from cav_core.zones import Zone, ZoneTable
+from cav_core.zone_table import Zone, ZoneTable
 
 Point = tuple[float, float]
 

@@ -110,6 +110,7 @@ BAD_SETTINGS: dict[str, list[str]] = {
     "lr_decay": ["0", "1.5", "x"],
     "lr_decay_period": ["0", "2.5", "true"],
     "target_update_period": ["0", '"10"'],
+    "target_tau": ["-0.1", "1.5", "abc"],
     "grad_clip": ["0", "-1", "Infinity"],
     "mixer_embed_dim": ["0", "32.0"],
     "critic": ["global", "1"],

@@ -358,7 +358,7 @@ def test_pettingzoo_api_and_spaces_in_every_observation_mode(mode: str) -> None:
     env = make_env(density=300, seed=7, obs=mode, episode_steps=25)
     try:
         dim, n_actions = env.pymarl.spec.obs_dim, env.pymarl.spec.n_actions
-        assert dim == env.pymarl.obs_dim == (10 if mode == "paper" else 49)
+        assert dim == env.pymarl.obs_dim == {"paper": 10, "v2x": 49, "v2v": 90}[mode]
         parallel_api_test(env, num_cycles=30)
         obs, _ = env.reset(seed=7)
         rng = np.random.default_rng(0)

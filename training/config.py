@@ -188,7 +188,7 @@ class TrainConfig:
     episodes from its workers)."""
     lr_decay_unit: str = "budget"
     """What the value methods' learning-rate decay (x lr_decay, the paper's 0.991) counts:
-    budget (the period in updates set so that 509 decays, 0.991^509 = 1 %, span the budget),
+    budget (the period in updates set so that 509 decays, 0.991^509 = 0.01, span the budget),
     episode (a decay per episode collected), 100-episodes (one per 100 episodes) or none (a
     constant rate). The factor is the recipe's (qmix-original's is 1: no decay) or --learner-set
     lr_decay; an explicit --learner-set lr_decay_period goes with budget only."""

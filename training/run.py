@@ -231,6 +231,8 @@ class Run:
         """``--init-bags``: fit the learner to the recorded episodes
         (:func:`training.imitate.start_from_bags`), write ``init.json`` and
         ``checkpoints/init``."""
+        # Here, not at the top: training.imitate loads libsumo (sim_bridge.env), which only a run
+        # that starts from a rule or from bags needs in the trainer's own process.
         from training.imitate import start_from_bags
 
         config = self.config

@@ -29,6 +29,8 @@ from typing import Any
 
 import numpy as np
 
+from sim_bridge.stats import mean_ci95
+
 Z_95 = 1.959963984540054
 """The two-sided 95 % normal quantile."""
 
@@ -127,6 +129,4 @@ def kept_what_it_found(collisions: tuple[float, float], reward: tuple[float, flo
 
 def best_not_worse(collision_diffs: Sequence[float], reward_diffs: Sequence[float]) -> bool:
     """:func:`kept_what_it_found` of the per-episode differences ``best - last``."""
-    from sim_bridge.stats import mean_ci95
-
     return kept_what_it_found(mean_ci95(collision_diffs), mean_ci95(reward_diffs))
