@@ -14,12 +14,17 @@ from collections.abc import Sequence
 
 from cav_core.junction_map import JunctionMap
 from cav_core.layout import SLOTS
-from cav_core.masks import MAX_BRAKE_MPS2
+from cav_core.masks import stopping_slack_m
 from cav_core.spec import CavSpec
 from cav_core.takeover import COMMIT_TOLERANCE_M
+from msgs_schema.observation import V2V_PEER_FIELDS
 
 MOVEMENT_ONE_HOT: dict[str, tuple[float, float, float]] = {
     "through": (1.0, 0.0, 0.0), "left": (0.0, 1.0, 0.0), "right": (0.0, 0.0, 1.0)}
+
+
+_ABSENT = (0.0,) * len(V2V_PEER_FIELDS)
+"""An empty peer slot's entries."""
 
 
 def _clip(value: float) -> float:
@@ -30,8 +35,8 @@ def committed(junction_map: JunctionMap, slot: int, u: float, speed_mps: float) 
     """Whether a vehicle of ``slot`` at ``u`` can no longer stop before its hold point with full
     braking (the action table's strongest deceleration), as :mod:`cav_core.zones` decides it."""
     hold = junction_map.table.hold_point_m[slot]
-    slack = (hold - u) - speed_mps * speed_mps / (2.0 * MAX_BRAKE_MPS2)
-    return u > hold or (speed_mps > 0.0 and slack < COMMIT_TOLERANCE_M)
+    return u > hold or (speed_mps > 0.0
+                        and stopping_slack_m(hold - u, speed_mps) < COMMIT_TOLERANCE_M)
 
 
 def v2v_entries(
@@ -64,7 +69,7 @@ def v2v_entries(
         other = (slot + k) % n
         peer = peers[other]
         if peer is None:
-            out.extend((0.0,) * 11)
+            out.extend(_ABSENT)
             continue
         u = junction_map.arc_of(other, peer[0], peer[1])
         speed = peer[2]

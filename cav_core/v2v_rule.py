@@ -27,6 +27,7 @@ Pure Python and NumPy: no ROS, SUMO or torch.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -66,11 +67,17 @@ class SlotReading:
     speed_mps: float
 
 
+@functools.cache
+def _field_index(fields: tuple[str, ...]) -> dict[str, int]:
+    """Each field's position in a layout (read once per layout: every CAV reads every step)."""
+    return {name: i for i, name in enumerate(fields)}
+
+
 def read_v2v(obs: Sequence[float] | np.ndarray, slot: int,
              spec: CavSpec) -> list[SlotReading | None]:
     """Every slot's vehicle from one CAV's ``v2v`` observation (``None``: empty slot); its own
     from ``own_to_line`` and ``speed``, the peers from their ``to_line`` and ``speed``."""
-    index = {name: i for i, name in enumerate(spec.obs_fields)}
+    index = _field_index(spec.obs_fields)
     scale, speed_scale = spec.normalisation.position_scale_m, spec.normalisation.speed_scale_mps
     n = spec.n_slots
     out: list[SlotReading | None] = [None] * n

@@ -18,7 +18,6 @@ seeds and the training reward, mean over each setting's seeds) into the campaign
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import sys
 from pathlib import Path
@@ -30,6 +29,7 @@ from cav_core.seeds import REPORT_FIRST, check_evaluation_seeds
 from experiments.campaign import CAMPAIGNS, Campaign
 from experiments.curves import curve, moving_mean, read_metrics
 from experiments.evaluate import evaluate_policy
+from experiments.methods import policy_digest
 from sim_bridge.stats import mean_ci95, paired_difference
 from training.selection import best_not_worse
 
@@ -51,16 +51,12 @@ def setting_of(run_name: str) -> tuple[str, int]:
     return setting, int(seed)
 
 
-def _digest(checkpoint: Path) -> str:
-    return hashlib.sha1((checkpoint / "model.safetensors").read_bytes()).hexdigest()
-
-
 def held_out(run: Path, checkpoint: str, cache_dir: Path, first_seed: int,
              episodes: int) -> list[dict[str, Any]]:
     """The per-episode records of ``run``'s ``checkpoint`` on the held-out episodes, under the
     run's own scenario; from the cache when it judged the same weights."""
     folder = run / "checkpoints" / checkpoint
-    digest = _digest(folder)
+    digest = policy_digest(str(folder))
     cache = cache_dir / f"{run.name}-{checkpoint}-s{first_seed}x{episodes}.json"
     if cache.is_file():
         cached = json.loads(cache.read_text())

@@ -220,12 +220,7 @@ class Run:
         report = start_from_rule(
             cast(Learner, self.learner), config.init_from, self.env_config, self.spec,
             config.seed, config.init_episodes, config.init_updates).as_dict()
-        report["wall_s"] = time.monotonic() - started
-        (self.out / "init.json").write_text(json.dumps(report, indent=1))
-        self.save("init", 0, extra={"init_from": config.init_from})
-        print(f"[train] the network takes the rule's action in "
-              f"{100 * report['agreement_check']:.2f} % of held-out decisions "
-              f"({report['wall_s']:.0f} s)", file=sys.stderr, flush=True)
+        self._keep_init(report, started, {"init_from": config.init_from}, "the rule's")
 
     def _start_from_bags(self, episodes: list[Episode]) -> None:
         """``--init-bags``: fit the learner to the recorded episodes
@@ -241,10 +236,15 @@ class Run:
         started = time.monotonic()
         report = start_from_bags(cast(Learner, self.learner), episodes, self.spec, config.seed,
                                  config.init_updates, config.init_bags).as_dict()
+        self._keep_init(report, started, {"init_bags": config.init_bags}, "the recorded")
+
+    def _keep_init(self, report: dict[str, Any], started: float, extra: dict[str, Any],
+                   whose: str) -> None:
+        """Write a start's ``init.json`` (with its wall time) and ``checkpoints/init``."""
         report["wall_s"] = time.monotonic() - started
         (self.out / "init.json").write_text(json.dumps(report, indent=1))
-        self.save("init", 0, extra={"init_bags": config.init_bags})
-        print(f"[train] the network takes the recorded action in "
+        self.save("init", 0, extra=extra)
+        print(f"[train] the network takes {whose} action in "
               f"{100 * report['agreement_check']:.2f} % of held-out decisions "
               f"({report['wall_s']:.0f} s)", file=sys.stderr, flush=True)
 

@@ -412,13 +412,19 @@ def load_bags(config: TrainConfig) -> tuple[list[Episode], CavSpec, EnvConfig]:
                 raise BagError(f"the bags under {config.bags} were recorded with different "
                                f"configurations ({', '.join(different)})")
     episodes = [ep for c in contents for ep in c.episodes]
+    _refuse_held_out_seeds(episodes, f"a bag under {config.bags}", "training data")
+    return episodes, spec, env_config
+
+
+def _refuse_held_out_seeds(episodes: list[Episode], where: str, what: str) -> None:
+    """:class:`BagError` for the first episode on the selection or report seeds: training on
+    them would spoil the checkpoint choice or the held-out figures."""
     for ep in episodes:
         stream = stream_of(ep.seed)
         if stream in ("selection", "report"):
-            raise BagError(f"a bag under {config.bags} holds episode seed {ep.seed}, on the "
-                           f"{stream} seeds: record training data on the development or "
-                           f"training seeds (cav_core.seeds)")
-    return episodes, spec, env_config
+            raise BagError(f"{where} holds episode seed {ep.seed}, on the {stream} seeds: "
+                           f"record {what} on the development or training seeds "
+                           f"(cav_core.seeds)")
 
 
 DEMONSTRATION_REWARD_FIELDS = ("reward", "alpha_low_speed", "alpha_speed", "alpha_collision",
@@ -437,8 +443,7 @@ def load_demonstrations(config: TrainConfig, spec: CavSpec) -> list[Episode]:
     if not contents:
         raise BagError(f"--init-bags {folder}: no readable episode")
     for c in contents:
-        different = [d for d in spec.differences(
-            c.spec, ignore=("road_side", "stop_margin_m"))]
+        different = spec.differences(c.spec, ignore=("road_side", "stop_margin_m"))
         if different:
             raise BagError(f"--init-bags {folder}: a bag was recorded with another observation "
                            f"than the run's ({'; '.join(d.split(':')[0] for d in different)})")
@@ -452,11 +457,7 @@ def load_demonstrations(config: TrainConfig, spec: CavSpec) -> list[Episode]:
                            f"the run's ({', '.join(f'{k}={theirs.get(k)!r}' for k in different)}"
                            f"; record with the run's --set values)")
     episodes = [ep for c in contents for ep in c.episodes]
-    for ep in episodes:
-        stream = stream_of(ep.seed)
-        if stream in ("selection", "report"):
-            raise BagError(f"--init-bags {folder} holds episode seed {ep.seed}, on the {stream} "
-                           f"seeds: record demonstrations on the development or training seeds")
+    _refuse_held_out_seeds(episodes, f"--init-bags {folder}", "demonstrations")
     return episodes
 
 
