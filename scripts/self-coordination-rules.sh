@@ -1,19 +1,25 @@
 #!/usr/bin/env bash
 # Issue 32: the decentralised rule v2v-fcfs (no road side) beside accelerate without a road side
-# (which collides) and accelerate under the zone road side, on 100 held-out cold episodes
+# (which collides), accelerate under the zone road side, SUMO's drivers at its priority junction
+# and the limit (overpass: no movement meets another), on 100 held-out cold episodes
 # (report stream, seeds 2,000,000-2,000,099) at 150 and 300 veh/h/lane.
 # Usage: scripts/self-coordination-rules.sh [OUT]   (default results/self-coordination/rules)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:-results/self-coordination/rules}
 mkdir -p "$OUT"
+eval_once() {  # NAME DENSITY ARGS...: one evaluation, skipped when its JSON is there
+  local name=$1 density=$2
+  shift 2
+  [ -f "$OUT/$name-$density.json" ] || .venv/bin/cav-eval --density "$density" --episodes 100 \
+    "$@" --json "$OUT/$name-$density.json"
+}
 for density in 150 300; do
-  .venv/bin/cav-eval --policy v2v-fcfs --density "$density" --episodes 100 \
-    --set road_side=none --json "$OUT/v2v-fcfs-none-$density.json"
-  .venv/bin/cav-eval --policy accelerate --density "$density" --episodes 100 \
-    --set road_side=none --json "$OUT/accelerate-none-$density.json"
-  .venv/bin/cav-eval --policy accelerate --density "$density" --episodes 100 \
-    --json "$OUT/accelerate-zones-$density.json"
+  eval_once v2v-fcfs-none "$density" --policy v2v-fcfs --set road_side=none
+  eval_once accelerate-none "$density" --policy accelerate --set road_side=none
+  eval_once accelerate-zones "$density" --policy accelerate
+  eval_once sumo-sumo "$density" --policy sumo
+  eval_once overpass-limit "$density" --policy overpass
 done
 .venv/bin/python - "$OUT" <<'PY'
 import json, sys
@@ -30,7 +36,8 @@ lines = ["| density | policy | road side | speed m/s | collisions/ep | collision
          "| --- | --- | --- | --- | --- | --- |"]
 for density in (150, 300):
     records = {}
-    for name in ("v2v-fcfs-none", "accelerate-none", "accelerate-zones"):
+    for name in ("v2v-fcfs-none", "accelerate-none", "accelerate-zones", "sumo-sumo",
+                 "overpass-limit"):
         doc = json.loads((out / f"{name}-{density}.json").read_text())
         records[name] = doc["episodes"]
         speed = mean_ci95([e["avg_speed_mps"] for e in doc["episodes"]])
