@@ -276,6 +276,12 @@ class EnvConfig:
             f"must be one of {ROAD_SIDES}",
         )
         _require(
+            not (self.obs == "v2x" and self.road_side == "none"), "obs", self.obs,
+            "carries the road side's decisions (its V2I entries: rank, grant, hold), and "
+            "road_side=none has none to carry: use obs=v2v (peers' broadcasts only), or a road "
+            "side",
+        )
+        _require(
             self.warmup_driver in WARMUP_DRIVERS, "warmup_driver", self.warmup_driver,
             f"must be one of {WARMUP_DRIVERS}",
         )
@@ -434,9 +440,12 @@ def configure_env(
     scenario = dataclasses.replace(
         config.scenario, **{k: v for k, v in wanted.items() if k in scenario_names}
     )
-    return dataclasses.replace(
-        config, scenario=scenario, **{k: v for k, v in wanted.items() if k in env_names}
-    )
+    try:
+        return dataclasses.replace(
+            config, scenario=scenario, **{k: v for k, v in wanted.items() if k in env_names}
+        )
+    except ValueError as exc:  # the policy's needs and the scenario cannot go together
+        raise ValueError(f"policy {name!r} cannot run in this scenario: {exc}") from None
 
 
 def parse_overrides(pairs: list[str], flag: str = "--set") -> dict[str, Any]:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,7 +13,9 @@ from cav_core.observe import v2x_entries
 from cav_core.shield import CONFLICTS, JunctionState, junction_state
 from cav_core.spec import CavSpec, SpecError
 from cav_core.zones import MAX_WAIT_S
-from cav_nodes.policies import TeamPolicy
+from cav_nodes.agent_net import AgentNetConfig, untrained_network
+from cav_nodes.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from cav_nodes.policies import TeamPolicy, policy_needs
 from msgs_schema.observation import (
     OBS_FIELDS,
     OBS_VERSION,
@@ -20,8 +23,10 @@ from msgs_schema.observation import (
     V2X_OBS_VERSION,
     obs_mode_of,
 )
-from sim_bridge.config import EnvConfig
+from sim_bridge.cav_spec import spec_for
+from sim_bridge.config import EnvConfig, configure_env
 from sim_bridge.env import IntersectionEnv
+from sim_bridge.scenario import generate
 from training.rollout import run_episodes
 
 SPEC = CavSpec(junction_entry_m=10.4, **CavSpec.layout_fields("v2x"))
@@ -128,13 +133,6 @@ def test_environment_v2x_rows_extend_the_paper_rows_bit_for_bit() -> None:
 def test_a_v2x_checkpoint_brings_its_observation_mode(tmp_path) -> None:
     """``--policy <checkpoint>`` runs with the layout it was trained with; asking for another
     is refused by name, and a paper network cannot load into a v2x scenario."""
-    from cav_nodes.agent_net import AgentNetConfig, untrained_network
-    from cav_nodes.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-    from cav_nodes.policies import policy_needs
-    from sim_bridge.cav_spec import spec_for
-    from sim_bridge.config import configure_env
-    from sim_bridge.scenario import generate
-
     config = EnvConfig.from_kwargs(obs="v2x")
     spec = spec_for(config, generate(config.scenario))
     folder = save_checkpoint(tmp_path / "v2x", untrained_network(0, AgentNetConfig(obs_dim=49)),
@@ -153,28 +151,16 @@ def test_a_v2x_checkpoint_brings_its_observation_mode(tmp_path) -> None:
     assert records[0]["steps"] == 30
 
 
-@pytest.mark.sumo
-def test_v2x_without_the_shield_keeps_the_junction_state_as_advice() -> None:
-    """``obs=v2x, road_side=none``: the road side still reports its decisions (the V2I
-    entries), but nothing holds a vehicle: every obstacle is the leader alone."""
-    config = EnvConfig.from_kwargs(obs="v2x", road_side="none", warmup_steps=300,
-                                   density=300, episode_steps=120)
-    env = IntersectionEnv(config)
-    try:
-        env.reset(seed=907)
-        team = TeamPolicy.build("accelerate")
-        granted = held = 0
-        done = False
-        while not done:
-            assert env.junction is not None
-            assert env.obstacle_gaps_m == env.front_gaps_m
-            for slot, vid in enumerate(env.holders):
-                if vid is not None and env.junction.rank[slot] >= 0:
-                    granted += env.junction.granted[slot]
-                    held += not env.junction.granted[slot]
-            _, terminated, info = env.step(
-                team.act(env.get_obs(), env.get_avail_actions(), env.holders))
-            done = terminated or info["truncated"]
-        assert granted and held
-    finally:
-        env.close()
+def test_v2x_is_refused_without_a_road_side_and_its_policy_named(tmp_path: Path) -> None:
+    """``obs=v2x`` carries the road side's decisions: with ``road_side=none`` there are none,
+    so the config is refused naming both fields, and a ``v2x`` checkpoint asked to run without a
+    road side is refused naming the policy (before anything starts). ``obs=v2v`` runs there."""
+    with pytest.raises(ValueError, match=r"obs='v2x' is invalid.*road_side=none.*obs=v2v"):
+        EnvConfig.from_kwargs(obs="v2x", road_side="none")
+    assert EnvConfig.from_kwargs(obs="v2v", road_side="none").obs == "v2v"
+    spec = spec_for(EnvConfig.from_kwargs(obs="v2x"), generate(EnvConfig().scenario))
+    folder = save_checkpoint(tmp_path / "v2x", untrained_network(0, AgentNetConfig(obs_dim=49)),
+                             None, variant="qmix", steps=1, seed=0, spec=spec)
+    needs = policy_needs(str(folder))
+    with pytest.raises(ValueError, match=r"policy .*v2x.* cannot run in this scenario.*obs=v2v"):
+        configure_env(EnvConfig.from_kwargs(road_side="none"), needs)
