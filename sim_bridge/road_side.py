@@ -8,8 +8,8 @@ SUMO still drives. The pure decisions live in :mod:`cav_core.zones` (the zone ru
 :mod:`cav_core.shield` (the box rule) and :mod:`cav_core.takeover`; this module keeps their
 state between steps and applies them to SUMO.
 
-- :class:`NoRoadSide` (``none``): the paper's setting, the paper's masks only. With the V2X
-  observation it still computes the box rule's junction state, as advice nobody enforces.
+- :class:`NoRoadSide` (``none``): the paper's setting, the paper's masks only; it speaks no
+  junction state.
 - :class:`BoxRoadSide` (``box``): the whole junction is held for every movement that conflicts
   with a vehicle inside it, the conflicts read from the junction's geometry.
 - :class:`ConservativeRoadSide` (``conservative``): the box rule with every pair of movements
@@ -78,10 +78,6 @@ class RoadSideContext:
     @property
     def policy_driven(self) -> bool:
         return self.config.cav_driver == "policy"
-
-    @property
-    def v2x(self) -> bool:
-        return self.config.obs == "v2x"
 
     @property
     def overpass(self) -> bool:
@@ -223,30 +219,17 @@ class ConservativeRoadSide(BoxRoadSide):
         return CONFLICTS
 
 
-class NoRoadSide(BoxRoadSide):
-    """No road side (the paper's setting): nobody is held, the masks are the paper's. With the
-    V2X observation the box rule's junction state is still computed, as the advice a road-side
-    unit would broadcast; nothing enforces it."""
+class NoRoadSide(RoadSide):
+    """No road side (the paper's setting): nobody is held, the masks are the paper's, and no
+    junction state is spoken (``obs=v2x`` is refused with it: :class:`sim_bridge.config.EnvConfig`).
+    A vehicle that reaches its exit edge goes straight back to SUMO."""
 
     name = "none"
     holds = False
 
-    def _conflict_table(self) -> tuple[frozenset[int], ...]:
-        if not self.context.v2x:
-            return (frozenset(),) * self.n_agents  # unused (the network need not have a foe matrix)
-        return super()._conflict_table() if self.context.policy_driven else CONFLICTS
-
     def release(self, vid: str, slot: int) -> None:
-        if not self.context.v2x:
-            self.sim.release_control(vid, self.context.policy_driven)
-            return
-        super().release(vid, slot)
-
-    def decide(self, sensed: Sequence[Sensed | None], driven: dict[str, None],
-               controlled: dict[str, None]) -> tuple[JunctionState | None, list[int]]:
-        if not self.context.v2x:
-            return None, []
-        return super().decide(sensed, driven, controlled)
+        del slot
+        self.sim.release_control(vid, self.context.policy_driven)
 
 
 class ZoneRoadSide(RoadSide):

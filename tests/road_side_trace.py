@@ -34,7 +34,6 @@ CASES: dict[str, tuple[dict[str, Any], str, int]] = {
     "conservative-accelerate-300": (
         {"road_side": "conservative", "density": 300.0}, "accelerate", 4_000_006),
     "none-accelerate-300": ({"road_side": "none", "density": 300.0}, "accelerate", 4_000_007),
-    "none-v2x-random-150": ({"road_side": "none", "obs": "v2x"}, "random", 4_000_008),
     "sumo-reference-300": ({"density": 300.0}, "sumo", 4_000_009),
     "overpass-limit-300": ({"density": 300.0}, "overpass", 4_000_010),
 }
