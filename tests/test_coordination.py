@@ -174,8 +174,9 @@ def test_cloned_network_takes_the_rules_actions_on_held_out_episodes() -> None:
     learner = Learner(LearnerConfig(), AgentNetConfig(obs_dim=spec.obs_dim), seed=0)
     held_out = demonstrations("accelerate", config, list(range(900, 904)))  # development seeds
     before = agreement(learner, held_out, spec)
-    report = start_from_rule(learner, "accelerate", config, spec, run_seed=0, episodes=8,
-                             updates=150)
+    report, fitted = start_from_rule(learner, "accelerate", config, spec, run_seed=0,
+                                     episodes=8, updates=150)
+    assert [e.seed for e in fitted] == report.fit_seeds
     assert not set(report.fit_seeds) & set(report.check_seeds)
     assert report.agreement_check >= 0.99
     assert agreement(learner, held_out, spec) >= 0.99 > before

@@ -216,6 +216,14 @@ class TrainConfig:
     the agent network and the mixer to what the vehicles did there (the actions after the road
     side's decisions) before RL, as --init-from does with a rule's episodes. The bags' spec must
     observe the run's layout (the road side may differ); init.json records them."""
+    dagger: str = field(default="", metadata={"metavar": "RULE"})
+    """After --init-from or --init-bags, rounds of DAgger with this rule as the teacher (e.g.
+    v2v-fcfs): the network drives, the rule labels the states it reaches, the network is fitted
+    to everything so far (:mod:`training.dagger`; init.json records each round)."""
+    dagger_rounds: int = field(default=4, metadata={"metavar": "ROUNDS"})
+    """Rounds of --dagger (each: rollouts, then --init-updates fit steps)."""
+    dagger_episodes: int = field(default=32, metadata={"metavar": "EPISODES"})
+    """Rollouts per round of --dagger."""
     init_episodes: int = field(default=64, metadata={"metavar": "EPISODES"})
     """Demonstration episodes of --init-from's rule."""
     init_updates: int = field(default=400, metadata={"metavar": "STEPS"})
@@ -312,6 +320,16 @@ class TrainConfig:
             if self.init_from or self.warm_start or self.source == "bags":
                 raise ValueError("--init-bags begins a new in-process run: not with --init-from, "
                                  "--warm-start or --source bags")
+        if self.dagger:
+            from training.dagger import DAGGER_TEACHERS  # here: it loads libsumo (see above)
+
+            if self.dagger not in DAGGER_TEACHERS:
+                raise ValueError(f"--dagger {self.dagger!r} must be one of {DAGGER_TEACHERS}")
+            if not (self.init_from or self.init_bags):
+                raise ValueError("--dagger continues a start: give --init-from or --init-bags")
+            if self.dagger_rounds < 1 or self.dagger_episodes < 1:
+                raise ValueError(f"--dagger-rounds {self.dagger_rounds} and --dagger-episodes "
+                                 f"{self.dagger_episodes} must be >= 1")
         if self.init_episodes < 1 or self.init_updates < 0:
             raise ValueError(f"--init-episodes {self.init_episodes} must be >= 1 and "
                              f"--init-updates {self.init_updates} >= 0")

@@ -93,11 +93,13 @@ def decisions_of(batch: Batch, spec: CavSpec) -> torch.Tensor:
 
 
 def margin_loss(qs: torch.Tensor, batch: Batch, decided: torch.Tensor,
-                over_all: bool = False) -> torch.Tensor:
+                over_all: bool = False, labels: torch.Tensor | None = None) -> torch.Tensor:
     """DQfD's large-margin term (module docstring) over the ``decided`` entries; ``qs`` the agent
-    network's ``(B, T+1, n, A)``. ``over_all``: against every action, not only the available."""
+    network's ``(B, T+1, n, A)``. ``over_all``: against every action, not only the available.
+    ``labels`` ``(B, T, n)``: the demonstrated actions when they are not the ones taken (DAgger's
+    teacher, :mod:`training.dagger`); by default ``batch.actions``."""
     q = qs[:, :-1]  # (B, T, n, A)
-    taken = batch.actions.unsqueeze(-1)  # (B, T, n, 1)
+    taken = (batch.actions if labels is None else labels).unsqueeze(-1)  # (B, T, n, 1)
     margins = torch.full_like(q, MARGIN).scatter(-1, taken, 0.0)
     if over_all:
         best = (q + margins).max(dim=-1).values  # (B, T, n)
@@ -171,10 +173,12 @@ def fit_to_demonstrations(learner: Learner, fit: list[Episode], check: list[Epis
 
 
 def start_from_rule(learner: Learner, rule: str, env_config: EnvConfig, spec: CavSpec,
-                    run_seed: int, episodes: int, updates: int) -> InitReport:
+                    run_seed: int, episodes: int, updates: int
+                    ) -> tuple[InitReport, list[Episode]]:
     """Fit ``learner`` (agent network and mixer) to ``rule`` on its demonstrations (module
-    docstring) and return what happened; the learner's own optimiser and schedule are left as
-    they are, its targets are synchronised."""
+    docstring) and return what happened and the demonstrations fitted (what DAgger starts
+    from); the learner's own optimiser and schedule are left as they are, its targets are
+    synchronised."""
     if rule not in INIT_RULES:
         raise ValueError(f"--init-from {rule!r}: expected one of {INIT_RULES}")
     if episodes < 1 or updates < 0:
@@ -188,7 +192,7 @@ def start_from_rule(learner: Learner, rule: str, env_config: EnvConfig, spec: Ca
     return InitReport(
         rule=rule, fit_seeds=fit_seeds, check_seeds=check_seeds, updates=updates,
         agreement_fit=fit_agree, agreement_check=check_agree, td_loss=td, margin_loss=margin,
-    )
+    ), fit
 
 
 def start_from_bags(learner: Learner, episodes: list[Episode], spec: CavSpec, run_seed: int,

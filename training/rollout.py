@@ -21,30 +21,54 @@ from sim_bridge.config import EnvConfig
 from sim_bridge.env import IntersectionEnv
 
 
-def start_episode(env: IntersectionEnv, policy: TeamPolicy | NetworkTeam, seed: int) -> None:
+def start_episode(env: IntersectionEnv, policy: TeamPolicy | NetworkTeam, seed: int,
+                  teacher: TeamPolicy | None = None) -> None:
     """Reset ``env`` and ``policy`` on ``seed`` and drive the warm-up (``warmup_driver=policy``):
     the policy acts, its recurrent state carries on into the episode, and none of the warm-up's
-    steps is returned, scored or stored. On return the state is the episode's step 0."""
+    steps is returned, scored or stored. On return the state is the episode's step 0. A
+    ``teacher`` is reset too and shown every warm-up state (its advice is dropped)."""
     env.reset(seed=seed)
     policy.reset(seed)
+    if teacher is not None:
+        teacher.reset(seed)
     while env.warming_up:
-        env.step(policy.act(env.get_obs(), env.get_avail_actions(), env.holders))
+        seen, allowed, holders = env.get_obs(), env.get_avail_actions(), env.holders
+        if teacher is not None:
+            teacher.act(seen, allowed, holders)
+        env.step(policy.act(seen, allowed, holders))
 
 
 def collect_episode(env: IntersectionEnv, policy: TeamPolicy | NetworkTeam, seed: int) -> Episode:
     """One episode of ``policy`` on ``env`` seeded with ``seed``, as the episode schema (from
     step 0: the warm-up is not part of it)."""
-    start_episode(env, policy, seed)
+    episode, _ = collect_labelled_episode(env, policy, None, seed)
+    return episode
+
+
+def collect_labelled_episode(
+    env: IntersectionEnv, policy: TeamPolicy | NetworkTeam, teacher: TeamPolicy | None, seed: int,
+) -> tuple[Episode, np.ndarray | None]:
+    """One episode that ``policy`` drives, and what ``teacher`` would have done in each of its
+    states: ``(episode, labels)``, ``labels`` ``(T, n)`` int64 (-1 on empty slots; ``None``
+    without a teacher). The teacher sees every state the policy reached (its observations and
+    masks, from the warm-up on), so a rule that keeps a history keeps the one of this episode;
+    it never acts. Without a teacher, exactly :func:`collect_episode`. (DAgger's data:
+    :mod:`training.dagger`.)"""
+    start_episode(env, policy, seed, teacher)
     # Each state's observations and masks are read once: stored (stacked, a copy) and given to
     # the policy's next decision.
     seen, allowed = env.get_obs(), env.get_avail_actions()
     obs, avail, vehicles = [np.stack(seen)], [np.stack(allowed)], []
     vehicles.append(list(env.holders))
-    actions, fallback, rewards, collisions = [], [], [], []
+    actions, labels, fallback, rewards, collisions = [], [], [], [], []
     terminated = truncated = False
     while not (terminated or truncated):
         holders = list(env.holders)
         chosen = policy.act(seen, allowed, holders)
+        if teacher is not None:
+            advised = teacher.act(seen, allowed, holders)
+            labels.append([a if v is not None else -1
+                           for a, v in zip(advised, holders, strict=True)])
         reward, terminated, info = env.step(chosen)
         truncated = info["truncated"]
         actions.append([a if v is not None else -1 for a, v in zip(chosen, holders, strict=True)])
@@ -55,7 +79,7 @@ def collect_episode(env: IntersectionEnv, policy: TeamPolicy | NetworkTeam, seed
         obs.append(np.stack(seen))
         avail.append(np.stack(allowed))
         vehicles.append(list(env.holders))
-    return Episode(
+    episode = Episode(
         seed=seed,
         obs=np.stack(obs).astype(np.float32),
         avail=np.stack(avail).astype(np.int8),
@@ -67,6 +91,7 @@ def collect_episode(env: IntersectionEnv, policy: TeamPolicy | NetworkTeam, seed
         terminated=bool(terminated),
         truncated=bool(truncated),
     )
+    return episode, (np.asarray(labels, dtype=np.int64) if teacher is not None else None)
 
 
 def run_episodes(

@@ -217,9 +217,10 @@ class Run:
               f"demonstration episodes, {config.init_updates} fit steps", file=sys.stderr,
               flush=True)
         started = time.monotonic()
-        report = start_from_rule(
+        init, fitted = start_from_rule(
             cast(Learner, self.learner), config.init_from, self.env_config, self.spec,
-            config.seed, config.init_episodes, config.init_updates).as_dict()
+            config.seed, config.init_episodes, config.init_updates)
+        report = self._dagger(init.as_dict(), fitted, margin_over_all=False)
         self._keep_init(report, started, {"init_from": config.init_from}, "the rule's")
 
     def _start_from_bags(self, episodes: list[Episode]) -> None:
@@ -234,9 +235,35 @@ class Run:
         print(f"[train] starting from {len(episodes)} recorded episodes under "
               f"{config.init_bags}: {config.init_updates} fit steps", file=sys.stderr, flush=True)
         started = time.monotonic()
-        report = start_from_bags(cast(Learner, self.learner), episodes, self.spec, config.seed,
-                                 config.init_updates, config.init_bags).as_dict()
+        init = start_from_bags(cast(Learner, self.learner), episodes, self.spec, config.seed,
+                               config.init_updates, config.init_bags)
+        fit_seeds = set(init.fit_seeds)
+        fitted = [e for e in episodes if e.seed in fit_seeds]
+        report = self._dagger(init.as_dict(), fitted, margin_over_all=True)
         self._keep_init(report, started, {"init_bags": config.init_bags}, "the recorded")
+
+    def _dagger(self, report: dict[str, Any], fitted: list[Episode],
+                margin_over_all: bool) -> dict[str, Any]:
+        """``--dagger``: rounds of DAgger after the start's fit (:mod:`training.dagger`), each
+        round's measurement added to the start's ``report`` under ``dagger``."""
+        config = self.config
+        if not config.dagger:
+            return report
+        from training.dagger import DaggerRound, dagger  # libsumo: as the start's import
+
+        def show(measured: DaggerRound) -> None:
+            print(f"[train] dagger round {measured.round}/{config.dagger_rounds}: the network "
+                  f"does what {config.dagger} would in {100 * measured.agreement:.2f} % of its "
+                  f"own decisions, {measured.collisions_per_episode:.2f} collisions/episode, "
+                  f"reward {measured.reward_per_episode:.1f}", file=sys.stderr, flush=True)
+
+        rounds = dagger(cast(Learner, self.learner), config.dagger, self.env_config, self.spec,
+                        config.seed, fitted, config.dagger_rounds, config.dagger_episodes,
+                        config.init_updates, margin_over_all, progress=show)
+        return {**report, "dagger": {"teacher": config.dagger,
+                                     "episodes_per_round": config.dagger_episodes,
+                                     "updates_per_round": config.init_updates,
+                                     "rounds": [r.as_dict() for r in rounds]}}
 
     def _keep_init(self, report: dict[str, Any], started: float, extra: dict[str, Any],
                    whose: str) -> None:
