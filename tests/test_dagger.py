@@ -12,10 +12,19 @@ import pytest
 from cav_core.seeds import TRAINING
 from cav_nodes.agent_net import AgentNetConfig
 from cav_nodes.policies import NetworkTeam, TeamPolicy
+from msgs_schema.actions import ACCELERATIONS_MPS2
 from sim_bridge.config import EnvConfig
 from sim_bridge.env import IntersectionEnv
 from training.config import TrainConfig
-from training.dagger import agreement_of, dagger, dagger_seed, demonstrated, rollouts
+from training.dagger import (
+    Labelled,
+    agreement_of,
+    dagger,
+    dagger_seed,
+    demonstrated,
+    missed_brakes,
+    rollouts,
+)
 from training.imitate import demonstrations
 from training.learner import Learner, LearnerConfig
 from training.rollout import collect_episode, collect_labelled_episode
@@ -91,6 +100,13 @@ def test_rounds_pull_the_networks_own_decisions_to_the_teacher() -> None:
     assert rounds[-1].agreement >= 0.97 > rounds[0].agreement
     assert rounds[-1].td_loss is None and all(np.isfinite(r.td_loss) for r in rounds[:-1])
     assert agreement_of(demonstrated(base)) == 1.0
+    assert missed_brakes(demonstrated(base)) == 0.0
+    # a teacher that always brakes hardest: every decision that did not brake missed one
+    occupied = base[0].actions >= 0
+    braking = Labelled(base[0], np.where(occupied, 6, -1))
+    did_not = np.asarray(ACCELERATIONS_MPS2)[base[0].actions[occupied]] >= 0
+    assert missed_brakes([braking]) == pytest.approx(did_not.mean()) and did_not.any()
+    assert all(0.0 <= r.missed_brakes <= 1.0 for r in rounds)
 
 
 def test_dagger_needs_a_start_and_a_rule() -> None:

@@ -15,12 +15,17 @@ What it does, after the start's fit and before the first RL episode of a new run
    state the network reached (its own history included: ``v2v-fcfs`` keeps one) and says what it
    would have done; it never acts (:func:`training.rollout.collect_labelled_episode`).
 2. **The fit.** ``--init-updates`` steps on batches drawn from everything so far (the start's
-   demonstrations and every round's rollouts) of the start's loss: the TD loss on the
-   transitions as they happened (what the network did and what it earned: valid off-policy data
-   for the mixer) plus the large-margin term towards the teacher's answers
-   (:func:`training.imitate.margin_loss` with ``labels``).
+   demonstrations and every round's rollouts) of the large-margin term towards the teacher's
+   answers (:func:`training.imitate.margin_loss` with ``labels``) on the agent network, plus
+   :data:`TD_WEIGHT` times the TD loss on the transitions as they happened. Why so small a TD
+   weight: the network's own early episodes hold collisions (``alpha_collision`` 200), and their
+   TD loss, at weight 1 as in the start's fit, drowned the margin (measured, no road side, 150:
+   TD loss about 100 against a margin loss that grew from 0.11 to 0.35 over three rounds, and
+   the share of the network's own decisions where it did what the teacher would have stayed at
+   76-80 %). The mixer learns its values in the RL that follows.
 3. Rounds repeat (``--dagger-rounds``); after the last fit one more set of rollouts measures the
    result. Each set's share of decisions where the network did what the teacher would have done,
+   the share of the teacher's braking decisions where it did not brake (:func:`missed_brakes`),
    its collisions per episode and its reward per episode go to ``init.json`` (``dagger``), so the
    record shows whether the rounds converge.
 """
@@ -37,6 +42,7 @@ import torch
 from cav_core.seeds import TRAINING
 from cav_core.spec import CavSpec
 from cav_nodes.policies import RULE_POLICIES, NetworkTeam, TeamPolicy
+from msgs_schema.actions import ACCELERATIONS_MPS2
 from msgs_schema.episode import Episode
 from sim_bridge.config import EnvConfig
 from sim_bridge.env import IntersectionEnv
@@ -56,6 +62,8 @@ DAGGER_TEACHERS = RULE_POLICIES
 """The rules that can label the network's states."""
 DEFAULT_EPISODES = 32
 """Rollouts per round."""
+TD_WEIGHT = 0.01
+"""Weight of the TD loss against the margin term in DAgger's fit (module docstring)."""
 
 
 def dagger_seed(run_seed: int, round_index: int, episode: int) -> int:
@@ -112,6 +120,21 @@ def agreement_of(data: list[Labelled]) -> float:
     return same / max(1, decided)
 
 
+def missed_brakes(data: list[Labelled]) -> float:
+    """Share of the decisions where the teacher would have braked and what was done did not
+    brake: the error that ends in a collision (holding or accelerating where the teacher brakes
+    is entering what it keeps clear), unlike most others (at the limit speed, +3.5 and 0 m/s^2
+    drive alike)."""
+    accelerations = np.asarray(ACCELERATIONS_MPS2)
+    braking = missed = 0
+    for item in data:
+        taught = (item.labels >= 0) & (accelerations[np.maximum(item.labels, 0)] < 0)
+        done = accelerations[np.maximum(item.episode.actions, 0)]
+        braking += int(taught.sum())
+        missed += int((taught & (done >= 0)).sum())
+    return missed / max(1, braking)
+
+
 def labels_tensor(data: list[Labelled]) -> torch.Tensor:
     """The teacher's answers padded as :func:`training.replay.collate` pads the actions,
     ``(B, T, n)`` int64 (padding and empty slots: action 0, outside every decision)."""
@@ -125,9 +148,9 @@ def labels_tensor(data: list[Labelled]) -> torch.Tensor:
 
 def fit_labelled(learner: Learner, data: list[Labelled], spec: CavSpec, run_seed: int,
                  updates: int, round_index: int, margin_over_all: bool) -> tuple[float, float]:
-    """``updates`` steps of the TD loss plus the margin towards the labels on batches of
-    ``data``; returns the last TD and margin losses. Targets are synchronised every
-    :data:`~training.imitate.TARGET_EVERY` steps and at the end."""
+    """``updates`` steps of the margin towards the labels plus :data:`TD_WEIGHT` times the TD
+    loss on batches of ``data``; returns the last TD and margin losses. Targets are
+    synchronised every :data:`~training.imitate.TARGET_EVERY` steps and at the end."""
     params = list(learner.agent.parameters()) + (
         list(learner.mixer.parameters()) if learner.mixer is not None else [])
     optimiser = torch.optim.Adam(params, lr=LR)
@@ -142,7 +165,7 @@ def fit_labelled(learner: Learner, data: list[Labelled], spec: CavSpec, run_seed
         margin = margin_loss(parts["qs"], batch, decisions_of(batch, spec), margin_over_all,
                              labels=labels)
         optimiser.zero_grad()
-        (td + MARGIN_WEIGHT * margin).backward()
+        (TD_WEIGHT * td + MARGIN_WEIGHT * margin).backward()
         torch.nn.utils.clip_grad_norm_(params, learner.config.grad_clip)
         optimiser.step()
         td_value, margin_value = float(td.detach()), float(margin.detach())
@@ -160,6 +183,7 @@ class DaggerRound:
     round: int
     seeds: list[int]
     agreement: float
+    missed_brakes: float
     collisions_per_episode: float
     reward_per_episode: float
     td_loss: float | None
@@ -191,6 +215,7 @@ def dagger(learner: Learner, teacher: str, env_config: EnvConfig, spec: CavSpec,
                                       margin_over_all)
         measured = DaggerRound(
             round=index, seeds=seeds, agreement=agreement_of(fresh),
+            missed_brakes=missed_brakes(fresh),
             collisions_per_episode=float(np.mean([i.episode.collisions.sum() for i in fresh])),
             reward_per_episode=float(np.mean([i.episode.reward.sum() for i in fresh])),
             td_loss=td, margin_loss=margin,

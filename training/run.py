@@ -254,7 +254,8 @@ class Run:
         def show(measured: DaggerRound) -> None:
             print(f"[train] dagger round {measured.round}/{config.dagger_rounds}: the network "
                   f"does what {config.dagger} would in {100 * measured.agreement:.2f} % of its "
-                  f"own decisions, {measured.collisions_per_episode:.2f} collisions/episode, "
+                  f"own decisions (missed {100 * measured.missed_brakes:.1f} % of its brakes), "
+                  f"{measured.collisions_per_episode:.2f} collisions/episode, "
                   f"reward {measured.reward_per_episode:.1f}", file=sys.stderr, flush=True)
 
         rounds = dagger(cast(Learner, self.learner), config.dagger, self.env_config, self.spec,
