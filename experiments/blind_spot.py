@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from cav_core.layout import DEFAULT_DENSITY_VEH_H_LANE
 from cav_core.masks import MAX_BRAKE_MPS2
 from cav_core.seeds import check_evaluation_seeds
 from cav_core.v2v_rule import STOP_MARGIN_M, read_v2v
@@ -100,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m experiments.blind_spot",
                                      description=__doc__.splitlines()[0])
     parser.add_argument("--policy", default="v2v-fcfs")
-    parser.add_argument("--density", type=float, default=150.0)
+    parser.add_argument("--density", type=float, default=DEFAULT_DENSITY_VEH_H_LANE)
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--seed", type=int, default=1000,
                         help="first seed (default 1000: development)")

@@ -172,7 +172,12 @@ def test_launch_refuses_a_checkpoint_with_another_obs_dim(launch, tmp_path) -> N
 
 @pytest.mark.sumo
 def test_launch_refuses_the_shipped_policy_without_the_shield(launch) -> None:
+    """The shipped default observes the road side (obs=v2x): refused without one, by name; a
+    paper-observation network trained under a road side is refused by its stopping margin."""
     code, err = launch("--policy", "default", "--set", "road_side=none")
+    assert code == 2
+    assert "cannot run in this scenario" in err and "obs=v2v" in err
+    code, err = launch("--policy", str(SHIPPED), "--set", "road_side=none")
     assert code == 2
     assert "stop_margin_m" in err
 

@@ -125,10 +125,16 @@ def test_compare_command_table(tmp_path: Path) -> None:
 
 @pytest.mark.sumo
 def test_a_shielded_network_runs_without_the_shield_on_request(tmp_path: Path) -> None:
-    """``--set road_side=none`` shows what the network alone has learnt: the checkpoint
-    trained under the road side loads (its only difference is the mask's margin) and drives."""
+    """``--set road_side=none`` shows what the network alone has learnt: a paper-observation
+    checkpoint trained under the road side (``policies/qmix-150``) loads (its only difference is
+    the mask's margin) and drives. The shipped default observes the road side (``obs=v2x``) and
+    is refused without one."""
     out = tmp_path / "unshielded.json"
     assert eval_main(["--policy", "default", "--episodes", "1", "--seed", "900", "--set",
+                      "road_side=none", "--set", "episode_steps=60",
+                      "--json", str(out)]) == 2
+    shielded = str(Path(__file__).resolve().parents[1] / "policies" / "qmix-150")
+    assert eval_main(["--policy", shielded, "--episodes", "1", "--seed", "900", "--set",
                       "road_side=none", "--set", "episode_steps=60",
                       "--json", str(out)]) == 0
     report = json.loads(out.read_text())

@@ -488,17 +488,19 @@ def test_a_node_that_cannot_configure_fails_the_launch_before_the_first_step(
 
 
 def test_a_cav_node_refuses_a_checkpoint_trained_for_another_spec(tmp_path: Path) -> None:
-    """A CAV node alone, told the scenario runs without the shield, refuses the shipped policy
-    (trained with it) in ``configure``, naming the field, and exits non-zero. The scenario is
-    otherwise the policy's own (its observation mode), so the shield is the one difference."""
+    """A CAV node alone, told the scenario runs without the shield, refuses a policy trained
+    with it (``policies/qmix-150``, the paper's observation) in ``configure``, naming the field,
+    and exits non-zero. The scenario is otherwise the policy's own (its observation mode), so the
+    shield is the one difference."""
     from cav_nodes.policies import policy_needs
 
-    config = EnvConfig.from_kwargs(safety_shield=False,
-                                   **policy_needs("default").scenario_overrides)
+    shielded = str(Path(__file__).resolve().parents[1] / "policies" / "qmix-150")
+    config = EnvConfig.from_kwargs(road_side="none",
+                                   **policy_needs(shielded).scenario_overrides)
     spec = spec_for(config, generate(config.scenario))
     domain = fresh_domain_id()
     argv = [sys.executable, "-m", "cav_nodes.cav_node", "--ros-args", "-p", "slot:=3",
-            "-p", "policy:=default", "-p", f"spec_json:='{spec.to_json()}'"]
+            "-p", f"policy:={shielded}", "-p", f"spec_json:='{spec.to_json()}'"]
     with process_group(argv, ros_env(domain), stdout=PIPE, stderr=subprocess.STDOUT,
                        text=True) as proc:
         output, _ = proc.communicate(timeout=60)

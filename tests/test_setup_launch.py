@@ -39,6 +39,8 @@ from stack import run_setup
 from stack.run_setup import default_choice, set_up_run
 
 CHECKPOINT_150 = POLICIES_DIR / "coordination-150"
+PAPER_OBS_150 = POLICIES_DIR / "qmix-150"
+"""A network of the paper's observation trained under a road side (the shield-swap cases)."""
 CHECKPOINT_300 = POLICIES_DIR / "coordination-300"
 SHORT = {"episode_steps": 3, "warmup_steps": 0}
 """Overrides of the few real episodes here: three steps from time 0."""
@@ -105,16 +107,19 @@ def test_set_up_run_swaps_the_shield_for_a_checkpoint_only_through_shield_load_s
     """A shielded checkpoint run without the shield: the scenario's spec has no stopping
     margin, the checkpoint is loaded with its own (:func:`shield_load_spec`, the one place that
     decides), and the tool says so unless told to be silent."""
-    run = set_up_run(str(CHECKPOINT_150), 150.0, {"road_side": "none"}, prog="cav-test")
+    run = set_up_run(str(PAPER_OBS_150), 150.0, {"road_side": "none"}, prog="cav-test")
     assert run.spec.stop_margin_m is None
-    assert run.load_spec.stop_margin_m == read_checkpoint_spec(CHECKPOINT_150).stop_margin_m
-    trained = read_checkpoint_spec(CHECKPOINT_150)
+    assert run.load_spec.stop_margin_m == read_checkpoint_spec(PAPER_OBS_150).stop_margin_m
+    trained = read_checkpoint_spec(PAPER_OBS_150)
     assert run.load_spec == dataclasses.replace(run.spec, stop_margin_m=trained.stop_margin_m,
                                                 road_side=trained.road_side)
     assert "cav-test: running" in capsys.readouterr().err
-    assert set_up_run(str(CHECKPOINT_150), 150.0, {"road_side": "none"},
+    assert set_up_run(str(PAPER_OBS_150), 150.0, {"road_side": "none"},
                       prog=None).load_spec == run.load_spec
     assert capsys.readouterr().err == ""
+    # a checkpoint whose observation carries the road side's decisions has nothing to swap to
+    with pytest.raises(ValueError, match=r"cannot run in this scenario.*obs=v2v"):
+        set_up_run(str(CHECKPOINT_150), 150.0, {"road_side": "none"}, prog=None)
 
 
 def test_set_up_run_refuses_a_density_given_twice() -> None:
@@ -233,7 +238,7 @@ def test_default_choice_says_why() -> None:
 def test_cav_launch_refuses_a_checkpoint_under_a_swapped_shield(tmp_path, capsys) -> None:
     """What cav-eval allows (:func:`shield_load_spec`) the stack cannot run: its nodes load the
     checkpoint with the scenario's spec. Refused before anything starts, naming the field."""
-    code = launch_module.main(["--policy", "default", "--set", "road_side=none",
+    code = launch_module.main(["--policy", str(PAPER_OBS_150), "--set", "road_side=none",
                                "--run-dir", str(tmp_path / "run")])
     err = capsys.readouterr().err
     assert code == 2 and err.startswith("cav-launch: ") and err.count("\n") == 1
