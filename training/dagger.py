@@ -46,16 +46,9 @@ from msgs_schema.actions import ACCELERATIONS_MPS2
 from msgs_schema.episode import Episode
 from sim_bridge.config import EnvConfig
 from sim_bridge.env import IntersectionEnv
-from training.imitate import (
-    BATCH_EPISODES,
-    LR,
-    MARGIN_WEIGHT,
-    TARGET_EVERY,
-    decisions_of,
-    margin_loss,
-)
+from training.imitate import BATCH_EPISODES, fit_steps
 from training.learner import Learner
-from training.replay import collate
+from training.replay import Batch, collate
 from training.rollout import collect_labelled_episode
 
 DAGGER_TEACHERS = RULE_POLICIES
@@ -149,30 +142,15 @@ def labels_tensor(data: list[Labelled]) -> torch.Tensor:
 def fit_labelled(learner: Learner, data: list[Labelled], spec: CavSpec, run_seed: int,
                  updates: int, round_index: int, margin_over_all: bool) -> tuple[float, float]:
     """``updates`` steps of the margin towards the labels plus :data:`TD_WEIGHT` times the TD
-    loss on batches of ``data``; returns the last TD and margin losses. Targets are
-    synchronised every :data:`~training.imitate.TARGET_EVERY` steps and at the end."""
-    params = list(learner.agent.parameters()) + (
-        list(learner.mixer.parameters()) if learner.mixer is not None else [])
-    optimiser = torch.optim.Adam(params, lr=LR)
-    rng = np.random.default_rng([run_seed, 29, round_index])
-    td_value = margin_value = float("nan")
-    for step in range(updates):
+    loss on batches of ``data`` (:func:`training.imitate.fit_steps`); returns the last TD and
+    margin losses."""
+    def sample(rng: np.random.Generator) -> tuple[Batch, torch.Tensor]:
         chosen = rng.choice(len(data), size=min(BATCH_EPISODES, len(data)), replace=False)
         picked = [data[i] for i in chosen]
-        batch = collate([item.episode for item in picked]).to(learner.device)
-        labels = labels_tensor(picked).to(learner.device)
-        td, parts = learner.loss(batch)
-        margin = margin_loss(parts["qs"], batch, decisions_of(batch, spec), margin_over_all,
-                             labels=labels)
-        optimiser.zero_grad()
-        (TD_WEIGHT * td + MARGIN_WEIGHT * margin).backward()
-        torch.nn.utils.clip_grad_norm_(params, learner.config.grad_clip)
-        optimiser.step()
-        td_value, margin_value = float(td.detach()), float(margin.detach())
-        if (step + 1) % TARGET_EVERY == 0:
-            learner.sync_targets()
-    learner.sync_targets()
-    return td_value, margin_value
+        return collate([item.episode for item in picked]), labels_tensor(picked)
+
+    return fit_steps(learner, sample, spec, np.random.default_rng([run_seed, 29, round_index]),
+                     updates, margin_over_all, td_weight=TD_WEIGHT)
 
 
 @dataclass(frozen=True)

@@ -34,6 +34,7 @@ is not built; the trainer refuses the combination.
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -140,6 +141,37 @@ class InitReport:
         return dict(self.__dict__)
 
 
+def fit_steps(learner: Learner, sample: Callable[[np.random.Generator],
+                                                 tuple[Batch, torch.Tensor | None]],
+              spec: CavSpec, rng: np.random.Generator, updates: int, margin_over_all: bool,
+              td_weight: float = 1.0) -> tuple[float, float]:
+    """``updates`` steps of Adam (:data:`LR`, its own optimiser) on ``td_weight`` times the
+    method's TD loss plus :data:`MARGIN_WEIGHT` times the margin term, on the batches ``sample``
+    draws (with the labels the margin pulls towards; ``None``: the actions taken); returns the
+    last TD and margin losses. Targets are copied every :data:`TARGET_EVERY` steps and at the
+    end. The one fit loop of the start (:func:`fit_to_demonstrations`) and of DAgger
+    (:mod:`training.dagger`)."""
+    params = list(learner.agent.parameters()) + (
+        list(learner.mixer.parameters()) if learner.mixer is not None else [])
+    optimiser = torch.optim.Adam(params, lr=LR)
+    td_value = margin_value = float("nan")
+    for step in range(updates):
+        batch, labels = sample(rng)
+        batch = batch.to(learner.device)
+        td, parts = learner.loss(batch)
+        margin = margin_loss(parts["qs"], batch, decisions_of(batch, spec), margin_over_all,
+                             labels=None if labels is None else labels.to(learner.device))
+        optimiser.zero_grad()
+        (td_weight * td + MARGIN_WEIGHT * margin).backward()
+        torch.nn.utils.clip_grad_norm_(params, learner.config.grad_clip)
+        optimiser.step()
+        td_value, margin_value = float(td.detach()), float(margin.detach())
+        if (step + 1) % TARGET_EVERY == 0:
+            learner.sync_targets()
+    learner.sync_targets()
+    return td_value, margin_value
+
+
 def fit_to_demonstrations(learner: Learner, fit: list[Episode], check: list[Episode],
                           spec: CavSpec, run_seed: int, updates: int,
                           margin_over_all: bool = False) -> tuple[float, float, float, float]:
@@ -150,24 +182,12 @@ def fit_to_demonstrations(learner: Learner, fit: list[Episode], check: list[Epis
     ``margin_over_all``: the margin term compares the demonstrated action with every action, not
     only those its recorded mask allowed (for demonstrations recorded under a road side whose
     masks the network will not have: without one, it must still prefer what was done)."""
-    params = list(learner.agent.parameters()) + (
-        list(learner.mixer.parameters()) if learner.mixer is not None else [])
-    optimiser = torch.optim.Adam(params, lr=LR)
-    rng = np.random.default_rng([run_seed, 23])
-    td_value = margin_value = float("nan")
-    for step in range(updates):
+    def sample(rng: np.random.Generator) -> tuple[Batch, None]:
         chosen = rng.choice(len(fit), size=min(BATCH_EPISODES, len(fit)), replace=False)
-        batch = collate([fit[i] for i in chosen]).to(learner.device)
-        td, parts = learner.loss(batch)
-        margin = margin_loss(parts["qs"], batch, decisions_of(batch, spec), margin_over_all)
-        optimiser.zero_grad()
-        (td + MARGIN_WEIGHT * margin).backward()
-        torch.nn.utils.clip_grad_norm_(params, learner.config.grad_clip)
-        optimiser.step()
-        td_value, margin_value = float(td.detach()), float(margin.detach())
-        if (step + 1) % TARGET_EVERY == 0:
-            learner.sync_targets()
-    learner.sync_targets()
+        return collate([fit[i] for i in chosen]), None
+
+    td_value, margin_value = fit_steps(learner, sample, spec, np.random.default_rng([run_seed, 23]),
+                                       updates, margin_over_all)
     return (agreement(learner, fit, spec), agreement(learner, check, spec), td_value,
             margin_value)
 
