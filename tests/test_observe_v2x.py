@@ -27,6 +27,7 @@ from sim_bridge.cav_spec import spec_for
 from sim_bridge.config import EnvConfig, configure_env
 from sim_bridge.env import IntersectionEnv
 from sim_bridge.scenario import generate
+from stack.run_setup import set_up_run
 from training.rollout import run_episodes
 
 SPEC = CavSpec(junction_entry_m=10.4, **CavSpec.layout_fields("v2x"))
@@ -164,3 +165,20 @@ def test_v2x_is_refused_without_a_road_side_and_its_policy_named(tmp_path: Path)
     needs = policy_needs(str(folder))
     with pytest.raises(ValueError, match=r"policy .*v2x.* cannot run in this scenario.*obs=v2v"):
         configure_env(EnvConfig.from_kwargs(road_side="none"), needs)
+
+
+@pytest.mark.sumo
+def test_a_v2v_network_trained_without_a_road_side_runs_under_one_as_a_net(tmp_path: Path) -> None:
+    """The ``v2v`` observation does not depend on the road side, so a network trained with
+    ``road_side=none`` loads under the zone road side, and the run reports how often the road
+    side changed its action (``intervention_share``, the net's share of its decisions)."""
+    bare = EnvConfig.from_kwargs(obs="v2v", road_side="none")
+    spec = spec_for(bare, generate(bare.scenario))
+    folder = save_checkpoint(tmp_path / "v2v", untrained_network(0, AgentNetConfig(obs_dim=90)),
+                             None, variant="qmix", steps=1, seed=0, spec=spec)
+    run = set_up_run(str(folder), 150.0, {"episode_steps": 60}, prog=None)
+    assert run.config.road_side == "zones" and run.config.obs == "v2v"
+    assert run.load_spec.stop_margin_m is None  # loaded as trained (shield_load_spec)
+    records = run_episodes(run.team, 1, 1000, run.config)
+    assert records[0]["steps"] == 60
+    assert 0.0 <= records[0]["intervention_share"] <= 1.0
