@@ -58,10 +58,14 @@ def held_out(run: Path, checkpoint: str, cache_dir: Path, first_seed: int,
     folder = run / "checkpoints" / checkpoint
     digest = policy_digest(str(folder))
     cache = cache_dir / f"{run.name}-{checkpoint}-s{first_seed}x{episodes}.json"
-    if cache.is_file():
-        cached = json.loads(cache.read_text())
-        if cached.get("policy_sha1") == digest:
-            return list(cached["episodes"])
+    for other in (checkpoint, *CHECKPOINTS):  # best may be last: the same weights run once
+        known = cache_dir / f"{run.name}-{other}-s{first_seed}x{episodes}.json"
+        if known.is_file():
+            cached = json.loads(known.read_text())
+            if cached.get("policy_sha1") == digest:
+                if known != cache:
+                    cache.write_text(known.read_text())
+                return list(cached["episodes"])
     config = json.loads((run / "config.json").read_text())
     train = config["train"]
     result = evaluate_policy(str(folder), float(train["density"]), dict(train.get("env", {})),
