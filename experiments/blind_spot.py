@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from cav_core.layout import DEFAULT_DENSITY_VEH_H_LANE
-from cav_core.masks import MAX_BRAKE_MPS2
+from cav_core.masks import stopping_slack_m
 from cav_core.seeds import check_evaluation_seeds
 from cav_core.v2v_rule import STOP_MARGIN_M, read_v2v
 from cav_nodes.policies import TeamPolicy
@@ -39,10 +39,12 @@ from training.rollout import start_episode
 def committed(u_m: float, speed_mps: float, hold_point_m: float, dt_s: float,
               margin_m: float = STOP_MARGIN_M) -> bool:
     """Whether a vehicle at arc ``u_m`` and ``speed_mps`` can no longer stop short of
-    ``hold_point_m`` by ``margin_m``, braking fully from the next step (the stopping rule's
-    reach: one step at its speed, then the braking distance)."""
-    reach = u_m + speed_mps * dt_s + speed_mps ** 2 / (2.0 * MAX_BRAKE_MPS2) + margin_m
-    return reach > hold_point_m
+    ``hold_point_m`` by ``margin_m``, braking fully from the next step: the stopping rule's reach
+    (one step at its speed, then :func:`cav_core.masks.stopping_slack_m`), which is what
+    ``v2v-fcfs`` acts on. Stricter than the observation's committed flag
+    (:func:`cav_core.v2v.committed`: braking from now, no margin), which is the zone rule's
+    order, not whether a yield still works."""
+    return stopping_slack_m(hold_point_m - u_m - speed_mps * dt_s - margin_m, speed_mps) < 0.0
 
 
 def episode_counts(env: IntersectionEnv, policy: TeamPolicy, seed: int) -> dict[str, int]:

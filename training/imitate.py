@@ -216,11 +216,12 @@ def start_from_rule(learner: Learner, rule: str, env_config: EnvConfig, spec: Ca
 
 
 def start_from_bags(learner: Learner, episodes: list[Episode], spec: CavSpec, run_seed: int,
-                    updates: int, bags: str) -> InitReport:
+                    updates: int, bags: str) -> tuple[InitReport, list[Episode]]:
     """Fit ``learner`` to the episodes recorded in bags (what the vehicles did: the actions
     after the road side's decisions, with the margin over every action); the last
     :data:`CHECK_EPISODES` (in seed order) are kept out of the fit to measure the agreement on,
-    unless there are too few."""
+    unless there are too few. Returns what happened and the episodes fitted (what DAgger
+    starts from), as :func:`start_from_rule` does."""
     if not episodes or updates < 0:
         raise ValueError(f"--init-bags {bags}: no episode, or --init-updates {updates} < 0")
     ordered = sorted(episodes, key=lambda e: e.seed)
@@ -232,4 +233,4 @@ def start_from_bags(learner: Learner, episodes: list[Episode], spec: CavSpec, ru
         rule=f"bags:{bags}", fit_seeds=[e.seed for e in fit],
         check_seeds=[e.seed for e in check] if held else [], updates=updates,
         agreement_fit=fit_agree, agreement_check=check_agree, td_loss=td, margin_loss=margin,
-    )
+    ), fit

@@ -235,10 +235,8 @@ class Run:
         print(f"[train] starting from {len(episodes)} recorded episodes under "
               f"{config.init_bags}: {config.init_updates} fit steps", file=sys.stderr, flush=True)
         started = time.monotonic()
-        init = start_from_bags(cast(Learner, self.learner), episodes, self.spec, config.seed,
-                               config.init_updates, config.init_bags)
-        fit_seeds = set(init.fit_seeds)
-        fitted = [e for e in episodes if e.seed in fit_seeds]
+        init, fitted = start_from_bags(cast(Learner, self.learner), episodes, self.spec,
+                                       config.seed, config.init_updates, config.init_bags)
         report = self._dagger(init.as_dict(), fitted, margin_over_all=True)
         self._keep_init(report, started, {"init_bags": config.init_bags}, "the recorded")
 
