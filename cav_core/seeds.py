@@ -73,6 +73,10 @@ MAX_SEED = 2**31 - 1
 SELECTION_FIRST = SELECTION.first
 """The first seed of every run's in-training evaluations (the same block each time, so a run's
 evaluations compare with each other and across runs)."""
+CONFIRM_FIRST = SELECTION.first + 500_000
+"""The first seed of a run's end-of-run confirmation (:mod:`training.selection`, rule 3): a
+block of the selection stream that no in-training evaluation runs, so a ``best`` chosen on the
+evaluations' seeds is checked on episodes its choice never saw."""
 REPORT_FIRST = REPORT.first
 """The first held-out seed: the default of every reporting command."""
 

@@ -24,7 +24,8 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from training.run import reselect
+from training.confirm import finish_selection
+from training.selection import CONFIRM_EPISODES
 
 PAPER_SETTING: tuple[str, ...] = (
     "--density", "150", "--set", "road_side=none", "--set", "initial_speed=random",
@@ -127,10 +128,11 @@ def finished(folder: Path, steps: int) -> bool:
 
 def keep(run_folder: Path, kept: Path) -> None:
     """Copy what is committed of a finished run into ``kept`` (replacing it), its ``best``
-    chosen again by today's rule (:func:`training.run.reselect`: a run trained under an
-    earlier one is brought up to it)."""
+    chosen again by today's rule and confirmed (:func:`training.confirm.finish_selection`, with
+    the run's ``confirm_episodes``: a run trained under an earlier rule is brought up to it)."""
     if (run_folder / "selection.json").is_file():
-        reselect(run_folder)
+        train = json.loads((run_folder / "config.json").read_text())["train"]
+        finish_selection(run_folder, int(train.get("confirm_episodes", CONFIRM_EPISODES)))
     staging = kept.with_name(kept.name + ".tmp")
     shutil.rmtree(staging, ignore_errors=True)
     (staging / "checkpoints").mkdir(parents=True)

@@ -163,8 +163,8 @@ def markdown(table: dict[str, Any]) -> str:
         lines.append(f"| {row['setting']} | {row['checkpoint']} | "
                      f"{','.join(map(str, row['seeds']))} | " + " | ".join(cells + versus) + " |")
     lines += ["", "Per run: `best - last` on the same episodes (mean ± 95 % CI), the verdict "
-              "(`best` not worse: no more collisions beyond the interval, and with collisions "
-              "equal within it no less reward beyond its interval), and what the schedules did.",
+              "(`best` not worse: no more collisions beyond the interval and no less reward "
+              "beyond its interval), and what the schedules did.",
               "", "| run | collisions | speed m/s | reward | best not worse | updates | lr at the "
               "end | target copies |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for v in table["best_vs_last"]:

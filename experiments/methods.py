@@ -23,8 +23,7 @@ over the episodes. Each row names its seeds and its training budget (environment
 paper's is 1.5 M), so a cell trained for less says so. With both checkpoints evaluated, every
 run also gets a paired check, shield on and off: best minus last episode by episode (paired by
 seed) in collisions, speed and episode reward, mean ± 95 % CI, and whether best is not worse
-(it is worse with more collisions beyond the interval, or, collisions not different beyond it,
-a lower episode reward beyond it).
+(it is worse with more collisions beyond the interval or a lower episode reward beyond it).
 
 Every evaluation runs in the settings ``--set`` gives (runs and references alike); a run trained
 with another ``initial_speed`` than the evaluation's (``rest`` unless ``--set`` says otherwise)
@@ -345,9 +344,8 @@ def episode_means(result: dict[str, Any]) -> dict[str, float]:
 
 def best_not_worse(collisions: dict[str, float], reward: dict[str, float]) -> bool:
     """The verdict of a paired best-minus-last check (each ``{"mean", "ci95"}`` of the
-    per-episode differences): best is worse if it has more collisions beyond the 95 % CI, or,
-    with collisions not different beyond it, a lower episode reward beyond it
-    (:func:`training.selection.kept_what_it_found`)."""
+    per-episode differences): best is worse if it has more collisions beyond the 95 % CI or a
+    lower episode reward beyond it (:func:`training.selection.kept_what_it_found`)."""
     return kept_what_it_found((collisions["mean"], collisions["ci95"]),
                               (reward["mean"], reward["ci95"]))
 
@@ -586,8 +584,8 @@ def best_vs_last_section(checks: list[dict[str, Any]], episodes: int) -> list[st
         "",
         f"Each run's `best` checkpoint minus its `last` one on the same {episodes} held-out "
         "episodes (paired by seed), mean ± 95 % CI of the per-episode differences. Best is "
-        "worse if it has more collisions beyond the interval, or, with collisions not different "
-        "beyond it, a lower episode reward beyond it.",
+        "worse if it has more collisions beyond the interval or a lower episode reward beyond "
+        "it.",
         "",
         "| run | shield | " + " | ".join(f"{h} (best - last)" for _, h in PAIRED_KEYS)
         + " | best not worse |",

@@ -9,23 +9,26 @@ from pathlib import Path
 
 import pytest
 
+from cav_core.seeds import CONFIRM_FIRST
 from experiments.campaign import Campaign, CampaignRun, finished, run_campaign
 from experiments.campaign_report import build, markdown, plot_curves, setting_of
-from training.run import reselect
+from training.confirm import finish_selection
 from training.selection import best_not_worse
 
-TINY = ("--eval-every", "4", "--eval-episodes", "2", "--workers", "1")
+TINY = ("--eval-every", "4", "--eval-episodes", "2", "--confirm-episodes", "3",
+        "--workers", "1")
 
 
 def test_names_and_the_verdict() -> None:
     assert setting_of("qmix-lr-none-s1") == ("qmix-lr-none", 1)
     with pytest.raises(ValueError, match="setting"):
         setting_of("qmix")
-    # more collisions beyond the interval: worse; equal collisions, less reward beyond: worse
+    # more collisions beyond the interval: worse; less reward beyond it: worse
     assert not best_not_worse([1.0] * 10, [0.0] * 10)
     assert not best_not_worse([0.0] * 10, [-5.0, -6.0] * 5)
     assert best_not_worse([0.0] * 10, [-5.0, 6.0] * 5)  # reward within the noise
-    assert best_not_worse([-1.0] * 10, [-50.0] * 10)  # fewer collisions decide first
+    assert not best_not_worse([-1.0] * 10, [-50.0] * 10)  # fewer collisions, less reward
+    assert best_not_worse([-1.0] * 10, [0.0] * 10)
 
 
 def test_a_campaign_trains_keeps_and_reports(tmp_path: Path) -> None:
@@ -48,17 +51,32 @@ def test_a_campaign_trains_keeps_and_reports(tmp_path: Path) -> None:
     assert other_config["schedule"]["done"]["lr_end"] == other_config["learner"]["lr"]
     selection = json.loads((kept / "selection.json").read_text())
     assert len(selection["evaluations"]) == 2 and selection["best_index"] in (0, 1)
-    # reselect applies the rule again, from selection.json or (a run of an earlier version that
-    # did not write its per-episode figures there) from the resumable state
+    # finish_selection applies the rule again, from selection.json or (a run of an earlier
+    # version that did not write its per-episode figures there) from the resumable state
     folder = runs / run.name
     document = json.loads((folder / "selection.json").read_text())
     for row in document["evaluations"]:
         row.pop("per_episode")
     (folder / "selection.json").write_text(json.dumps(document))
-    assert reselect(folder) == document["best_index"]
+    assert finish_selection(folder, 3) == document["best_index"]
     again = json.loads((folder / "selection.json").read_text())
     assert all("per_episode" in row for row in again["evaluations"])
-    assert reselect(folder) == document["best_index"]
+    assert finish_selection(folder, 3) == document["best_index"]
+    # An earlier evaluation made to dominate on the selection episodes is proposed, and
+    # confirmed or not on 3 real episodes of the confirmation block beside the last networks.
+    for row in again["evaluations"]:
+        if row["index"] == 0:
+            row["per_episode"]["rewards"] = [r + 1e4 for r in row["per_episode"]["rewards"]]
+    (folder / "selection.json").write_text(json.dumps(again))
+    chosen = finish_selection(folder, 3)
+    confirmed = json.loads((folder / "selection.json").read_text())
+    assert confirmed["proposed_index"] == 0
+    record = confirmed["confirmation"]
+    assert record["seeds"] == [CONFIRM_FIRST, CONFIRM_FIRST + 2]
+    assert record["proposed"]["per_episode"]["seeds"] == list(range(CONFIRM_FIRST,
+                                                                    CONFIRM_FIRST + 3))
+    assert max(record["proposed"]["per_episode"]["rewards"]) < 1e4  # run, not read
+    assert chosen == (0 if record["proposal_dominates"] else 1)
     # Kept runs are not trained again, even with the working folders gone.
     stamp = (kept / "metrics.csv").stat().st_mtime_ns
     for folder in runs.iterdir():

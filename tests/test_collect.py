@@ -91,7 +91,8 @@ def test_cav_train_with_ray_collectors_writes_a_run(tmp_path) -> None:
 
     out = tmp_path / "run"
     assert train_main(["--steps", "400", "--workers", "2", "--ray", "--batch-size", "2",
-                       "--eval-every", "4", "--eval-episodes", "2", "--out", str(out),
+                       "--eval-every", "4", "--eval-episodes", "2", "--confirm-episodes", "2",
+                       "--out", str(out),
                        "--set", "episode_steps=40"]) == 0
     rows = list(csv.DictReader((out / "metrics.csv").open()))
     assert sum(r["episode_reward"] != "" for r in rows) == 10

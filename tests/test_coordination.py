@@ -193,7 +193,8 @@ def test_cav_train_init_from_records_the_start_and_resumes_without_refitting(tmp
 
     out = tmp_path / "run"
     args = ["--steps", "800", "--workers", "1", "--batch-size", "2", "--eval-every", "0",
-            "--eval-episodes", "1", "--init-from", "accelerate", "--init-episodes", "2",
+            "--eval-episodes", "1", "--confirm-episodes", "2",
+            "--init-from", "accelerate", "--init-episodes", "2",
             "--init-updates", "3", "--set", "reward=team", "--out", str(out)]
     assert train_main(args) == 0
     init = json.loads((out / "init.json").read_text())

@@ -14,6 +14,7 @@ from training.train import main as train_main
 pytestmark = pytest.mark.sumo
 
 TINY = ["--steps", "480", "--workers", "1", "--eval-every", "4", "--eval-episodes", "1",
+        "--confirm-episodes", "2",
         "--set", "episode_steps=40", "--seed", "4"]
 
 

@@ -123,7 +123,8 @@ def test_cav_train_dagger_records_every_round(tmp_path) -> None:
 
     out = tmp_path / "run"
     args = ["--steps", "400", "--workers", "1", "--batch-size", "2", "--eval-every", "0",
-            "--eval-episodes", "1", "--init-from", "v2v-fcfs", "--init-episodes", "2",
+            "--eval-episodes", "1",
+            "--confirm-episodes", "2", "--init-from", "v2v-fcfs", "--init-episodes", "2",
             "--init-updates", "3", "--dagger", "v2v-fcfs", "--dagger-rounds", "2",
             "--dagger-episodes", "2", "--density", "150", "--out", str(out)]
     for name, value in NO_ROAD_SIDE.items():

@@ -97,7 +97,8 @@ def test_a_run_records_its_device_and_cpu_is_the_run_without_the_flag(tmp_path: 
     """``--device cpu`` and no flag at all (``auto``, the CPU on a machine without CUDA) give
     the same run: the same weights and the same figures, row for row."""
     argv = ["--steps", "320", "--workers", "1", "--batch-size", "2", "--eval-every", "4",
-            "--eval-episodes", "1", "--seed", "1", "--set", "episode_steps=40"]
+            "--eval-episodes", "1",
+            "--confirm-episodes", "2", "--seed", "1", "--set", "episode_steps=40"]
     cpu, plain = tmp_path / "cpu", tmp_path / "plain"
     assert train_main([*argv, "--device", "cpu", "--out", str(cpu)]) == 0
     config = json.loads((cpu / "config.json").read_text())

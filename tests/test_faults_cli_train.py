@@ -39,7 +39,8 @@ from training.train import main as train_main
 
 needs_no_cuda = pytest.mark.skipif(torch.cuda.is_available(),
                                    reason="checks a machine without CUDA")
-TINY = ["--steps", "200", "--workers", "1", "--batch-size", "2", "--eval-episodes", "1"]
+TINY = ["--steps", "200", "--workers", "1", "--batch-size", "2", "--eval-episodes", "1",
+        "--confirm-episodes", "2"]
 
 
 def _one_error_line(err: str, prog: str) -> str:

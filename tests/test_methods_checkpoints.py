@@ -88,7 +88,7 @@ def test_a_difference_within_the_interval_is_not_worse() -> None:
     assert check["best_not_worse"] is True
 
 
-def test_the_verdict_weighs_reward_only_with_collisions_not_different() -> None:
+def test_the_verdict_is_worse_in_either_figure() -> None:
     # the same collisions, a reward lower by 4 +- 2.48: worse
     best, last = _pairs({"collisions": [0, 0, 0], "speed": [10, 10, 10], "reward": [7, 6, 5]},
                         {"collisions": [0, 0, 0], "speed": [10, 10, 10], "reward": [10, 10, 10]})
@@ -100,8 +100,12 @@ def test_the_verdict_weighs_reward_only_with_collisions_not_different() -> None:
         [{"path": "/runs/qmix-a", "shield": False, **check}], 3))
     assert "| qmix-a | without | 0.00 ± 0.00 | 0.00 ± 0.00 | -4.00 ± 2.48 | no |" in section
     assert "Best worse than last: qmix-a (without the shield)." in section
-    # fewer collisions beyond the interval: not worse, whatever the reward
+    # fewer collisions beyond the interval do not buy less reward: worse (neither figure is
+    # traded for the other)
     best, last = _pairs({"collisions": [0, 0, 0], "speed": [10, 10, 10], "reward": [7, 6, 5]},
+                        {"collisions": [2, 3, 4], "speed": [10, 10, 10], "reward": [10, 10, 10]})
+    assert paired_best_minus_last(best, last)["best_not_worse"] is False
+    best, last = _pairs({"collisions": [0, 0, 0], "speed": [10, 10, 10], "reward": [10, 11, 9]},
                         {"collisions": [2, 3, 4], "speed": [10, 10, 10], "reward": [10, 10, 10]})
     assert paired_best_minus_last(best, last)["best_not_worse"] is True
     # on the interval's edge is not beyond it

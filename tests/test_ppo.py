@@ -155,7 +155,8 @@ def _ppo_run(out: Path, variant: str = "mappo", *extra: str) -> int:
     from training.train import main as train_main
 
     return train_main(["--variant", variant, "--steps", "640", "--workers", "2",
-                       "--eval-every", "8", "--eval-episodes", "2", "--out", str(out),
+                       "--eval-every", "8", "--eval-episodes", "2",
+                       "--confirm-episodes", "2", "--out", str(out),
                        "--seed", "2", "--set", "episode_steps=40",
                        "--learner-set", "rollout_episodes=4",
                        "--learner-set", "minibatch_episodes=2", *extra])

@@ -22,9 +22,11 @@ from training.train import main as train_main
 pytestmark = pytest.mark.sumo
 
 VALUE_RUN = ["--steps", "1200", "--workers", "2", "--batch-size", "4", "--eval-every", "10",
-             "--eval-episodes", "2", "--seed", "3", "--set", "episode_steps=40"]
+             "--eval-episodes", "2",
+             "--confirm-episodes", "2", "--seed", "3", "--set", "episode_steps=40"]
 PPO_RUN = ["--variant", "mappo", "--steps", "640", "--workers", "2", "--eval-every", "8",
-           "--eval-episodes", "2", "--seed", "2", "--set", "episode_steps=40",
+           "--eval-episodes", "2",
+           "--confirm-episodes", "2", "--seed", "2", "--set", "episode_steps=40",
            "--learner-set", "rollout_episodes=4", "--learner-set", "minibatch_episodes=2"]
 
 

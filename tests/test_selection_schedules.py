@@ -15,8 +15,10 @@ from training.learner import Learner, LearnerConfig, schedule_after
 from training.registry import method
 from training.selection import (
     Evaluation,
-    candidates,
-    excess_collisions,
+    dominates,
+    dominators,
+    family_z,
+    kept_what_it_found,
     paired_excess,
     select_best,
 )
@@ -49,17 +51,32 @@ def test_a_lucky_early_evaluation_does_not_win_by_noise() -> None:
         paper_early += paper.index < 10
         best = select_best(evaluations)
         wins_early += best.index < 10
-        # best is a candidate, and no candidate earns more reward beyond the paired interval
-        assert best in candidates(evaluations)
-        for other in candidates(evaluations):
-            more, half = paired_excess(other, best, "rewards")
-            assert more <= half + 1e-9
+        # nothing dominates best
+        assert dominators(evaluations)[best.index] == []
     assert paper_early >= 15  # literal rule: about half the time an early, barely-trained one
     assert wins_early == 0
 
 
+def test_an_early_slow_network_does_not_win_by_colliding_less() -> None:
+    # Without a road side a slower network collides less: an early one with a real lead in
+    # collisions but far less reward trades one figure for the other, and the later is kept.
+    rng = np.random.default_rng(3)
+    evaluations = _sequence(rng, 12, rate=2.0)
+    slow = _evaluation(3, np.zeros(len(SEEDS)), np.full(len(SEEDS), 150.0))
+    evaluations[3] = slow
+    mean, half = paired_excess(evaluations[11], slow, "collisions")
+    assert mean > half > 0  # its collision lead is real...
+    assert not dominates(slow, evaluations[11])  # ...but it earns less
+    assert select_best(evaluations).index == 11
+    # An early network better in one figure and no worse in the other still wins.
+    better = _evaluation(3, np.zeros(len(SEEDS)), np.asarray(evaluations[11].rewards) + 5.0)
+    evaluations[3] = better
+    assert dominates(better, evaluations[11], family_z(11))
+    assert select_best(evaluations) is better
+
+
 def test_on_a_plateau_the_latest_networks_win() -> None:
-    late, literal_late = 0, 0
+    late, last, literal_late = 0, 0, 0
     for trial in range(100):
         rng = np.random.default_rng(trial)
         # a converged run: the same collisions on the same seeds, rewards that differ by noise
@@ -67,9 +84,12 @@ def test_on_a_plateau_the_latest_networks_win() -> None:
         collisions, reward = rng.poisson(1.0, 30), 600.0 + rng.normal(0.0, 80.0, 30)
         evaluations = [_evaluation(k, collisions, reward + rng.normal(0.0, 10.0, 30))
                        for k in range(15)]
-        late += select_best(evaluations).index >= 12
+        chosen = select_best(evaluations).index
+        late += chosen >= 12
+        last += chosen == 14
         literal_late += max(evaluations, key=lambda e: e.mean_reward).index >= 12
-    assert late >= 95  # the last three of 15 (measured: 99 of 100)
+    assert last >= 90  # the family-wise interval: the last one nearly always (measured: 97)
+    assert late >= 95
     assert literal_late <= 35  # the highest reward alone: any of the 15 (about 20 of 100)
     # ... unless an earlier one earns more beyond the noise
     evaluations[6] = _evaluation(6, evaluations[6].collisions,
@@ -77,34 +97,42 @@ def test_on_a_plateau_the_latest_networks_win() -> None:
     assert select_best(evaluations).index == 6
 
 
-def test_a_real_lead_in_collisions_still_decides() -> None:
-    rng = np.random.default_rng(3)
-    evaluations = _sequence(rng, 12, rate=2.0)
-    safe = _evaluation(3, np.zeros(len(SEEDS)), np.full(len(SEEDS), 150.0))
-    evaluations[3] = safe
-    assert select_best(evaluations) is safe  # lower reward, but far fewer collisions
-    mean, half = excess_collisions(evaluations[11], safe)
-    assert mean > half > 0
-
-
-def test_ties_go_to_the_later_evaluation_and_paired_differences_are_used() -> None:
+def test_dominance_uses_paired_differences_and_ties_go_to_the_later() -> None:
     same = [_evaluation(k, np.ones(len(SEEDS)), np.full(len(SEEDS), 300.0)) for k in range(4)]
     assert select_best(same).index == 3
     # Paired: one extra collision on one seed of 30 is within the paired interval (mean 0.033,
-    # half-width 1.96 x 0.18 / sqrt(30) = 0.066).
+    # half-width 1.96 x 0.18 / sqrt(30) = 0.066), so the reward decides.
     base = np.ones(len(SEEDS))
     one_more = base.copy()
     one_more[5] += 1.0
     a, b = _evaluation(0, base, np.full(30, 100.0)), _evaluation(1, one_more, np.full(30, 200.0))
-    mean, half = excess_collisions(b, a)
+    mean, half = paired_excess(b, a, "collisions")
     assert mean == pytest.approx(1 / 30)
     assert half == pytest.approx(1.96 * np.sqrt(1 / 30) / np.sqrt(30), rel=1e-3)
+    assert dominates(b, a) and not dominates(a, b)
     assert select_best([a, b]) is b
-    # Four extra collisions are beyond it.
+    # Four extra collisions are beyond it: b collides more, a earns less; neither dominates,
+    # and the later is kept.
     four_more = base.copy()
     four_more[:4] += 1.0
     c = _evaluation(1, four_more, np.full(30, 200.0))
-    assert select_best([a, c]) is a
+    assert not dominates(a, c) and not dominates(c, a)
+    assert select_best([a, c]) is c
+    # ... while fewer collisions at the same reward dominate.
+    d = _evaluation(1, four_more, np.full(30, 100.0))
+    assert dominates(a, d) and select_best([a, d]) is a
+
+
+def test_the_family_wise_quantile_and_the_verdict() -> None:
+    assert family_z(1) == pytest.approx(1.96, abs=1e-3)
+    assert family_z(37) == pytest.approx(3.205, abs=0.001)
+    assert family_z(0) == family_z(1)
+    # best - last: (mean, half-width) of the collisions and of the reward. Worse in either
+    # beyond the interval is worse; on the edge is within it.
+    assert kept_what_it_found((0.0, 0.1), (0.0, 1.0))
+    assert kept_what_it_found((0.1, 0.1), (-1.0, 1.0))
+    assert not kept_what_it_found((0.2, 0.1), (50.0, 1.0))
+    assert not kept_what_it_found((-1.0, 0.1), (-50.0, 1.0))  # fewer collisions, less reward
 
 
 def test_evaluations_round_trip_and_refuse_bad_input() -> None:

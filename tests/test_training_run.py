@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from cav_core.seeds import CONFIRM_FIRST
 from cav_nodes.agent_net import untrained_network
 from cav_nodes.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from cav_nodes.policies import NetworkPolicy, make_agent_policy
@@ -50,6 +51,7 @@ def test_tiny_sim_training_run_writes_a_run_folder_and_a_usable_checkpoint(tmp_p
     out = tmp_path / "run"
     code = train_main(["--variant", "qmix", "--source", "sim", "--steps", "2000", "--workers",
                        "2", "--batch-size", "4", "--eval-every", "5", "--eval-episodes", "1",
+                       "--confirm-episodes", "2",
                        "--out", str(out), "--seed", "3"])
     assert code == 0
     config = json.loads((out / "config.json").read_text())
@@ -60,6 +62,20 @@ def test_tiny_sim_training_run_writes_a_run_folder_and_a_usable_checkpoint(tmp_p
     assert list((out / "tb").iterdir())
     for name in ("best", "last"):
         assert (out / "checkpoints" / name / "model.safetensors").exists()
+    # best is the confirmed proposal, or the last networks; a confirmation ran its own seeds
+    selection = json.loads((out / "selection.json").read_text())
+    confirmation = selection["confirmation"]
+    last_index = selection["evaluations"][-1]["index"]
+    if confirmation["needed"]:
+        assert confirmation["seeds"] == [CONFIRM_FIRST, CONFIRM_FIRST + 1]
+        assert len(confirmation["proposed"]["per_episode"]["rewards"]) == 2
+        kept = selection["proposed_index"] if confirmation["proposal_dominates"] else last_index
+        assert selection["best_index"] == kept
+    else:
+        assert selection["best_index"] == selection["proposed_index"] == last_index
+    best_weights = (out / "checkpoints" / "best" / "model.safetensors").read_bytes()
+    chosen = out / "checkpoints" / "evals" / f"{selection['best_index']:03d}"
+    assert (chosen / "model.safetensors").read_bytes() == best_weights
     report = tmp_path / "eval.json"
     assert eval_main(["--policy", str(out / "checkpoints" / "best"), "--episodes", "1",
                       "--json", str(report)]) == 0
@@ -127,7 +143,8 @@ def test_overlapped_loop_lowers_the_loss_on_a_fixed_batch(tmp_path) -> None:
 
     out = tmp_path / "run"
     config = TrainConfig(steps=3000, workers=2, batch_size=4, episodes_per_update=1,
-                         eval_every_episodes=30, eval_episodes=2, out=str(out), seed=4,
+                         eval_every_episodes=30, eval_episodes=2,
+                         confirm_episodes=2, out=str(out), seed=4,
                          env={"episode_steps": 50}, learner={"lr": 1e-3, "gamma": 0.5})
     run = Run(config, sim_spec(config), config.env_config)
     try:

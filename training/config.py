@@ -198,6 +198,10 @@ class TrainConfig:
     """Episodes of each greedy evaluation, on the selection seeds (the same ones every time, so
     that evaluations compare pairwise): enough for ``best``'s lead to be larger than the noise
     (training.selection)."""
+    confirm_episodes: int = 100
+    """Episodes, on a block of the selection stream no evaluation runs, on which a ``best`` other
+    than the last networks is confirmed at the end of the run (training.confirm; 0: not
+    confirmed)."""
     strict: bool = False
     """Stop at an unreadable bag instead of skipping it."""
     resume: str = ""
@@ -262,6 +266,8 @@ class TrainConfig:
             raise ValueError(f"--buffer-episodes {self.buffer_episodes} must be >= 1")
         if self.seed < 0:
             raise ValueError(f"--seed {self.seed} must be >= 0")
+        if self.confirm_episodes < 0:
+            raise ValueError(f"--confirm-episodes {self.confirm_episodes} must be >= 0")
         if self.episodes_per_update < 1 or self.eval_episodes < 1 or self.eval_every_episodes < 0:
             raise ValueError(
                 f"--episodes-per-update {self.episodes_per_update} and --eval-episodes "

@@ -11,7 +11,7 @@ on which collector finished first.
 
 Evaluations (greedy, the selection seeds of :mod:`cav_core.seeds`, split over the collectors)
 run every ``--eval-every`` episodes, at a round's end, and at the end of the run; the best
-checkpoint follows the trainer's rule (fewest collisions, then highest reward). ``metrics.csv``
+checkpoint follows the trainer's rule (:mod:`training.selection`). ``metrics.csv``
 has one row per episode with its seed and PPO's own quantities: the round's ``loss`` (PPO's
 total), ``value_mean`` (the critic's mean value estimate, in returns' units), ``entropy`` and
 ``approx_kl``; TensorBoard also gets ``losses/policy``, ``losses/value`` and

@@ -42,10 +42,9 @@ from training.device import device_name, resolve_device
 from training.learner import Learner, LearnerConfig, schedule_after
 from training.registry import ConfigLike, LearnerLike, method
 from training.replay import EpisodeReplay
-from training.selection import Evaluation, candidates, excess_collisions, select_best
+from training.selection import Evaluation, dominators, select_best
 from training.state import (
     REPLAY_DIR,
-    STATE_DIR,
     StateError,
     load_state,
     prune_replay_chunks,
@@ -70,8 +69,10 @@ TB_TAGS = {
     "eval_collisions": "eval/collisions", "eval_speed": "eval/avg_speed",
 }
 STATE_EVERY_S = 300.0
-SELECTION_RULE = ("fewest collisions within their paired 95 % interval, then the highest reward "
-                  "within its paired 95 % interval, the latest of those (training.selection)")
+SELECTION_RULE = ("the latest evaluation that no other dominates (not worse in collisions nor "
+                  "reward, better in one, beyond the paired family-wise 95 % interval); at the "
+                  "end, kept only if it dominates the last networks on fresh selection-stream "
+                  "episodes (training.selection)")
 EVALS_DIR = "evals"
 """``checkpoints/evals/NNN``: the networks of every greedy evaluation, which ``best`` is picked
 from (:mod:`training.selection`)."""
@@ -350,8 +351,9 @@ class Run:
               snapshot: Snapshot) -> dict[str, Any]:
         """The figures of greedy episodes on the selection seeds. The snapshot is kept as
         ``checkpoints/evals/NNN`` (NNN: the evaluation's index), and ``checkpoints/best``
-        becomes the evaluation :func:`~training.selection.select_best` picks among all so far
-        (fewest collisions within their noise, then highest reward)."""
+        becomes the evaluation :func:`~training.selection.select_best` proposes among all so
+        far (the latest that no other dominates); :func:`training.confirm.finish_selection`
+        confirms it at the end."""
         records = sorted(records, key=lambda r: int(r["seed"]))
         seeds = [int(r["seed"]) for r in records]
         evaluation = Evaluation(
@@ -430,22 +432,23 @@ class Run:
                             title=f"{self.config.variant}, {self.config.density:g} veh/h/lane")
 
 
-def write_selection(out: Path, evaluations: list[Evaluation], best: Evaluation) -> None:
-    """``selection.json``: every evaluation so far (its means, its collisions' excess over the
-    fewest with the interval, whether it was a candidate, and its per-episode figures, which
-    :func:`reselect` reads) and the one ``best`` holds."""
-    chosen = {e.index for e in candidates(evaluations)}
-    fewest = min(evaluations, key=lambda e: (e.mean_collisions, -e.mean_reward, -e.index))
-    rows = []
-    for e in evaluations:
-        excess, half = excess_collisions(e, fewest)
-        rows.append({"index": e.index, "env_steps": e.env_steps, "episodes": len(e.seeds),
-                     "mean_collisions": e.mean_collisions, "mean_reward": e.mean_reward,
-                     "excess_collisions": excess, "excess_ci95": half,
-                     "candidate": e.index in chosen, "per_episode": e.as_dict()})
-    (out / "selection.json").write_text(json.dumps(
-        {"rule": SELECTION_RULE, "fewest_index": fewest.index, "best_index": best.index,
-         "best_env_steps": best.env_steps, "evaluations": rows}, indent=1))
+def write_selection(out: Path, evaluations: list[Evaluation], best: Evaluation,
+                    confirmation: dict[str, Any] | None = None) -> None:
+    """``selection.json``: every evaluation so far (its means, the evaluations that dominate it,
+    and its per-episode figures, which :func:`training.confirm.finish_selection` reads), the
+    one ``best`` holds, the rule's proposal and, once the run has ended, its ``confirmation``
+    (:func:`training.confirm.finish_selection`)."""
+    beaten = dominators(evaluations)
+    rows = [{"index": e.index, "env_steps": e.env_steps, "episodes": len(e.seeds),
+             "mean_collisions": e.mean_collisions, "mean_reward": e.mean_reward,
+             "dominated_by": beaten[e.index], "per_episode": e.as_dict()}
+            for e in evaluations]
+    document: dict[str, Any] = {
+        "rule": SELECTION_RULE, "best_index": best.index, "best_env_steps": best.env_steps,
+        "proposed_index": select_best(evaluations).index, "evaluations": rows}
+    if confirmation is not None:
+        document["confirmation"] = confirmation
+    (out / "selection.json").write_text(json.dumps(document, indent=1))
 
 
 def copy_best(out: Path, index: int) -> None:
@@ -456,24 +459,6 @@ def copy_best(out: Path, index: int) -> None:
     shutil.copytree(folder / EVALS_DIR / f"{index:03d}", staging)
     shutil.rmtree(folder / "best", ignore_errors=True)
     staging.rename(folder / "best")
-
-
-def reselect(run_dir: Path) -> int:
-    """Apply today's selection rule to a run's evaluations again (a run trained under an
-    earlier rule): ``checkpoints/best`` and ``selection.json`` become what the rule picks from
-    ``checkpoints/evals``. The per-episode figures come from ``selection.json`` or, for a run
-    that did not write them there, from its resumable state. Returns the chosen index."""
-    document = json.loads((run_dir / "selection.json").read_text())
-    rows = document["evaluations"]
-    if all("per_episode" in row for row in rows):
-        evaluations = [Evaluation.from_dict(row["per_episode"]) for row in rows]
-    else:
-        state = json.loads((run_dir / STATE_DIR / "state.json").read_text())["state"]
-        evaluations = [Evaluation.from_dict(e) for e in state["selection"]]
-    best = select_best(evaluations)
-    copy_best(run_dir, best.index)
-    write_selection(run_dir, evaluations, best)
-    return best.index
 
 
 def resumable_state(path: Path) -> tuple[Path, dict[str, Any]]:

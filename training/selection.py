@@ -2,22 +2,33 @@
 
 The paper keeps "the policy with the maximum reward and the minimum number of collisions". Read
 literally (fewest mean collisions, then highest reward) on a few selection episodes, that rule is
-decided by noise: evaluations whose collision counts differ by less than their sampling error are
-ordered by chance, and a barely-trained early network that happened to collide least wins over
-every later one. This module's rule keeps the paper's priorities and respects the noise:
+decided by noise, and where the two figures pull apart it is decided by speed: without a road
+side a slower network collides less, so "fewest collisions first" keeps a barely-trained, slow
+network (measured on the schedules campaign: a 40 k-step network at 6.2 m/s, 563 less reward on
+the held-out episodes than the run's last, was chosen for 0.7 fewer collisions). This module's
+rule keeps the figures the paper names and trades neither for the other:
 
-1. the *fewest* is the evaluation with the lowest mean collisions per episode (ties: the higher
-   reward, then the later);
-2. the *candidates* are the evaluations whose collisions are not worse than the fewest's beyond
-   its 95 % confidence interval: every evaluation runs the same selection seeds, so the test is
-   on the paired per-episode differences, ``mean(c_e - c_fewest) <= z * sd / sqrt(n)``;
-3. the *top* is the candidate with the highest mean episode reward; ``best`` is the latest
-   candidate whose reward is not below the top's beyond the 95 % interval of their paired
-   per-episode differences (ties in the noise go to the more-trained network).
+1. an evaluation *dominates* another if it is not worse in either figure (mean collisions per
+   episode, mean episode reward) beyond the noise and better in at least one beyond it. Every
+   evaluation runs the same selection seeds, so the noise is the interval of the paired
+   per-episode differences; as each evaluation is compared with all the others, the interval is
+   widened for that many comparisons (Bonferroni: the two-sided 95 % family-wise quantile, about
+   3.2 for 38 evaluations), so a network that got lucky on 30 episodes does not dominate the
+   others by chance;
+2. ``best`` is the *latest* evaluation that no other dominates: the more-trained network, unless
+   an earlier one is better in one figure and no worse in the other beyond the noise. Where the
+   figures trade off (fewer collisions for less reward), neither network is better and the
+   later is kept;
+3. at the end of a run, a ``best`` other than the last evaluation is *confirmed* on further
+   episodes of the selection stream that no evaluation ran (:data:`CONFIRM_EPISODES` from
+   :data:`CONFIRM_FIRST`): it stays ``best`` only if it dominates the last networks there (a
+   single comparison, 95 %); otherwise ``best`` becomes the last networks. Choosing one of 38 on
+   the same 30 episodes favours the luckiest; the fresh episodes do not know which was chosen.
 
-So an early network is chosen only if every later one collides more beyond the noise, or earns
-less reward beyond it; a real lead in collisions or in reward still decides. Pure Python and
-NumPy: no torch, SUMO or ROS.
+So ``best`` and ``last`` differ only where an earlier network is better on episodes its choice
+never saw, and the held-out check (:func:`kept_what_it_found`: ``best`` not worse than ``last``
+in either figure beyond the interval of their paired differences) is the same test on the
+report seeds. Pure Python and NumPy: no torch, SUMO or ROS.
 """
 
 from __future__ import annotations
@@ -25,14 +36,21 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from statistics import NormalDist
 from typing import Any
 
 import numpy as np
 
+from cav_core.seeds import CONFIRM_FIRST
 from sim_bridge.stats import mean_ci95
 
 Z_95 = 1.959963984540054
 """The two-sided 95 % normal quantile."""
+CONFIRM_EPISODES = 100
+"""Episodes of the end-of-run confirmation of a ``best`` other than the last networks (rule 3),
+from :data:`~cav_core.seeds.CONFIRM_FIRST`."""
+__all__ = ["CONFIRM_EPISODES", "CONFIRM_FIRST", "Evaluation", "best_not_worse", "dominates",
+           "dominators", "family_z", "kept_what_it_found", "paired_excess", "select_best"]
 
 
 @dataclass(frozen=True)
@@ -71,12 +89,6 @@ class Evaluation:
                    tuple(float(r) for r in data["rewards"]))
 
 
-def excess_collisions(evaluation: Evaluation, fewest: Evaluation) -> tuple[float, float]:
-    """``(mean, half-width of its 95 % interval)`` of ``evaluation``'s collisions minus
-    ``fewest``'s (:func:`paired_excess`)."""
-    return paired_excess(evaluation, fewest, "collisions")
-
-
 def paired_excess(evaluation: Evaluation, other: Evaluation, figure: str) -> tuple[float, float]:
     """``(mean, half-width of its 95 % interval)`` of ``evaluation``'s ``figure``
     (``collisions`` or ``rewards``) minus ``other``'s: paired per episode when both ran the same
@@ -91,40 +103,51 @@ def paired_excess(evaluation: Evaluation, other: Evaluation, figure: str) -> tup
     return float(a.mean() - b.mean()), Z_95 * math.sqrt(var)
 
 
-def candidates(evaluations: Sequence[Evaluation]) -> list[Evaluation]:
-    """The evaluations whose collisions are within the noise of the fewest's (rule 2)."""
-    if not evaluations:
-        return []
-    fewest = min(evaluations, key=lambda e: (e.mean_collisions, -e.mean_reward, -e.index))
-    out = []
-    for evaluation in evaluations:
-        mean, half = excess_collisions(evaluation, fewest)
-        if mean <= half + 1e-12:
-            out.append(evaluation)
-    return out
+def family_z(comparisons: int) -> float:
+    """The two-sided normal quantile that keeps ``comparisons`` tests at 95 % together
+    (Bonferroni): 1.96 for one, 3.2 for 37."""
+    return NormalDist().inv_cdf(1.0 - 0.025 / max(1, comparisons))
+
+
+def dominates(a: Evaluation, b: Evaluation, z: float = Z_95) -> bool:
+    """Whether ``a`` is better than ``b`` beyond the noise: not worse in collisions nor in
+    reward beyond ``z`` standard errors of their paired differences, and better in at least one
+    beyond them (rule 1). A mean on the interval's edge is within it."""
+    scale = z / Z_95
+    collisions, c_half = paired_excess(a, b, "collisions")
+    reward, r_half = paired_excess(a, b, "rewards")
+    c_half, r_half = c_half * scale, r_half * scale
+    if collisions > c_half + 1e-12 or reward < -r_half - 1e-12:
+        return False
+    return collisions < -c_half - 1e-12 or reward > r_half + 1e-12
+
+
+def dominators(evaluations: Sequence[Evaluation]) -> dict[int, list[int]]:
+    """For each evaluation's index, the indices of the evaluations that dominate it at the
+    family-wise interval of the sequence (:func:`family_z` of ``len - 1`` comparisons)."""
+    z = family_z(len(evaluations) - 1)
+    return {e.index: [f.index for f in evaluations if f is not e and dominates(f, e, z)]
+            for e in evaluations}
 
 
 def select_best(evaluations: Sequence[Evaluation]) -> Evaluation:
-    """The evaluation whose networks are the run's ``best`` (the module's rule)."""
+    """The evaluation whose networks are the run's ``best`` before its confirmation: the latest
+    that no other dominates (rules 1-2). Should every one be dominated (the relation need not
+    be transitive), the latest of those with the fewest dominators."""
     if not evaluations:
         raise ValueError("no evaluation to select from")
-    chosen = candidates(evaluations)
-    top = max(chosen, key=lambda e: (e.mean_reward, e.index))
-    tied = [e for e in chosen if -paired_excess(e, top, "rewards")[0]
-            <= paired_excess(e, top, "rewards")[1] + 1e-12]
-    return max(tied, key=lambda e: e.index)
+    beaten = dominators(evaluations)
+    fewest = min(len(v) for v in beaten.values())
+    return max((e for e in evaluations if len(beaten[e.index]) == fewest),
+               key=lambda e: e.index)
 
 
 def kept_what_it_found(collisions: tuple[float, float], reward: tuple[float, float]) -> bool:
     """The verdict on ``best`` against ``last`` from the ``(mean, 95 % half-width)`` of their
     per-episode differences ``best - last`` on the same held-out episodes: not more collisions
-    beyond the interval and, where the collisions do not differ beyond it, not less reward beyond
-    its interval (the selection rule's priorities). A mean on the interval's edge is within it."""
-    if collisions[0] > collisions[1]:
-        return False
-    if collisions[0] < -collisions[1]:
-        return True
-    return not reward[0] < -reward[1]
+    beyond the interval and not less reward beyond its interval (neither figure traded for the
+    other, as in the selection rule). A mean on the interval's edge is within it."""
+    return collisions[0] <= collisions[1] and reward[0] >= -reward[1]
 
 
 def best_not_worse(collision_diffs: Sequence[float], reward_diffs: Sequence[float]) -> bool:

@@ -14,7 +14,7 @@ configuration the bags were recorded with.
 
 Seeds (:mod:`cav_core.seeds`): training episode ``k`` of run seed ``S`` runs seed
 ``training_seed(S, k)``, in the training stream; the greedy evaluations that pick the ``best``
-checkpoint (the paper's rule: fewest collisions, then highest reward) run the selection stream;
+checkpoint (:mod:`training.selection`) and its end-of-run confirmation run the selection stream;
 neither meets the held-out report stream. ``metrics.csv`` records each episode's ``seed`` and each
 evaluation's ``eval_seeds``.
 
@@ -65,6 +65,7 @@ from training.config import (
     tuples_for_lists,
     updates_made,
 )
+from training.confirm import finish_selection
 from training.device import resolve_device
 from training.learner import Learner
 from training.on_policy import train_on_policy
@@ -622,6 +623,9 @@ def train(config: TrainConfig, stop: StopRequested | None = None) -> int:
     if not finished:
         print(f"[train] stopped: resume with cav-train --resume {run.out}", file=sys.stderr)
         return 130
+    if (run.out / "selection.json").is_file():
+        best = finish_selection(run.out, config.confirm_episodes)
+        print(f"[train] best: evaluation {best}", file=sys.stderr)
     print(f"[train] done: checkpoints in {run.out / 'checkpoints'}", file=sys.stderr)
     return 0
 

@@ -1,0 +1,110 @@
+"""The end-of-run confirmation (:mod:`training.confirm`): a proposed ``best`` other than the last
+networks stays only if it dominates them on fresh selection-stream episodes; the decision on
+synthetic figures, with the episodes' runner replaced (the real runner is exercised by the
+campaign test's tiny runs)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+import training.confirm as confirm
+from cav_core.seeds import CONFIRM_FIRST, SELECTION, SELECTION_FIRST
+from training.run import write_selection
+from training.selection import Evaluation
+
+EVAL_SEEDS = tuple(range(SELECTION_FIRST, SELECTION_FIRST + 30))
+
+
+def _run_folder(tmp_path: Path, count: int, lucky: int | None) -> Path:
+    """A run folder with ``count`` evaluations of a flat run (equal figures), evaluation
+    ``lucky`` made to dominate on the in-training seeds; each evaluation's checkpoint folder
+    holds a file naming it."""
+    rng = np.random.default_rng(0)
+    collisions, rewards = rng.poisson(1.0, 30).astype(float), 600 + rng.normal(0, 50, 30)
+    evaluations = []
+    for k in range(count):
+        bonus = 60.0 if k == lucky else 0.0
+        evaluations.append(Evaluation(k, 40_000 * (k + 1), EVAL_SEEDS, tuple(collisions),
+                                      tuple(rewards + bonus)))
+    for e in evaluations:
+        folder = tmp_path / "checkpoints" / "evals" / f"{e.index:03d}"
+        folder.mkdir(parents=True)
+        (folder / "which").write_text(str(e.index))
+    (tmp_path / "config.json").write_text(json.dumps(
+        {"train": {"density": 150.0, "env": {"road_side": "none"}}}))
+    write_selection(tmp_path, evaluations, evaluations[-1])
+    return tmp_path
+
+
+class _Runner:
+    """Stands in for :func:`training.confirm.greedy_figures`: the given figures per index."""
+
+    def __init__(self, figures: dict[int, tuple[float, float]]) -> None:
+        self.figures, self.calls = figures, []
+
+    def __call__(self, folder: Path, density: float, env: dict[str, Any], index: int,
+                 first_seed: int, episodes: int) -> Evaluation:
+        self.calls.append((folder.name, first_seed, episodes))
+        assert density == 150.0 and env == {"road_side": "none"}
+        rng = np.random.default_rng(first_seed)
+        collisions = rng.poisson(1.0, episodes).astype(float)
+        base = 600 + rng.normal(0, 50, episodes)
+        extra_collisions, extra_reward = self.figures[index]
+        return Evaluation(index, 0, tuple(range(first_seed, first_seed + episodes)),
+                          tuple(collisions + extra_collisions), tuple(base + extra_reward))
+
+
+def _best(run_dir: Path) -> int:
+    return int((run_dir / "checkpoints" / "best" / "which").read_text())
+
+
+def test_the_confirmation_block_is_selection_stream_and_disjoint_from_the_evaluations() -> None:
+    assert SELECTION.contains(CONFIRM_FIRST, 10_000)
+    assert CONFIRM_FIRST >= SELECTION_FIRST + 10_000  # far beyond any --eval-episodes
+
+
+@pytest.mark.parametrize(("figures", "kept"), [
+    ({3: (0.0, 40.0), 7: (0.0, 0.0)}, 3),   # better on the fresh episodes: kept
+    ({3: (0.0, 0.0), 7: (0.0, 0.0)}, 7),    # its lead was luck: the last networks
+    ({3: (-0.5, -40.0), 7: (0.0, 0.0)}, 7),  # fewer collisions for less reward: not better
+])
+def test_a_proposal_stays_only_if_it_dominates_the_last_networks(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        figures: dict[int, tuple[float, float]], kept: int) -> None:
+    run_dir = _run_folder(tmp_path, 8, lucky=3)
+    runner = _Runner(figures)
+    monkeypatch.setattr(confirm, "greedy_figures", runner)
+    assert confirm.finish_selection(run_dir, 40) == kept
+    assert _best(run_dir) == kept
+    assert runner.calls == [("003", CONFIRM_FIRST, 40), ("007", CONFIRM_FIRST, 40)]
+    document = json.loads((run_dir / "selection.json").read_text())
+    assert document["best_index"] == kept and document["proposed_index"] == 3
+    record = document["confirmation"]
+    assert record["seeds"] == [CONFIRM_FIRST, CONFIRM_FIRST + 39]
+    assert record["proposal_dominates"] is (kept == 3)
+    assert record["proposed"]["index"] == 3 and record["last"]["index"] == 7
+    # Once confirmed, the same proposal is not run again.
+    assert confirm.finish_selection(run_dir, 40) == kept
+    assert len(runner.calls) == 2
+    # Other episodes: run again.
+    confirm.finish_selection(run_dir, 20)
+    assert len(runner.calls) == 4
+
+
+def test_no_confirmation_when_the_proposal_is_the_last_or_none_is_asked(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    runner = _Runner({})
+    monkeypatch.setattr(confirm, "greedy_figures", runner)
+    flat = _run_folder(tmp_path / "flat", 5, lucky=None)
+    assert confirm.finish_selection(flat, 40) == 4
+    assert json.loads((flat / "selection.json").read_text())["confirmation"] == {"needed": False}
+    unconfirmed = _run_folder(tmp_path / "unconfirmed", 5, lucky=1)
+    assert confirm.finish_selection(unconfirmed, 0) == 1
+    record = json.loads((unconfirmed / "selection.json").read_text())["confirmation"]
+    assert record["episodes"] == 0 and "not confirmed" in record["kept"]
+    assert runner.calls == []

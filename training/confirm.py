@@ -1,0 +1,100 @@
+"""The end of a run's checkpoint selection: ``best`` confirmed on episodes its choice never saw.
+
+:func:`training.selection.select_best` proposes the latest evaluation that no other dominates on
+the in-training selection episodes (the same 30 seeds every time). Picking among 38 networks on
+one block of episodes favours whichever got lucky there, so a proposal other than the last
+networks is run again, beside the last networks, on :data:`~training.selection.CONFIRM_EPISODES`
+fresh episodes of the selection stream (from :data:`~cav_core.seeds.CONFIRM_FIRST`, which no
+evaluation runs), greedy, under the run's own scenario; it stays ``best`` only if it dominates the
+last networks there (rule 3 of :mod:`training.selection`). The figures and the verdict go into
+``selection.json``'s ``confirmation``, which a later :func:`finish_selection` of the same proposal
+reuses instead of running the episodes again.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from cav_core.seeds import CONFIRM_FIRST
+from training.rollout import run_episodes
+from training.run import EVALS_DIR, copy_best, write_selection
+from training.selection import CONFIRM_EPISODES, Evaluation, dominates, select_best
+from training.state import STATE_DIR
+
+
+def evaluations_of(run_dir: Path) -> list[Evaluation]:
+    """The run's in-training evaluations, from ``selection.json``'s per-episode figures or, for a
+    run of an earlier version that did not write them there, from its resumable state."""
+    rows = json.loads((run_dir / "selection.json").read_text())["evaluations"]
+    if all("per_episode" in row for row in rows):
+        return [Evaluation.from_dict(row["per_episode"]) for row in rows]
+    state = json.loads((run_dir / STATE_DIR / "state.json").read_text())["state"]
+    return [Evaluation.from_dict(e) for e in state["selection"]]
+
+
+def greedy_figures(folder: Path, density: float, env: dict[str, Any], index: int,
+                   first_seed: int, episodes: int) -> Evaluation:
+    """``episodes`` greedy episodes of the checkpoint ``folder`` from ``first_seed`` under the
+    run's scenario (``density``, its ``env`` fields), as an :class:`Evaluation` numbered
+    ``index``."""
+    from stack.run_setup import set_up_run  # the policy loader; here to keep imports light
+
+    torch.set_num_threads(1)
+    setup = set_up_run(str(folder), density, env, prog=None)
+    records = sorted(run_episodes(setup.team, episodes, first_seed, setup.config),
+                     key=lambda r: int(r["seed"]))
+    return Evaluation(index, 0, tuple(int(r["seed"]) for r in records),
+                      tuple(float(r["collisions"]) for r in records),
+                      tuple(float(r["episode_reward"]) for r in records))
+
+
+def _summary(evaluation: Evaluation) -> dict[str, Any]:
+    return {"index": evaluation.index, "mean_collisions": evaluation.mean_collisions,
+            "mean_reward": evaluation.mean_reward, "per_episode": evaluation.as_dict()}
+
+
+def finish_selection(run_dir: Path, episodes: int = CONFIRM_EPISODES) -> int:
+    """Apply the selection rule to a finished run's evaluations and confirm its proposal:
+    ``checkpoints/best`` and ``selection.json`` become what the rule keeps (the proposal if it
+    dominates the last networks on ``episodes`` confirmation episodes, else the last
+    networks). ``episodes=0`` keeps the proposal unconfirmed (tiny runs; said in the file).
+    Returns the index of the evaluation ``best`` holds."""
+    run_dir = Path(run_dir)
+    evaluations = evaluations_of(run_dir)
+    proposed = select_best(evaluations)
+    last = max(evaluations, key=lambda e: e.index)
+    previous = json.loads((run_dir / "selection.json").read_text()).get("confirmation")
+    confirmation: dict[str, Any]
+    if proposed.index == last.index:
+        best, confirmation = last, {"needed": False}
+    elif episodes <= 0:
+        best, confirmation = proposed, {"needed": True, "episodes": 0,
+                                        "kept": "proposed (not confirmed: no episodes)"}
+    elif (previous and previous.get("episodes") == episodes
+          and previous.get("proposed", {}).get("index") == proposed.index
+          and previous.get("last", {}).get("index") == last.index):
+        confirmation = previous
+        best = proposed if previous["proposal_dominates"] else last
+    else:
+        train = json.loads((run_dir / "config.json").read_text())["train"]
+        density, env = float(train["density"]), dict(train.get("env", {}))
+        evals = run_dir / "checkpoints" / EVALS_DIR
+        print(f"[select] confirming evaluation {proposed.index} against the last "
+              f"({last.index}) on {episodes} episodes from seed {CONFIRM_FIRST:,}",
+              file=sys.stderr, flush=True)
+        figures = [greedy_figures(evals / f"{e.index:03d}", density, env, e.index,
+                                  CONFIRM_FIRST, episodes) for e in (proposed, last)]
+        kept = dominates(figures[0], figures[1])
+        best = proposed if kept else last
+        confirmation = {"needed": True, "episodes": episodes,
+                        "seeds": [CONFIRM_FIRST, CONFIRM_FIRST + episodes - 1],
+                        "proposed": _summary(figures[0]), "last": _summary(figures[1]),
+                        "proposal_dominates": kept}
+    copy_best(run_dir, best.index)
+    write_selection(run_dir, evaluations, best, confirmation)
+    return best.index
