@@ -43,6 +43,10 @@ class CampaignRun:
     seed: int
     flags: tuple[str, ...] = ()
     steps: int = BUDGET
+    same_as: str = ""
+    """``CAMPAIGN/RUN``: another campaign's run with the same command but for ``--out``
+    (tests/test_campaign.py checks that they parse to one configuration); once that one is
+    committed, this one is a copy of it, never trained twice."""
 
     def command(self, folder: Path) -> list[str]:
         return ["--variant", self.variant, "--seed", str(self.seed), "--steps", str(self.steps),
@@ -57,7 +61,7 @@ class Campaign:
 
 
 SCHEDULES: tuple[tuple[str, tuple[str, ...]], ...] = (
-    ("base", ()),
+    ("base", ("--lr-decay-unit", "budget")),
     ("lr-episode", ("--lr-decay-unit", "episode")),
     ("lr-100ep", ("--lr-decay-unit", "100-episodes")),
     ("lr-none", ("--lr-decay-unit", "none")),
@@ -65,9 +69,15 @@ SCHEDULES: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("tau-0.05", ("--learner-set", "target_tau=0.05")),
 )
 """Issue 31's schedule settings, one change at a time from ``qmix``'s recipe: the learning
-rate's decay unit (``base``: the budget's, 509 decays; per episode; per 100 episodes; none) and
+rate's decay unit (``base``: the budget's, 509 decays, the default until this campaign chose per
+100 episodes; per episode; per 100 episodes; none) and
 the target networks' update (``base``: a copy every 100 updates, which at one update per 2
 episodes is pymarl's 200 episodes; a copy every 20 updates; a soft update with tau 0.05)."""
+
+PAPER_TWINS: dict[str, str] = {f"qmix-s{seed}": f"schedules/qmix-lr-100ep-s{seed}"
+                                for seed in (0, 1)}
+"""The paper campaign's runs that the schedules campaign trained already: ``qmix`` with the
+default decay unit (100-episodes) is ``lr-100ep`` (tests/test_campaign.py checks the commands)."""
 
 ABLATION_STEPS = 500_000
 """The ablation's budget: where the paper-budget runs' greedy curves had flattened (every
@@ -114,7 +124,8 @@ CAMPAIGNS: dict[str, Campaign] = {
         f"removed alone from qmix, {ABLATION_STEPS:,} steps, 2 seeds", _ablation()),
     "paper": Campaign(
         "paper", "the paper's three methods in its setting, 1.5 M steps, 3 seeds",
-        tuple(CampaignRun(f"{variant}-s{seed}", variant, seed)
+        tuple(CampaignRun(f"{variant}-s{seed}", variant, seed,
+                          same_as=PAPER_TWINS.get(f"{variant}-s{seed}", ""))
               for variant in ("qmix", "qmix-original", "mappo") for seed in (0, 1, 2)),
     ),
 }
@@ -156,6 +167,14 @@ def run_campaign(campaign: Campaign, runs: Path, results: Path, bin_dir: Path,
         if finished(kept, run.steps):
             print(f"[campaign] {run.name}: finished (committed)", flush=True)
             continue
+        if run.same_as:
+            twin = results.parent / run.same_as.replace("/", "/runs/", 1)
+            if finished(twin, run.steps):
+                shutil.rmtree(kept, ignore_errors=True)
+                shutil.copytree(twin, kept)
+                print(f"[campaign] {run.name}: the same run as {run.same_as}, copied from its "
+                      f"committed folder", flush=True)
+                continue
         if not finished(folder, run.steps):
             if (folder / "state" / "state.json").is_file():
                 command = [str(bin_dir / "cav-train"), "--resume", str(folder)]

@@ -53,8 +53,9 @@ for name in "${NAMES[@]}"; do
     paperobs-*) env=(--set reward=team --set obs=paper "${warm[@]}") ;;
     *) echo "unknown run name $name" >&2; exit 2 ;;
   esac
-  case "$name" in qmix-d*) schedule=() ;; *) steps=$ABLATION_STEPS
-    schedule=(--learner-set lr_decay_period=7) ;; esac
+  # --lr-decay-unit budget: the unit these runs were trained with (the default before issue 31)
+  case "$name" in qmix-d*) schedule=(--lr-decay-unit budget) ;; *) steps=$ABLATION_STEPS
+    schedule=(--lr-decay-unit budget --learner-set lr_decay_period=7) ;; esac
   if ! finished "$run" "$steps" && finished "$keep" "$steps"; then
     rm -rf "$run"
     cp -r "$keep" "$run"

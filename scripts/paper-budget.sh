@@ -40,7 +40,8 @@ for variant in qmix qmix-original mappo; do
     "$BIN/cav-train" --resume "$run"
   else
     recipe=()
-    [ "$variant" = mappo ] || recipe=(--batch-size 64 --episodes-per-update 2)
+    # --lr-decay-unit budget: the unit of these runs (the default before issue 31)
+    [ "$variant" = mappo ] || recipe=(--batch-size 64 --episodes-per-update 2 --lr-decay-unit budget)
     "$BIN/cav-train" --variant "$variant" --density 150 --steps "$BUDGET" --seed 0 \
       --set road_side=none "${recipe[@]}" --out "$run" --overwrite
   fi

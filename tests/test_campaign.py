@@ -10,8 +10,9 @@ from pathlib import Path
 import pytest
 
 from cav_core.seeds import CONFIRM_FIRST
-from experiments.campaign import Campaign, CampaignRun, finished, run_campaign
+from experiments.campaign import CAMPAIGNS, Campaign, CampaignRun, finished, run_campaign
 from experiments.campaign_report import build, markdown, plot_curves, setting_of
+from training.config import TrainConfig, given_fields
 from training.confirm import finish_selection
 from training.selection import best_not_worse
 
@@ -29,6 +30,32 @@ def test_names_and_the_verdict() -> None:
     assert best_not_worse([0.0] * 10, [-5.0, 6.0] * 5)  # reward within the noise
     assert not best_not_worse([-1.0] * 10, [-50.0] * 10)  # fewer collisions, less reward
     assert best_not_worse([-1.0] * 10, [0.0] * 10)
+
+
+def test_twins_are_the_same_run_but_for_the_folder() -> None:
+    runs = {f"{c.name}/{r.name}": r for c in CAMPAIGNS.values() for r in c.runs}
+    twins = [r for r in runs.values() if r.same_as]
+    assert {r.name for r in twins} == {"qmix-s0", "qmix-s1"}
+    for run in twins:
+        a = TrainConfig(**given_fields(run.command(Path("x"))))
+        b = TrainConfig(**given_fields(runs[run.same_as].command(Path("x"))))
+        assert a == b and a.lr_decay_unit == "100-episodes"
+    # the schedules' base is the old default, explicit
+    base = TrainConfig(**given_fields(runs["schedules/qmix-base-s0"].command(Path("x"))))
+    assert base.lr_decay_unit == "budget"
+
+
+def test_a_twin_is_copied_from_its_committed_folder(tmp_path: Path) -> None:
+    twin = tmp_path / "results" / "other" / "runs" / "qmix-a-s0"
+    (twin / "checkpoints" / "last").mkdir(parents=True)
+    (twin / "checkpoints" / "last" / "meta.json").write_text(json.dumps({"steps": 1_600}))
+    (twin / "config.json").write_text("{}")
+    run = CampaignRun("qmix-s0", "qmix", 0, TINY, steps=1_600, same_as="other/qmix-a-s0")
+    results = tmp_path / "results" / "mine"
+    assert run_campaign(Campaign("mine", "a twin", (run,)), tmp_path / "runs", results,
+                        Path("/nonexistent")) == 0  # no cav-train started
+    assert (results / "runs" / "qmix-s0" / "config.json").read_text() == "{}"
+    assert finished(results / "runs" / "qmix-s0", 1_600)
 
 
 def test_a_campaign_trains_keeps_and_reports(tmp_path: Path) -> None:

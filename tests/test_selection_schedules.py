@@ -184,13 +184,21 @@ def test_the_unit_counts_the_recipes_factor_or_the_given_one() -> None:
                         learner={"lr_decay": 0.99})
     overrides = added.learner_overrides(EPISODE_STEPS)
     assert overrides["lr_decay"] == pytest.approx(0.99**2) and overrides["lr_decay_period"] == 1
-    budget = TrainConfig(variant="qmix-original", learner={"lr_decay": 0.991})
+    default = TrainConfig(variant="qmix-original", learner={"lr_decay": 0.991})
+    assert default.lr_decay_unit == "100-episodes"
+    assert default.learner_overrides(EPISODE_STEPS)["lr_decay_period"] == 50
+    budget = TrainConfig(variant="qmix-original", lr_decay_unit="budget",
+                         learner={"lr_decay": 0.991})
     assert budget.learner_overrides(EPISODE_STEPS)["lr_decay_period"] == 7
+    assert TrainConfig(variant="mappo").lr_decay_unit == "budget"  # PPO: its linear decay
 
 
 def test_a_decay_unit_is_refused_with_an_explicit_decay_or_for_ppo() -> None:
     with pytest.raises(ValueError, match="lr_decay_period"):
         TrainConfig(lr_decay_unit="100-episodes", learner={"lr_decay_period": 3})
+    with pytest.raises(ValueError, match=r"100-episodes \(the default\).*--lr-decay-unit budget"):
+        TrainConfig(learner={"lr_decay_period": 3})
+    assert TrainConfig(lr_decay_unit="budget", learner={"lr_decay_period": 3})
     with pytest.raises(ValueError, match="lr_decay"):
         TrainConfig(lr_decay_unit="none", learner={"lr_decay": 0.9})
     with pytest.raises(ValueError, match="lr-decay-unit"):

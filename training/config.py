@@ -33,6 +33,11 @@ LR_DECAYS_OVER_BUDGET = 509
 SOURCES = ("sim", "bags")
 LR_DECAY_UNITS = ("budget", "episode", "100-episodes", "none")
 """What ``--lr-decay-unit`` counts (:meth:`TrainConfig.learner_overrides`)."""
+DEFAULT_LR_DECAY_UNIT = "100-episodes"
+"""The value methods' unit when none is given: in the schedules campaign (qmix, the paper's
+setting, 2 seeds, held out) it beat the budget's unit (+0.14 +- 0.01 m/s, +2.5 +- 1.8 reward,
+collisions not different) and tied with no decay, while keeping the paper's 0.991 a decay
+(docs/results.md, "Schedules and selection")."""
 PAPER_TRAINER_RECIPE: dict[str, int] = {"batch_size": 64, "episodes_per_update": 2}
 """The paper's replay recipe (batch 64 episodes, one update per 2 episodes: the project's default
 before the cheaper one): what the paper's reproduction and the method table train with."""
@@ -186,12 +191,14 @@ class TrainConfig:
     episodes_per_update: int = 2
     """Episodes collected between two updates (pymarl's parallel runner: one update per batch of
     episodes from its workers)."""
-    lr_decay_unit: str = "budget"
+    lr_decay_unit: str = ""
     """What the value methods' learning-rate decay (x lr_decay, the paper's 0.991) counts:
-    budget (the period in updates set so that 509 decays, 0.991^509 = 0.01, span the budget),
-    episode (a decay per episode collected), 100-episodes (one per 100 episodes) or none (a
-    constant rate). The factor is the recipe's (qmix-original's is 1: no decay) or --learner-set
-    lr_decay; an explicit --learner-set lr_decay_period goes with budget only."""
+    100-episodes (one decay per 100 episodes collected: the default, from the schedules
+    campaign), budget (the period in updates set so that 509 decays, 0.991^509 = 0.01, span the
+    budget), episode (a decay per episode) or none (a constant rate). The factor is the
+    recipe's (qmix-original's is 1: no decay) or --learner-set lr_decay; an explicit
+    --learner-set lr_decay_period goes with budget only. Not given: 100-episodes for the value
+    methods; PPO decays its rate linearly over the budget (anneal_lr) and records budget."""
     eval_every_episodes: int = field(default=200, metadata={"flag": "--eval-every"})
     """Episodes between two greedy evaluations on the selection seeds (0: only at the end)."""
     eval_episodes: int = 30
@@ -289,6 +296,10 @@ class TrainConfig:
         if self.collect_ahead < self.episodes_per_update:
             raise ValueError(f"--collect-ahead {self.collect_ahead} must be at least "
                              f"--episodes-per-update {self.episodes_per_update}")
+        check_learner_settings(self.variant, self.learner)  # each value's type and range
+        unit_given = bool(self.lr_decay_unit)
+        if not unit_given:
+            self.lr_decay_unit = "budget" if spec.family is POLICY else DEFAULT_LR_DECAY_UNIT
         if self.lr_decay_unit not in LR_DECAY_UNITS:
             raise ValueError(f"--lr-decay-unit {self.lr_decay_unit!r} must be one of "
                              f"{LR_DECAY_UNITS}")
@@ -299,8 +310,10 @@ class TrainConfig:
             given = sorted(({"lr_decay", "lr_decay_period"} if self.lr_decay_unit == "none"
                             else {"lr_decay_period"}) & set(self.learner))
             if given:
-                raise ValueError(f"--lr-decay-unit {self.lr_decay_unit} sets the decay's period "
-                                 f"itself: drop --learner-set {', '.join(given)}")
+                default = "" if unit_given else " (the default)"
+                raise ValueError(f"--lr-decay-unit {self.lr_decay_unit}{default} sets the decay's "
+                                 f"period itself: drop --learner-set {', '.join(given)}, or "
+                                 f"give --lr-decay-unit budget")
             if self.lr_decay_unit == "100-episodes" and 100 % self.episodes_per_update:
                 raise ValueError(f"--lr-decay-unit 100-episodes needs --episodes-per-update "
                                  f"dividing 100, not {self.episodes_per_update}")
@@ -342,7 +355,6 @@ class TrainConfig:
         if self.resume and self.warm_start:
             raise ValueError("--resume continues a run, --warm-start begins a new one: give one")
         EnvConfig.from_kwargs(density=self.density, **self.env)  # unknown or bad --set values
-        check_learner_settings(self.variant, self.learner)  # each value's type and range
         spec.config(**self.learner)  # unknown or bad learner settings, named
 
     @property
