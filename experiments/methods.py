@@ -255,12 +255,21 @@ def run_jobs(jobs: list[EvalJob], first_seed: int, episodes: int, workers: int
     """Every job's result, from its cache when present, else run in ``workers`` spawned
     processes (libsumo holds one simulation per process)."""
     results: dict[Path, dict[str, Any]] = {}
-    todo = []
+    todo: list[EvalJob] = []
+    twins: dict[Path, list[EvalJob]] = {}
+    """Jobs that judge the same weights in the same scenario as one to run (a run's ``best``
+    that is its ``last``): run once, cached under each name."""
+    first_of: dict[tuple[Any, ...], EvalJob] = {}
     for job in jobs:
         cached = _cached(job)
         if cached is not None:
             results[job.cache] = cached
+            continue
+        same = (policy_digest(job.policy) or job.policy, job.density, job.overrides)
+        if same in first_of:
+            twins.setdefault(first_of[same].cache, []).append(job)
         else:
+            first_of[same] = job
             todo.append(job)
     if not todo:
         return results
@@ -272,6 +281,11 @@ def run_jobs(jobs: list[EvalJob], first_seed: int, episodes: int, workers: int
         for done, future in enumerate(as_completed(futures), start=1):
             job = futures[future]
             results[job.cache] = future.result()
+            for twin in twins.get(job.cache, []):
+                result = {**results[job.cache], "same_weights_as": job.policy}
+                twin.cache.parent.mkdir(parents=True, exist_ok=True)
+                twin.cache.write_text(json.dumps(result, allow_nan=False))
+                results[twin.cache] = result
             print(f"[methods] {done}/{len(todo)} {job.policy} d{job.density:g} "
                   f"{'shield' if job.shield else 'no shield'} "
                   f"({time.monotonic() - started:.0f} s)", file=sys.stderr, flush=True)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +36,7 @@ from sim_bridge.config import EnvConfig
 T2 = 4.303
 """t_{0.975} with 2 degrees of freedom (three paired episodes)."""
 FIRST = 2_000_000
+REPO = Path(__file__).resolve().parents[1]
 
 
 def _record(seed: int, collisions: float = 0.0, speed: float = 10.0, reward: float = 0.0,
@@ -282,3 +284,20 @@ def test_a_cached_result_lacking_the_moving_speed_is_stale(tmp_path: Path) -> No
     del result["episodes"][0]["episode_reward"]  # the paired check needs it too
     job.cache.write_text(json.dumps(result))
     assert methods._cached(job) is None
+
+
+def test_the_same_weights_in_the_same_scenario_run_once(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # a run's best that is its last: one evaluation, cached under both names
+    best, last = (tmp_path / "run" / "checkpoints" / n for n in ("best", "last"))
+    for folder in (best, last):
+        shutil.copytree(REPO / "policies" / "qmix-150", folder)
+    overrides = (("episode_steps", 20), ("obs", "paper"), ("road_side", "none"))
+    jobs = [EvalJob(str(folder), 150.0, False, overrides, tmp_path / "eval" / f"{name}.json")
+            for folder, name in ((best, "best"), (last, "last"))]
+    results = methods.run_jobs(jobs, FIRST, 1, workers=1)
+    assert "1 evaluations of 1 episodes to run" in capsys.readouterr().err
+    a, b = (results[job.cache] for job in jobs)
+    assert a["episodes"] == b["episodes"] and b["same_weights_as"] == str(best)
+    assert json.loads(jobs[1].cache.read_text())["episodes"] == a["episodes"]
+    assert methods._cached(jobs[1]) is not None  # the copy is a valid cache of last
