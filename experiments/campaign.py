@@ -79,9 +79,14 @@ PAPER_TWINS: dict[str, str] = {f"qmix-s{seed}": f"schedules/qmix-lr-100ep-s{seed
 """The paper campaign's runs that the schedules campaign trained already: ``qmix`` with the
 default decay unit (100-episodes) is ``lr-100ep`` (tests/test_campaign.py checks the commands)."""
 
-ABLATION_STEPS = 500_000
-"""The ablation's budget: where the paper-budget runs' greedy curves had flattened (every
-method's evaluations within 1 % of their final value from 300-400 k steps on)."""
+ABLATION_STEPS = 400_000
+"""The ablation's budget: where the greedy curves of the paper setting have flattened. In the
+1.5 M-step runs of ``qmix`` (the default decay unit: ``schedules``' ``lr-100ep``, 2 seeds) and
+``qmix-original`` the selection evaluations reach their final level (about 665 reward, within
+1 %) at 280-360 k steps and then only wobble; the earlier paper-budget runs said the same
+(300-400 k). 400 k is also an evaluation's step (every 200 episodes, 40 k steps), and no
+schedule of these runs depends on the budget (epsilon over 100 k steps, the decay per 100
+episodes), so the ablation's curves compare with the first 400 k of the paper runs'."""
 TRICKS: tuple[tuple[str, dict[str, object], dict[str, object]], ...] = (
     ("qlambda", {"target": "q_lambda", "td_lambda": 0.4}, {"target": "one_step", "td_lambda": 0.0}),
     ("clip", {"reward_clip": [-5.0, 10.0]}, {"reward_clip": None}),
