@@ -96,11 +96,18 @@ def read_v2v(obs: Sequence[float] | np.ndarray, slot: int,
 class V2vZoneRule:
     """One CAV's copy of the replicated zone rule (module docstring)."""
 
-    def __init__(self, spec: CavSpec) -> None:
+    def __init__(self, spec: CavSpec, margin_m: float | None = None) -> None:
+        """``margin_m``: the stopping rule's margin (default: the spec's, or
+        :data:`STOP_MARGIN_M` without a road side); a larger one is a more cautious rule
+        (``experiments/rule_margin.py`` measures what it buys)."""
         if spec.junction_map is None:
             raise ValueError("the v2v-fcfs rule needs a spec that carries the junction map")
+        if margin_m is not None and not (math.isfinite(margin_m) and margin_m >= 0.0):
+            raise ValueError(f"margin_m={margin_m} must be a finite number >= 0")
         self.spec = spec
         self.map: JunctionMap = spec.junction_map
+        self.margin_m = (margin_m if margin_m is not None else
+                         spec.stop_margin_m if spec.stop_margin_m is not None else STOP_MARGIN_M)
         self.reset()
 
     def reset(self) -> None:
@@ -166,7 +173,7 @@ class V2vZoneRule:
         table = self.map.table
         zones, length = table.zones, table.vehicle_length_m
         dt, b = self.spec.step_length_s, MAX_BRAKE_MPS2
-        margin = self.spec.stop_margin_m if self.spec.stop_margin_m is not None else STOP_MARGIN_M
+        margin = self.margin_m
         known = [p for p in participants if p.vid in place]
         for p in participants:
             if p.vid in place or p.driver != POLICY:
@@ -198,9 +205,8 @@ class V2vZoneRule:
         assert self.decision is not None
         spec = self.spec
         gap = min(self.decision.obstacle_m.get(self.vehicle_id(slot), math.inf), leader_m)
-        margin = spec.stop_margin_m if spec.stop_margin_m is not None else STOP_MARGIN_M
         safe = mask_row(True, reading.speed_mps, gap, spec.step_length_s, spec.v_max_mps,
-                        0.0, margin)
+                        0.0, self.margin_m)
         allowed = [i for i, ok in enumerate(mask) if ok and safe[i]]
         if not allowed:
             allowed = [i for i, ok in enumerate(mask) if ok]

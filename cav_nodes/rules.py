@@ -169,13 +169,14 @@ class V2vFcfsPolicy(RulePolicy):
     name = "v2v-fcfs"
     scenario_overrides: ClassVar[dict[str, object]] = {"obs": "v2v"}
 
-    def __init__(self, slot: int = 0, spec: CavSpec | None = None) -> None:
+    def __init__(self, slot: int = 0, spec: CavSpec | None = None,
+                 margin_m: float | None = None) -> None:
         if spec is None or spec.obs_mode != "v2v":
             raise ValueError(f"the {self.name} rule reads the v2v observation: it needs the "
                              "scenario's spec with obs=v2v")
         self.slot = slot
         self.spec = spec
-        self.rule = V2vZoneRule(spec)
+        self.rule = V2vZoneRule(spec, margin_m)
         self._gap = spec.obs_fields.index("obstacle_gap")
 
     def reset(self, episode_seed: int) -> None:

@@ -3,11 +3,14 @@ copies decide the same, and the team crosses without a road side."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
 from cav_core.v2v_rule import SlotReading, V2vZoneRule, read_v2v
 from cav_nodes.policies import TeamPolicy
+from msgs_schema.actions import ACCELERATIONS_MPS2
 from sim_bridge.cav_spec import spec_for
 from sim_bridge.config import EnvConfig
 from sim_bridge.scenario import generate
@@ -48,6 +51,28 @@ def test_a_vehicle_that_leaves_its_slot_is_guarded_until_it_has_cleared() -> Non
     assert rule.vehicle_id(0) == "0/2"  # the next vehicle of the slot
 
 
+def test_a_larger_margin_is_never_bolder() -> None:
+    # Two conflicting vehicles approaching at speed: at each state the more cautious copy of
+    # the rule picks an action no stronger than the default one, and at some state a weaker one.
+    spec = _spec()
+    with pytest.raises(ValueError, match="margin_m"):
+        V2vZoneRule(spec, margin_m=-1.0)
+    assert V2vZoneRule(spec).margin_m == 1.0  # no road side: STOP_MARGIN_M
+    mask = [1] * 7
+    weaker = 0
+    for u in np.linspace(-60.0, -5.0, 23):
+        readings = [SlotReading(float(u), 12.0)] + [None] * 7
+        readings[2] = SlotReading(float(u) + 3.0, 12.0)
+        actions = []
+        for margin in (None, 10.0):
+            rule = V2vZoneRule(spec, margin_m=margin)
+            rule.observe(readings)
+            actions.append(rule.action(0, readings[0], mask, leader_m=float(-u)))
+        assert ACCELERATIONS_MPS2[actions[1]] <= ACCELERATIONS_MPS2[actions[0]]
+        weaker += ACCELERATIONS_MPS2[actions[1]] < ACCELERATIONS_MPS2[actions[0]]
+    assert weaker > 0
+
+
 @pytest.mark.sumo
 def test_every_cavs_copy_decides_the_same_and_nobody_collides(make_pymarl_env) -> None:
     """Without a road side at 300 veh/h/lane: at every step the 8 copies of the rule (one per
@@ -74,3 +99,17 @@ def test_every_cavs_copy_decides_the_same_and_nobody_collides(make_pymarl_env) -
             steps += 1
         collisions += env.metrics.collisions
     assert steps == 400 and collisions == 0
+
+
+@pytest.mark.sumo
+def test_the_margin_sweep_runs_the_rule_at_each_margin(tmp_path) -> None:
+    from experiments.rule_margin import main
+
+    out = tmp_path / "sweep.json"
+    assert main(["--margins", "1,10", "--densities", "150", "--episodes", "2", "--out",
+                 str(out)]) == 0
+    cells = json.loads(out.read_text())["cells"]
+    assert [(c["margin_m"], c["density"], c["seeds"]) for c in cells] == [
+        (1.0, 150.0, [1000, 1001]), (10.0, 150.0, [1000, 1001])]
+    assert all(c["speed_mps"]["mean"] > 0 and c["collisions"] >= 0 for c in cells)
+    assert main(["--seed", "1000000000"]) == 2  # the training stream is refused
