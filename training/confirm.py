@@ -5,8 +5,9 @@ the in-training selection episodes (the same 30 seeds every time). Picking among
 one block of episodes favours whichever got lucky there, so a proposal other than the last
 networks is run again, beside the last networks, on :data:`~training.selection.CONFIRM_EPISODES`
 fresh episodes of the selection stream (from :data:`~cav_core.seeds.CONFIRM_FIRST`, which no
-evaluation runs), greedy, under the run's own scenario; it stays ``best`` only if it dominates the
-last networks there (rule 3 of :mod:`training.selection`). The figures and the verdict go into
+evaluation runs), greedy, as the in-training evaluations run (the same scenario and batched
+network); it stays ``best`` only if it dominates the last networks there (rule 3 of
+:mod:`training.selection`). The figures and the verdict go into
 ``selection.json``'s ``confirmation``, which a later :func:`finish_selection` of the same proposal
 reuses instead of running the episodes again.
 """
@@ -21,6 +22,11 @@ from typing import Any
 import torch
 
 from cav_core.seeds import CONFIRM_FIRST
+from cav_nodes.checkpoint import load_checkpoint
+from cav_nodes.policies import NetworkTeam
+from sim_bridge.cav_spec import spec_for
+from sim_bridge.config import EnvConfig
+from sim_bridge.scenario import generate
 from training.rollout import run_episodes
 from training.run import EVALS_DIR, copy_best, write_selection
 from training.selection import CONFIRM_EPISODES, Evaluation, dominates, select_best
@@ -39,14 +45,16 @@ def evaluations_of(run_dir: Path) -> list[Evaluation]:
 
 def greedy_figures(folder: Path, density: float, env: dict[str, Any], index: int,
                    first_seed: int, episodes: int) -> Evaluation:
-    """``episodes`` greedy episodes of the checkpoint ``folder`` from ``first_seed`` under the
-    run's scenario (``density``, its ``env`` fields), as an :class:`Evaluation` numbered
-    ``index``."""
-    from stack.run_setup import set_up_run  # the policy loader; here to keep imports light
-
+    """``episodes`` greedy episodes of the checkpoint ``folder`` from ``first_seed`` in the
+    run's evaluation scenario (``density``, its ``env`` fields, episodes never cut short at a
+    collision) with the batched network the in-training evaluations run, as an
+    :class:`Evaluation` numbered ``index``."""
     torch.set_num_threads(1)
-    setup = set_up_run(str(folder), density, env, prog=None)
-    records = sorted(run_episodes(setup.team, episodes, first_seed, setup.config),
+    config = EnvConfig.from_kwargs(density=density, **{**env, "terminate_on_collision": False})
+    spec = spec_for(config, generate(config.scenario, step_length_s=config.step_length_s))
+    agent = load_checkpoint(folder, spec=spec).agent
+    team = NetworkTeam(agent, config.n_agents, epsilon=0.0)
+    records = sorted(run_episodes(team, episodes, first_seed, config),
                      key=lambda r: int(r["seed"]))
     return Evaluation(index, 0, tuple(int(r["seed"]) for r in records),
                       tuple(float(r["collisions"]) for r in records),
