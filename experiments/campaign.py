@@ -58,6 +58,10 @@ class Campaign:
     name: str
     description: str
     runs: tuple[CampaignRun, ...] = field(default_factory=tuple)
+    baselines: dict[str, str] = field(default_factory=dict)
+    """The setting each setting is compared with in the report, where it is not the report's
+    ``--baseline`` (the ablation: a trick added to ``original`` against ``original``, one
+    removed from ``modified`` against ``modified``)."""
 
 
 SCHEDULES: tuple[tuple[str, tuple[str, ...]], ...] = (
@@ -126,7 +130,9 @@ CAMPAIGNS: dict[str, Campaign] = {
     ),
     "ablation": Campaign(
         "ablation", f"the six tricks one at a time: each added alone to qmix-original, each "
-        f"removed alone from qmix, {ABLATION_STEPS:,} steps, 2 seeds", _ablation()),
+        f"removed alone from qmix, {ABLATION_STEPS:,} steps, 2 seeds", _ablation(),
+        {**{f"original+{trick}": "original" for trick, _, _ in TRICKS},
+         **{f"modified-{trick}": "modified" for trick, _, _ in TRICKS}}),
     "paper": Campaign(
         "paper", "the paper's three methods in its setting, 1.5 M steps, 3 seeds",
         tuple(CampaignRun(f"{variant}-s{seed}", variant, seed,

@@ -78,6 +78,22 @@ def held_out(run: Path, checkpoint: str, cache_dir: Path, first_seed: int,
     return list(result["episodes"])
 
 
+def verdict(collisions: dict[str, float], reward: dict[str, float]) -> str:
+    """A setting against its baseline from the paired differences (``{"mean", "ci95"}``) of
+    collisions and episode reward: ``better`` (not worse in either beyond the interval, better
+    in one), ``worse`` (the reverse), ``trade`` (better in one, worse in the other) or ``no
+    difference`` (neither beyond its interval), as the selection rule weighs two networks."""
+    fewer = collisions["mean"] < -collisions["ci95"]
+    more = collisions["mean"] > collisions["ci95"]
+    higher = reward["mean"] > reward["ci95"]
+    lower = reward["mean"] < -reward["ci95"]
+    if (fewer or higher) and not (more or lower):
+        return "better"
+    if (more or lower) and not (fewer or higher):
+        return "worse"
+    return "trade" if (fewer or higher) else "no difference"
+
+
 def _pm(value: tuple[float, float] | None, digits: int) -> str:
     return "-" if value is None else f"{value[0]:.{digits}f} ± {value[1]:.{digits}f}"
 
@@ -113,13 +129,17 @@ def build(campaign: Campaign, results: Path, first_seed: int, episodes: int,
                 pooled = [float(e[key]) for r in per_seed for e in r]
                 row[key] = {"mean": float(np.mean(run_means)), "ci95": mean_ci95(pooled)[1],
                             "per_seed": run_means}
-            if base is not None and setting != base:
-                shared = [s for s in seeds if (base, s, checkpoint) in records]
+            against = campaign.baselines.get(setting, base)
+            shared = [s for s in seeds if (against, s, checkpoint) in records]
+            if against is not None and setting != against and shared:
+                row["baseline"] = against
                 for key in ("avg_speed_mps", "collisions", "episode_reward"):
                     a = [float(e[key]) for s in shared for e in records[(setting, s, checkpoint)]]
-                    b = [float(e[key]) for s in shared for e in records[(base, s, checkpoint)]]
+                    b = [float(e[key]) for s in shared for e in records[(against, s, checkpoint)]]
                     mean, half = paired_difference(a, b)
-                    row[f"vs_{base}_{key}"] = {"mean": mean, "ci95": half, "seeds": shared}
+                    row[f"vs_{against}_{key}"] = {"mean": mean, "ci95": half, "seeds": shared}
+                row["verdict"] = verdict(row[f"vs_{against}_collisions"],
+                                         row[f"vs_{against}_episode_reward"])
             rows.append(row)
     verdicts = []
     for (setting, seed, checkpoint), best in sorted(records.items()):
@@ -145,21 +165,26 @@ def build(campaign: Campaign, results: Path, first_seed: int, episodes: int,
 def markdown(table: dict[str, Any]) -> str:
     """``table.md`` of :func:`build`'s document."""
     first, last_seed = table["held_out_seeds"]
-    base = table["baseline"]
     lines = [
         f"# Campaign `{table['campaign']}`: {table['description']}", "",
         f"Held-out cold episodes, seeds {first:,}-{last_seed:,} (report stream), each run's "
         f"`best` and `last`. A figure is the mean over the seeds of each run's episode mean, "
-        f"± the 95 % interval over the setting's episodes (seeds pooled); `vs {base}` is the "
-        f"paired difference to `{base}` on the same episodes and training seeds.", "",
+        f"± the 95 % interval over the setting's episodes (seeds pooled); the last columns are "
+        f"the paired differences to the setting's baseline on the same episodes and training "
+        f"seeds, and the verdict weighs collisions and reward as the selection rule does "
+        f"(better: not worse in either beyond the interval, better in one).", "",
         "| setting | ckpt | seeds | " + " | ".join(label for _, label, _ in KEYS)
-        + f" | speed vs {base} | collisions vs {base} |",
-        "| --- | --- | --- | " + " | ".join("---" for _ in KEYS) + " | --- | --- |",
+        + " | against | speed | collisions | reward | verdict |",
+        "| --- | --- | --- | " + " | ".join("---" for _ in KEYS) + " | --- " * 5 + "|",
     ]
     for row in table["rows"]:
         cells = [_pm((row[k]["mean"], row[k]["ci95"]), d) for k, _, d in KEYS]
-        versus = [_pm((row[f"vs_{base}_{k}"]["mean"], row[f"vs_{base}_{k}"]["ci95"]), 2)
-                  if f"vs_{base}_{k}" in row else "-" for k in ("avg_speed_mps", "collisions")]
+        against = row.get("baseline")
+        versus = [f"`{against}`" if against else "-"] + [
+            _pm((row[f"vs_{against}_{k}"]["mean"], row[f"vs_{against}_{k}"]["ci95"]), d)
+            if against else "-"
+            for k, d in (("avg_speed_mps", 2), ("collisions", 2), ("episode_reward", 1))]
+        versus.append(row.get("verdict", "-"))
         lines.append(f"| {row['setting']} | {row['checkpoint']} | "
                      f"{','.join(map(str, row['seeds']))} | " + " | ".join(cells + versus) + " |")
     lines += ["", "Per run: `best - last` on the same episodes (mean ± 95 % CI), the verdict "

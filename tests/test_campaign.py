@@ -11,7 +11,7 @@ import pytest
 
 from cav_core.seeds import CONFIRM_FIRST
 from experiments.campaign import CAMPAIGNS, Campaign, CampaignRun, finished, run_campaign
-from experiments.campaign_report import build, markdown, plot_curves, setting_of
+from experiments.campaign_report import build, markdown, plot_curves, setting_of, verdict
 from training.config import TrainConfig, given_fields
 from training.confirm import finish_selection
 from training.selection import best_not_worse
@@ -30,6 +30,23 @@ def test_names_and_the_verdict() -> None:
     assert best_not_worse([0.0] * 10, [-5.0, 6.0] * 5)  # reward within the noise
     assert not best_not_worse([-1.0] * 10, [-50.0] * 10)  # fewer collisions, less reward
     assert best_not_worse([-1.0] * 10, [0.0] * 10)
+
+
+def test_the_verdict_against_a_baseline_and_the_ablations_baselines() -> None:
+    def d(mean: float, half: float) -> dict[str, float]:
+        return {"mean": mean, "ci95": half}
+
+    assert verdict(d(0.0, 0.1), d(5.0, 1.0)) == "better"  # more reward, collisions the same
+    assert verdict(d(-0.5, 0.1), d(0.0, 1.0)) == "better"
+    assert verdict(d(0.5, 0.1), d(0.0, 1.0)) == "worse"
+    assert verdict(d(-0.5, 0.1), d(-5.0, 1.0)) == "trade"
+    assert verdict(d(0.05, 0.1), d(0.5, 1.0)) == "no difference"
+    ablation = CAMPAIGNS["ablation"]
+    settings = {setting_of(r.name)[0] for r in ablation.runs}
+    assert len(ablation.runs) == 28 and len(settings) == 14
+    assert set(ablation.baselines) == settings - {"original", "modified"}
+    assert {ablation.baselines[f"original+{t}"] for t in ("clip", "adam")} == {"original"}
+    assert ablation.baselines["modified-init"] == "modified"
 
 
 def test_twins_are_the_same_run_but_for_the_folder() -> None:
@@ -118,6 +135,9 @@ def test_a_campaign_trains_keeps_and_reports(tmp_path: Path) -> None:
         ("qmix-other", "last")]
     row = table["rows"][2]
     assert row["episodes"] == 2 and "vs_qmix-tiny_avg_speed_mps" in row
+    assert row["baseline"] == "qmix-tiny" and row["verdict"] in (
+        "better", "worse", "trade", "no difference")
+    assert "baseline" not in table["rows"][0]  # the baseline itself
     assert {v["run"] for v in table["best_vs_last"]} == {run.name, other.name}
     cache = sorted((results / "eval").iterdir())
     assert len(cache) == 4
