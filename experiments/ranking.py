@@ -8,9 +8,10 @@ checkpoint, density and shield setting, compares the methods pairwise in the pap
 their means across training seeds (each seed one run's mean over the same held-out episodes),
 with a Welch 95 % interval (Student's t at the Welch-Satterthwaite degrees of freedom), in
 speed and in collisions per episode. A pair is *above* when the first is faster beyond the
-interval without more collisions beyond it, *below* in the mirror case, and *not different*
-otherwise; the ranking is reproduced only if both pairs are *above*. Writes ``ranking.md`` and
-``ranking.json`` beside the table.
+interval without more collisions beyond it, *below* in the mirror case, a *trade* when it is
+faster with more collisions or slower with fewer, and *not different* otherwise; the ranking is
+reproduced only if both pairs are *above*. Writes ``ranking.md`` and ``ranking.json`` beside
+the table.
 """
 
 from __future__ import annotations
@@ -49,7 +50,8 @@ def welch(a: Sequence[float], b: Sequence[float]) -> dict[str, float | None]:
 
 
 def order(speed: dict[str, float | None], collisions: dict[str, float | None]) -> str:
-    """``above``, ``below`` or ``not different`` (module docstring; without an interval, not
+    """``above``, ``below``, ``trade`` (faster with more collisions, or slower with fewer, each
+    beyond its interval) or ``not different`` (module docstring; without an interval, not
     different)."""
     s_mean, s_half = speed["mean"], speed["ci95"]
     c_mean, c_half = collisions["mean"], collisions["ci95"]
@@ -61,7 +63,7 @@ def order(speed: dict[str, float | None], collisions: dict[str, float | None]) -
         return "above"
     if slower and not fewer:
         return "below"
-    return "not different"
+    return "trade" if (faster and more) or (slower and fewer) else "not different"
 
 
 def rank(table: dict[str, Any]) -> list[dict[str, Any]]:
@@ -102,7 +104,8 @@ def markdown(entries: list[dict[str, Any]]) -> str:
              "Modified QMIX (`qmix`) above original QMIX (`qmix-original`) above PPO (`mappo`)? "
              "Differences of the methods' means across training seeds (each seed one run's mean "
              "over the same held-out episodes), Welch 95 % intervals. *above*: faster beyond the "
-             "interval without more collisions beyond it.", "",
+             "interval without more collisions beyond it; *trade*: faster with more collisions, "
+             "or slower with fewer.", "",
              "| checkpoint | density | shield | pair | speed m/s | collisions/ep | verdict |",
              "| --- | --- | --- | --- | --- | --- | --- |"]
     for e in entries:

@@ -26,7 +26,9 @@ def test_the_verdicts() -> None:
         return {"mean": mean, "ci95": half}
 
     assert order(d(1.0, 0.5), d(0.0, 0.2)) == "above"
-    assert order(d(1.0, 0.5), d(0.5, 0.2)) == "not different"  # faster, but collides more
+    assert order(d(1.0, 0.5), d(0.5, 0.2)) == "trade"  # faster, but collides more
+    assert order(d(-1.0, 0.5), d(-0.5, 0.2)) == "trade"
+    assert order(d(0.3, 0.5), d(0.5, 0.2)) == "not different"
     assert order(d(-1.0, 0.5), d(0.0, 0.2)) == "below"
     assert order(d(0.2, 0.5), d(-1.0, 0.2)) == "not different"
     assert order({"mean": 1.0, "ci95": None}, d(0.0, 0.1)) == "not different"
