@@ -69,8 +69,9 @@ SCHEDULES: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("lr-episode", ("--lr-decay-unit", "episode")),
     ("lr-100ep", ("--lr-decay-unit", "100-episodes")),
     ("lr-none", ("--lr-decay-unit", "none")),
-    ("target-20", ("--learner-set", "target_update_period=20")),
-    ("tau-0.05", ("--learner-set", "target_tau=0.05")),
+    # the target settings keep base's decay unit: one change at a time from base
+    ("target-20", ("--lr-decay-unit", "budget", "--learner-set", "target_update_period=20")),
+    ("tau-0.05", ("--lr-decay-unit", "budget", "--learner-set", "target_tau=0.05")),
 )
 """Issue 31's schedule settings, one change at a time from ``qmix``'s recipe: the learning
 rate's decay unit (``base``: the budget's, 509 decays, the default until this campaign chose per

@@ -57,9 +57,10 @@ def test_twins_are_the_same_run_but_for_the_folder() -> None:
         a = TrainConfig(**given_fields(run.command(Path("x"))))
         b = TrainConfig(**given_fields(runs[run.same_as].command(Path("x"))))
         assert a == b and a.lr_decay_unit == "100-episodes"
-    # the schedules' base is the old default, explicit
-    base = TrainConfig(**given_fields(runs["schedules/qmix-base-s0"].command(Path("x"))))
-    assert base.lr_decay_unit == "budget"
+    # the schedules' base is the old default, explicit, and the target settings keep it
+    for name in ("base", "target-20", "tau-0.05"):
+        config = TrainConfig(**given_fields(runs[f"schedules/qmix-{name}-s0"].command(Path("x"))))
+        assert config.lr_decay_unit == "budget"
 
 
 def test_a_twin_is_copied_from_its_committed_folder(tmp_path: Path) -> None:
