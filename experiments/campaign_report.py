@@ -31,7 +31,7 @@ from experiments.curves import curve, moving_mean, read_metrics
 from experiments.evaluate import evaluate_policy
 from experiments.methods import policy_digest
 from sim_bridge.stats import mean_ci95, paired_difference
-from training.selection import best_not_worse
+from training.selection import best_not_worse, outcome
 
 KEYS: tuple[tuple[str, str, int], ...] = (
     ("avg_speed_mps", "speed m/s", 2),
@@ -80,18 +80,9 @@ def held_out(run: Path, checkpoint: str, cache_dir: Path, first_seed: int,
 
 def verdict(collisions: dict[str, float], reward: dict[str, float]) -> str:
     """A setting against its baseline from the paired differences (``{"mean", "ci95"}``) of
-    collisions and episode reward: ``better`` (not worse in either beyond the interval, better
-    in one), ``worse`` (the reverse), ``trade`` (better in one, worse in the other) or ``no
-    difference`` (neither beyond its interval), as the selection rule weighs two networks."""
-    fewer = collisions["mean"] < -collisions["ci95"]
-    more = collisions["mean"] > collisions["ci95"]
-    higher = reward["mean"] > reward["ci95"]
-    lower = reward["mean"] < -reward["ci95"]
-    if (fewer or higher) and not (more or lower):
-        return "better"
-    if (more or lower) and not (fewer or higher):
-        return "worse"
-    return "trade" if (fewer or higher) else "no difference"
+    collisions and episode reward: ``better``, ``worse``, ``trade`` or ``no difference``, as the
+    selection rule weighs two networks (:func:`training.selection.outcome`)."""
+    return outcome((collisions["mean"], collisions["ci95"]), (reward["mean"], reward["ci95"]))
 
 
 def _pm(value: tuple[float, float] | None, digits: int) -> str:

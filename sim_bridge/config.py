@@ -325,6 +325,13 @@ class EnvConfig:
         return cls(scenario=scenario, **{k: v for k, v in kwargs.items() if k in env_names})
 
     @classmethod
+    def for_evaluation(cls, density: float, overrides: Mapping[str, Any]) -> EnvConfig:
+        """A run's evaluation scenario: its ``density`` and ``overrides`` (``--set``), with
+        episodes never cut short at a collision, so that evaluations compare across runs."""
+        return cls.from_kwargs(density=density,
+                               **{**overrides, "terminate_on_collision": False})
+
+    @classmethod
     def from_recorded(cls, flat: Mapping[str, Any]) -> EnvConfig:
         """The config a bag or a run recorded (flat, as :meth:`RunDescription.flat_config` gives
         it), from this version or an earlier one (:func:`recorded_values`)."""

@@ -134,9 +134,7 @@ class Collector:
     def __init__(self, spec: CollectorSpec) -> None:
         torch.set_num_threads(1)
         self.train_config = EnvConfig.from_kwargs(density=spec.density, **spec.env_overrides)
-        self.eval_config = EnvConfig.from_kwargs(
-            density=spec.density, **{**spec.env_overrides, "terminate_on_collision": False}
-        )
+        self.eval_config = EnvConfig.for_evaluation(spec.density, spec.env_overrides)
         self.network = AgentNetwork(AgentNetConfig(**spec.agent_config))
         self.sample_actions = spec.sample_actions
         self.version = -1

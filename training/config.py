@@ -366,9 +366,7 @@ class TrainConfig:
     def eval_config(self) -> EnvConfig:
         """The evaluations' scenario: the run's, episodes never cut short at a collision (so the
         figures compare across runs)."""
-        return EnvConfig.from_kwargs(
-            density=self.density, **{**self.env, "terminate_on_collision": False}
-        )
+        return EnvConfig.for_evaluation(self.density, self.env)
 
     def learner_overrides(self, episode_steps: int) -> dict[str, Any]:
         """The learner config's overrides for this run: ``learner`` plus the schedules the

@@ -33,10 +33,11 @@ from training.selection import CONFIRM_EPISODES, Evaluation, dominates, select_b
 from training.state import STATE_DIR
 
 
-def evaluations_of(run_dir: Path) -> list[Evaluation]:
-    """The run's in-training evaluations, from ``selection.json``'s per-episode figures or, for a
-    run of an earlier version that did not write them there, from its resumable state."""
-    rows = json.loads((run_dir / "selection.json").read_text())["evaluations"]
+def evaluations_of(run_dir: Path, document: dict[str, Any]) -> list[Evaluation]:
+    """The run's in-training evaluations, from its ``selection.json`` ``document``'s per-episode
+    figures or, for a run of an earlier version that did not write them there, from its
+    resumable state."""
+    rows = document["evaluations"]
     if all("per_episode" in row for row in rows):
         return [Evaluation.from_dict(row["per_episode"]) for row in rows]
     state = json.loads((run_dir / STATE_DIR / "state.json").read_text())["state"]
@@ -50,7 +51,7 @@ def greedy_figures(folder: Path, density: float, env: dict[str, Any], index: int
     collision) with the batched network the in-training evaluations run, as an
     :class:`Evaluation` numbered ``index``."""
     torch.set_num_threads(1)
-    config = EnvConfig.from_kwargs(density=density, **{**env, "terminate_on_collision": False})
+    config = EnvConfig.for_evaluation(density, env)
     spec = spec_for(config, generate(config.scenario, step_length_s=config.step_length_s))
     agent = load_checkpoint(folder, spec=spec).agent
     team = NetworkTeam(agent, config.n_agents, epsilon=0.0)
@@ -73,10 +74,11 @@ def finish_selection(run_dir: Path, episodes: int = CONFIRM_EPISODES) -> int:
     networks). ``episodes=0`` keeps the proposal unconfirmed (tiny runs; said in the file).
     Returns the index of the evaluation ``best`` holds."""
     run_dir = Path(run_dir)
-    evaluations = evaluations_of(run_dir)
+    document = json.loads((run_dir / "selection.json").read_text())
+    evaluations = evaluations_of(run_dir, document)
     proposed = select_best(evaluations)
     last = max(evaluations, key=lambda e: e.index)
-    previous = json.loads((run_dir / "selection.json").read_text()).get("confirmation")
+    previous = document.get("confirmation")
     confirmation: dict[str, Any]
     if proposed.index == last.index:
         best, confirmation = last, {"needed": False}

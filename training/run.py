@@ -445,7 +445,7 @@ def write_selection(out: Path, evaluations: list[Evaluation], best: Evaluation,
             for e in evaluations]
     document: dict[str, Any] = {
         "rule": SELECTION_RULE, "best_index": best.index, "best_env_steps": best.env_steps,
-        "proposed_index": select_best(evaluations).index, "evaluations": rows}
+        "proposed_index": select_best(evaluations, beaten).index, "evaluations": rows}
     if confirmation is not None:
         document["confirmation"] = confirmation
     (out / "selection.json").write_text(json.dumps(document, indent=1))

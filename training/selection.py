@@ -50,7 +50,8 @@ CONFIRM_EPISODES = 100
 """Episodes of the end-of-run confirmation of a ``best`` other than the last networks (rule 3),
 from :data:`~cav_core.seeds.CONFIRM_FIRST`."""
 __all__ = ["CONFIRM_EPISODES", "CONFIRM_FIRST", "Evaluation", "best_not_worse", "dominates",
-           "dominators", "family_z", "kept_what_it_found", "paired_excess", "select_best"]
+           "dominators", "family_z", "kept_what_it_found", "outcome", "paired_excess",
+           "select_best"]
 
 
 @dataclass(frozen=True)
@@ -109,17 +110,29 @@ def family_z(comparisons: int) -> float:
     return NormalDist().inv_cdf(1.0 - 0.025 / max(1, comparisons))
 
 
+def outcome(collisions: tuple[float, float], reward: tuple[float, float]) -> str:
+    """How one network compares with another from the ``(mean, half-width)`` of their
+    differences (first minus second) in collisions and in reward: ``better`` (not worse in
+    either beyond its interval, better in one), ``worse`` (the mirror), ``trade`` (better in
+    one, worse in the other) or ``no difference``. A mean on the interval's edge is within it.
+    The one comparison of two networks: :func:`dominates`, :func:`kept_what_it_found` and the
+    campaign reports' verdicts read it."""
+    fewer = collisions[0] < -collisions[1] - 1e-12
+    more = collisions[0] > collisions[1] + 1e-12
+    higher = reward[0] > reward[1] + 1e-12
+    lower = reward[0] < -reward[1] - 1e-12
+    if fewer or higher:
+        return "trade" if more or lower else "better"
+    return "worse" if more or lower else "no difference"
+
+
 def dominates(a: Evaluation, b: Evaluation, z: float = Z_95) -> bool:
-    """Whether ``a`` is better than ``b`` beyond the noise: not worse in collisions nor in
-    reward beyond ``z`` standard errors of their paired differences, and better in at least one
-    beyond them (rule 1). A mean on the interval's edge is within it."""
+    """Whether ``a`` is better than ``b`` beyond the noise (:func:`outcome` at ``z`` standard
+    errors of their paired differences; rule 1)."""
     scale = z / Z_95
     collisions, c_half = paired_excess(a, b, "collisions")
     reward, r_half = paired_excess(a, b, "rewards")
-    c_half, r_half = c_half * scale, r_half * scale
-    if collisions > c_half + 1e-12 or reward < -r_half - 1e-12:
-        return False
-    return collisions < -c_half - 1e-12 or reward > r_half + 1e-12
+    return outcome((collisions, c_half * scale), (reward, r_half * scale)) == "better"
 
 
 def dominators(evaluations: Sequence[Evaluation]) -> dict[int, list[int]]:
@@ -130,13 +143,16 @@ def dominators(evaluations: Sequence[Evaluation]) -> dict[int, list[int]]:
             for e in evaluations}
 
 
-def select_best(evaluations: Sequence[Evaluation]) -> Evaluation:
+def select_best(evaluations: Sequence[Evaluation],
+                beaten: dict[int, list[int]] | None = None) -> Evaluation:
     """The evaluation whose networks are the run's ``best`` before its confirmation: the latest
     that no other dominates (rules 1-2). Should every one be dominated (the relation need not
-    be transitive), the latest of those with the fewest dominators."""
+    be transitive), the latest of those with the fewest dominators. ``beaten``: the
+    :func:`dominators` of ``evaluations``, when the caller has them already."""
     if not evaluations:
         raise ValueError("no evaluation to select from")
-    beaten = dominators(evaluations)
+    if beaten is None:
+        beaten = dominators(evaluations)
     fewest = min(len(v) for v in beaten.values())
     return max((e for e in evaluations if len(beaten[e.index]) == fewest),
                key=lambda e: e.index)
@@ -146,8 +162,8 @@ def kept_what_it_found(collisions: tuple[float, float], reward: tuple[float, flo
     """The verdict on ``best`` against ``last`` from the ``(mean, 95 % half-width)`` of their
     per-episode differences ``best - last`` on the same held-out episodes: not more collisions
     beyond the interval and not less reward beyond its interval (neither figure traded for the
-    other, as in the selection rule). A mean on the interval's edge is within it."""
-    return collisions[0] <= collisions[1] and reward[0] >= -reward[1]
+    other, as in the selection rule; :func:`outcome` better or no difference)."""
+    return outcome(collisions, reward) in ("better", "no difference")
 
 
 def best_not_worse(collision_diffs: Sequence[float], reward_diffs: Sequence[float]) -> bool:
