@@ -62,6 +62,9 @@ class Campaign:
     """The setting each setting is compared with in the report, where it is not the report's
     ``--baseline`` (the ablation: a trick added to ``original`` against ``original``, one
     removed from ``modified`` against ``modified``)."""
+    panels: tuple[tuple[str, tuple[str, ...]], ...] = ()
+    """The report's curves side by side: each panel's title and the settings it draws (the
+    ablation: one panel per trick, with both baselines). Empty: every setting in one panel."""
 
 
 SCHEDULES: tuple[tuple[str, tuple[str, ...]], ...] = (
@@ -133,7 +136,9 @@ CAMPAIGNS: dict[str, Campaign] = {
         "ablation", f"the six tricks one at a time: each added alone to qmix-original, each "
         f"removed alone from qmix, {ABLATION_STEPS:,} steps, 2 seeds", _ablation(),
         {**{f"original+{trick}": "original" for trick, _, _ in TRICKS},
-         **{f"modified-{trick}": "modified" for trick, _, _ in TRICKS}}),
+         **{f"modified-{trick}": "modified" for trick, _, _ in TRICKS}},
+        tuple((trick, ("original", f"original+{trick}", "modified", f"modified-{trick}"))
+              for trick, _, _ in TRICKS)),
     "paper": Campaign(
         "paper", "the paper's three methods in its setting, 1.5 M steps, 3 seeds",
         tuple(CampaignRun(f"{variant}-s{seed}", variant, seed,

@@ -196,43 +196,77 @@ def markdown(table: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def plot_curves(campaign: Campaign, results: Path, path: Path) -> None:
-    """The settings' learning curves side by side: the greedy evaluations' reward, speed and
-    collisions on the selection seeds and the training reward, each the mean over the seeds."""
-    import matplotlib
+PANEL_STYLES: tuple[tuple[str, str], ...] = (("0.55", "--"), ("tab:blue", "-"), ("k", "--"),
+                                             ("tab:orange", "-"))
+"""Colour and line of a panel's first, second, ... setting (the ablation: ``original``, a trick
+added to it, ``modified``, the trick removed from it), the same in every panel."""
+CURVE_KEYS: tuple[tuple[str, str], ...] = (
+    ("episode_reward", "training reward\n(moving mean of 50)"),
+    ("eval_reward", "greedy reward\n(selection seeds)"),
+    ("eval_speed", "greedy speed m/s"), ("eval_collisions", "greedy collisions/ep"))
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
+def setting_curves(campaign: Campaign, results: Path
+                   ) -> dict[str, dict[str, tuple[np.ndarray, np.ndarray, int]]]:
+    """Per setting and :data:`CURVE_KEYS` key: ``(env_steps, mean over the seeds, seeds)`` of
+    the kept runs' curves, cut to the shortest run (the training reward as its moving mean)."""
     by_setting: dict[str, list[list[dict[str, str]]]] = {}
     for run in campaign.runs:
         folder = results / "runs" / run.name
         if (folder / "metrics.csv").is_file():
             by_setting.setdefault(setting_of(run.name)[0], []).append(read_metrics(folder))
-    panels = (("episode_reward", "training reward\n(moving mean of 50)"),
-              ("eval_reward", "greedy reward\n(selection seeds)"),
-              ("eval_speed", "greedy speed m/s"), ("eval_collisions", "greedy collisions/ep"))
-    fig, axes = plt.subplots(len(panels), 1, figsize=(9, 11), sharex=True)
+    out: dict[str, dict[str, tuple[np.ndarray, np.ndarray, int]]] = {}
     for setting, runs in by_setting.items():
-        for ax, (key, _) in zip(axes, panels, strict=True):
+        for key, _ in CURVE_KEYS:
             series = [curve(rows, key) for rows in runs]
             length = min(len(x) for x, _ in series)
             if length == 0:
                 continue
-            x = series[0][0][:length]
             y = np.mean([s[1][:length] for s in series], axis=0)
-            if key == "episode_reward":
-                y = moving_mean(y)
-            ax.plot(x, y, "-" if key == "episode_reward" else "o-", markersize=2,
-                    label=f"{setting} ({len(runs)} seeds)")
-    for ax, (_, label) in zip(axes, panels, strict=True):
-        ax.set_ylabel(label)
-        ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=7)
-    axes[-1].set_xlabel("environment steps")
+            out.setdefault(setting, {})[key] = (
+                series[0][0][:length], moving_mean(y) if key == "episode_reward" else y,
+                len(runs))
+    return out
+
+
+def plot_curves(campaign: Campaign, results: Path, path: Path) -> None:
+    """The settings' learning curves: the greedy evaluations' reward, speed and collisions on
+    the selection seeds and the training reward, each the mean over the seeds. With
+    ``campaign.panels``, one column per panel, each drawing its own settings in the same styles
+    (:data:`PANEL_STYLES`), so a trick's two directions sit beside their baselines; otherwise
+    every setting in one column."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    curves = setting_curves(campaign, results)
+    panels = campaign.panels or (("", tuple(curves)),)
+    columns = len(panels)
+    fig, axes = plt.subplots(len(CURVE_KEYS), columns, figsize=(max(9.0, 3.6 * columns), 11),
+                             sharex=True, sharey="row", squeeze=False)
+    for column, (title, settings) in enumerate(panels):
+        for index, setting in enumerate(settings):
+            colour, line = (PANEL_STYLES[index % len(PANEL_STYLES)] if campaign.panels
+                            else (None, "-"))
+            for row, (key, _) in enumerate(CURVE_KEYS):
+                if key not in curves.get(setting, {}):
+                    continue
+                x, y, seeds = curves[setting][key]
+                axes[row][column].plot(
+                    x, y, line if key == "episode_reward" else line + "o", color=colour,
+                    markersize=2, linewidth=1.2, label=f"{setting} ({seeds} seeds)")
+        axes[0][column].set_title(title)
+        if axes[0][column].get_legend_handles_labels()[0]:
+            axes[0][column].legend(fontsize=7)
+        axes[-1][column].set_xlabel("environment steps")
+    for row, (_, label) in enumerate(CURVE_KEYS):
+        axes[row][0].set_ylabel(label)
+        for ax in axes[row]:
+            ax.grid(alpha=0.3)
     fig.suptitle(f"campaign {campaign.name}: mean over seeds")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=100)
     plt.close(fig)
 
 

@@ -10,8 +10,23 @@ from pathlib import Path
 import pytest
 
 from cav_core.seeds import CONFIRM_FIRST
-from experiments.campaign import CAMPAIGNS, Campaign, CampaignRun, finished, run_campaign
-from experiments.campaign_report import build, markdown, plot_curves, setting_of, verdict
+from experiments.campaign import (
+    CAMPAIGNS,
+    TRICKS,
+    Campaign,
+    CampaignRun,
+    finished,
+    run_campaign,
+)
+from experiments.campaign_report import (
+    build,
+    markdown,
+    plot_curves,
+    setting_curves,
+    setting_of,
+    verdict,
+)
+from experiments.curves import curve, read_metrics
 from training.config import TrainConfig, given_fields
 from training.confirm import finish_selection
 from training.selection import best_not_worse
@@ -47,6 +62,13 @@ def test_the_verdict_against_a_baseline_and_the_ablations_baselines() -> None:
     assert set(ablation.baselines) == settings - {"original", "modified"}
     assert {ablation.baselines[f"original+{t}"] for t in ("clip", "adam")} == {"original"}
     assert ablation.baselines["modified-init"] == "modified"
+    # one panel of curves per trick: its two directions beside their baselines
+    assert [title for title, _ in ablation.panels] == [trick for trick, _, _ in TRICKS]
+    for trick, drawn in ablation.panels:
+        assert f"original+{trick}" in drawn and f"modified-{trick}" in drawn
+        assert set(drawn) <= settings
+        assert {ablation.baselines[s] for s in drawn if s in ablation.baselines} == {
+            "original", "modified"} and {"original", "modified"} <= set(drawn)
 
 
 def test_twins_are_the_same_run_but_for_the_folder() -> None:
@@ -148,3 +170,14 @@ def test_a_campaign_trains_keeps_and_reports(tmp_path: Path) -> None:
     assert "| qmix-other | last |" in markdown(table)
     plot_curves(campaign, results, tmp_path / "curves.png")
     assert (tmp_path / "curves.png").stat().st_size > 10_000
+    # The curves are the runs' own (one seed each: the mean is the run's curve), and panels
+    # draw them side by side.
+    curves = setting_curves(campaign, results)
+    x, y = curve(read_metrics(kept), "eval_reward")
+    assert curves["qmix-tiny"]["eval_reward"][0].tolist() == x.tolist()
+    assert curves["qmix-tiny"]["eval_reward"][1].tolist() == y.tolist()
+    assert curves["qmix-tiny"]["eval_reward"][2] == 1
+    paired = Campaign("tiny", "two tiny runs", (run, other),
+                      panels=(("a", ("qmix-tiny", "qmix-other")), ("b", ("qmix-other",))))
+    plot_curves(paired, results, tmp_path / "panels.png")
+    assert (tmp_path / "panels.png").stat().st_size > 10_000
