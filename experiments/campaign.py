@@ -107,6 +107,13 @@ TRICKS: tuple[tuple[str, dict[str, object], dict[str, object]], ...] = (
 name, its values in ``qmix``, and in ``qmix-original``."""
 
 
+PAPER_BATCH: tuple[str, ...] = ("--batch-size", "64")
+"""The paper's batch (``training.config.PAPER_TRAINER_RECIPE``): the ablation runs
+``original`` and ``modified`` with it too, seed 0, to check that the batch-16 recipe every
+other run uses keeps their ranking (``modified-b64`` against ``original-b64``, beside
+``modified`` against ``original``)."""
+
+
 def learner_flags(values: dict[str, object]) -> tuple[str, ...]:
     """``--learner-set NAME=VALUE`` flags of ``values`` (VALUE as JSON)."""
     return tuple(flag for name, value in values.items()
@@ -123,6 +130,8 @@ def _ablation() -> tuple[CampaignRun, ...]:
                                     learner_flags(modified), ABLATION_STEPS))
             runs.append(CampaignRun(f"modified-{trick}-s{seed}", "qmix", seed,
                                     learner_flags(original), ABLATION_STEPS))
+    for variant, name in (("qmix-original", "original"), ("qmix", "modified")):
+        runs.append(CampaignRun(f"{name}-b64-s0", variant, 0, PAPER_BATCH, ABLATION_STEPS))
     return tuple(runs)
 
 
@@ -134,11 +143,14 @@ CAMPAIGNS: dict[str, Campaign] = {
     ),
     "ablation": Campaign(
         "ablation", f"the six tricks one at a time: each added alone to qmix-original, each "
-        f"removed alone from qmix, {ABLATION_STEPS:,} steps, 2 seeds", _ablation(),
+        f"removed alone from qmix, {ABLATION_STEPS:,} steps, 2 seeds (and both at the paper's "
+        f"batch 64, seed 0)", _ablation(),
         {**{f"original+{trick}": "original" for trick, _, _ in TRICKS},
-         **{f"modified-{trick}": "modified" for trick, _, _ in TRICKS}},
-        tuple((trick, ("original", f"original+{trick}", "modified", f"modified-{trick}"))
-              for trick, _, _ in TRICKS)),
+         **{f"modified-{trick}": "modified" for trick, _, _ in TRICKS},
+         "modified-b64": "original-b64"},
+        (*((trick, ("original", f"original+{trick}", "modified", f"modified-{trick}"))
+           for trick, _, _ in TRICKS),
+         ("batch 64 (seed 0)", ("original", "original-b64", "modified", "modified-b64")))),
     "paper": Campaign(
         "paper", "the paper's three methods in its setting, 1.5 M steps, 3 seeds",
         tuple(CampaignRun(f"{variant}-s{seed}", variant, seed,

@@ -3,6 +3,7 @@ the report (:mod:`experiments.campaign_report`) evaluates best and last on held-
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -58,13 +59,22 @@ def test_the_verdict_against_a_baseline_and_the_ablations_baselines() -> None:
     assert verdict(d(0.05, 0.1), d(0.5, 1.0)) == "no difference"
     ablation = CAMPAIGNS["ablation"]
     settings = {setting_of(r.name)[0] for r in ablation.runs}
-    assert len(ablation.runs) == 28 and len(settings) == 14
-    assert set(ablation.baselines) == settings - {"original", "modified"}
+    assert len(ablation.runs) == 30 and len(settings) == 16
+    assert set(ablation.baselines) == settings - {"original", "modified", "original-b64"}
+    assert ablation.baselines["modified-b64"] == "original-b64"  # the ranking at batch 64
+    for name in ("original-b64-s0", "modified-b64-s0"):
+        run = next(r for r in ablation.runs if r.name == name)
+        twin = next(r for r in ablation.runs if r.name == name.replace("-b64", ""))
+        a = TrainConfig(**given_fields(run.command(Path("x"))))
+        b = TrainConfig(**given_fields(twin.command(Path("x"))))
+        assert (a.batch_size, b.batch_size) == (64, 16)
+        assert dataclasses.replace(a, batch_size=16) == b  # the one change
     assert {ablation.baselines[f"original+{t}"] for t in ("clip", "adam")} == {"original"}
     assert ablation.baselines["modified-init"] == "modified"
     # one panel of curves per trick: its two directions beside their baselines
-    assert [title for title, _ in ablation.panels] == [trick for trick, _, _ in TRICKS]
-    for trick, drawn in ablation.panels:
+    assert [title for title, _ in ablation.panels][:-1] == [trick for trick, _, _ in TRICKS]
+    assert ablation.panels[-1][1] == ("original", "original-b64", "modified", "modified-b64")
+    for trick, drawn in ablation.panels[:-1]:
         assert f"original+{trick}" in drawn and f"modified-{trick}" in drawn
         assert set(drawn) <= settings
         assert {ablation.baselines[s] for s in drawn if s in ablation.baselines} == {
