@@ -8,8 +8,10 @@ the digest of the weights it judged. Per setting and checkpoint the table gives 
 seeds of each run's episode mean, with a 95 % interval over all the setting's episodes (seeds
 pooled: with 2 seeds an interval across seeds says little, so the pooled one is given and the
 seeds' own means are listed); the difference to the baseline setting, paired episode by episode
-on the same seeds (pooled over the training seeds, so it leaves the seeds' spread out); and each
-run's paired ``best - last`` with the verdict of :func:`training.selection.best_not_worse`.
+on the same seeds (pooled over the training seeds, so it leaves the seeds' spread out), beside
+each seed's own difference and an interval that holds the seeds' spread
+(:func:`add_seed_intervals`), with a verdict on each interval; and each run's paired ``best -
+last`` with the verdict of :func:`training.selection.best_not_worse`.
 
 Writes ``table.md``, ``table.json`` and ``curves.png`` (the greedy evaluations on the selection
 seeds and the training reward, mean over each setting's seeds) into the campaign's folder.
@@ -19,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -30,7 +33,7 @@ from experiments.campaign import CAMPAIGNS, Campaign
 from experiments.curves import curve, moving_mean, read_metrics
 from experiments.evaluate import evaluate_policy
 from experiments.methods import policy_digest
-from sim_bridge.stats import mean_ci95, paired_difference
+from sim_bridge.stats import mean_ci95, paired_difference, t_quantile_975
 from training.selection import best_not_worse, outcome
 
 KEYS: tuple[tuple[str, str, int], ...] = (
@@ -41,6 +44,8 @@ KEYS: tuple[tuple[str, str, int], ...] = (
     ("avg_fuel_ml_s", "fuel ml/s", 2),
 )
 CHECKPOINTS = ("best", "last")
+COMPARED = ("avg_speed_mps", "collisions", "episode_reward")
+"""The figures a setting is compared with its baseline on."""
 
 
 def setting_of(run_name: str) -> tuple[str, int]:
@@ -85,6 +90,45 @@ def verdict(collisions: dict[str, float], reward: dict[str, float]) -> str:
     return outcome((collisions["mean"], collisions["ci95"]), (reward["mean"], reward["ci95"]))
 
 
+def add_seed_intervals(rows: list[dict[str, Any]]) -> dict[str, dict[str, float | int]]:
+    """Give every compared row an interval that holds the training seeds' spread, and its
+    verdict on it (``seed_ci95``, ``verdict_seeds``); returns the pooled noise per checkpoint
+    and figure (``{"sd", "dof"}``).
+
+    Why: the paired interval over episodes (``ci95``) says how sure the held-out mean of *these*
+    networks is; it says nothing of how another training seed would have come out, and a change
+    as small as one setting sends training down another path. A setting's effect in seed ``s``
+    is ``d_s`` (its per-seed paired difference); across seeds ``d_s`` scatters by the training
+    noise, taken as one standard deviation for every compared setting of the campaign and
+    estimated by pooling each row's scatter about its own mean (``sum (d_s - mean d)^2``,
+    ``n - 1`` degrees of freedom per row). A row's interval is then ``t(dof) sd / sqrt(n)``
+    with the pooled degrees of freedom, defined for a row of one seed too. Without a row of two
+    seeds there is no estimate, and no seed interval."""
+    noise: dict[str, dict[str, float | int]] = {}
+    for checkpoint in CHECKPOINTS:
+        compared = [r for r in rows if r["checkpoint"] == checkpoint and "baseline" in r]
+        for key in COMPARED:
+            entries = [r[f"vs_{r['baseline']}_{key}"] for r in compared]
+            squares = sum(float(np.sum((np.array(e["per_seed"]) - np.mean(e["per_seed"])) ** 2))
+                          for e in entries)
+            dof = sum(len(e["per_seed"]) - 1 for e in entries)
+            if dof < 1:
+                continue
+            sd = math.sqrt(squares / dof)
+            noise[f"{checkpoint}/{key}"] = {"sd": sd, "dof": dof}
+            for entry in entries:
+                entry["seed_ci95"] = t_quantile_975(dof) * sd / math.sqrt(len(entry["per_seed"]))
+        for row in compared:
+            against = row["baseline"]
+            collisions, reward = (row[f"vs_{against}_{k}"] for k in ("collisions",
+                                                                     "episode_reward"))
+            if "seed_ci95" in collisions and "seed_ci95" in reward:
+                row["verdict_seeds"] = verdict(
+                    {"mean": collisions["mean"], "ci95": collisions["seed_ci95"]},
+                    {"mean": reward["mean"], "ci95": reward["seed_ci95"]})
+    return noise
+
+
 def _pm(value: tuple[float, float] | None, digits: int) -> str:
     return "-" if value is None else f"{value[0]:.{digits}f} ± {value[1]:.{digits}f}"
 
@@ -124,14 +168,20 @@ def build(campaign: Campaign, results: Path, first_seed: int, episodes: int,
             shared = [s for s in seeds if (against, s, checkpoint) in records]
             if against is not None and setting != against and shared:
                 row["baseline"] = against
-                for key in ("avg_speed_mps", "collisions", "episode_reward"):
+                for key in COMPARED:
                     a = [float(e[key]) for s in shared for e in records[(setting, s, checkpoint)]]
                     b = [float(e[key]) for s in shared for e in records[(against, s, checkpoint)]]
                     mean, half = paired_difference(a, b)
-                    row[f"vs_{against}_{key}"] = {"mean": mean, "ci95": half, "seeds": shared}
+                    effects = [paired_difference(
+                        [float(e[key]) for e in records[(setting, s, checkpoint)]],
+                        [float(e[key]) for e in records[(against, s, checkpoint)]])[0]
+                        for s in shared]
+                    row[f"vs_{against}_{key}"] = {"mean": mean, "ci95": half, "seeds": shared,
+                                                  "per_seed": effects}
                 row["verdict"] = verdict(row[f"vs_{against}_collisions"],
                                          row[f"vs_{against}_episode_reward"])
             rows.append(row)
+    noise = add_seed_intervals(rows)
     verdicts = []
     for (setting, seed, checkpoint), best in sorted(records.items()):
         if checkpoint != "best":
@@ -150,32 +200,57 @@ def build(campaign: Campaign, results: Path, first_seed: int, episodes: int,
         })
     return {"campaign": campaign.name, "description": campaign.description,
             "held_out_seeds": [first_seed, first_seed + episodes - 1], "baseline": base,
-            "rows": rows, "best_vs_last": verdicts}
+            "seed_noise": noise, "rows": rows, "best_vs_last": verdicts}
+
+
+def _compared(entry: dict[str, Any], digits: int) -> str:
+    text = _pm((entry["mean"], entry["ci95"]), digits)
+    return text + (f" (± {entry['seed_ci95']:.{digits}f})" if "seed_ci95" in entry else "")
+
+
+def _noise_text(seed_noise: dict[str, dict[str, float | int]]) -> str:
+    """The pooled training-seed noise of ``last`` in words (:func:`add_seed_intervals`)."""
+    last = {key.partition("/")[2]: value for key, value in seed_noise.items()
+            if key.startswith("last/")}
+    if "collisions" not in last:
+        return "none here: no compared setting has 2 seeds"
+    figures = ", ".join(f"{last[key]['sd']:.2f} {unit}" for key, unit in (
+        ("avg_speed_mps", "m/s"), ("collisions", "collisions"), ("episode_reward", "reward"))
+        if key in last)
+    return (f"on `last` a standard deviation across seeds of {figures}, with "
+            f"{last['collisions']['dof']} degrees of freedom")
 
 
 def markdown(table: dict[str, Any]) -> str:
     """``table.md`` of :func:`build`'s document."""
     first, last_seed = table["held_out_seeds"]
+    noise = _noise_text(table["seed_noise"])
     lines = [
         f"# Campaign `{table['campaign']}`: {table['description']}", "",
         f"Held-out cold episodes, seeds {first:,}-{last_seed:,} (report stream), each run's "
         f"`best` and `last`. A figure is the mean over the seeds of each run's episode mean, "
-        f"± the 95 % interval over the setting's episodes (seeds pooled); the last columns are "
-        f"the paired differences to the setting's baseline on the same episodes and training "
-        f"seeds, and the verdict weighs collisions and reward as the selection rule does "
-        f"(better: not worse in either beyond the interval, better in one).", "",
+        f"± the 95 % interval over the setting's episodes (seeds pooled). The comparison columns "
+        f"are the paired differences to the setting's baseline on the same episodes and "
+        f"training seeds: mean ± the interval over episodes, then in brackets ± the interval "
+        f"that holds the training seeds' spread (the scatter of the per-seed differences, "
+        f"pooled over the compared settings: {noise}); `per seed` lists each seed's speed "
+        f"difference. A verdict weighs collisions and reward as the selection rule does "
+        f"(better: not worse in either beyond the interval, better in one), on the episodes' "
+        f"interval and on the seeds'.", "",
         "| setting | ckpt | seeds | " + " | ".join(label for _, label, _ in KEYS)
-        + " | against | speed | collisions | reward | verdict |",
-        "| --- | --- | --- | " + " | ".join("---" for _ in KEYS) + " | --- " * 5 + "|",
+        + " | against | speed | collisions | reward | per seed: speed | verdict (episodes) "
+          "| verdict (seeds) |",
+        "| --- | --- | --- | " + " | ".join("---" for _ in KEYS) + " | --- " * 7 + "|",
     ]
     for row in table["rows"]:
         cells = [_pm((row[k]["mean"], row[k]["ci95"]), d) for k, _, d in KEYS]
         against = row.get("baseline")
         versus = [f"`{against}`" if against else "-"] + [
-            _pm((row[f"vs_{against}_{k}"]["mean"], row[f"vs_{against}_{k}"]["ci95"]), d)
-            if against else "-"
+            _compared(row[f"vs_{against}_{k}"], d) if against else "-"
             for k, d in (("avg_speed_mps", 2), ("collisions", 2), ("episode_reward", 1))]
-        versus.append(row.get("verdict", "-"))
+        versus.append(", ".join(f"{d:+.2f}" for d in row[f"vs_{against}_avg_speed_mps"]
+                                ["per_seed"]) if against else "-")
+        versus += [row.get("verdict", "-"), row.get("verdict_seeds", "-")]
         lines.append(f"| {row['setting']} | {row['checkpoint']} | "
                      f"{','.join(map(str, row['seeds']))} | " + " | ".join(cells + versus) + " |")
     lines += ["", "Per run: `best - last` on the same episodes (mean ± 95 % CI), the verdict "

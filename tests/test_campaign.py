@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -20,6 +21,7 @@ from experiments.campaign import (
     run_campaign,
 )
 from experiments.campaign_report import (
+    add_seed_intervals,
     build,
     markdown,
     plot_curves,
@@ -191,3 +193,37 @@ def test_a_campaign_trains_keeps_and_reports(tmp_path: Path) -> None:
                       panels=(("a", ("qmix-tiny", "qmix-other")), ("b", ("qmix-other",))))
     plot_curves(paired, results, tmp_path / "panels.png")
     assert (tmp_path / "panels.png").stat().st_size > 10_000
+
+
+def test_the_seed_interval_pools_the_per_seed_scatter() -> None:
+    def compared(setting: str, speed: list[float], collisions: list[float],
+                 reward: list[float]) -> dict[str, object]:
+        row: dict[str, object] = {"setting": setting, "checkpoint": "last", "baseline": "base"}
+        for key, per_seed in (("avg_speed_mps", speed), ("collisions", collisions),
+                              ("episode_reward", reward)):
+            row[f"vs_base_{key}"] = {"mean": sum(per_seed) / len(per_seed), "ci95": 0.01,
+                                     "per_seed": per_seed}
+        return row
+
+    rows = [compared("a", [1.0, 3.0], [0.0, 0.2], [10.0, 14.0]),
+            compared("b", [0.0, 2.0], [0.1, 0.1], [2.0, 2.0]),
+            compared("c", [5.0], [0.0], [30.0]),  # one seed: an interval from the others
+            {"setting": "base", "checkpoint": "last"}]
+    noise = add_seed_intervals(rows)
+    # speed: squares 2 + 2 over 2 dof -> sd 1.414; t(2) = 4.303
+    assert noise["last/avg_speed_mps"]["dof"] == 2
+    assert noise["last/avg_speed_mps"]["sd"] == pytest.approx(math.sqrt(2.0))
+    speed_a = rows[0]["vs_base_avg_speed_mps"]
+    assert speed_a["seed_ci95"] == pytest.approx(4.303 * math.sqrt(2.0) / math.sqrt(2.0))
+    assert rows[2]["vs_base_avg_speed_mps"]["seed_ci95"] == pytest.approx(4.303 * math.sqrt(2.0))
+    # reward: squares 8 + 0 -> sd 2; collisions: 0.02 + 0 -> sd 0.1
+    assert noise["last/episode_reward"]["sd"] == pytest.approx(2.0)
+    assert noise["last/collisions"]["sd"] == pytest.approx(0.1)
+    # a: +12 reward beyond 4.303 * 2 / 1.414 = 6.1, collisions +0.1 within 0.30: better
+    assert rows[0]["verdict_seeds"] == "better"
+    # b: +2 reward within 6.1: no difference; c: +30 beyond 8.6 with 1 seed: better
+    assert rows[1]["verdict_seeds"] == "no difference" and rows[2]["verdict_seeds"] == "better"
+    assert "verdict_seeds" not in rows[3]
+    # no row of two seeds: no estimate, no seed interval
+    lone = [compared("c", [5.0], [0.0], [30.0])]
+    assert add_seed_intervals(lone) == {} and "seed_ci95" not in lone[0]["vs_base_collisions"]
