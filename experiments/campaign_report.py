@@ -200,7 +200,9 @@ def build(campaign: Campaign, results: Path, first_seed: int, episodes: int,
         })
     return {"campaign": campaign.name, "description": campaign.description,
             "held_out_seeds": [first_seed, first_seed + episodes - 1], "baseline": base,
-            "seed_noise": noise, "rows": rows, "best_vs_last": verdicts}
+            "seed_noise": noise, "panels": [[title, list(drawn)] for title, drawn in
+                                            campaign.panels],
+            "rows": rows, "best_vs_last": verdicts}
 
 
 def _compared(entry: dict[str, Any], digits: int) -> str:
@@ -219,6 +221,36 @@ def _noise_text(seed_noise: dict[str, dict[str, float | int]]) -> str:
         if key in last)
     return (f"on `last` a standard deviation across seeds of {figures}, with "
             f"{last['collisions']['dof']} degrees of freedom")
+
+
+def panel_table(table: dict[str, Any]) -> list[str]:
+    """The comparisons of ``last`` again, grouped by the campaign's panels (the ablation: each
+    trick added to ``original`` and removed from ``modified``, side by side), each setting once
+    (in its first panel); no lines for a campaign without panels."""
+    panels = table.get("panels") or []
+    rows = {r["setting"]: r for r in table["rows"] if r["checkpoint"] == "last"}
+    if not panels:
+        return []
+    lines = ["", "`last` against its baseline, by panel (speed per seed in brackets; ± the "
+             "episodes' interval, then the seeds'):", "",
+             "| panel | setting | against | speed m/s | collisions/ep | reward | verdict "
+             "(episodes) | verdict (seeds) |", "| --- " * 8 + "|"]
+    shown: set[str] = set()
+    for title, settings in panels:
+        for setting in settings:
+            row = rows.get(setting)
+            if row is None or "baseline" not in row or setting in shown:
+                continue
+            shown.add(setting)
+            against = row["baseline"]
+            speed = row[f"vs_{against}_avg_speed_mps"]
+            seeds = ", ".join(f"{d:+.2f}" for d in speed["per_seed"])
+            lines.append(
+                f"| {title} | {setting} | `{against}` | {_compared(speed, 2)} [{seeds}] | "
+                f"{_compared(row[f'vs_{against}_collisions'], 2)} | "
+                f"{_compared(row[f'vs_{against}_episode_reward'], 1)} | {row['verdict']} | "
+                f"{row.get('verdict_seeds', '-')} |")
+    return lines
 
 
 def markdown(table: dict[str, Any]) -> str:
@@ -253,6 +285,7 @@ def markdown(table: dict[str, Any]) -> str:
         versus += [row.get("verdict", "-"), row.get("verdict_seeds", "-")]
         lines.append(f"| {row['setting']} | {row['checkpoint']} | "
                      f"{','.join(map(str, row['seeds']))} | " + " | ".join(cells + versus) + " |")
+    lines += panel_table(table)
     lines += ["", "Per run: `best - last` on the same episodes (mean ± 95 % CI), the verdict "
               "(`best` not worse: no more collisions beyond the interval and no less reward "
               "beyond its interval), and what the schedules did.",

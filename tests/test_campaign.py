@@ -193,6 +193,12 @@ def test_a_campaign_trains_keeps_and_reports(tmp_path: Path) -> None:
                       panels=(("a", ("qmix-tiny", "qmix-other")), ("b", ("qmix-other",))))
     plot_curves(paired, results, tmp_path / "panels.png")
     assert (tmp_path / "panels.png").stat().st_size > 10_000
+    # the comparisons by panel: each compared setting once, in its first panel
+    grouped = build(paired, results, 2_000_000, 2, baseline="qmix-tiny")
+    assert grouped["panels"] == [["a", ["qmix-tiny", "qmix-other"]], ["b", ["qmix-other"]]]
+    by_panel = [line for line in markdown(grouped).splitlines() if line.startswith("| a |")
+                or line.startswith("| b |")]
+    assert len(by_panel) == 1 and by_panel[0].startswith("| a | qmix-other | `qmix-tiny` |")
 
 
 def test_the_seed_interval_pools_the_per_seed_scatter() -> None:
