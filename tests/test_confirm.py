@@ -108,3 +108,59 @@ def test_no_confirmation_when_the_proposal_is_the_last_or_none_is_asked(
     record = json.loads((unconfirmed / "selection.json").read_text())["confirmation"]
     assert record["episodes"] == 0 and "not confirmed" in record["kept"]
     assert runner.calls == []
+
+
+def _legacy_folder(tmp_path: Path, best_steps: int = 80_000) -> Path:
+    """A run of a version before issue 31: no selection.json, a ``best`` and a ``last``."""
+    for name, steps in (("best", best_steps), ("last", 1_500_000)):
+        folder = tmp_path / "checkpoints" / name
+        folder.mkdir(parents=True)
+        (folder / "meta.json").write_text(json.dumps({"steps": steps}))
+        (folder / "which").write_text(name)
+    (tmp_path / "config.json").write_text(json.dumps(
+        {"train": {"density": 150.0, "env": {"road_side": "none"}}}))
+    return tmp_path
+
+
+@pytest.mark.parametrize(("figures", "kept"), [
+    ({0: (0.0, 40.0), 1: (0.0, 0.0)}, True),     # the old pick dominates: it stays
+    ({0: (0.0, 0.0), 1: (0.0, 0.0)}, False),     # no better: best becomes last
+    ({0: (-0.5, -40.0), 1: (0.0, 0.0)}, False),  # fewer collisions for less reward
+])
+def test_a_run_from_before_the_rule_keeps_its_old_best_only_if_it_dominates(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        figures: dict[int, tuple[float, float]], kept: bool) -> None:
+    run_dir = _legacy_folder(tmp_path)
+    runner = _Runner(figures)
+    monkeypatch.setattr(confirm, "greedy_figures", runner)
+    assert confirm.confirm_kept_best(run_dir, 40) is kept
+    assert runner.calls == [("best", CONFIRM_FIRST, 40), ("last", CONFIRM_FIRST, 40)]
+    checkpoints = run_dir / "checkpoints"
+    assert (checkpoints / "best" / "which").read_text() == ("best" if kept else "last")
+    assert (checkpoints / confirm.LEGACY_BEST).is_dir() is not kept
+    if not kept:  # the old pick is kept aside, not lost
+        assert (checkpoints / confirm.LEGACY_BEST / "which").read_text() == "best"
+    record = json.loads((run_dir / confirm.LEGACY_RECORD).read_text())
+    assert record["old_best_kept"] is kept and record["seeds"] == [CONFIRM_FIRST,
+                                                                   CONFIRM_FIRST + 39]
+    assert record["old_best"]["steps"] == 80_000 and record["last"]["steps"] == 1_500_000
+    # decided once: a second call reads the record, runs nothing and moves nothing
+    assert confirm.confirm_kept_best(run_dir, 40) is kept
+    assert len(runner.calls) == 2
+    assert (checkpoints / "best" / "which").read_text() == ("best" if kept else "last")
+
+
+def test_the_legacy_confirmation_refuses_runs_it_is_not_for(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(confirm, "greedy_figures", _Runner({}))
+    current = _run_folder(tmp_path / "current", 3, lucky=None)
+    with pytest.raises(ValueError, match=r"selection\.json"):
+        confirm.confirm_kept_best(current, 40)
+    broken = _legacy_folder(tmp_path / "broken")
+    (broken / "checkpoints" / "last" / "meta.json").unlink()
+    with pytest.raises(ValueError, match="checkpoints/last"):
+        confirm.confirm_kept_best(broken, 40)
+    assert confirm.main([str(broken)]) == 2
+    same = _legacy_folder(tmp_path / "same", best_steps=1_500_000)  # best is the last networks
+    monkeypatch.setattr(confirm, "greedy_figures", _Runner({0: (0.0, 0.0), 1: (0.0, 0.0)}))
+    assert confirm.confirm_kept_best(same, 40) is True

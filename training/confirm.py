@@ -15,6 +15,7 @@ reuses instead of running the episodes again.
 from __future__ import annotations
 
 import json
+import shutil
 import sys
 from pathlib import Path
 from typing import Any
@@ -108,3 +109,82 @@ def finish_selection(run_dir: Path, episodes: int = CONFIRM_EPISODES) -> int:
     copy_best(run_dir, best.index)
     write_selection(run_dir, evaluations, best, confirmation)
     return best.index
+
+
+LEGACY_RECORD = "legacy_selection.json"
+"""What :func:`confirm_kept_best` decided for a run trained under a rule before issue 31."""
+LEGACY_BEST = "best-before-issue-31"
+"""Where a demoted ``best`` of such a run stays (its figures in older tables refer to it)."""
+
+
+def confirm_kept_best(run_dir: Path, episodes: int = CONFIRM_EPISODES) -> bool:
+    """Bring a run trained under a rule before issue 31 up to today's rule, on what it kept.
+
+    Such a run has no ``selection.json`` and kept only two networks: ``best`` (its old rule's
+    pick: fewest mean collisions, then reward, on 10 episodes) and ``last``. Today's rule keeps an
+    earlier network only if it dominates the last ones on fresh episodes, so the two run the
+    :data:`~cav_core.seeds.CONFIRM_FIRST` block of the selection stream (``episodes`` greedy
+    episodes, as :func:`finish_selection` confirms); ``best`` stays only if it dominates.
+    Otherwise it moves to ``checkpoints/`` :data:`LEGACY_BEST` and ``best`` becomes a copy of
+    ``last``. The figures and the decision go into :data:`LEGACY_RECORD`, which a second call
+    reads instead of running the episodes again. Returns whether the old ``best`` stayed.
+    ``ValueError`` for a run that has a ``selection.json`` (:func:`finish_selection` is its
+    rule) or lacks either checkpoint."""
+    run_dir = Path(run_dir)
+    checkpoints = run_dir / "checkpoints"
+    record_path = run_dir / LEGACY_RECORD
+    if (run_dir / "selection.json").is_file():
+        raise ValueError(f"{run_dir} has a selection.json: finish_selection applies the rule")
+    if record_path.is_file():
+        return bool(json.loads(record_path.read_text())["old_best_kept"])
+    for name in ("best", "last"):
+        if not (checkpoints / name / "meta.json").is_file():
+            raise ValueError(f"{run_dir} has no checkpoints/{name}")
+    train = json.loads((run_dir / "config.json").read_text())["train"]
+    density, env = float(train["density"]), dict(train.get("env", {}))
+    steps = [int(json.loads((checkpoints / n / "meta.json").read_text())["steps"])
+             for n in ("best", "last")]
+    print(f"[select] {run_dir}: the old best ({steps[0]:,} steps) against the last "
+          f"({steps[1]:,}) on {episodes} episodes from seed {CONFIRM_FIRST:,}",
+          file=sys.stderr, flush=True)
+    figures = [greedy_figures(checkpoints / name, density, env, index, CONFIRM_FIRST, episodes)
+               for index, name in enumerate(("best", "last"))]
+    kept = steps[0] == steps[1] or dominates(figures[0], figures[1])
+    if not kept:
+        shutil.rmtree(checkpoints / LEGACY_BEST, ignore_errors=True)
+        (checkpoints / "best").rename(checkpoints / LEGACY_BEST)
+        shutil.copytree(checkpoints / "last", checkpoints / "best")
+    record_path.write_text(json.dumps({
+        "rule": "training.selection (issue 31), on the two networks an earlier rule kept",
+        "episodes": episodes, "seeds": [CONFIRM_FIRST, CONFIRM_FIRST + episodes - 1],
+        "old_best": {"steps": steps[0], **_summary(figures[0])},
+        "last": {"steps": steps[1], **_summary(figures[1])},
+        "old_best_kept": kept,
+        "best": "the old best" if kept else f"last (the old best is checkpoints/{LEGACY_BEST})",
+    }, indent=1, allow_nan=False))
+    return kept
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m training.confirm RUN...``: :func:`confirm_kept_best` for runs trained before
+    issue 31 (``--episodes``, default :data:`CONFIRM_EPISODES`); 2 with a message on bad input."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m training.confirm",
+                                     description="Bring runs trained before issue 31 up to "
+                                                 "today's selection rule.")
+    parser.add_argument("runs", nargs="+", type=Path)
+    parser.add_argument("--episodes", type=int, default=CONFIRM_EPISODES)
+    args = parser.parse_args(argv)
+    for run in args.runs:
+        try:
+            kept = confirm_kept_best(run, args.episodes)
+        except ValueError as exc:
+            print(f"training.confirm: {exc}", file=sys.stderr)
+            return 2
+        print(f"{run}: {'the old best stays' if kept else 'best is now last'}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
