@@ -33,6 +33,7 @@ from experiments.campaign import CAMPAIGNS, Campaign
 from experiments.curves import curve, moving_mean, read_metrics
 from experiments.evaluate import evaluate_policy
 from experiments.methods import policy_digest
+from sim_bridge.config import recorded_values
 from sim_bridge.stats import mean_ci95, paired_difference, t_quantile_975
 from training.selection import best_not_worse, outcome
 
@@ -73,8 +74,9 @@ def held_out(run: Path, checkpoint: str, cache_dir: Path, first_seed: int,
                 return list(cached["episodes"])
     config = json.loads((run / "config.json").read_text())
     train = config["train"]
-    result = evaluate_policy(str(folder), float(train["density"]), dict(train.get("env", {})),
-                             first_seed, episodes)
+    # a run recorded by an earlier version is judged in the scenario it trained in
+    result = evaluate_policy(str(folder), float(train["density"]),
+                             recorded_values(train.get("env", {})), first_seed, episodes)
     result["policy_sha1"] = digest
     cache.parent.mkdir(parents=True, exist_ok=True)
     cache.write_text(json.dumps(result, allow_nan=False))

@@ -164,3 +164,22 @@ def test_the_legacy_confirmation_refuses_runs_it_is_not_for(
     same = _legacy_folder(tmp_path / "same", best_steps=1_500_000)  # best is the last networks
     monkeypatch.setattr(confirm, "greedy_figures", _Runner({0: (0.0, 0.0), 1: (0.0, 0.0)}))
     assert confirm.confirm_kept_best(same, 40) is True
+
+
+def test_a_run_from_before_the_rule_runs_in_the_scenario_it_recorded(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    run_dir = _legacy_folder(tmp_path)
+    (run_dir / "config.json").write_text(json.dumps(
+        {"train": {"density": 150.0, "env": {"safety_shield": False}}}))
+    seen: list[dict[str, Any]] = []
+
+    def runner(folder: Path, density: float, env: dict[str, Any], index: int,
+               first_seed: int, episodes: int) -> Evaluation:
+        seen.append(env)
+        return Evaluation(index, 0, tuple(range(first_seed, first_seed + episodes)),
+                          (1.0,) * episodes, (600.0,) * episodes)
+
+    monkeypatch.setattr(confirm, "greedy_figures", runner)
+    assert confirm.confirm_kept_best(run_dir, 5) is False  # equal figures: best becomes last
+    # the deprecated name read as today's, and the warm-up driver of its time
+    assert seen == [{"road_side": "none", "warmup_driver": "sumo"}] * 2

@@ -26,7 +26,7 @@ from cav_core.seeds import CONFIRM_FIRST
 from cav_nodes.checkpoint import load_checkpoint
 from cav_nodes.policies import NetworkTeam
 from sim_bridge.cav_spec import spec_for
-from sim_bridge.config import EnvConfig
+from sim_bridge.config import EnvConfig, recorded_values
 from sim_bridge.scenario import generate
 from training.rollout import run_episodes
 from training.run import EVALS_DIR, copy_best, write_selection
@@ -141,7 +141,8 @@ def confirm_kept_best(run_dir: Path, episodes: int = CONFIRM_EPISODES) -> bool:
         if not (checkpoints / name / "meta.json").is_file():
             raise ValueError(f"{run_dir} has no checkpoints/{name}")
     train = json.loads((run_dir / "config.json").read_text())["train"]
-    density, env = float(train["density"]), dict(train.get("env", {}))
+    # recorded by an earlier version: its names and defaults read as they were then
+    density, env = float(train["density"]), recorded_values(train.get("env", {}))
     steps = [int(json.loads((checkpoints / n / "meta.json").read_text())["steps"])
              for n in ("best", "last")]
     print(f"[select] {run_dir}: the old best ({steps[0]:,} steps) against the last "
