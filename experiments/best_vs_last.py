@@ -19,12 +19,8 @@ from pathlib import Path
 from typing import Any
 
 from cav_core.seeds import REPORT_FIRST, check_evaluation_seeds
-from experiments.campaign_report import held_out
-from sim_bridge.stats import mean_ci95
+from experiments.campaign_report import COMPARED, best_minus_last, held_out
 from training.confirm import LEGACY_RECORD
-from training.selection import best_not_worse
-
-FIGURES = ("avg_speed_mps", "collisions", "episode_reward")
 
 
 def chosen_by(run: Path) -> str:
@@ -43,15 +39,8 @@ def compare(run: Path, cache: Path, first_seed: int, episodes: int) -> dict[str,
     """``best - last`` of ``run`` on the held-out episodes, per figure ``{"mean", "ci95"}``."""
     cache = cache / run.parent.parent.name  # runs of one name live in several results folders
     best, last = (held_out(run, name, cache, first_seed, episodes) for name in ("best", "last"))
-    by_seed = {int(r["seed"]): r for r in last}
-    pairs = [(b, by_seed[int(b["seed"])]) for b in best]
-    if len(pairs) != len(last):
-        raise ValueError(f"{run}: best and last ran different episodes")
-    diffs = {key: [float(b[key]) - float(c[key]) for b, c in pairs] for key in FIGURES}
     return {"run": str(run), "chosen_by": chosen_by(run),
-            **{key: dict(zip(("mean", "ci95"), mean_ci95(v), strict=True))
-               for key, v in diffs.items()},
-            "best_not_worse": best_not_worse(diffs["collisions"], diffs["episode_reward"])}
+            **best_minus_last(best, last, str(run))}
 
 
 def markdown(rows: list[dict[str, Any]], first_seed: int, episodes: int) -> str:
@@ -62,7 +51,7 @@ def markdown(rows: list[dict[str, Any]], first_seed: int, episodes: int) -> str:
              "", "| run | best chosen by | speed m/s | collisions/ep | reward | not worse |",
              "| --- | --- | --- | --- | --- | --- |"]
     for row in rows:
-        cells = [f"{row[k]['mean']:+.2f} ± {row[k]['ci95']:.2f}" for k in FIGURES]
+        cells = [f"{row[k]['mean']:+.2f} ± {row[k]['ci95']:.2f}" for k in COMPARED]
         lines.append(f"| {row['run']} | {row['chosen_by']} | " + " | ".join(cells)
                      + f" | {'yes' if row['best_not_worse'] else '**no**'} |")
     return "\n".join(lines) + "\n"

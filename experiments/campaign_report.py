@@ -85,6 +85,25 @@ def held_out(run: Path, checkpoint: str, cache_dir: Path, first_seed: int,
     return list(result["episodes"])
 
 
+def best_minus_last(best: list[dict[str, Any]], last: list[dict[str, Any]],
+                    run: str) -> dict[str, Any]:
+    """``best - last`` on the same held-out episodes (paired by seed): ``{"mean", "ci95"}`` per
+    figure of :data:`COMPARED`, and ``best_not_worse`` (:func:`training.selection.
+    best_not_worse`); ``ValueError`` naming ``run`` when the two ran different episodes."""
+    best, last = (sorted(r, key=lambda e: int(e["seed"])) for r in (best, last))
+    if [int(r["seed"]) for r in best] != [int(r["seed"]) for r in last]:
+        raise ValueError(f"{run}: best and last ran different episodes")
+    diffs = {key: [float(x[key]) - float(y[key]) for x, y in zip(best, last, strict=True)]
+             for key in COMPARED}
+    return {**{key: dict(zip(("mean", "ci95"), mean_ci95(v), strict=True))
+               for key, v in diffs.items()},
+            "best_not_worse": best_not_worse(diffs["collisions"], diffs["episode_reward"])}
+
+
+def _per_seed(entry: dict[str, Any]) -> str:
+    return ", ".join(f"{d:+.2f}" for d in entry["per_seed"])
+
+
 def verdict(collisions: dict[str, float], reward: dict[str, float]) -> str:
     """A setting against its baseline from the paired differences (``{"mean", "ci95"}``) of
     collisions and episode reward: ``better``, ``worse``, ``trade`` or ``no difference``, as the
@@ -171,13 +190,11 @@ def build(campaign: Campaign, results: Path, first_seed: int, episodes: int,
             if against is not None and setting != against and shared:
                 row["baseline"] = against
                 for key in COMPARED:
-                    a = [float(e[key]) for s in shared for e in records[(setting, s, checkpoint)]]
-                    b = [float(e[key]) for s in shared for e in records[(against, s, checkpoint)]]
-                    mean, half = paired_difference(a, b)
-                    effects = [paired_difference(
-                        [float(e[key]) for e in records[(setting, s, checkpoint)]],
-                        [float(e[key]) for e in records[(against, s, checkpoint)]])[0]
-                        for s in shared]
+                    a, b = ([[float(e[key]) for e in records[(name, s, checkpoint)]]
+                             for s in shared] for name in (setting, against))
+                    mean, half = paired_difference([v for x in a for v in x],
+                                                   [v for y in b for v in y])
+                    effects = [paired_difference(x, y)[0] for x, y in zip(a, b, strict=True)]
                     row[f"vs_{against}_{key}"] = {"mean": mean, "ci95": half, "seeds": shared,
                                                   "per_seed": effects}
                 row["verdict"] = verdict(row[f"vs_{against}_collisions"],
@@ -188,16 +205,9 @@ def build(campaign: Campaign, results: Path, first_seed: int, episodes: int,
     for (setting, seed, checkpoint), best in sorted(records.items()):
         if checkpoint != "best":
             continue
-        last = records[(setting, seed, "last")]
-        if [r["seed"] for r in best] != [r["seed"] for r in last]:
-            raise ValueError(f"{setting}-s{seed}: best and last ran different episodes")
-        diffs = {key: [float(x[key]) - float(y[key]) for x, y in zip(best, last, strict=True)]
-                 for key in ("collisions", "avg_speed_mps", "episode_reward")}
         verdicts.append({
             "run": f"{setting}-s{seed}", "setting": setting, "seed": seed,
-            **{key: dict(zip(("mean", "ci95"), mean_ci95(v), strict=True))
-               for key, v in diffs.items()},
-            "best_not_worse": best_not_worse(diffs["collisions"], diffs["episode_reward"]),
+            **best_minus_last(best, records[(setting, seed, "last")], f"{setting}-s{seed}"),
             "schedule": schedules.get((setting, seed), {}),
         })
     return {"campaign": campaign.name, "description": campaign.description,
@@ -246,9 +256,9 @@ def panel_table(table: dict[str, Any]) -> list[str]:
             shown.add(setting)
             against = row["baseline"]
             speed = row[f"vs_{against}_avg_speed_mps"]
-            seeds = ", ".join(f"{d:+.2f}" for d in speed["per_seed"])
             lines.append(
-                f"| {title} | {setting} | `{against}` | {_compared(speed, 2)} [{seeds}] | "
+                f"| {title} | {setting} | `{against}` | {_compared(speed, 2)} "
+                f"[{_per_seed(speed)}] | "
                 f"{_compared(row[f'vs_{against}_collisions'], 2)} | "
                 f"{_compared(row[f'vs_{against}_episode_reward'], 1)} | {row['verdict']} | "
                 f"{row.get('verdict_seeds', '-')} |")
@@ -282,8 +292,7 @@ def markdown(table: dict[str, Any]) -> str:
         versus = [f"`{against}`" if against else "-"] + [
             _compared(row[f"vs_{against}_{k}"], d) if against else "-"
             for k, d in (("avg_speed_mps", 2), ("collisions", 2), ("episode_reward", 1))]
-        versus.append(", ".join(f"{d:+.2f}" for d in row[f"vs_{against}_avg_speed_mps"]
-                                ["per_seed"]) if against else "-")
+        versus.append(_per_seed(row[f"vs_{against}_avg_speed_mps"]) if against else "-")
         versus += [row.get("verdict", "-"), row.get("verdict_seeds", "-")]
         lines.append(f"| {row['setting']} | {row['checkpoint']} | "
                      f"{','.join(map(str, row['seeds']))} | " + " | ".join(cells + versus) + " |")
