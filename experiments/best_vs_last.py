@@ -18,8 +18,11 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from cav_core.seeds import REPORT_FIRST, check_evaluation_seeds
 from experiments.campaign_report import COMPARED, best_minus_last, held_out
+from sim_bridge.config import recorded_values
 from training.confirm import LEGACY_RECORD
 
 
@@ -35,11 +38,23 @@ def chosen_by(run: Path) -> str:
     return "an earlier rule (not brought up to today's)"
 
 
+def scenario(run: Path) -> str:
+    """The scenario ``run`` is judged in, as its ``config.json`` recorded it: the density and
+    the environment fields it set (read as the version that wrote them meant them)."""
+    train = json.loads((run / "config.json").read_text()).get("train", {})
+    fields = recorded_values(train.get("env", {}))
+    density = f"{float(train['density']):g} veh/h/lane" if "density" in train else "?"
+    return ", ".join([density, *(f"{k}={v}" for k, v in sorted(fields.items()))])
+
+
 def compare(run: Path, cache: Path, first_seed: int, episodes: int) -> dict[str, Any]:
-    """``best - last`` of ``run`` on the held-out episodes, per figure ``{"mean", "ci95"}``."""
+    """``best - last`` of ``run`` on the held-out episodes, per figure ``{"mean", "ci95"}``,
+    beside each checkpoint's mean speed and the scenario they ran in."""
     cache = cache / run.parent.parent.name  # runs of one name live in several results folders
     best, last = (held_out(run, name, cache, first_seed, episodes) for name in ("best", "last"))
-    return {"run": str(run), "chosen_by": chosen_by(run),
+    return {"run": str(run), "scenario": scenario(run), "chosen_by": chosen_by(run),
+            "best_speed_mps": float(np.mean([r["avg_speed_mps"] for r in best])),
+            "last_speed_mps": float(np.mean([r["avg_speed_mps"] for r in last])),
             **best_minus_last(best, last, str(run))}
 
 
@@ -48,11 +63,14 @@ def markdown(rows: list[dict[str, Any]], first_seed: int, episodes: int) -> str:
              f"{first_seed + episodes - 1:,})", "",
              "Paired `best - last` on the same episodes, mean ± 95 % CI; `best` is not worse "
              "when neither its collisions are higher nor its reward lower beyond the interval.",
-             "", "| run | best chosen by | speed m/s | collisions/ep | reward | not worse |",
-             "| --- | --- | --- | --- | --- | --- |"]
+             "", "| run | scenario | best chosen by | speed m/s: best / last | best - last: "
+             "speed m/s | collisions/ep | reward | not worse |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for row in rows:
         cells = [f"{row[k]['mean']:+.2f} ± {row[k]['ci95']:.2f}" for k in COMPARED]
-        lines.append(f"| {row['run']} | {row['chosen_by']} | " + " | ".join(cells)
+        lines.append(f"| {row['run']} | {row['scenario']} | {row['chosen_by']} | "
+                     f"{row['best_speed_mps']:.2f} / {row['last_speed_mps']:.2f} | "
+                     + " | ".join(cells)
                      + f" | {'yes' if row['best_not_worse'] else '**no**'} |")
     return "\n".join(lines) + "\n"
 
