@@ -3,16 +3,21 @@
 # (which collides), accelerate under the zone road side, SUMO's drivers at its priority junction
 # and the limit (overpass: no movement meets another), on 100 held-out cold episodes
 # (report stream, seeds 2,000,000-2,000,099) at 150 and 300 veh/h/lane.
-# Usage: scripts/self-coordination-rules.sh [OUT]   (default results/self-coordination/rules)
+# Usage: scripts/self-coordination-rules.sh [OUT [KEY=VALUE...]]
+#   OUT defaults to results/self-coordination/rules; each KEY=VALUE is a scenario override given
+#   to every evaluation (cav-eval --set), e.g. initial_speed=random for the paper's random speeds.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:-results/self-coordination/rules}
+shift $(( $# > 0 ? 1 : 0 ))
+SETS=()
+for assignment in "$@"; do SETS+=(--set "$assignment"); done
 mkdir -p "$OUT"
 eval_once() {  # NAME DENSITY ARGS...: one evaluation, skipped when its JSON is there
   local name=$1 density=$2
   shift 2
   [ -f "$OUT/$name-$density.json" ] || .venv/bin/cav-eval --density "$density" --episodes 100 \
-    "$@" --json "$OUT/$name-$density.json"
+    "$@" ${SETS[@]+"${SETS[@]}"} --json "$OUT/$name-$density.json"
 }
 for density in 150 300; do
   eval_once v2v-fcfs-none "$density" --policy v2v-fcfs --set road_side=none
