@@ -30,7 +30,7 @@ from cav_core.masks import stopping_slack_m
 from cav_core.seeds import check_evaluation_seeds
 from cav_core.v2v_rule import STOP_MARGIN_M, read_v2v
 from cav_nodes.policies import TeamPolicy
-from sim_bridge.config import EnvConfig
+from sim_bridge.config import EnvConfig, parse_overrides
 from sim_bridge.env import IntersectionEnv
 from sim_bridge.stats import mean_ci95
 from training.rollout import start_episode
@@ -81,10 +81,12 @@ def episode_counts(env: IntersectionEnv, policy: TeamPolicy, seed: int) -> dict[
     return counts
 
 
-def measure(policy_name: str, density: float, episodes: int, first_seed: int
-            ) -> dict[str, Any]:
-    """Every episode's counts and their means with 95 % intervals."""
-    config = EnvConfig.from_kwargs(density=density, obs="v2v", road_side="none")
+def measure(policy_name: str, density: float, episodes: int, first_seed: int,
+            overrides: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Every episode's counts and their means with 95 % intervals, in the V2V scenario with no
+    road side and the scenario ``overrides`` (``EnvConfig`` fields, e.g. ``initial_speed``)."""
+    fields = {**(overrides or {}), "density": density, "obs": "v2v", "road_side": "none"}
+    config = EnvConfig.from_kwargs(**fields)
     env = IntersectionEnv(config)
     try:
         policy = TeamPolicy.build(policy_name, spec=env.spec)
@@ -94,7 +96,7 @@ def measure(policy_name: str, density: float, episodes: int, first_seed: int
     summary = {key: mean_ci95([r[key] for r in rows]) for key in rows[0]}
     total = {key: int(np.sum([r[key] for r in rows])) for key in rows[0]}
     return {"policy": policy_name, "density": density, "episodes": episodes,
-            "first_seed": first_seed, "totals": total,
+            "first_seed": first_seed, "overrides": dict(overrides or {}), "totals": total,
             "per_episode": {k: {"mean": m, "ci95": c} for k, (m, c) in summary.items()},
             "episodes_counts": rows}
 
@@ -107,14 +109,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--seed", type=int, default=1000,
                         help="first seed (default 1000: development)")
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                        help="a scenario field (e.g. initial_speed=random); repeatable; the "
+                             "observation and road side stay v2v and none")
     parser.add_argument("--out", default="", help="also write the JSON here")
     args = parser.parse_args(argv)
     try:
         check_evaluation_seeds(args.seed, args.episodes)
+        overrides = parse_overrides(args.set)
+        fixed = sorted(set(overrides) & {"density", "obs", "road_side"})
+        if fixed:
+            raise ValueError(f"--set {', '.join(fixed)}: fixed here (use --density; the blind "
+                             "spot is V2V's without a road side)")
+        EnvConfig.from_kwargs(**{**overrides, "density": args.density})  # refused before SUMO
     except ValueError as exc:
         print(f"blind_spot: {exc}", file=sys.stderr)
         return 2
-    result = measure(args.policy, args.density, args.episodes, args.seed)
+    result = measure(args.policy, args.density, args.episodes, args.seed, overrides)
     text = json.dumps({k: v for k, v in result.items() if k != "episodes_counts"}, indent=1)
     print(text)
     if args.out:
