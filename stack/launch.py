@@ -112,6 +112,18 @@ SHUTDOWN_TIMEOUT_S = 90.0
 KILL_WAIT_S = 5.0
 """How long a child may take to go after SIGKILL before the launcher stops waiting for it."""
 MANAGER_STOP_TIMEOUT_S = 10.0
+BRIDGE_SILENCE_S = 5.0
+"""How long a follower (CAV node, recorder) lets the bridge be silent beyond the lockstep
+deadline before it takes the bridge for gone (their own ``bridge_timeout_s`` default)."""
+
+
+def follower_timeout_s(deadline_s: float) -> float:
+    """The ``bridge_timeout_s`` the launcher gives the CAV nodes and the recorder: their own
+    allowance plus the lockstep ``deadline_s``, the longest the bridge waits for one late
+    command without publishing. With less, one node's late command (or a descheduled process
+    on a loaded machine) makes every node that did answer quit, and the run grinds on through
+    fallbacks instead of going on."""
+    return BRIDGE_SILENCE_S + float(deadline_s)
 """How long rclpy (the lifecycle manager, its executor, the context) may take to shut down."""
 DEFAULT_RUN_DIR = Path("out") / "launch"
 
@@ -320,7 +332,8 @@ def build_children(
         children.append(
             Child("recorder", [py, "-m", "sim_bridge.recorder_node",
                                *_params(output=str(args.record), autostart=False,
-                                        markers=not args.no_markers)],
+                                        markers=not args.no_markers,
+                                        bridge_timeout_s=follower_timeout_s(args.deadline))],
                   logs / "recorder.log")
         )
     for slot in range(N_SLOTS):
@@ -340,6 +353,7 @@ def build_children(
                     spec_json=spec_json,
                     run_id=run_id,
                     autostart=False,
+                    bridge_timeout_s=follower_timeout_s(args.deadline),
                 )],
                 logs / f"cav_{slot}.log",
             )

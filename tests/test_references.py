@@ -274,8 +274,18 @@ def test_launcher_applies_the_same_policy_needs(tmp_path: Path) -> None:
         assert all(f"policy:='{name}'" in c.argv for c in nodes)
         (bridge,) = [c for c in children if c.name == "bridge"]
         assert f"cav_driver:='{driver}'" in bridge.argv
+        # the followers outwait the bridge's lockstep deadline (1 s by default)
+        assert "command_deadline_s:=1.0" in bridge.argv
+        assert all("bridge_timeout_s:=6.0" in c.argv for c in nodes)
         assert "config_json:='{\"warmup_steps\": 3, \"junction_type\": \"overpass\"}'" in (
             bridge.argv)
+    # a longer deadline: every follower, the recorder too, waits that much longer for the bridge
+    args = parse_args(["--policy", "accelerate", "--deadline", "10", "--record",
+                       str(tmp_path / "bag")])
+    children = build_children(args, tmp_path / "long", validate(args), "run-under-test")
+    followers = [c for c in children if c.name != "bridge"]
+    assert {c.name for c in followers} == {"recorder", *(f"cav_{k}" for k in range(8))}
+    assert all("bridge_timeout_s:=15.0" in c.argv for c in followers)
     args = parse_args(["--policy", "signal", "--set", "junction_type=priority"])
     with pytest.raises(ValueError, match="contradicts policy 'signal'"):
         validate(args)
