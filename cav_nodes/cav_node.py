@@ -112,7 +112,7 @@ PARAMETERS = (
     NodeParameter("spec_json", "", "the scenario's CAV spec, JSON ('': take the bridge's from "
                   f"{topics.SPEC_TOPIC})"),
     NodeParameter("run_id", "", "the run to follow ('': the first one seen)"),
-    NodeParameter("bridge_timeout_s", 5.0,
+    NodeParameter("bridge_timeout_s", topics.BRIDGE_TIMEOUT_S,
                   "exit once the bridge has been silent this long, in seconds"),
     NodeParameter("autostart", True, "configure and activate on its own once a spec is known "
                   "(false: a launcher drives the lifecycle, as cav-launch does)"),

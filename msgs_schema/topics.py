@@ -147,6 +147,10 @@ METRICS_TOPIC = "/intersection/metrics"
 JUNCTION_FRAME = "junction"
 STEP_STATUS_NAME = "intersection"
 JUNCTION_STATUS_NAME = "junction"
+BRIDGE_TIMEOUT_S = 5.0
+"""How long a follower of the bridge (a CAV node, the recorder) waits in silence before it
+takes the bridge for gone: their ``bridge_timeout_s`` default, which ``cav-launch``
+extends by its lockstep deadline (:func:`stack.launch.follower_timeout_s`)."""
 QOS_DEPTH = 100
 QOS_ENV = "CAV_QOS"
 """Environment variable that chooses the reliability of the per-state topics for every process

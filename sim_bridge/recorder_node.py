@@ -51,7 +51,7 @@ from sim_bridge.follow import RunWatch, follow_run
 
 PARAMETERS = (
     NodeParameter("output", "bags/run", "the bag folder to create (refused if it exists)"),
-    NodeParameter("bridge_timeout_s", 5.0,
+    NodeParameter("bridge_timeout_s", topics.BRIDGE_TIMEOUT_S,
                   "stop once the bridge has been silent this long, in seconds"),
     NodeParameter("autostart", True, "configure and activate on its own (false: a launcher "
                   "drives the lifecycle, as cav-launch does)"),

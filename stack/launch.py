@@ -82,7 +82,7 @@ from cav_nodes.policies import (
     policy_class,
     resolve_policy,
 )
-from msgs_schema.topics import N_SLOTS, QOS_ENV, QOS_RELIABILITIES
+from msgs_schema.topics import BRIDGE_TIMEOUT_S, N_SLOTS, QOS_ENV, QOS_RELIABILITIES
 from sim_bridge.config import parse_overrides
 from sim_bridge.metrics import METRIC_KEYS
 from sim_bridge.report import check_writable, ci95_record, format_table, mean_record, plot_run
@@ -112,20 +112,17 @@ SHUTDOWN_TIMEOUT_S = 90.0
 KILL_WAIT_S = 5.0
 """How long a child may take to go after SIGKILL before the launcher stops waiting for it."""
 MANAGER_STOP_TIMEOUT_S = 10.0
-BRIDGE_SILENCE_S = 5.0
-"""How long a follower (CAV node, recorder) lets the bridge be silent beyond the lockstep
-deadline before it takes the bridge for gone (their own ``bridge_timeout_s`` default)."""
+"""How long rclpy (the lifecycle manager, its executor, the context) may take to shut down."""
+DEFAULT_RUN_DIR = Path("out") / "launch"
 
 
 def follower_timeout_s(deadline_s: float) -> float:
     """The ``bridge_timeout_s`` the launcher gives the CAV nodes and the recorder: their own
-    allowance plus the lockstep ``deadline_s``, the longest the bridge waits for one late
-    command without publishing. With less, one node's late command (or a descheduled process
-    on a loaded machine) makes every node that did answer quit, and the run grinds on through
-    fallbacks instead of going on."""
-    return BRIDGE_SILENCE_S + float(deadline_s)
-"""How long rclpy (the lifecycle manager, its executor, the context) may take to shut down."""
-DEFAULT_RUN_DIR = Path("out") / "launch"
+    allowance (:data:`msgs_schema.topics.BRIDGE_TIMEOUT_S`) plus the lockstep ``deadline_s``,
+    the longest the bridge waits for one late command without publishing. With less, one
+    node's late command (or a descheduled process on a loaded machine) makes every node that
+    did answer quit, and the run grinds on through fallbacks instead of going on."""
+    return BRIDGE_TIMEOUT_S + float(deadline_s)
 
 
 class ShutdownWatchdog:
