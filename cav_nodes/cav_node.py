@@ -10,6 +10,12 @@ A managed (lifecycle) node, like the nodes ``launch_ros`` and nav2's lifecycle m
   reports that line), on a bad checkpoint or a spec that does not match;
 - ``activate``: starts publishing commands.
 
+In every state it reports its own side of the start-up matching on the latched
+``/stack/cav_wiring`` (:mod:`msgs_schema.wiring`: how many readers its command publisher has
+matched, whether each input subscription has matched a publisher), whenever that changes; the
+bridge takes its first step only once every node's report is complete, because DDS matches each
+side on its own and a command sent before its publisher has matched the bridge is lost.
+
 What it subscribes to follows the spec's observation mode (``spec.obs_mode``): ``paper``, its
 slot's ``odom`` and ``front_gap``, and under the shield the road side's ``/intersection/junction``
 for one flag (whether SUMO still drives its vehicle: then only the no-op is available, as in the
@@ -69,6 +75,7 @@ from nav_msgs.msg import Odometry
 from rclpy.executors import ExternalShutdownException
 from rclpy.experimental import EventsExecutor
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rclpy.subscription import Subscription
 from sensor_msgs.msg import Range
 from std_msgs.msg import String
 
@@ -85,10 +92,14 @@ from msgs_schema.node_params import (
     declare_parameters,
     parameters_help,
 )
-from msgs_schema.records import OdomReading
+from msgs_schema.records import OdomReading, from_time
 from msgs_schema.ros_types import LATCHED_QOS, QOS
+from msgs_schema.wiring import NodeWiring
 
 _KEEP_STATES = 16
+WIRING_PERIOD_S = 0.05
+"""How often a node checks its side of the matching before the run's first state (after it,
+twice a second)."""
 """States (stamps) kept while some of their messages are missing (older ones are dropped)."""
 _GAP = "gap"
 _JUNCTION = "junction"
@@ -170,6 +181,13 @@ class CavNode(LifecycleNode):
         self.episode = -1
         self.decisions = 0
         self.last_message: float | None = None
+        self.input_subs: list[Subscription] = []
+        """The subscriptions the observation needs (their matching is reported)."""
+        self.wiring_pub = self.create_publisher(String, topics.CAV_WIRING_TOPIC, LATCHED_QOS)
+        self.wiring: NodeWiring | None = None
+        """The last wiring report published (``None``: none yet)."""
+        self.unheard = False
+        """A command has been sent while no reader had matched its publisher (warned once)."""
         self.create_subscription(String, topics.SPEC_TOPIC, self._on_spec, LATCHED_QOS)
         if self.spec is not None:
             self._subscribe_inputs(self.spec)
@@ -189,16 +207,18 @@ class CavNode(LifecycleNode):
         # Every slot's odometry: V2V, for v2x and v2v.
         odom_slots = range(topics.N_SLOTS) if spec.obs_mode in ("v2x", "v2v") else (self.slot,)
         for j in odom_slots:
-            self.create_subscription(
+            self.input_subs.append(self.create_subscription(
                 Odometry, topics.odom_topic(j),
                 # cast: mypy cannot infer a lambda with a default argument (python/mypy#15459)
                 cast("Callable[[Odometry], None]", lambda msg, j=j: self._on_odom(j, msg)), QOS,
-            )
-        self.create_subscription(Range, topics.front_gap_topic(self.slot), self._on_gap, QOS)
+            ))
+        self.input_subs.append(
+            self.create_subscription(Range, topics.front_gap_topic(self.slot), self._on_gap, QOS)
+        )
         if reads_junction:
-            self.create_subscription(
+            self.input_subs.append(self.create_subscription(
                 DiagnosticArray, topics.JUNCTION_TOPIC, self._on_junction, QOS
-            )
+            ))
         self.needed = len(odom_slots) + 1 + (1 if reads_junction else 0)
 
     # ------------------------------------------------------------------ lifecycle
@@ -291,6 +311,13 @@ class CavNode(LifecycleNode):
 
     def _publish(self, msg: AccelStamped) -> None:
         if self.cmd_pub is not None and self.active:
+            if not self.unheard and self.cmd_pub.get_subscription_count() == 0:
+                # A volatile writer drops what it sends before matching a reader: say so once.
+                self.unheard = True
+                self.get_logger().warning(
+                    f"a command (state {from_time(msg.header.stamp)}) went out before its "
+                    f"publisher had matched any reader: it is lost"
+                )
             self.cmd_pub.publish(msg)
 
     def pump(self, now_s: float) -> float | None:
@@ -387,6 +414,25 @@ class CavNode(LifecycleNode):
         if label == "inactive":
             self.trigger_activate()
 
+    def report_wiring(self) -> NodeWiring | None:
+        """Publish this slot's side of the matching if it changed since the last report (none
+        before the run id is known); returns the current report. Matched counts are local DDS
+        queries, cheap enough to ask often while the bridge waits."""
+        run_id = self.run_id or (self.bridge_run.run_id if self.bridge_run is not None else "")
+        if not run_id:
+            return None
+        readers = 0
+        if self.active and self.cmd_pub is not None:
+            readers = self.cmd_pub.get_subscription_count()
+        matched = bool(self.input_subs) and all(
+            sub.get_publisher_count() > 0 for sub in self.input_subs
+        )
+        report = NodeWiring(run_id, self.slot, readers, matched)
+        if report != self.wiring:
+            self.wiring_pub.publish(String(data=report.to_json()))
+            self.wiring = report
+        return report
+
     def lifecycle_label(self) -> str:
         """The node's lifecycle state (``unconfigured``, ``inactive``, ``active``...)."""
         return str(self._state_machine.current_state[1])
@@ -458,8 +504,11 @@ def main(argv: list[str] | None = None) -> int:
         next_check = 0.0
         next_waiting_log = time.monotonic() + WAITING_LOG_PERIOD_S
         next_due: float | None = None
+        next_wiring = 0.0
         while rclpy.ok():
-            wait = 0.5 if next_due is None else min(0.5, max(0.0, next_due - time.monotonic()))
+            # Until the first state arrives the bridge may be waiting on this node's report.
+            idle = 0.5 if node.last_message is not None else WIRING_PERIOD_S
+            wait = idle if next_due is None else min(idle, max(0.0, next_due - time.monotonic()))
             executor.spin_once(timeout_sec=wait)
             next_due = node.pump(time.monotonic())
             if node.fatal is not None:
@@ -467,6 +516,9 @@ def main(argv: list[str] | None = None) -> int:
                 node.get_logger().error(reason)
                 break
             now = time.monotonic()
+            if now >= next_wiring:
+                node.report_wiring()
+                next_wiring = now + (0.5 if node.last_message is not None else WIRING_PERIOD_S)
             if now >= next_check:  # a graph query costs more than a step's work: not every spin
                 node.autostart_step()
                 if not node.bridge_alive():

@@ -17,7 +17,7 @@ from sensor_msgs.msg import Range
 from std_msgs.msg import String
 from visualization_msgs.msg import MarkerArray
 
-from msgs_schema.topics import QOS_DEPTH, QOS_ENV, QOS_RELIABILITIES
+from msgs_schema.topics import N_SLOTS, QOS_DEPTH, QOS_ENV, QOS_RELIABILITIES
 
 QOS_CHOICES = {"reliable": ReliabilityPolicy.RELIABLE, "best-effort": ReliabilityPolicy.BEST_EFFORT}
 """:data:`~msgs_schema.topics.QOS_RELIABILITIES` as rclpy policies."""
@@ -41,6 +41,13 @@ LATCHED_QOS = QoSProfile(
 )
 """``/recorder/ready``, ``/intersection/spec``, ``/stack/start``: a late joiner still sees the last
 value."""
+WIRING_READER_QOS = QoSProfile(
+    depth=4 * N_SLOTS, reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
+"""The bridge's reader of ``/stack/cav_wiring``: every node's writer is latched (depth 1), but the
+topic has no keys, so the reader's history is shared by all the writers and must hold a report
+from each of them between two spins."""
 MESSAGE_CLASSES: dict[str, type] = {
     "rosgraph_msgs/msg/Clock": Clock,
     "diagnostic_msgs/msg/DiagnosticArray": DiagnosticArray,

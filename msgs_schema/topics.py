@@ -134,6 +134,10 @@ SPEC_TOPIC = "/intersection/spec"
 """``std_msgs/String``, transient local (latched), published once per run by the bridge: the
 run's description as JSON (:class:`cav_core.spec.RunDescription`: ``run_id``, the CAV spec and the
 environment's configuration). The recorder writes it into every bag; the CAV nodes check it."""
+CAV_WIRING_TOPIC = "/stack/cav_wiring"
+"""``std_msgs/String``, transient local: each CAV node's own side of the start-up matching
+(:class:`msgs_schema.wiring.NodeWiring` as JSON), republished whenever it changes; the bridge's
+first step waits for every expected slot's."""
 START_TOPIC = "/stack/start"
 """``std_msgs/String``, transient local, published by ``cav-launch`` once every managed node is
 active: the run id whose bridge may take its first step (a bridge started with

@@ -17,13 +17,15 @@ the :class:`~cav_core.spec.CavSpec` every CAV must share, the configuration) and
 same topic: a description with another run id means a second stack on this ROS domain, and the
 bridge stops with an error instead of mixing the two runs' messages. Before the first step it
 waits until every CAV node (and the recorder, if expected) has matched its topics (in the
-``v2x`` observation mode every node reads every slot's odometry and the junction state), so no
-message of the run is lost, and, with ``wait_for_start``, until the launcher has published this
-run's id on ``/stack/start`` (every managed node is active). It says on stderr at once what it
-waits for (``waiting for 8 CAV node(s) on ROS_DOMAIN_ID=D ...``) and, every ``wait_report_s``
-(10 s), what is still missing. Progress and episode records go to
-stdout as JSON lines (read by ``cav-launch``); the run's records are written to ``results_path``
-after every episode (``complete`` false until the last one, ``interrupted`` true after Ctrl-C),
+``v2x`` observation mode every node reads every slot's odometry and the junction state), on the
+bridge's side and, from each node's report on ``/stack/cav_wiring``
+(:mod:`msgs_schema.wiring`), on the node's side too, so no message of the run is lost, and,
+with ``wait_for_start``, until the launcher has published this run's id on ``/stack/start``
+(every managed node is active). It says on stderr at once what it waits for (``waiting for 8 CAV
+node(s) on ROS_DOMAIN_ID=D ...``) and, every ``wait_report_s`` (10 s), what is still missing.
+Progress and episode records go to stdout as JSON lines (read by ``cav-launch``); the run's
+records are written to ``results_path`` after every episode (``complete`` false until the last
+one, ``interrupted`` true after Ctrl-C),
 so a run that stops early keeps the results of its finished episodes.
 
 It spins rclpy's ``EventsExecutor`` (as the CAV nodes and the recorder do): the default
@@ -80,7 +82,8 @@ from msgs_schema.node_params import (
     declare_parameters,
     parameters_help,
 )
-from msgs_schema.ros_types import LATCHED_QOS, QOS
+from msgs_schema.ros_types import LATCHED_QOS, QOS, WIRING_READER_QOS
+from msgs_schema.wiring import NodeWiring, unwired_slots
 from sim_bridge.commands import CommandCollector
 from sim_bridge.config import EnvConfig
 from sim_bridge.env import IntersectionEnv
@@ -241,6 +244,11 @@ class BridgeNode(Node):
         self.create_subscription(
             Bool, topics.RECORDER_READY_TOPIC, self._on_recorder_ready, LATCHED_QOS
         )
+        self.wiring: dict[int, NodeWiring] = {}
+        """Per slot, its CAV node's latest report of its own side of the matching."""
+        self.create_subscription(
+            String, topics.CAV_WIRING_TOPIC, self._on_wiring, WIRING_READER_QOS
+        )
         self.foreign: str | None = None
         """The run id of another stack seen on this domain (the run stops)."""
         self.started = not self.wait_for_start
@@ -263,6 +271,15 @@ class BridgeNode(Node):
     def _on_recorder_ready(self, msg: Bool) -> None:
         self.recorder_ready = bool(msg.data)
 
+    def _on_wiring(self, msg: String) -> None:
+        try:
+            report = NodeWiring.from_json(msg.data)
+        except ValueError as exc:
+            say(f"ignoring a malformed report on {topics.CAV_WIRING_TOPIC}: {exc}")
+            return
+        if report.run_id == self.run_id:  # another run's node is the foreign-run check's job
+            self.wiring[report.slot] = report
+
     def _on_spec(self, msg: String) -> None:
         run_id = RunDescription.run_id_of(msg.data)
         if run_id != self.run_id:
@@ -284,11 +301,19 @@ class BridgeNode(Node):
             )
 
     # ------------------------------------------------------------------ start-up
-    def _matched(self) -> bool:
-        return not self._missing()
+    def _missing_on_nodes(self) -> list[str]:
+        """What the CAV nodes' own reports still lack (empty: every node's side has matched)."""
+        wanted = 1 + (1 if self.expect_recorder else 0)  # the bridge, and the recorder
+        slots = unwired_slots(self.wiring, self.expected_nodes, wanted)
+        if not slots:
+            return []
+        return [f"the node side of {len(slots)} of {self.expected_nodes} CAV node(s) (slot(s) "
+                f"{', '.join(map(str, slots))}: no report on {topics.CAV_WIRING_TOPIC} yet, or "
+                f"its subscriptions or fewer than {wanted} reader(s) of its commands unmatched)"]
 
     def _missing(self) -> list[str]:
-        """What the first step still waits for (empty: everything has matched), in words."""
+        """What the first step still waits for on the bridge's own side and from the launcher
+        (empty: all there), in words."""
         missing: list[str] = []
         if not self.started:
             missing.append("the launcher's start (/stack/start with this run's id)")
@@ -338,9 +363,15 @@ class BridgeNode(Node):
         start = time.monotonic()
         say(self._waiting_for())
         next_report = start + self.wait_report_s
-        missing = self._missing()
-        while missing:
+        own_side_at: float | None = None  # when the bridge's own side was first complete
+        while True:
+            own = self._missing()
             now = time.monotonic()
+            if not own and own_side_at is None:
+                own_side_at = now
+            missing = own + self._missing_on_nodes()
+            if not missing:
+                break
             if now - start > self.start_timeout_s:
                 raise TimeoutError(
                     f"not every CAV node / recorder matched (or no start from the launcher) "
@@ -350,8 +381,12 @@ class BridgeNode(Node):
                 say(f"still waiting after {now - start:.0f} s for: {'; '.join(missing)}")
                 next_report = now + self.wait_report_s
             self.spin_once(0.05)
-            missing = self._missing()
-        emit("matched", after_s=round(time.monotonic() - start, 3))
+        done = time.monotonic()
+        own_side_at = done if own_side_at is None else own_side_at
+        # How long the nodes' sides lagged the bridge's: the window in which a message could
+        # have been lost had the bridge trusted its own half.
+        emit("matched", after_s=round(done - start, 3),
+             node_side_lag_s=round(done - own_side_at, 3))
         self._listeners_until = 0.0  # count the subscribers anew for the first state
 
     # ------------------------------------------------------------------ publishing

@@ -1,23 +1,28 @@
 """A misbehaving CAV node for the fault tests: answers slots 0-3 with bad commands.
 
 slot 0: NaN acceleration; slot 1: 0.7 m/s^2 (not a level); slot 2: the previous state's stamp
-(stale); slot 3: the right stamp for the wrong vehicle. It subscribes like a real node so the
-bridge's start-up matching sees it.
+(stale); slot 3: the right stamp for the wrong vehicle. It subscribes like a real node, and
+reports its side of the matching per slot as a real node does, so the bridge's start-up matching
+sees it; ``--silent-wiring`` leaves the reports out, as a node that never matched its side.
 """
 
 from __future__ import annotations
 
 import math
+import sys
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import AccelStamped
 from nav_msgs.msg import Odometry
 from sensor_msgs.msg import Range
+from std_msgs.msg import String
 
+from cav_core.spec import RunDescription
 from msgs_schema import topics
 from msgs_schema.codec import decode_odometry, decode_step_status, encode_command
-from msgs_schema.ros_types import QOS
+from msgs_schema.ros_types import LATCHED_QOS, QOS
+from msgs_schema.wiring import NodeWiring
 
 
 def main() -> None:
@@ -52,14 +57,33 @@ def main() -> None:
         if decode_step_status(msg).run_done:
             done["run"] = True
 
+    def on_spec(msg: String) -> None:
+        run["id"] = RunDescription.run_id_of(msg.data)
+
+    run = {"id": ""}
+    inputs: dict[int, list] = {}
     for i in range(4):
-        node.create_subscription(Odometry, topics.odom_topic(i), lambda m, s=i: on_odom(m, s), QOS)
-        node.create_subscription(Range, topics.front_gap_topic(i), lambda m: None, QOS)
-        # As every CAV node under the shield: the junction state (its deferred flag).
-        node.create_subscription(DiagnosticArray, topics.JUNCTION_TOPIC, lambda m: None, QOS)
+        inputs[i] = [
+            node.create_subscription(
+                Odometry, topics.odom_topic(i), lambda m, s=i: on_odom(m, s), QOS
+            ),
+            node.create_subscription(Range, topics.front_gap_topic(i), lambda m: None, QOS),
+            # As every CAV node under the shield: the junction state (its deferred flag).
+            node.create_subscription(DiagnosticArray, topics.JUNCTION_TOPIC, lambda m: None, QOS),
+        ]
     node.create_subscription(DiagnosticArray, topics.STEP_TOPIC, on_status, QOS)
+    node.create_subscription(String, topics.SPEC_TOPIC, on_spec, LATCHED_QOS)
+    wiring_pub = node.create_publisher(String, topics.CAV_WIRING_TOPIC, LATCHED_QOS)
+    reported: dict[int, NodeWiring] = {}
+    silent = "--silent-wiring" in sys.argv
     while rclpy.ok() and not done["run"]:
-        rclpy.spin_once(node, timeout_sec=0.2)
+        rclpy.spin_once(node, timeout_sec=0.05)
+        for i in range(4) if run["id"] and not silent else ():
+            report = NodeWiring(run["id"], i, pubs[i].get_subscription_count(),
+                                all(sub.get_publisher_count() > 0 for sub in inputs[i]))
+            if report != reported.get(i):
+                wiring_pub.publish(String(data=report.to_json()))
+                reported[i] = report
     node.destroy_node()
     rclpy.try_shutdown()
 

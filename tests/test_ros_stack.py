@@ -177,6 +177,29 @@ def test_malformed_and_stale_commands_are_rejected_and_counted(tmp_path: Path) -
     assert np.isfinite(episode["avg_speed_mps"])
 
 
+def test_the_bridge_waits_for_the_nodes_own_side_of_the_matching(tmp_path: Path) -> None:
+    """A node whose endpoints the bridge sees matched but which never reports its own side (its
+    command publisher may not yet reach the bridge) keeps the first step from being taken: the
+    bridge gives up at ``start_timeout_s`` naming those slots, and nothing else as missing."""
+    domain = fresh_domain_id()
+    env = ros_env(domain)
+    bridge_argv = [
+        sys.executable, "-m", "sim_bridge.bridge_node", "--ros-args",
+        "-p", "episodes:=1", "-p", "seed:=2", "-p", "expected_cav_nodes:=4",
+        "-p", "start_timeout_s:=12.0", "-p", f"results_path:='{tmp_path / 'bridge.json'}'",
+    ]
+    bad_argv = [sys.executable, str(Path(__file__).parent / "bad_cav_node.py"), "--silent-wiring"]
+    with process_group(bad_argv, env), \
+            process_group(bridge_argv, env, stdout=PIPE, stderr=PIPE, text=True) as bridge:
+        _, err = bridge.communicate(timeout=120)
+    assert bridge.returncode == 1
+    last = [line for line in err.splitlines() if "still missing" in line][-1]
+    missing = last.split("still missing: ", 1)[1]
+    assert missing.startswith("the node side of 4 of 4 CAV node(s) (slot(s) 0, 1, 2, 3:")
+    assert "subscribers of" not in missing and "command publisher" not in missing
+    assert ";" not in missing  # the only thing missing
+
+
 def _steps_printed(stream) -> int:
     """How many more progress lines ``stream`` holds now (its writer is stopped: read it to empty,
     without blocking, then make it blocking again)."""
