@@ -97,10 +97,10 @@ from msgs_schema.ros_types import LATCHED_QOS, QOS
 from msgs_schema.wiring import NodeWiring
 
 _KEEP_STATES = 16
+"""States (stamps) kept while some of their messages are missing (older ones are dropped)."""
 WIRING_PERIOD_S = 0.05
 """How often a node checks its side of the matching before the run's first state (after it,
 twice a second)."""
-"""States (stamps) kept while some of their messages are missing (older ones are dropped)."""
 _GAP = "gap"
 _JUNCTION = "junction"
 EXIT_BAD_PARAMETERS = 2
