@@ -186,8 +186,9 @@ class CavNode(LifecycleNode):
         self.wiring_pub = self.create_publisher(String, topics.CAV_WIRING_TOPIC, LATCHED_QOS)
         self.wiring: NodeWiring | None = None
         """The last wiring report published (``None``: none yet)."""
-        self.unheard = False
-        """A command has been sent while no reader had matched its publisher (warned once)."""
+        self.first_command_out = False
+        """The first command has been published (only it can leave before its publisher has
+        matched the bridge: the bridge's first step waits for this node's report)."""
         self.create_subscription(String, topics.SPEC_TOPIC, self._on_spec, LATCHED_QOS)
         if self.spec is not None:
             self._subscribe_inputs(self.spec)
@@ -311,13 +312,14 @@ class CavNode(LifecycleNode):
 
     def _publish(self, msg: AccelStamped) -> None:
         if self.cmd_pub is not None and self.active:
-            if not self.unheard and self.cmd_pub.get_subscription_count() == 0:
-                # A volatile writer drops what it sends before matching a reader: say so once.
-                self.unheard = True
-                self.get_logger().warning(
-                    f"a command (state {from_time(msg.header.stamp)}) went out before its "
-                    f"publisher had matched any reader: it is lost"
-                )
+            if not self.first_command_out:
+                self.first_command_out = True
+                if self.cmd_pub.get_subscription_count() == 0:
+                    # A volatile writer drops what it sends before matching a reader.
+                    self.get_logger().warning(
+                        f"a command (state {from_time(msg.header.stamp)}) went out before its "
+                        f"publisher had matched any reader: it is lost"
+                    )
             self.cmd_pub.publish(msg)
 
     def pump(self, now_s: float) -> float | None:
@@ -421,13 +423,9 @@ class CavNode(LifecycleNode):
         run_id = self.run_id or (self.bridge_run.run_id if self.bridge_run is not None else "")
         if not run_id:
             return None
-        readers = 0
-        if self.active and self.cmd_pub is not None:
-            readers = self.cmd_pub.get_subscription_count()
-        matched = bool(self.input_subs) and all(
-            sub.get_publisher_count() > 0 for sub in self.input_subs
+        report = NodeWiring.observe(
+            run_id, self.slot, self.cmd_pub if self.active else None, self.input_subs
         )
-        report = NodeWiring(run_id, self.slot, readers, matched)
         if report != self.wiring:
             self.wiring_pub.publish(String(data=report.to_json()))
             self.wiring = report

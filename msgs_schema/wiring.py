@@ -15,10 +15,19 @@ A report is JSON in a ``std_msgs/String``; the run id keeps a stray node of anot
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass
+from typing import Protocol
 
 from msgs_schema.topics import N_SLOTS
+
+
+class _Publisher(Protocol):
+    def get_subscription_count(self) -> int: ...
+
+
+class _Subscription(Protocol):
+    def get_publisher_count(self) -> int: ...
 
 
 @dataclass(frozen=True)
@@ -32,6 +41,17 @@ class NodeWiring:
     while the node is not active (its lifecycle publisher sends nothing then)."""
     inputs_matched: bool
     """Every subscription the slot's observation needs has matched a publisher."""
+
+    @classmethod
+    def observe(
+        cls, run_id: str, slot: int, commands: _Publisher | None, inputs: Iterable[_Subscription]
+    ) -> NodeWiring:
+        """Read one slot's side off its endpoints (rclpy's, or anything with their counting
+        methods): ``commands`` is its command publisher, ``None`` while it sends nothing (not
+        active); ``inputs`` the subscriptions its observation needs (none: not matched)."""
+        counts = [sub.get_publisher_count() for sub in inputs]
+        readers = commands.get_subscription_count() if commands is not None else 0
+        return cls(run_id, slot, readers, bool(counts) and min(counts) > 0)
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), sort_keys=True)

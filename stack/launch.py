@@ -788,9 +788,8 @@ class Supervisor:
                      f"{speed if speed is None else round(speed, 2)} m/s, "
                      f"collisions {event['collisions']}")
             elif kind == "matched":
-                lag = event.get("node_side_lag_s", 0.0)
                 _say(f"all topics matched after {event['after_s']} s (the CAV nodes' own "
-                     f"sides {lag} s after the bridge's); stepping")
+                     f"sides {event['node_side_lag_s']} s after the bridge's); stepping")
                 if self.wire is not None and self.wire.poll() is None:
                     self.wire.send_signal(signal.SIGUSR1)  # the run's messages: impaired now
             elif kind == "error":

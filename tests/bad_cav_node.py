@@ -79,8 +79,7 @@ def main() -> None:
     while rclpy.ok() and not done["run"]:
         rclpy.spin_once(node, timeout_sec=0.05)
         for i in range(4) if run["id"] and not silent else ():
-            report = NodeWiring(run["id"], i, pubs[i].get_subscription_count(),
-                                all(sub.get_publisher_count() > 0 for sub in inputs[i]))
+            report = NodeWiring.observe(run["id"], i, pubs[i], inputs[i])
             if report != reported.get(i):
                 wiring_pub.publish(String(data=report.to_json()))
                 reported[i] = report

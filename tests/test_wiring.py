@@ -41,3 +41,25 @@ def test_a_slot_is_wired_only_with_its_inputs_matched_and_enough_command_readers
     assert unwired_slots(reports, 5, command_readers_wanted=1) == [2, 3, 4]
     assert unwired_slots(reports, 1, command_readers_wanted=2) == []
     assert unwired_slots({}, 0, command_readers_wanted=1) == []
+
+
+class _Endpoint:
+    """Stands for an rclpy publisher or subscription: only the matched count is read."""
+
+    def __init__(self, count: int) -> None:
+        self.count = count
+
+    def get_subscription_count(self) -> int:
+        return self.count
+
+    def get_publisher_count(self) -> int:
+        return self.count
+
+
+def test_observe_reads_the_counts_off_the_endpoints() -> None:
+    assert NodeWiring.observe("r", 3, _Endpoint(2), [_Endpoint(1), _Endpoint(4)]) == (
+        NodeWiring("r", 3, 2, True))
+    # one input without a publisher; an inactive node's commands reach nobody
+    assert NodeWiring.observe("r", 3, None, [_Endpoint(1), _Endpoint(0)]) == (
+        NodeWiring("r", 3, 0, False))
+    assert not NodeWiring.observe("r", 3, _Endpoint(1), []).inputs_matched  # not subscribed yet
